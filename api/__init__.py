@@ -1,0 +1,1 @@
+"""shellpga.api."""

@@ -1,0 +1,64 @@
+"""One exception hierarchy for everything core rejects or fails at.
+
+Every error names the problem in its message; callers (CLI, service) map the class to an exit code or
+an HTTP status without parsing text.
+"""
+
+
+class ShellPGAError(Exception):
+    """Base class of every error raised by shellpga.core."""
+
+
+class MeshError(ShellPGAError, ValueError):
+    """A mesh (or a set of meshes) cannot be used."""
+
+
+class MeshFormatError(MeshError):
+    """A file cannot be read as a triangle mesh (unknown format, unreadable, not triangles)."""
+
+
+class NonFiniteError(MeshError):
+    """Vertex coordinates (or other numeric input) contain NaN or inf."""
+
+
+class EmptyMeshError(MeshError):
+    """A mesh has no faces (or no vertices)."""
+
+
+class DegenerateFaceError(MeshError):
+    """A face has (numerically) zero area, or repeats a vertex."""
+
+
+class NonManifoldError(MeshError):
+    """An edge is shared by more than two faces, or two neighbouring faces disagree on orientation."""
+
+
+class IsolatedVertexError(MeshError):
+    """A vertex belongs to no face: the energy does not see it and the Hessian would be singular."""
+
+
+class TopologyMismatchError(MeshError):
+    """Meshes of one set differ in vertex count or in their face array."""
+
+
+class ParameterError(ShellPGAError, ValueError):
+    """A numeric parameter is out of its admissible range (mu, lam, eta, K, t, tolerances, ...)."""
+
+
+class SolverError(ShellPGAError, RuntimeError):
+    """A nonlinear or linear solve failed; the message says which and why."""
+
+
+class ConvergenceError(SolverError):
+    """Newton's method stopped before reaching its tolerance (iteration cap or stalled line search).
+
+    `report` carries the solver statistics at the point it gave up.
+    """
+
+    def __init__(self, message: str, report=None):
+        super().__init__(message)
+        self.report = report
+
+
+class FactorizationError(SolverError):
+    """A sparse factorisation failed (matrix not positive definite or singular)."""
