@@ -1,0 +1,92 @@
+r"""Weighted elastic averages: minimisers of sums of deformation energies to fixed shapes.
+
+    q* = argmin_q  sum_i a_i W[s_i, q] + sum_j b_j W[q, t_j]
+
+covers the fractional geodesic interpolation (paper eq. 24: a = 1 - tau on s_m, b = tau on s_{m+1}),
+the elastic average of a set (eq. 13 with all weight on the first argument), and later the
+polyhedron map q[alpha]. One free shape, solved by `newton_minimize` under the rigid gauge.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import scipy.sparse as sp
+
+from .deformation_energy import DeformationEnergy
+from .errors import ParameterError
+from .kkt import far_apart_vertices
+from .newton import NewtonOptions, NewtonReport, newton_minimize
+from .rigid import rigid_constraint_matrix
+
+
+class ElasticAverageObjective:
+    """sum_i a_i W[s_i, q] + sum_j b_j W[q, t_j] as a function of flat q."""
+
+    def __init__(self, energy: DeformationEnergy, undeformed=(), deformed=()):
+        self.energy = energy
+        self.undeformed = [(float(a), np.asarray(s, dtype=np.float64)) for a, s in undeformed]
+        self.deformed = [(float(b), np.asarray(t, dtype=np.float64)) for b, t in deformed]
+        weights = [a for a, _ in self.undeformed] + [b for b, _ in self.deformed]
+        if not weights or min(weights) < 0 or not np.all(np.isfinite(weights)) or sum(weights) <= 0:
+            raise ParameterError(f"weights must be finite, >= 0 and not all zero, got {weights}")
+        self.shape = (self.undeformed or self.deformed)[0][1].shape
+
+    def value(self, x: np.ndarray) -> float:
+        q = x.reshape(self.shape)
+        return float(
+            sum(a * self.energy.energy(s, q) for a, s in self.undeformed if a)
+            + sum(b * self.energy.energy(q, t) for b, t in self.deformed if b)
+        )
+
+    def gradient(self, x: np.ndarray) -> np.ndarray:
+        q = x.reshape(self.shape)
+        g = np.zeros(self.shape)
+        for a, s in self.undeformed:
+            if a:
+                g += a * self.energy.grad2(s, q)
+        for b, t in self.deformed:
+            if b:
+                g += b * self.energy.grad1(q, t)
+        return g.ravel()
+
+    def hessian(self, x: np.ndarray) -> sp.spmatrix:
+        q = x.reshape(self.shape)
+        data = np.zeros((self.energy.pattern.n_blocks, 3, 3))
+        for a, s in self.undeformed:
+            if a:
+                data += a * self.energy.hessian_blocks(s, q, ("22",))[0]
+        for b, t in self.deformed:
+            if b:
+                data += b * self.energy.hessian_blocks(q, t, ("11",))[0]
+        return self.energy.pattern.to_bsr(data)
+
+
+def minimize_single_shape(
+    energy: DeformationEnergy,
+    objective,
+    x0: np.ndarray,
+    options: NewtonOptions = NewtonOptions(),
+    callback=None,
+) -> tuple[np.ndarray, NewtonReport]:
+    """Newton on one free shape, its rigid motion fixed against the start x0."""
+    x0 = np.asarray(x0, dtype=np.float64)
+    C = rigid_constraint_matrix(x0, energy.topology.faces)
+    pinned = (3 * far_apart_vertices(x0)[:, None] + np.arange(3)).ravel()
+    x, report = newton_minimize(objective, x0.ravel(), C, pinned, options, callback)
+    return x.reshape(x0.shape), report
+
+
+def elastic_average(
+    energy: DeformationEnergy,
+    shapes: np.ndarray,
+    weights=None,
+    x0: np.ndarray | None = None,
+    options: NewtonOptions = NewtonOptions(),
+) -> tuple[np.ndarray, NewtonReport]:
+    """argmin_q sum_i w_i W[s_i, q] (weights default 1/n; start: the first shape, or x0)."""
+    shapes = np.asarray(shapes, dtype=np.float64)
+    n = shapes.shape[0]
+    weights = np.full(n, 1.0 / n) if weights is None else np.asarray(weights, dtype=np.float64)
+    objective = ElasticAverageObjective(energy, undeformed=list(zip(weights, shapes, strict=True)))
+    start = shapes[int(np.argmax(weights))] if x0 is None else x0
+    return minimize_single_shape(energy, objective, start, options)

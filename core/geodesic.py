@@ -1,0 +1,172 @@
+r"""Discrete geodesic calculus (paper sections 3 and 8): K-geodesics, interpolation and extrapolation
+for every real t, discrete exp / log, reflection, and the distance estimate sqrt(path energy).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from .deformation_energy import DeformationEnergy
+from .elastic_average import ElasticAverageObjective, minimize_single_shape
+from .errors import ParameterError
+from .initial_paths import INITIAL_PATHS
+from .kkt import far_apart_vertices
+from .newton import NewtonOptions, NewtonReport, newton_minimize
+from .path_energy import PathObjective, euler_lagrange_residual, path_energy
+from .rigid import rigid_constraint_matrix
+from .shooting import shoot_backward, shoot_forward
+from .topology import check_vertices
+
+
+def _check_K(K) -> int:
+    if int(K) != K or K < 1:
+        raise ParameterError(f"K must be a positive integer, got {K}")
+    return int(K)
+
+
+@dataclass
+class Geodesic:
+    """A discrete K-geodesic: nodes s_0..s_K (K+1, M, 3), extendable beyond both ends by shooting."""
+
+    energy: DeformationEnergy
+    nodes: np.ndarray
+    report: NewtonReport | None = None
+    _extra: dict = field(default_factory=dict, repr=False)
+
+    @property
+    def K(self) -> int:
+        return self.nodes.shape[0] - 1
+
+    @property
+    def path_energy(self) -> float:
+        """K sum_k W[s_{k-1}, s_k] (eq. 7)."""
+        return path_energy(self.energy, self.nodes)
+
+    @property
+    def distance(self) -> float:
+        """sqrt(path energy): the discrete geodesic distance estimate."""
+        return math.sqrt(max(self.path_energy, 0.0))
+
+    @property
+    def residual(self) -> float:
+        """2-norm of the Euler-Lagrange residual (eq. 23) over the inner nodes."""
+        if self.K < 2:
+            return 0.0
+        return float(np.linalg.norm(euler_lagrange_residual(self.energy, self.nodes)))
+
+    def node(self, m: int) -> np.ndarray:
+        """s_m for any integer m: inner nodes, or extrapolated by shooting beyond 0 and K."""
+        m = int(m)
+        if 0 <= m <= self.K:
+            return self.nodes[m]
+        if m in self._extra:
+            return self._extra[m]
+        if m > self.K:
+            prev, cur = self.node(m - 2), self.node(m - 1)
+            self._extra[m] = shoot_forward(self.energy, prev, cur)[0]
+        else:
+            cur, nxt = self.node(m + 1), self.node(m + 2)
+            self._extra[m] = shoot_backward(self.energy, cur, nxt)[0]
+        return self._extra[m]
+
+    def at(self, t: float, options: NewtonOptions = NewtonOptions()) -> np.ndarray:
+        """I(s_0, s_K, t) for real t (eq. 24 between neighbouring nodes, shooting outside [0, 1])."""
+        if not np.isfinite(t):
+            raise ParameterError(f"t must be a finite number, got {t}")
+        x = t * self.K
+        m = math.floor(x + 1e-12)
+        tau = x - m
+        if tau < 1e-12:
+            return self.node(m).copy()
+        if tau > 1.0 - 1e-12:
+            return self.node(m + 1).copy()
+        a, b = self.node(m), self.node(m + 1)
+        objective = ElasticAverageObjective(self.energy, undeformed=[(1 - tau, a)], deformed=[(tau, b)])
+        start = (1 - tau) * a + tau * b
+        return minimize_single_shape(self.energy, objective, start, options)[0]
+
+
+def initial_path(energy: DeformationEnergy, a, b, K: int, init="rotation") -> np.ndarray:
+    """Starting nodes (K+1, M, 3) for a geodesic solve: 'linear', 'rotation' or given inner nodes."""
+    faces = energy.topology.faces
+    if isinstance(init, str):
+        if init not in INITIAL_PATHS:
+            raise ParameterError(f"init must be one of {sorted(INITIAL_PATHS)}, got '{init}'")
+        inner = INITIAL_PATHS[init](a, b, np.arange(1, K) / K, faces) if K > 1 else np.zeros((0,) + a.shape)
+    else:
+        inner = np.asarray(init, dtype=np.float64).reshape((K - 1,) + a.shape)
+    return np.concatenate([a[None], inner, b[None]])
+
+
+def geodesic(
+    energy: DeformationEnergy,
+    a: np.ndarray,
+    b: np.ndarray,
+    K: int = 4,
+    init="rotation",
+    options: NewtonOptions = NewtonOptions(),
+    callback=None,
+) -> Geodesic:
+    """The discrete K-geodesic from a to b: minimiser of E over s_1..s_{K-1} (eqs. 7, 23).
+
+    All inner shapes are solved at once by Newton on the block-tridiagonal system, each with its
+    rigid gauge fixed by 6 constraints against its starting shape. options.tol bounds the 2-norm of
+    the Euler-Lagrange residual (eq. 23). init: 'rotation' (default; per-face rotation blending),
+    'linear' (vertex blend after rigid alignment) or an array of the K-1 inner shapes.
+    """
+    K = _check_K(K)
+    topo = energy.topology
+    a = check_vertices(a, topo, name="start shape")
+    b = check_vertices(b, topo, name="end shape")
+    nodes = initial_path(energy, a, b, K, init)
+    if K == 1:
+        return Geodesic(energy, nodes, NewtonReport(converged=True))
+    inner = nodes[1:-1]
+    n_free, n = K - 1, a.size
+    C = np.zeros((6 * n_free, n_free * n))
+    pinned = []
+    pins = far_apart_vertices(a)
+    for i in range(n_free):
+        C[6 * i : 6 * i + 6, i * n : (i + 1) * n] = rigid_constraint_matrix(inner[i], topo.faces)
+        pinned.append(i * n + (3 * pins[:, None] + np.arange(3)).ravel())
+    objective = PathObjective(energy, a, b, K)
+    # The path gradient is K times the Euler-Lagrange residual of eq. 23.
+    newton_options = dataclasses.replace(options, tol=options.tol * K)
+    x, report = newton_minimize(
+        objective, inner.ravel(), C, np.concatenate(pinned), newton_options, callback
+    )
+    report.gradient_norm /= K
+    report.initial_gradient_norm /= K
+    return Geodesic(energy, objective.nodes(x), report)
+
+
+def interpolate(
+    energy: DeformationEnergy, a, b, t: float, K: int = 4, init="rotation",
+    options: NewtonOptions = NewtonOptions(),
+) -> np.ndarray:
+    """I(a, b, t) for any real t: the K-geodesic's nodes, eq. 24 in between, shooting outside."""
+    return geodesic(energy, a, b, K, init, options).at(t, options)
+
+
+def discrete_log(energy: DeformationEnergy, a, b, K: int = 4, **kwargs) -> np.ndarray:
+    """LOG_a(b) = K (s_1 - a) with s_1 the first inner node of the K-geodesic from a to b."""
+    g = geodesic(energy, a, b, K, **kwargs)
+    return g.K * (g.nodes[1] - g.nodes[0])
+
+
+def discrete_exp(energy: DeformationEnergy, a, v, K: int = 4) -> np.ndarray:
+    """EXP_a(v) = s_K by K-1 shooting steps from s_0 = a, s_1 = a + v / K."""
+    K = _check_K(K)
+    nodes = [np.asarray(a, dtype=np.float64), np.asarray(a, dtype=np.float64) + np.asarray(v) / K]
+    for _ in range(K - 1):
+        nodes.append(shoot_forward(energy, nodes[-2], nodes[-1])[0])
+    return nodes[K]
+
+
+def reflect(energy: DeformationEnergy, mean, p) -> np.ndarray:
+    """Discrete reflection of p at mean: I(mean, p, -1), one backward shooting step."""
+    return shoot_backward(energy, np.asarray(mean, dtype=np.float64), np.asarray(p, dtype=np.float64))[0]

@@ -1,0 +1,165 @@
+r"""Discrete geodesic shooting: extrapolation by the Euler-Lagrange equation (paper eq. 23).
+
+Forward:  given s_{k-1}, s_k find s_{k+1} with  W_,2[s_{k-1}, s_k] + W_,1[s_k, s_{k+1}] = 0.
+Backward: given s_k, s_{k+1} find s_{k-1} with the same equation.
+Both are square nonlinear systems in 3M unknowns with a 6-dimensional rigid gauge (W_,1[s, t] is
+invariant under rigid motions of t, W_,2[s, t] under those of s) and 6 equations that hold for every
+candidate (the residual is orthogonal to the rigid motions of s_k). Newton solves the bordered system
+    [J   B] [dx]   [-F]
+    [C   0] [mu] = [ 0]
+with J the (unsymmetric) Jacobian W_,12 or W_,21, B the rigid fields at s_k, C the gauge of the
+unknown, by sparse LU; steps are damped on |F| and non-finite energies are rejected.
+"""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+import scipy.sparse as sp
+import scipy.sparse.linalg as spla
+
+from .deformation_energy import DeformationEnergy
+from .errors import ConvergenceError, SolverError
+from .newton import NewtonOptions, NewtonReport
+from .rigid import rigid_constraint_matrix
+
+
+def _folded_faces(x: np.ndarray, ref: np.ndarray, faces: np.ndarray) -> int:
+    """Faces whose normal turned by more than 150 degrees between ref and x."""
+
+    def normals(p):
+        q = p[faces]
+        return np.cross(q[:, 1] - q[:, 0], q[:, 2] - q[:, 0])
+
+    n, m = normals(x), normals(ref)
+    cos = np.einsum("ij,ij->i", n, m) / (np.linalg.norm(n, axis=1) * np.linalg.norm(m, axis=1))
+    return int(np.sum(~(cos > np.cos(np.deg2rad(150.0)))))
+
+
+def _solve_shooting(energy, residual, jacobian, admissible, x0, anchor, options):
+    faces = energy.topology.faces
+    start = time.perf_counter()
+    rep = NewtonReport()
+    x = np.array(x0, dtype=np.float64)
+    n = x.size
+    C = rigid_constraint_matrix(x0, faces)
+    B = rigid_constraint_matrix(anchor, faces).T
+    border = sp.csr_matrix(C)
+    F = residual(x)
+    if not (np.all(np.isfinite(F)) and admissible(x)):
+        raise SolverError("shooting: the initial guess is degenerate (non-finite energy)")
+    fnorm = float(np.linalg.norm(F))
+    rep.initial_gradient_norm = fnorm
+    while True:
+        rep.gradient_norm = fnorm
+        rep.history.append((float("nan"), fnorm))
+        if fnorm <= options.tol:
+            rep.converged = True
+            break
+        if rep.iterations >= options.max_iter:
+            rep.message = f"no convergence in {options.max_iter} iterations (|F| = {fnorm:.3e})"
+            break
+        t0 = time.perf_counter()
+        J = jacobian(x)
+        rep.seconds_assembly += time.perf_counter() - t0
+        t0 = time.perf_counter()
+        kkt = sp.bmat([[J, sp.csr_matrix(B)], [border, None]], format="csc")
+        try:
+            lu = spla.splu(kkt)
+        except RuntimeError as exc:
+            raise SolverError(f"shooting: singular Jacobian ({exc})") from exc
+        rep.seconds_factorisation += time.perf_counter() - t0
+        t0 = time.perf_counter()
+        dx = lu.solve(np.concatenate([-F, np.zeros(6)]))[:n]
+        rep.seconds_solve += time.perf_counter() - t0
+        t0 = time.perf_counter()
+        step = 1.0
+        while step >= options.min_step:
+            x_new = x + step * dx.reshape(x.shape)
+            if admissible(x_new):
+                F_new = residual(x_new)
+                new_norm = float(np.linalg.norm(F_new))
+                if np.isfinite(new_norm) and new_norm <= (1.0 - 1e-4 * step) * fnorm:
+                    break
+            step *= 0.5
+        rep.seconds_line_search += time.perf_counter() - t0
+        if step < options.min_step:
+            rep.message = f"shooting line search stalled (|F| = {fnorm:.3e})"
+            break
+        x, F, fnorm = x_new, F_new, new_norm
+        rep.iterations += 1
+    rep.seconds = time.perf_counter() - start
+    if not rep.converged:
+        raise ConvergenceError("geodesic shooting failed: " + rep.message, rep)
+    folded = _folded_faces(x, anchor, faces)
+    if folded:
+        raise SolverError(
+            f"geodesic shooting folded {folded} triangle(s) over: the step is too long for the mesh"
+        )
+    return x, rep
+
+
+def _shooting_tol(options: NewtonOptions, scale: float) -> NewtonOptions:
+    # The residual is a difference of two gradients of size `scale`: a relative stopping rule.
+    return NewtonOptions(
+        tol=max(options.tol * scale, 1e-15), max_iter=options.max_iter, min_step=options.min_step
+    )
+
+
+def shoot_forward(
+    energy: DeformationEnergy,
+    s_prev: np.ndarray,
+    s_cur: np.ndarray,
+    x0: np.ndarray | None = None,
+    options: NewtonOptions = NewtonOptions(tol=1e-10),
+) -> tuple[np.ndarray, NewtonReport]:
+    """s_next with W_,2[s_prev, s_cur] + W_,1[s_cur, s_next] = 0 (one discrete exp step).
+
+    options.tol is relative to |W_,2[s_prev, s_cur]|. Start: s_cur + (s_cur - s_prev) or x0.
+    """
+    rhs = energy.grad2(s_prev, s_cur)
+    x0 = 2.0 * s_cur - s_prev if x0 is None else x0
+    pattern = energy.pattern
+
+    def residual(x):
+        return (energy.grad1(s_cur, x) + rhs).ravel()
+
+    def jacobian(x):
+        return pattern.to_csr(energy.hessian_blocks(s_cur, x, ("12",))[0])
+
+    def admissible(x):
+        return np.isfinite(energy.energy(s_cur, x))
+
+    scale = float(np.linalg.norm(rhs)) or 1.0
+    return _solve_shooting(
+        energy, residual, jacobian, admissible, x0, s_cur, _shooting_tol(options, scale)
+    )
+
+
+def shoot_backward(
+    energy: DeformationEnergy,
+    s_cur: np.ndarray,
+    s_next: np.ndarray,
+    x0: np.ndarray | None = None,
+    options: NewtonOptions = NewtonOptions(tol=1e-10),
+) -> tuple[np.ndarray, NewtonReport]:
+    """s_prev with W_,2[s_prev, s_cur] + W_,1[s_cur, s_next] = 0 (a discrete exp step backwards)."""
+    rhs = energy.grad1(s_cur, s_next)
+    x0 = 2.0 * s_cur - s_next if x0 is None else x0
+    pattern = energy.pattern
+
+    def residual(x):
+        return (energy.grad2(x, s_cur) + rhs).ravel()
+
+    def jacobian(x):
+        # d/dx W_,2[x, s_cur] = W_,21[x, s_cur] = W_,12[x, s_cur]^T (rows: dofs of s_cur).
+        return pattern.to_csr(pattern.transpose_data(energy.hessian_blocks(x, s_cur, ("12",))[0]))
+
+    def admissible(x):
+        return np.isfinite(energy.energy(x, s_cur))
+
+    scale = float(np.linalg.norm(rhs)) or 1.0
+    return _solve_shooting(
+        energy, residual, jacobian, admissible, x0, s_cur, _shooting_tol(options, scale)
+    )
