@@ -1,2 +1,254 @@
-def main():
-    print("hi")
+"""The `shellpga` command line: energies, geodesics, interpolation, and a self-contained demo."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+EXIT_INPUT = 2  # bad input or parameters
+EXIT_SOLVER = 3  # a solve did not converge
+
+
+def _energy_from_args(args, topology):
+    from shellpga.core import ShellEnergy
+
+    return ShellEnergy(topology, mu=args.mu, lam=args.lam, eta=args.eta)
+
+
+def _load_pair(args):
+    from shellpga.core import load_mesh_set
+
+    shapes, topology = load_mesh_set([args.a, args.b])
+    return shapes[0], shapes[1], topology
+
+
+def _newton_progress(desc: str, quiet: bool):
+    """A tqdm bar over Newton iterations showing energy and gradient norm; (callback, close)."""
+    from tqdm import tqdm
+
+    bar = tqdm(desc=desc, unit="it", disable=quiet, file=sys.stderr, leave=False)
+
+    def callback(report):
+        bar.n = report.iterations
+        bar.set_postfix(energy=f"{report.energy:.6e}", grad=f"{report.gradient_norm:.2e}")
+
+    return callback, bar.close
+
+
+def cmd_energy(args) -> dict:
+    a, b, topology = _load_pair(args)
+    energy = _energy_from_args(args, topology)
+    membrane, bending = energy.energy_parts(a, b)
+    return {
+        "energy": membrane + bending,
+        "membrane": membrane,
+        "bending": bending,
+        "vertices": topology.n_vertices,
+        "faces": topology.n_faces,
+        **energy.params,
+    }
+
+
+def _write_shapes(directory: Path, shapes, faces, stem: str, fmt: str):
+    from shellpga.core import save_mesh
+
+    directory.mkdir(parents=True, exist_ok=True)
+    paths = []
+    for k, x in shapes:
+        path = directory / f"{stem}_{k}.{fmt}"
+        save_mesh(path, x, faces)
+        paths.append(str(path))
+    return paths
+
+
+def _options(args):
+    from shellpga.core import NewtonOptions
+
+    return NewtonOptions(tol=args.tol, max_iter=args.max_iter, backend=args.solver)
+
+
+def cmd_geodesic(args) -> dict:
+    from shellpga.core import geodesic
+
+    a, b, topology = _load_pair(args)
+    energy = _energy_from_args(args, topology)
+    start = time.perf_counter()
+    callback, close = _newton_progress(f"K={args.K} geodesic", args.quiet or args.json)
+    try:
+        g = geodesic(energy, a, b, args.K, init=args.init, options=_options(args), callback=callback)
+    finally:
+        close()
+    seconds = time.perf_counter() - start
+    out = {
+        "path_energy": g.path_energy,
+        "distance": g.distance,
+        "iterations": g.report.iterations,
+        "residual": g.residual,
+        "seconds": seconds,
+        "K": g.K,
+        "init": args.init,
+        "vertices": topology.n_vertices,
+        "timings": {
+            k: getattr(g.report, f"seconds_{k}")
+            for k in ("assembly", "factorisation", "solve", "line_search")
+        },
+    }
+    if args.output:
+        inner = [(k, g.nodes[k]) for k in range(1, g.K)]
+        out["written"] = _write_shapes(Path(args.output), inner, topology.faces, "node", args.format)
+    return out
+
+
+def cmd_interpolate(args) -> dict:
+    from shellpga.core import geodesic, save_mesh
+
+    a, b, topology = _load_pair(args)
+    energy = _energy_from_args(args, topology)
+    start = time.perf_counter()
+    g = geodesic(energy, a, b, args.K, init=args.init, options=_options(args))
+    shape = g.at(args.t, _options(args))
+    save_mesh(args.output, shape, topology.faces)
+    return {
+        "t": args.t,
+        "K": args.K,
+        "energy_from_start": energy.energy(a, shape),
+        "seconds": time.perf_counter() - start,
+        "written": str(args.output),
+    }
+
+
+def cmd_demo(args) -> dict:
+    """Generated tubes: the geodesic from the straight to the most bent one, and extrapolation."""
+    from shellpga.core import ShellEnergy, Topology, geodesic, path_energy, save_mesh
+    from shellpga.core.demo_shapes import demo_tubes
+    from shellpga.core.initial_paths import linear_blend
+
+    shapes, faces = demo_tubes(n=args.n)
+    topology = Topology.from_faces(faces, shapes.shape[1])
+    energy = ShellEnergy(topology, mu=args.mu, lam=args.lam, eta=args.eta)
+    a, b = shapes[0], shapes[-1]
+    start = time.perf_counter()
+    callback, close = _newton_progress(f"demo: K={args.K} geodesic", args.quiet or args.json)
+    try:
+        g = geodesic(energy, a, b, args.K, options=_options(args), callback=callback)
+    finally:
+        close()
+    blend = linear_blend(a, b, np.arange(args.K + 1) / args.K, faces)
+    beyond = g.at(1.25)
+    out = {
+        "shapes": int(shapes.shape[0]),
+        "vertices": topology.n_vertices,
+        "faces": topology.n_faces,
+        "K": g.K,
+        "path_energy": g.path_energy,
+        "linear_blend_path_energy": path_energy(energy, blend),
+        "iterations": g.report.iterations,
+        "residual": g.residual,
+        "extrapolated_t": 1.25,
+        "energy_end_to_extrapolated": energy.energy(b, beyond),
+        "seconds": time.perf_counter() - start,
+    }
+    if args.output:
+        d = Path(args.output)
+        d.mkdir(parents=True, exist_ok=True)
+        for i, x in enumerate(shapes):
+            save_mesh(d / f"tube_{i}.ply", x, faces)
+        for k in range(g.K + 1):
+            save_mesh(d / f"geodesic_{k}.ply", g.nodes[k], faces)
+        save_mesh(d / "extrapolated_1.25.ply", beyond, faces)
+        out["written"] = str(d)
+    return out
+
+
+def _add_energy_params(p):
+    p.add_argument("--mu", type=float, default=1.0, help="membrane shear weight (default 1)")
+    p.add_argument("--lam", type=float, default=1.0, help="membrane area weight (default 1)")
+    p.add_argument("--eta", type=float, default=1e-3, help="bending weight (default 1e-3)")
+
+
+def _add_solver_params(p):
+    p.add_argument("--K", type=int, default=4, help="number of geodesic steps (default 4)")
+    p.add_argument("--init", choices=["rotation", "linear"], default="rotation",
+                   help="starting path: rotation-aware blend (default) or vertex-linear blend")
+    p.add_argument("--tol", type=float, default=1e-8,
+                   help="stop when the Euler-Lagrange residual norm is below this (default 1e-8)")
+    p.add_argument("--max-iter", type=int, default=50, help="Newton iteration cap (default 50)")
+    p.add_argument("--solver", default=None, help="sparse Cholesky backend (default: best found)")
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="shellpga", description=__doc__)
+    sub = parser.add_subparsers(dest="command", required=True)
+
+    p = sub.add_parser("energy", help="W[A, B] with its membrane and bending parts")
+    p.add_argument("a", help="undeformed mesh (ply, obj, off, stl, optionally .gz)")
+    p.add_argument("b", help="deformed mesh, same connectivity")
+    _add_energy_params(p)
+    p.set_defaults(run=cmd_energy)
+
+    p = sub.add_parser("geodesic", help="discrete K-geodesic from A to B")
+    p.add_argument("a")
+    p.add_argument("b")
+    p.add_argument("-o", "--output", help="directory for the inner shapes")
+    p.add_argument("--format", default="ply", choices=["ply", "obj", "off", "stl"])
+    _add_energy_params(p)
+    _add_solver_params(p)
+    p.set_defaults(run=cmd_geodesic)
+
+    p = sub.add_parser("interpolate", help="I(A, B, t) for any real t (t < 0 or > 1 extrapolates)")
+    p.add_argument("a")
+    p.add_argument("b")
+    p.add_argument("--t", type=float, required=True)
+    p.add_argument("-o", "--output", required=True, help="output mesh file")
+    _add_energy_params(p)
+    _add_solver_params(p)
+    p.set_defaults(run=cmd_interpolate)
+
+    p = sub.add_parser("demo", help="geodesic and extrapolation on generated bent/twisted tubes")
+    p.add_argument("--n", type=int, default=6, help="number of demo tubes")
+    p.add_argument("-o", "--output", help="directory for the demo meshes")
+    _add_energy_params(p)
+    _add_solver_params(p)
+    p.set_defaults(run=cmd_demo)
+
+    for p in sub.choices.values():
+        p.add_argument("--json", action="store_true", help="print one JSON object")
+        p.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
+    return parser
+
+
+def _print_human(result: dict):
+    for key, value in result.items():
+        if isinstance(value, float):
+            value = f"{value:.10e}"
+        elif isinstance(value, dict):
+            value = ", ".join(f"{k} {v:.3f}s" for k, v in value.items())
+        print(f"{key:>28}: {value}")
+
+
+def main(argv=None) -> int:
+    from shellpga.core.errors import ConvergenceError, ShellPGAError, SolverError
+
+    args = build_parser().parse_args(argv)
+    try:
+        result = args.run(args)
+    except (ConvergenceError, SolverError) as exc:
+        print(f"shellpga: solver error: {exc}", file=sys.stderr)
+        return EXIT_SOLVER
+    except ShellPGAError as exc:
+        print(f"shellpga: error: {exc}", file=sys.stderr)
+        return EXIT_INPUT
+    if args.json:
+        print(json.dumps(result))
+    else:
+        _print_human(result)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

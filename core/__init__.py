@@ -1,1 +1,44 @@
-"""shellpga.core."""
+"""shellpga.core: discrete shells, their energy, and the discrete geodesic calculus.
+
+Pure numerics (numpy, scipy, JAX, trimesh); usable from a notebook with no server.
+"""
+
+from types import ModuleType as _ModuleType
+
+from . import jax_config  # noqa: F401  (x64 and the compilation cache, before any kernel)
+from .deformation_energy import DeformationEnergy
+from .elastic_average import ElasticAverageObjective, elastic_average
+from .errors import (
+    ConvergenceError,
+    DegenerateFaceError,
+    EmptyMeshError,
+    FactorizationError,
+    IsolatedVertexError,
+    MeshError,
+    MeshFormatError,
+    NonFiniteError,
+    NonManifoldError,
+    ParameterError,
+    ShellPGAError,
+    SolverError,
+    TopologyMismatchError,
+)
+from .geodesic import (
+    Geodesic,
+    discrete_exp,
+    discrete_log,
+    geodesic,
+    initial_path,
+    interpolate,
+    reflect,
+)
+from .initial_paths import linear_blend, rotation_blend
+from .mesh_io import Mesh, load_mesh, load_mesh_set, mesh_from_arrays, save_mesh
+from .newton import NewtonOptions, NewtonReport, newton_minimize
+from .path_energy import PathObjective, euler_lagrange_residual, path_energy
+from .rigid import align_rigidly, rigid_alignment, rigid_constraint_matrix
+from .shell_energy import ShellEnergy
+from .shooting import shoot_backward, shoot_forward
+from .topology import Topology, check_vertices, face_areas, lumped_masses
+
+__all__ = [n for n, v in dict(globals()).items() if not n.startswith("_") and not isinstance(v, _ModuleType)]

@@ -1,0 +1,9 @@
+#!/usr/bin/env bash
+# Sets up the environment and runs the whole test suite (slow cases included).
+# Extra arguments go to pytest, e.g. `bash scripts/test.sh -m "not slow"` for the quick subset.
+set -euo pipefail
+cd "$(dirname "$0")/.."
+bash scripts/bootstrap.sh
+export JAX_PLATFORMS=cpu
+export SHELLPGA_JAX_CACHE="${SHELLPGA_JAX_CACHE:-$PWD/.jax_cache}"
+exec .venv/bin/python -m pytest "$@"

@@ -1,0 +1,233 @@
+"""Discrete geodesic calculus: K-geodesics, shooting, interpolation for every t, exp/log, reflection."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from conftest import require_data
+from shellpga.core import (
+    ConvergenceError,
+    NewtonOptions,
+    ParameterError,
+    ShellEnergy,
+    TopologyMismatchError,
+    Topology,
+    discrete_exp,
+    discrete_log,
+    euler_lagrange_residual,
+    geodesic,
+    initial_path,
+    interpolate,
+    load_mesh_set,
+    path_energy,
+    reflect,
+    rigid_constraint_matrix,
+    shoot_backward,
+    shoot_forward,
+)
+from shellpga.core.demo_shapes import tube_faces, tube_vertices
+from shellpga.core.rigid import random_rigid_motion
+
+
+@pytest.fixture(scope="module")
+def tubes():
+    """A straight tube and a bent, twisted one (192 vertices): (energy, a, b)."""
+    faces = tube_faces(12, 16)
+    a = tube_vertices(12, 16, bend=0.0, twist=0.0)
+    b = tube_vertices(12, 16, bend=1.0, twist=0.4)
+    energy = ShellEnergy(Topology.from_faces(faces, a.shape[0]))
+    return energy, a, b
+
+
+@pytest.fixture(scope="module")
+def tube_geodesic(tubes):
+    energy, a, b = tubes
+    return geodesic(energy, a, b, K=4, options=NewtonOptions(tol=1e-10))
+
+
+def test_geodesic_keeps_end_points_and_solves_euler_lagrange(tubes, tube_geodesic):
+    energy, a, b = tubes
+    g = tube_geodesic
+    assert g.report.converged
+    np.testing.assert_array_equal(g.nodes[0], a)
+    np.testing.assert_array_equal(g.nodes[-1], b)
+    residual = euler_lagrange_residual(energy, g.nodes)
+    scale = np.linalg.norm(energy.grad2(g.nodes[0], g.nodes[1]))
+    for k in range(residual.shape[0]):
+        assert np.linalg.norm(residual[k]) < 1e-10, f"node {k + 1}"
+    assert g.residual < 1e-10 < scale
+
+
+def test_geodesic_energy_not_above_blends(tubes, tube_geodesic):
+    energy, a, b = tubes
+    for init in ("linear", "rotation"):
+        start = path_energy(energy, initial_path(energy, a, b, 4, init))
+        assert tube_geodesic.path_energy <= start
+    assert tube_geodesic.distance == pytest.approx(np.sqrt(tube_geodesic.path_energy))
+
+
+def test_both_starts_reach_the_same_geodesic(tubes, tube_geodesic):
+    energy, a, b = tubes
+    g = geodesic(energy, a, b, K=4, init="linear", options=NewtonOptions(tol=1e-10))
+    assert g.path_energy == pytest.approx(tube_geodesic.path_energy, rel=1e-9)
+
+
+def test_gauge_constraints_hold_at_every_inner_node(tubes):
+    energy, a, b = tubes
+    start = initial_path(energy, a, b, 4, "rotation")
+    g = geodesic(energy, a, b, K=4, init=start[1:-1])
+    for k in range(1, 4):
+        C = rigid_constraint_matrix(start[k], energy.topology.faces)
+        assert np.abs(C @ (g.nodes[k] - start[k]).ravel()).max() < 1e-10
+
+
+def test_shooting_reproduces_the_geodesic(tubes, tube_geodesic):
+    energy, _, _ = tubes
+    nodes = tube_geodesic.nodes
+    size = np.ptp(nodes[0], axis=0).max()
+    prev, cur = nodes[0], nodes[1]
+    for k in range(2, 5):
+        nxt, rep = shoot_forward(energy, prev, cur)
+        assert rep.converged
+        # compare modulo the rigid gauge
+        err = np.abs(_aligned(nxt, nodes[k]) - nodes[k]).max() / size
+        assert err < 1e-6, f"forward node {k}: {err}"
+        prev, cur = cur, nxt
+    back, _ = shoot_backward(energy, nodes[3], nodes[4])
+    assert np.abs(_aligned(back, nodes[2]) - nodes[2]).max() / size < 1e-7
+
+
+def _aligned(x, target):
+    from shellpga.core import align_rigidly
+
+    return align_rigidly(x, target)
+
+
+def test_rigid_copy_has_zero_path_energy(tubes):
+    energy, a, _ = tubes
+    R, t = random_rigid_motion(np.random.default_rng(3), scale=2.0)
+    g = geodesic(energy, a, a @ R.T + t, K=3)
+    assert g.path_energy < 1e-14
+
+
+def test_fractional_interpolation_lies_between_neighbours(tubes, tube_geodesic):
+    energy, _, _ = tubes
+    g = tube_geodesic
+    for t in (0.1, 0.37, 0.6):
+        m = int(np.floor(t * g.K))
+        q = g.at(t)
+        step = energy.energy(g.nodes[m], g.nodes[m + 1])
+        assert 0 < energy.energy(g.nodes[m], q) < step
+        assert 0 < energy.energy(q, g.nodes[m + 1]) < step
+    # The nodes themselves come back exactly.
+    np.testing.assert_array_equal(g.at(0.5), g.nodes[2])
+
+
+def test_interpolation_is_monotone_in_t(tubes, tube_geodesic):
+    energy, a, _ = tubes
+    g = tube_geodesic
+    values = [energy.energy(a, g.at(t)) for t in (0.1, 0.3, 0.5, 0.7, 0.9)]
+    assert np.all(np.diff(values) > 0)
+
+
+def test_extrapolation_forwards_and_backwards_satisfies_euler_lagrange(tubes, tube_geodesic):
+    energy, _, _ = tubes
+    g = tube_geodesic
+    beyond = g.at(1.5)  # nodes 5 and 6
+    before = g.at(-0.25)  # node -1
+    chain = np.stack([g.node(-1), g.node(0), g.node(1)])
+    np.testing.assert_array_equal(before, chain[0])
+    assert np.linalg.norm(euler_lagrange_residual(energy, chain)) < 1e-9
+    chain = np.stack([g.node(4), g.node(5), g.node(6)])
+    np.testing.assert_array_equal(beyond, chain[2])
+    assert np.linalg.norm(euler_lagrange_residual(energy, chain)) < 1e-9
+    # Extrapolating keeps moving away: energy from the start grows.
+    assert energy.energy(g.nodes[0], beyond) > energy.energy(g.nodes[0], g.nodes[-1])
+
+
+def test_interpolate_function_matches_geodesic_nodes(tubes, tube_geodesic):
+    energy, a, b = tubes
+    q = interpolate(energy, a, b, 0.25, K=4)
+    assert np.abs(q - tube_geodesic.nodes[1]).max() < 1e-6
+
+
+def test_reflection_is_a_backward_shooting_step(tubes):
+    energy, a, b = tubes
+    mean = interpolate(energy, a, b, 0.5, K=2)
+    r = reflect(energy, mean, b)
+    chain = np.stack([r, mean, b])
+    assert np.linalg.norm(euler_lagrange_residual(energy, chain)) < 1e-9
+    # A reflection is about as far from the mean as the reflected shape.
+    assert energy.energy(mean, r) == pytest.approx(energy.energy(mean, b), rel=0.2)
+
+
+def test_exp_inverts_log(tubes):
+    energy, a, b = tubes
+    v = discrete_log(energy, a, b, K=4, options=NewtonOptions(tol=1e-11))
+    back = discrete_exp(energy, a, v, K=4)
+    size = np.ptp(b, axis=0).max()
+    assert np.abs(_aligned(back, b) - b).max() / size < 1e-6
+
+
+def test_bad_parameters_are_rejected(tubes):
+    energy, a, b = tubes
+    with pytest.raises(ParameterError, match="K must be"):
+        geodesic(energy, a, b, K=0)
+    with pytest.raises(ParameterError, match="init must be"):
+        geodesic(energy, a, b, K=2, init="spline")
+    with pytest.raises(TopologyMismatchError):
+        geodesic(energy, a, b[:-1], K=2)
+    g = geodesic(energy, a, b, K=2)
+    with pytest.raises(ParameterError, match="finite"):
+        g.at(float("nan"))
+
+
+def test_newton_that_cannot_converge_raises(tubes):
+    energy, a, b = tubes
+    with pytest.raises(ConvergenceError) as info:
+        geodesic(energy, a, b, K=4, init="linear", options=NewtonOptions(tol=1e-12, max_iter=1))
+    assert info.value.report.iterations == 1
+    assert "no convergence" in str(info.value)
+
+
+# --- real data ------------------------------------------------------------------------------------
+
+
+def _cactus(*ids):
+    root = require_data("goast/cactus")
+    shapes, topology = load_mesh_set([root / f"cactus{i}.ply" for i in ids])
+    return ShellEnergy(topology), shapes
+
+
+def test_defsphere_geodesic():
+    root = require_data("goast/sphere")
+    shapes, topology = load_mesh_set([root / "defSphere0.ply", root / "defSphere3.ply"])
+    energy = ShellEnergy(topology)
+    g = geodesic(energy, shapes[0], shapes[1], K=4)
+    assert g.residual < 1e-8
+    linear = path_energy(energy, initial_path(energy, shapes[0], shapes[1], 4, "linear"))
+    assert g.path_energy <= linear
+
+
+@pytest.mark.slow
+def test_cactus_geodesic_test_vector():
+    """GOAST: K = 4 geodesic cactus0 -> cactus1 (linear start, 6-constraint gauge) 3.2056969158e-2."""
+    energy, shapes = _cactus(0, 1)
+    g = geodesic(energy, shapes[0], shapes[1], K=4, init="linear")
+    assert g.path_energy == pytest.approx(3.2056969158e-2, rel=1e-6)
+    assert g.residual < 1e-8
+
+
+@pytest.mark.slow
+def test_rotation_start_on_the_most_distant_cactus_pair():
+    """The most distant cactus pair (2, 8: largest W[i, j] + W[j, i] among the 15 poses): the
+    rotation-aware start has less path energy than the vertex-linear blend (0.679 against 0.777),
+    and Newton converges from it."""
+    energy, shapes = _cactus(2, 8)
+    a, b = shapes
+    linear = path_energy(energy, initial_path(energy, a, b, 4, "linear"))
+    rotation = path_energy(energy, initial_path(energy, a, b, 4, "rotation"))
+    assert rotation < 0.9 * linear
+    g = geodesic(energy, a, b, K=4, init="rotation")
+    assert g.residual < 1e-8
+    assert g.path_energy <= rotation
