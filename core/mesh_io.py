@@ -16,7 +16,7 @@ from pathlib import Path
 import numpy as np
 import trimesh
 
-from .errors import MeshFormatError, TopologyMismatchError
+from .errors import EmptyMeshError, MeshError, MeshFormatError, TopologyMismatchError
 from .topology import Topology, check_vertices
 
 MESH_FORMATS = ("ply", "obj", "off", "stl")
@@ -39,8 +39,20 @@ def mesh_from_arrays(vertices, faces, *, name: str = "mesh") -> Mesh:
     v = np.asarray(vertices, dtype=np.float64)
     if v.ndim != 2 or v.shape[1] != 3:
         raise MeshFormatError(f"{name}: vertices must be (M, 3), got shape {v.shape}")
-    topology = Topology.from_faces(faces, v.shape[0])
+    try:
+        topology = Topology.from_faces(faces, v.shape[0])
+    except MeshError as exc:
+        raise type(exc)(f"{name}: {exc}") from exc
     return Mesh(check_vertices(v, topology, name=name), topology)
+
+
+def _merge_duplicate_vertices(vertices: np.ndarray, faces: np.ndarray):
+    """Weld exactly coincident vertices (STL stores a triangle soup), numbered by first use."""
+    _, first, inverse = np.unique(vertices, axis=0, return_index=True, return_inverse=True)
+    order = np.argsort(first)
+    rank = np.empty_like(order)
+    rank[order] = np.arange(order.size)
+    return vertices[first[order]], rank[inverse.ravel()][faces]
 
 
 def _file_type(path: Path) -> tuple[str, bool]:
@@ -85,14 +97,18 @@ def load_mesh(source, file_type: str | None = None, *, name: str | None = None) 
         loaded = trimesh.load(
             io.BytesIO(data), file_type=kind, process=False, maintain_order=True, force="mesh"
         )
+    except (UnicodeDecodeError, ImportError) as exc:
+        raise MeshFormatError(f"{name}: cannot parse as {kind.upper()} (not a text file?)") from exc
     except Exception as exc:  # trimesh raises many types for malformed files
         raise MeshFormatError(f"{name}: cannot parse as {kind.upper()} ({exc})") from exc
-    if not isinstance(loaded, trimesh.Trimesh) or loaded.faces is None:
+    if not isinstance(loaded, trimesh.Trimesh):
         raise MeshFormatError(f"{name}: no triangle mesh found in the file")
+    if loaded.faces is None or len(loaded.faces) == 0:
+        raise EmptyMeshError(f"{name}: the file holds no faces")
     vertices = np.asarray(loaded.vertices, dtype=np.float64)
     faces = np.asarray(loaded.faces, dtype=np.int64)
-    if faces.size == 0:
-        faces = faces.reshape(0, 3)
+    if kind == "stl":
+        vertices, faces = _merge_duplicate_vertices(vertices, faces)
     return mesh_from_arrays(vertices, faces, name=name)
 
 
@@ -115,12 +131,34 @@ def load_mesh_set(sources) -> tuple[np.ndarray, Topology]:
     return np.stack([m.vertices for m in meshes]), first.topology
 
 
+def _binary_ply_double(vertices: np.ndarray, faces: np.ndarray) -> bytes:
+    """Binary little-endian PLY with float64 coordinates (trimesh writes float32 only)."""
+    header = (
+        "ply\nformat binary_little_endian 1.0\ncomment written by shellpga\n"
+        f"element vertex {vertices.shape[0]}\n"
+        "property double x\nproperty double y\nproperty double z\n"
+        f"element face {faces.shape[0]}\nproperty list uchar int vertex_indices\nend_header\n"
+    )
+    face_rows = np.zeros(faces.shape[0], dtype=[("n", "u1"), ("v", "<i4", (3,))])
+    face_rows["n"], face_rows["v"] = 3, faces
+    return header.encode() + vertices.astype("<f8").tobytes() + face_rows.tobytes()
+
+
 def save_mesh(path, vertices, faces) -> None:
-    """Write a mesh; the format follows the suffix (ply, obj, off, stl; .gz to compress)."""
+    """Write a mesh; the format follows the suffix (ply, obj, off, stl; .gz to compress).
+
+    PLY is written as binary float64 (bit for bit), OBJ and OFF with 17 decimals (to ~1e-16); STL
+    stores float32 triangle soup by definition.
+    """
     path = Path(path)
     kind, gz = _file_type(path)
-    mesh = trimesh.Trimesh(np.asarray(vertices, dtype=np.float64), np.asarray(faces), process=False)
-    data = mesh.export(file_type=kind)
+    vertices = np.asarray(vertices, dtype=np.float64)
+    faces = np.asarray(faces, dtype=np.int64)
+    if kind == "ply":
+        data = _binary_ply_double(vertices, faces)
+    else:
+        mesh = trimesh.Trimesh(vertices, faces, process=False)
+        data = mesh.export(file_type=kind, **({"digits": 17} if kind in ("obj", "off") else {}))
     if isinstance(data, str):
         data = data.encode()
     path.parent.mkdir(parents=True, exist_ok=True)

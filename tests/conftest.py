@@ -1,0 +1,101 @@
+"""Shared test helpers: where the real meshes live, and small random meshes built in memory.
+
+The real meshes are third-party data in ``../shared/data`` beside the repository (never copied into
+it); tests that need them skip with a clear reason when that folder is absent.
+"""
+
+from __future__ import annotations
+
+import os
+
+# Before anything imports jax: the tests run on the CPU, whatever accelerator the machine has.
+os.environ.setdefault("JAX_PLATFORMS", "cpu")
+
+from pathlib import Path  # noqa: E402
+
+import numpy as np  # noqa: E402
+import pytest  # noqa: E402
+import trimesh  # noqa: E402
+from shellpga.core.topology import Topology  # noqa: E402
+
+#: ../shared/data, relative to the repository root (tests/ -> repository -> its parent).
+DATA_DIR = Path(__file__).resolve().parents[1].parent / "shared" / "data"
+
+
+def require_data(relpath: str | os.PathLike = "") -> Path:
+    """Path of `relpath` under the shared data folder; skips the calling test when it is absent."""
+    path = DATA_DIR / relpath
+    if not DATA_DIR.is_dir():
+        pytest.skip(f"shared test data not found: {DATA_DIR} is absent (../shared/data)")
+    if not path.exists():
+        pytest.skip(f"shared test data not found: {path} is absent")
+    return path
+
+
+@pytest.fixture(scope="session")
+def shared_data() -> Path:
+    """The shared data folder (skips when absent)."""
+    return require_data()
+
+
+@pytest.fixture(scope="session")
+def data_path():
+    """`require_data` as a fixture: `data_path("goast/cactus/cactus0.ply")` -> Path, or skip."""
+    return require_data
+
+
+# --- small random meshes -------------------------------------------------------------------------
+
+
+def random_closed_mesh(seed: int = 0, subdivisions: int = 1, noise: float = 0.02):
+    """Icosphere (radius 1) with every vertex moved by N(0, noise^2): (vertices (M, 3), Topology).
+
+    The perturbation is small against the edge length (about 0.6 at subdivisions=1), so the mesh
+    stays convex and free of degenerate faces.
+    """
+    ico = trimesh.creation.icosphere(subdivisions=subdivisions)
+    rng = np.random.default_rng(seed)
+    vertices = np.asarray(ico.vertices, dtype=np.float64)
+    vertices = vertices + rng.normal(scale=noise, size=vertices.shape)
+    vertices.setflags(write=False)
+    return vertices, Topology.from_faces(np.asarray(ico.faces), vertices.shape[0])
+
+
+def grid_faces(n: int) -> np.ndarray:
+    """Faces of an n x n vertex grid (row-major ids), two triangles per cell, one orientation."""
+    i, j = np.meshgrid(np.arange(n - 1), np.arange(n - 1), indexing="ij")
+    v00 = (i * n + j).ravel()
+    v01, v10, v11 = v00 + 1, v00 + n, v00 + n + 1
+    # Alternate the diagonal so that no vertex sees only one diagonal direction.
+    flip = ((i + j) % 2 == 1).ravel()
+    a = np.where(flip[:, None], np.stack([v00, v10, v01], 1), np.stack([v00, v10, v11], 1))
+    b = np.where(flip[:, None], np.stack([v01, v10, v11], 1), np.stack([v00, v11, v01], 1))
+    return np.concatenate([a, b]).astype(np.int64)
+
+
+def random_open_mesh(seed: int = 1, n: int = 6, noise: float = 0.05):
+    """Unit square as an n x n grid, vertices jittered in-plane and in z: (vertices, Topology)."""
+    rng = np.random.default_rng(seed)
+    x, y = np.meshgrid(np.linspace(0.0, 1.0, n), np.linspace(0.0, 1.0, n), indexing="ij")
+    h = 1.0 / (n - 1)
+    vertices = np.stack([x.ravel(), y.ravel(), np.zeros(n * n)], axis=1)
+    vertices[:, :2] += rng.uniform(-0.15 * h, 0.15 * h, size=(n * n, 2))
+    vertices[:, 2] += rng.normal(scale=noise, size=n * n)
+    vertices.setflags(write=False)
+    return vertices, Topology.from_faces(grid_faces(n), n * n)
+
+
+# Session-scoped (the arrays are read-only; copy before editing): modules may build module-scoped
+# fixtures on them, and the jit caches of core see the same shapes throughout.
+
+
+@pytest.fixture(scope="session")
+def closed_mesh():
+    """A small random closed mesh: perturbed icosphere, 42 vertices, 80 faces (fixed seed)."""
+    return random_closed_mesh()
+
+
+@pytest.fixture(scope="session")
+def open_mesh():
+    """A small random open mesh: 6 x 6 grid on the unit square with perturbed z (fixed seed)."""
+    return random_open_mesh()

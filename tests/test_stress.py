@@ -1,0 +1,276 @@
+"""Watchdog: many compile-and-run cycles of the ShellEnergy kernels must never stall.
+
+Background: jax 0.10.2 was seen to hang intermittently inside `block_until_ready` on this machine
+type; the project pins jax 0.6.2, which never did. This test keeps watching for it. The kernels run
+in a child process that prints a heartbeat before and after every call; the parent waits for each
+cycle with a timeout, so a stall fails the test (naming the cycle and the call) instead of hanging
+the test session.
+
+Every cycle uses a freshly perturbed grid mesh of a new size, so every kernel is traced and
+compiled again (the persistent compilation cache is switched off in the child), then run a few
+times. Knobs (environment): SHELLPGA_STRESS_CYCLES (default 30), SHELLPGA_STRESS_CYCLE_TIMEOUT
+(seconds per cycle, default 60), SHELLPGA_STRESS_BUDGET (seconds for the child, default 180: on a
+slow machine it stops starting new cycles when that is spent, and the test needs at least
+SHELLPGA_STRESS_MIN_CYCLES, default 5, to pass). The whole test is bounded by budget + one cycle
+timeout (4 minutes by default).
+"""
+
+from __future__ import annotations
+
+import os
+import queue
+import subprocess
+import sys
+import textwrap
+import threading
+import time
+import warnings
+from pathlib import Path
+
+import pytest
+
+CYCLES = int(os.environ.get("SHELLPGA_STRESS_CYCLES", "30"))
+CYCLE_TIMEOUT = float(os.environ.get("SHELLPGA_STRESS_CYCLE_TIMEOUT", "60"))
+BUDGET = float(os.environ.get("SHELLPGA_STRESS_BUDGET", "180"))
+MIN_CYCLES = min(CYCLES, int(os.environ.get("SHELLPGA_STRESS_MIN_CYCLES", "5")))
+IMPORT_TIMEOUT = 120.0
+RUNS_PER_KERNEL = 3
+
+CHILD = textwrap.dedent(
+    r"""
+    import sys, time
+
+    T0 = time.perf_counter()
+
+
+    def beat(*words):
+        print(*words, f"t={time.perf_counter() - T0:.2f}", flush=True)
+
+
+    beat("IMPORT")
+    import numpy as np
+    import jax
+    import jax.numpy as jnp
+    from shellpga.core.shell_energy import ShellEnergy
+    from shellpga.core.topology import Topology
+
+    try:  # a kernel jitted here, outside ShellEnergy, to call block_until_ready on directly
+        from shellpga.core.shell_energy import bending_element, membrane_element
+    except ImportError:
+        membrane_element = bending_element = None
+
+    cycles, budget, runs = int(sys.argv[1]), float(sys.argv[2]), int(sys.argv[3])
+    beat("IMPORTED", f"jax={jax.__version__}", f"backend={jax.default_backend()}")
+
+
+    def grid(n, rng):
+        i, j = np.meshgrid(np.arange(n - 1), np.arange(n - 1), indexing="ij")
+        v00 = (i * n + j).ravel()
+        v01, v10, v11 = v00 + 1, v00 + n, v00 + n + 1
+        faces = np.concatenate([np.stack([v00, v10, v11], 1), np.stack([v00, v11, v01], 1)])
+        x, y = np.meshgrid(np.linspace(0, 1, n), np.linspace(0, 1, n), indexing="ij")
+        s = np.stack([x.ravel(), y.ravel(), 0.05 * rng.normal(size=n * n)], axis=1)
+        t = s + 0.01 * rng.normal(size=s.shape)
+        t[:, 2] += 0.3 * (s[:, 0] - 0.5) ** 2
+        return s, t, Topology.from_faces(faces, n * n)
+
+
+    if membrane_element is not None:
+
+        @jax.jit
+        def direct_energy(s, t, faces, hinges):
+            mem = jax.vmap(membrane_element, in_axes=(0, 0, None, None))
+            mem = mem(s[faces], t[faces], 1.0, 1.0)
+            bend = jax.vmap(bending_element)(s[hinges], t[hinges])
+            return jnp.sum(mem) + 1e-3 * jnp.sum(bend)
+
+
+    rng = np.random.default_rng(2024)
+    hessians = [("22",), ("12",), ("11",)]
+    done = 0
+    durations = []
+    for k in range(cycles):
+        elapsed = time.perf_counter() - T0
+        if k > 0 and elapsed + 1.5 * max(durations) > budget:
+            beat("BUDGET", f"cycle={k}", "stopping early")
+            break
+        n = 4 + k  # a new size every cycle: every kernel recompiles
+        c0 = time.perf_counter()
+        beat("START", f"cycle={k}", f"n_vertices={n * n}")
+        s, t, topology = grid(n, rng)
+        W = ShellEnergy(topology)
+
+        def check(name, value):
+            value = np.asarray(value)
+            assert np.all(np.isfinite(value)), f"cycle {k}: {name} not finite"
+            return value
+
+        calls = [
+            ("energy", lambda: W.energy(s, t)),
+            ("grad1", lambda: W.grad1(s, t)),
+            ("grad2", lambda: W.grad2(s, t)),
+        ]
+        if k % 3 == 0:  # Hessians (slow to compile) every third cycle, one block in turn
+            which = hessians[(k // 3) % len(hessians)]
+            calls += [
+                ("energy_parts", lambda: W.energy_parts(s, t)),
+                ("hessian_blocks" + which[0], lambda: W.hessian_blocks(s, t, which=which)[0]),
+                ("hess" + which[0], lambda: getattr(W, "hess" + which[0])(s, t).data),
+            ]
+        if membrane_element is not None:
+            faces, hinges = jnp.asarray(topology.faces), jnp.asarray(topology.hinges)
+            sj, tj = jnp.asarray(s), jnp.asarray(t)
+            calls.append(
+                ("direct_jit", lambda: direct_energy(sj, tj, faces, hinges).block_until_ready())
+            )
+        values = {}
+        for name, fn in calls:
+            for r in range(runs):
+                beat("CALL", f"cycle={k}", f"name={name}", f"run={r}")
+                values[name] = check(name, fn())
+                beat("OK", f"cycle={k}", f"name={name}", f"run={r}")
+        assert float(values["energy"]) > 0.0
+        if "direct_jit" in values:
+            e = float(values["energy"])
+            rel = abs(float(values["direct_jit"]) - e) / e
+            assert rel < 1e-10, f"cycle {k}: direct kernel disagrees with W.energy ({rel:.1e})"
+        durations.append(time.perf_counter() - c0)
+        done += 1
+        beat("END", f"cycle={k}", f"seconds={durations[-1]:.2f}")
+    beat("DONE", f"cycles={done}")
+    """
+)
+
+
+def _reader(stream, lines: queue.Queue):
+    for line in iter(stream.readline, ""):
+        lines.put(line.rstrip("\n"))
+    lines.put(None)
+
+
+def watch(argv, *, env, cwd, import_timeout, cycle_timeout, total_timeout) -> tuple[int, list[str]]:
+    """Run the child `argv` and follow its heartbeat; fail (never hang) when it stalls.
+
+    Returns (completed cycles, output lines). Fails the test when a cycle takes longer than
+    `cycle_timeout` (naming the cycle and the call it was in), when the whole run exceeds
+    `total_timeout`, or when the child exits non-zero or without its DONE line.
+    """
+    proc = subprocess.Popen(
+        argv, cwd=cwd, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True
+    )
+    lines: queue.Queue = queue.Queue()
+    threading.Thread(target=_reader, args=(proc.stdout, lines), daemon=True).start()
+    history: list[str] = []
+    state = {"cycle": "import", "call": "import of jax and shellpga"}
+    hard_deadline = time.monotonic() + total_timeout
+    deadline = time.monotonic() + import_timeout
+    done = None
+    try:
+        while True:
+            now = time.monotonic()
+            wait = min(deadline, hard_deadline) - now
+            if wait <= 0:
+                limit = "the whole-test bound" if now >= hard_deadline else "its time limit"
+                pytest.fail(
+                    f"stalled: cycle {state['cycle']}, in call {state['call']!r}, exceeded {limit} "
+                    f"({cycle_timeout:.0f} s a cycle, {total_timeout:.0f} s in all); "
+                    "last output:\n" + "\n".join(history[-15:])
+                )
+            try:
+                line = lines.get(timeout=wait)
+            except queue.Empty:
+                continue
+            if line is None:
+                break
+            history.append(line)
+            fields = line.split()
+            tag = fields[0] if fields else ""
+            words = dict(w.split("=", 1) for w in fields[1:] if "=" in w)
+            if tag == "START":
+                state = {"cycle": words.get("cycle", "?"), "call": "setup"}
+                deadline = time.monotonic() + cycle_timeout
+            elif tag == "CALL":
+                state["call"] = f"{words.get('name')} (run {words.get('run')})"
+            elif tag == "IMPORTED":
+                state = {"cycle": "before the first", "call": "setup"}
+                deadline = time.monotonic() + cycle_timeout
+            elif tag == "DONE":
+                done = int(words["cycles"])
+                state = {"cycle": "after the last", "call": "interpreter exit"}
+                deadline = time.monotonic() + 30.0
+        rc = proc.wait(timeout=30)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+    tail = "\n".join(history[-25:])
+    if rc != 0 or done is None:
+        pytest.fail(f"stress child failed (exit code {rc}); output:\n{tail}")
+    return done, history
+
+
+@pytest.mark.slow
+def test_kernels_never_stall(tmp_path):
+    script = tmp_path / "stress_child.py"
+    script.write_text(CHILD)
+    env = dict(os.environ)
+    env.update(JAX_PLATFORMS="cpu", SHELLPGA_JAX_CACHE="off", PYTHONUNBUFFERED="1")
+    done, history = watch(
+        [sys.executable, str(script), str(CYCLES), str(BUDGET), str(RUNS_PER_KERNEL)],
+        env=env,
+        cwd=Path(__file__).resolve().parents[1],
+        import_timeout=IMPORT_TIMEOUT,
+        cycle_timeout=CYCLE_TIMEOUT,
+        total_timeout=BUDGET + CYCLE_TIMEOUT,
+    )
+    tail = "\n".join(history[-10:])
+    assert done >= MIN_CYCLES, f"only {done} of {CYCLES} cycles within {BUDGET:.0f} s:\n{tail}"
+    if done < CYCLES:
+        warnings.warn(
+            f"stress test ran {done} of {CYCLES} cycles within its {BUDGET:.0f} s budget",
+            stacklevel=1,
+        )
+
+
+STALLING_CHILD = """
+import time
+print("IMPORTED", flush=True)
+print("START cycle=0", flush=True)
+print("CALL cycle=0 name=energy run=0", flush=True)
+print("OK cycle=0 name=energy run=0", flush=True)
+print("CALL cycle=0 name=grad2 run=1", flush=True)
+time.sleep(120)
+"""
+
+
+def test_watchdog_reports_a_stall(tmp_path):
+    """The watchdog itself: a child that stops beating fails the test quickly, naming the call."""
+    script = tmp_path / "stall.py"
+    script.write_text(STALLING_CHILD)
+    started = time.monotonic()
+    with pytest.raises(pytest.fail.Exception) as info:
+        watch(
+            [sys.executable, str(script)],
+            env=dict(os.environ),
+            cwd=tmp_path,
+            import_timeout=30,
+            cycle_timeout=1.5,
+            total_timeout=60,
+        )
+    assert time.monotonic() - started < 30
+    message = str(info.value)
+    assert "cycle 0" in message and "grad2 (run 1)" in message, message
+
+
+def test_watchdog_reports_a_crash(tmp_path):
+    script = tmp_path / "crash.py"
+    script.write_text('print("IMPORTED", flush=True)\nraise SystemExit(3)\n')
+    with pytest.raises(pytest.fail.Exception, match="exit code 3"):
+        watch(
+            [sys.executable, str(script)],
+            env=dict(os.environ),
+            cwd=tmp_path,
+            import_timeout=30,
+            cycle_timeout=5,
+            total_timeout=30,
+        )
