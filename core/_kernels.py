@@ -13,16 +13,18 @@ Hessians use the structure of the energy instead of one big autodiff Hessian per
 * bending: eta (theta_t - theta_s)^2 w_s with w_s = |e_s|^2 / (a_s(f) + a_s(f')):
     W_,22 = 2 eta w_s (grad theta_t grad theta_t^T + delta Hess theta_t)
     W_,12 = 2 eta (delta grad w_s - w_s grad theta_s) grad theta_t^T
-    W_,11 = autodiff Hessian of the s-only function eta (theta_t - theta(x_s))^2 w(x_s)
-  with the dihedral angle's gradient and Hessian from autodiff of the 12-input angle.
+    W_,11 = Jacobian of the closed-form s-gradient eta (delta^2 grad w_s - 2 delta w_s grad theta_s)
+  with closed-form gradients of theta and w, and Hessians as one JVP per coordinate of them.
+
+Shared intermediates are materialised with optimization_barrier (XLA CPU otherwise duplicates
+their producers into the many output fusions), and the 144 per-hinge entries are stacked in two
+levels (a single 144-operand minor-axis concatenate is several times slower).
 
 Element blocks are summed into the block pattern by `sparsity.Assembly` (grouped gathers, no
 scatter).
 """
 
 from __future__ import annotations
-
-from functools import partial
 
 import jax
 import jax.numpy as jnp
@@ -92,26 +94,125 @@ def _bending_weight(x0, x1, x2, x3):
     return _dot(e, e) / area_sum
 
 
-def _corners(x):
-    """(12,) vector (or (12, ...) array) -> the 4 corner 3-tuples."""
+def _corners12(x):
     return [(x[3 * i], x[3 * i + 1], x[3 * i + 2]) for i in range(4)]
 
 
-def _theta_vec(x):
-    return _theta(*_corners(x))
+def _flat12(corners):
+    return [c for corner in corners for c in corner]
 
 
-def _weight_vec(x):
-    return _bending_weight(*_corners(x))
+def _theta_flat(*x):
+    return _theta(*_corners12(x))
 
 
-def _bend_s_vec(x, theta_t):
-    d = theta_t - _theta_vec(x)
-    return d * d * _weight_vec(x)
+def _weight_flat(*x):
+    return _bending_weight(*_corners12(x))
 
 
-def _stack12(corners):
-    return jnp.stack([c for corner in corners for c in corner])  # (12, N)
+def _bend_s_flat(*args):
+    *x, theta_t = args
+    d = theta_t - _theta(*_corners12(x))
+    return d * d * _bending_weight(*_corners12(x))
+
+
+def _elementwise_derivs(fun, args, n_vars, *, hessian=True):
+    """Per-element gradient (and Hessian) of an elementwise scalar function.
+
+    fun(*args) -> (N,), args (N,) arrays, the first `n_vars` of them the variables (the rest held
+    constant). Returns grad (list of n_vars arrays) and H (nested lists, H[i][j] = d2 f / dx_i dx_j;
+    columns j from one JVP each, the lower triangle aliased to the upper). Every derivative is a
+    whole-array elementwise expression: no vmap over small vectors, no pad/concatenate of
+    cotangents, which XLA turns into many slow small ops.
+    """
+    variables, consts = tuple(args[:n_vars]), tuple(args[n_vars:])
+
+    def grad_fn(*xs):
+        return jax.grad(lambda *v: jnp.sum(fun(*v, *consts)), argnums=tuple(range(n_vars)))(*xs)
+
+    grad = list(grad_fn(*variables))
+    if not hessian:
+        return grad, None
+    H = [[None] * n_vars for _ in range(n_vars)]
+    for j in range(n_vars):
+
+        def column(xj, j=j):
+            return grad_fn(*variables[:j], xj, *variables[j + 1 :])
+
+        _, col = jax.jvp(column, (variables[j],), (jnp.ones_like(variables[j]),))
+        for i in range(j + 1):
+            H[i][j] = col[i]
+            H[j][i] = col[i]
+    return grad, H
+
+
+def _theta_grad(x0, x1, x2, x3):
+    """Closed-form gradient of `_theta` in (x0, x1, x2, x3): flat list of 12 arrays.
+
+    d theta/d x2 = -|e| n0 / |n0|^2, d theta/d x3 = -|e| n1 / |n1|^2 (n0 = e x (x2 - x0),
+    n1 = (x3 - x0) x e), d theta/d x1 = -(t2 d/dx2 + t3 d/dx3) with t_k = (x_k - x0).e / |e|^2,
+    and d/dx0 = -(d/dx1 + d/dx2 + d/dx3).
+    """
+    e = _sub(x1, x0)
+    d2 = _sub(x2, x0)
+    d3 = _sub(x3, x0)
+    n0 = _cross(e, d2)
+    n1 = _cross(d3, e)
+    ee = _dot(e, e)
+    le = jnp.sqrt(ee)
+    c2 = -le / _dot(n0, n0)
+    c3 = -le / _dot(n1, n1)
+    g2 = tuple(c2 * c for c in n0)
+    g3 = tuple(c3 * c for c in n1)
+    t2 = _dot(d2, e) / ee
+    t3 = _dot(d3, e) / ee
+    g1 = tuple(-(t2 * a + t3 * b) for a, b in zip(g2, g3, strict=True))
+    g0 = tuple(-(a + b + c) for a, b, c in zip(g1, g2, g3, strict=True))
+    return [*g0, *g1, *g2, *g3]
+
+
+def _weight_and_grad(x0, x1, x2, x3):
+    """`_bending_weight` and its closed-form gradient (flat list of 12 arrays)."""
+    e = _sub(x1, x0)
+    d2 = _sub(x2, x0)
+    d3 = _sub(x3, x0)
+    m0 = _cross(e, d2)
+    m1 = _cross(e, d3)
+    l0 = jnp.sqrt(_dot(m0, m0))
+    l1 = jnp.sqrt(_dot(m1, m1))
+    area = 0.5 * (l0 + l1)
+    ee = _dot(e, e)
+    w = ee / area
+    # d|e x d|: in e: d x m^, in d: m^ x e  (m^ = m / |m|)
+    h0 = tuple(c / l0 for c in m0)
+    h1 = tuple(c / l1 for c in m1)
+    a_e = _vec_comb([(1.0, _cross(d2, h0)), (1.0, _cross(d3, h1))])  # d(2 area)/de
+    a_2 = _cross(h0, e)
+    a_3 = _cross(h1, e)
+    cw = -0.5 * w / area  # dw = 2 e/area de - w/area d(area), d(area) = 0.5 d(2 area)
+    g_e = tuple(2.0 * c / area + cw * a for c, a in zip(e, a_e, strict=True))
+    g2 = tuple(cw * a for a in a_2)
+    g3 = tuple(cw * a for a in a_3)
+    g0 = tuple(-(a + b + c) for a, b, c in zip(g_e, g2, g3, strict=True))
+    return w, [*g0, *g_e, *g2, *g3]
+
+
+def _barrier(tree):
+    return jax.lax.optimization_barrier(tree)
+
+
+def _jacobian_columns(fn, x):
+    """J[i][j] = d fn(x)_i / d x_j, fn elementwise from 12 arrays to 12 (one JVP per column)."""
+    J = [[None] * len(x) for _ in range(len(x))]
+    for j in range(len(x)):
+
+        def fj(xj, j=j):
+            return fn(*x[:j], xj, *x[j + 1 :])
+
+        _, col = jax.jvp(fj, (x[j],), (jnp.ones_like(x[j]),))
+        for i in range(len(col)):
+            J[i][j] = col[i]
+    return J
 
 
 # --- energies -----------------------------------------------------------------------------------
@@ -146,10 +247,6 @@ def _madd(*terms):
     """Sum of 3x3 nested-list blocks (None = zero)."""
     terms = [t for t in terms if t is not None]
     return [[sum(t[i][j] for t in terms) for j in range(3)] for i in range(3)]
-
-
-def _scale(c, m):
-    return [[c * m[i][j] for j in range(3)] for i in range(3)]
 
 
 def _add_identity(m, c):
@@ -198,41 +295,62 @@ def _vertex_blocks_face(Huu, Huv, Hvu, Hvv):
     return [[r00, r0u, r0v], [ru0, Huu, Huv], [rv0, Hvu, Hvv]]
 
 
+
+
 def _stack_face_blocks(B):
-    """[p][q] -> [i][j] nested (F,) -> (F, 9, 9): contribution rows (p, q), columns (i, j)."""
-    rows = [jnp.stack([B[p][q][i][j] for i in range(3) for j in range(3)], axis=-1)
-            for p in range(3) for q in range(3)]
-    return jnp.stack(rows, axis=1)
+    """[p][q] -> [i][j] nested (F,) -> (F * 9, 9): rows (face, p, q), columns (i, j)."""
+    n = B[0][0][0][0].shape[0]
+    # nested stacks: one concatenate with 81 operands on the minor axis is many times slower on CPU
+    pairs = [
+        jnp.stack([B[p][q][i][j] for i in range(3) for j in range(3)], axis=-1)
+        for p in range(3)
+        for q in range(3)
+    ]
+    return jnp.stack(pairs, axis=1).reshape(n * 9, 9)
 
 
-def _hinge_blocks(H):
-    """(12, 12, N) -> (N, 16, 9): [p, i, q, j] -> [n, (p, q), (i, j)]."""
-    n = H.shape[-1]
-    return jnp.transpose(H.reshape(4, 3, 4, 3, n), (4, 0, 2, 1, 3)).reshape(n, 16, 9)
-
-
-def _membrane_derivs(gs, gt, mu, lam, which):
-    """Gradient (6,) and Hessian (6, 6) of the membrane density in (g_s, g_t), as needed."""
-    G = jnp.stack(list(gs) + list(gt))  # (6, F)
-
-    def fun(g):
-        return _membrane_density((g[0], g[1], g[2]), (g[3], g[4], g[5]), mu, lam)
-
-    hess = jax.vmap(jax.hessian(fun), in_axes=1, out_axes=-1)(G)  # (6, 6, F)
-    grad = jax.vmap(jax.grad(fun), in_axes=1, out_axes=-1)(G)  # (6, F)
-    return grad, hess
+def _stack_hinge_blocks(H):
+    """12 x 12 nested (H,) [3p + i][3q + j] -> (H * 16, 9): rows (hinge, p, q), cols (i, j)."""
+    n = H[0][0].shape[0]
+    pairs = [
+        jnp.stack([H[3 * p + i][3 * q + j] for i in range(3) for j in range(3)], axis=-1)
+        for p in range(4)
+        for q in range(4)
+    ]
+    return jnp.stack(pairs, axis=1).reshape(n * 16, 9)
 
 
 def element_hessians(s, t, faces, hinges, mu, lam, eta, which):
-    """dict name -> (contributions (F*9 + H*16, 9)) in the order of `sparsity.Assembly`."""
+    """dict name -> contributions (F*9 + H*16, 9), in the order of `sparsity.Assembly`."""
     fs = _gather(s, faces)
     ft = _gather(t, faces)
     us, vs, gs = _fundamental_forms(*fs)
     ut, vt, gt = _fundamental_forms(*ft)
-    grad, hess = _membrane_derivs(gs, gt, mu, lam, which)
+    if "11" in which or "12" in which:
+        grad, hess = _elementwise_derivs(
+            lambda s11, s12, s22, t11, t12, t22: _membrane_density(
+                (s11, s12, s22), (t11, t12, t22), mu, lam
+            ),
+            list(gs) + list(gt),
+            6,
+        )
+    else:  # only W_,22: derivatives in g_t alone
+        g3, h3 = _elementwise_derivs(
+            lambda t11, t12, t22, s11, s12, s22: _membrane_density(
+                (s11, s12, s22), (t11, t12, t22), mu, lam
+            ),
+            list(gt) + list(gs),
+            3,
+        )
+        grad = [None] * 3 + g3
+        hess = [[None] * 6 for _ in range(3)] + [[None] * 3 + row for row in h3]
+
+    # Materialise shared intermediates: otherwise XLA fuses (duplicates) their whole producer
+    # expressions into each of the many output fusions.
+    grad, hess, us, vs, ut, vt = _barrier((grad, hess, us, vs, ut, vt))
 
     def F(a, b):
-        return [[hess[a + k, b + l] for l in range(3)] for k in range(3)]
+        return [[hess[a + k][b + l] for l in range(3)] for k in range(3)]
 
     face = {}
     if "11" in which:
@@ -242,33 +360,40 @@ def element_hessians(s, t, faces, hinges, mu, lam, eta, which):
     if "12" in which:
         face["12"] = _vertex_blocks_face(*_edge_blocks(F(0, 3), None, us, vs, ut, vt))
 
-    Xs = _stack12(_gather(s, hinges))
-    Xt = _stack12(_gather(t, hinges))
-    vmap_last = partial(jax.vmap, in_axes=-1, out_axes=-1)
-    theta_t = _theta_vec(Xt)
+    xs = _flat12(_gather(s, hinges))
+    xt = _flat12(_gather(t, hinges))
+    theta_t = _theta_flat(*xt)
+    theta_s = _theta_flat(*xs)
+    delta = theta_t - theta_s
+    w, gw = _weight_and_grad(*_corners12(xs))
     hinge = {}
     if "22" in which or "12" in which:
-        gth_t = vmap_last(jax.grad(_theta_vec))(Xt)  # (12, H)
-    if "22" in which or "12" in which:
-        theta_s = _theta_vec(Xs)
-        w = _weight_vec(Xs)
-        delta = theta_t - theta_s
+        gth_t = _theta_grad(*_corners12(xt))
+        w, gw, delta, gth_t = _barrier((w, gw, delta, gth_t))
     if "22" in which:
-        hth_t = vmap_last(jax.hessian(_theta_vec))(Xt)  # (12, 12, H)
+        # 2 eta w (grad theta grad theta^T + delta Hess theta), Hess theta by JVPs of the gradient
+        hth_t = _barrier(_jacobian_columns(lambda *x: _theta_grad(*_corners12(x)), xt))
         c = 2.0 * eta * w
-        hinge["22"] = c * (gth_t[:, None] * gth_t[None, :] + delta * hth_t)
+        cd = c * delta
+        hinge["22"] = [
+            [c * gth_t[i] * gth_t[j] + cd * hth_t[i][j] for j in range(12)] for i in range(12)
+        ]
     if "12" in which:
-        gw = vmap_last(jax.grad(_weight_vec))(Xs)
-        gth_s = vmap_last(jax.grad(_theta_vec))(Xs)
-        row = 2.0 * eta * (delta * gw - w * gth_s)
-        hinge["12"] = row[:, None] * gth_t[None, :]
+        gth_s = _theta_grad(*_corners12(xs))
+        row = _barrier([2.0 * eta * (delta * gw[i] - w * gth_s[i]) for i in range(12)])
+        hinge["12"] = [[row[i] * gth_t[j] for j in range(12)] for i in range(12)]
     if "11" in which:
-        h = jax.vmap(jax.hessian(_bend_s_vec), in_axes=(-1, -1), out_axes=-1)(Xs, theta_t)
-        hinge["11"] = eta * h
 
-    out = {}
-    for name in which:
-        fb = _stack_face_blocks(face[name]).reshape(-1, 9)
-        hb = _hinge_blocks(hinge[name]).reshape(-1, 9)
-        out[name] = jnp.concatenate([fb, hb])
-    return out
+        def grad_s(*x):  # d/ds of eta (theta_t - theta(s))^2 w(s)
+            corners = _corners12(x)
+            d = theta_t - _theta(*corners)
+            w_, gw_ = _weight_and_grad(*corners)
+            gth = _theta_grad(*corners)
+            return [eta * (d * d * a - 2.0 * d * w_ * b) for a, b in zip(gw_, gth, strict=True)]
+
+        hinge["11"] = _barrier(_jacobian_columns(grad_s, xs))
+
+    return {
+        name: jnp.concatenate([_stack_face_blocks(face[name]), _stack_hinge_blocks(hinge[name])])
+        for name in which
+    }

@@ -9,8 +9,9 @@ Bending (per interior edge e with faces f, f', signed dihedral angle theta):
 (Heeren et al. 2018, eq. 8; the bending weight has no factor 3, as in GOAST, so `eta` equals GOAST's
 `bendWeight`.)
 
-Gradients come from JAX autodiff of the whole sum; Hessian blocks from per-element autodiff
-(faces: 3 vertices, hinges: 4), scattered into a block pattern computed once per topology.
+Gradients come from JAX autodiff of the whole sum; Hessian blocks from the chain rule through the
+first fundamental forms (membrane) and the dihedral angle (bending), see `_kernels`, summed into a
+block pattern computed once per topology.
 """
 
 from __future__ import annotations
@@ -22,8 +23,9 @@ import jax.numpy as jnp
 import numpy as np
 import scipy.sparse as sp
 
+from . import _kernels
 from .errors import ParameterError
-from .sparsity import BlockPattern, element_block_indices
+from .sparsity import Assembly, BlockPattern
 from .topology import Topology
 
 jax.config.update("jax_enable_x64", True)
@@ -80,56 +82,33 @@ def bending_element(xs, xt):
 
 
 # --- whole-mesh kernels (jitted once per array shape, shared by every ShellEnergy) --------------
+# The element math lives in `_kernels` (structure-of-arrays form); see there for the Hessian
+# formulas. Element blocks are summed by the gather plan of `sparsity.Assembly`.
 
-
-def _energy_parts(s, t, faces, hinges, mu, lam):
-    mem = jax.vmap(membrane_element, in_axes=(0, 0, None, None))(s[faces], t[faces], mu, lam)
-    bend = jax.vmap(bending_element)(s[hinges], t[hinges])
-    return jnp.sum(mem), jnp.sum(bend)
-
-
-def _energy(s, t, faces, hinges, mu, lam, eta):
-    mem, bend = _energy_parts(s, t, faces, hinges, mu, lam)
-    return mem + eta * bend
-
-
-_energy_parts_jit = jax.jit(_energy_parts)
-_energy_jit = jax.jit(_energy)
-_grad1_jit = jax.jit(jax.grad(_energy, argnums=0))
-_grad2_jit = jax.jit(jax.grad(_energy, argnums=1))
+_energy_parts_jit = jax.jit(_kernels.energy_parts)
+_energy_jit = jax.jit(_kernels.energy)
+_grad1_jit = jax.jit(jax.grad(_kernels.energy, argnums=0))
+_grad2_jit = jax.jit(jax.grad(_kernels.energy, argnums=1))
 _energy_batch_jit = jax.jit(
-    jax.vmap(_energy, in_axes=(0, 0, None, None, None, None, None)),
+    jax.vmap(_kernels.energy, in_axes=(0, 0, None, None, None, None, None)),
 )
 
 
-def _element_blocks(fn, which, xs, xt):
-    """Hessian blocks of an element energy fn(xs, xt), xs/xt (k, 3): dict name -> (k, k, 3, 3)."""
-    out = {}
-    if "11" in which:
-        out["11"] = jax.hessian(fn, argnums=0)(xs, xt)
-    if "22" in which:
-        out["22"] = jax.hessian(fn, argnums=1)(xs, xt)
-    if "12" in which:
-        out["12"] = jax.jacfwd(jax.grad(fn, argnums=0), argnums=1)(xs, xt)
-    # [p, i, q, j] -> [p, q, i, j]: 3x3 block (p, q)
-    return {k: jnp.transpose(v, (0, 2, 1, 3)) for k, v in out.items()}
+def _assemble(contrib, groups, zero_row):
+    """Grouped block sums (P, 9), in the grouped order of the `Assembly`."""
+    if zero_row:
+        contrib = jnp.concatenate([contrib, jnp.zeros((1, contrib.shape[1]), contrib.dtype)])
+    return jnp.concatenate([contrib[g].sum(axis=1) for g in groups])
 
 
-@partial(jax.jit, static_argnames=("which", "n_blocks"))
-def _hessian_blocks(s, t, faces, hinges, face_idx, hinge_idx, mu, lam, eta, which, n_blocks):
-    mem = partial(membrane_element, mu=mu, lam=lam)
-
-    def bend(xs, xt):
-        return eta * bending_element(xs, xt)
-
-    fb = jax.vmap(partial(_element_blocks, mem, which))(s[faces], t[faces])
-    hb = jax.vmap(partial(_element_blocks, bend, which))(s[hinges], t[hinges])
-    result = []
-    for name in which:
-        vals = jnp.concatenate([fb[name].reshape(-1, 3, 3), hb[name].reshape(-1, 3, 3)])
-        idx = jnp.concatenate([face_idx.ravel(), hinge_idx.ravel()])
-        result.append(jax.ops.segment_sum(vals, idx, num_segments=n_blocks))
-    return tuple(result)
+@partial(jax.jit, static_argnames=("which", "zero_row"))
+def _hessian_values(s, t, faces, hinges, groups, gathers, mu, lam, eta, which, zero_row):
+    """For each name in `which`: grouped block sums, reordered by the flat index in `gathers`."""
+    contrib = _kernels.element_hessians(s, t, faces, hinges, mu, lam, eta, which)
+    return tuple(
+        _assemble(contrib[name], groups, zero_row).reshape(-1)[g]
+        for name, g in zip(which, gathers, strict=True)
+    )
 
 
 class ShellEnergy:
@@ -174,10 +153,41 @@ class ShellEnergy:
         return BlockPattern.from_pairs(self.topology.vertex_pairs, self.topology.n_vertices)
 
     @cached_property
-    def _scatter(self):
-        return (
-            jnp.asarray(element_block_indices(self.pattern, self.topology.faces)),
-            jnp.asarray(element_block_indices(self.pattern, self.topology.hinges)),
+    def _assembly(self) -> Assembly:
+        return Assembly.build(self.pattern, self.topology.faces, self.topology.hinges)
+
+    @cached_property
+    def _device_plan(self):
+        """Gather indices (on device) from grouped block sums to: block data, CSR data, CSR of ^T."""
+        a, pat = self._assembly, self.pattern
+        n = 9 * pat.n_blocks
+        perm = pat.csr_structure[0]
+        # transposed block data: T.ravel()[9 b + 3 i + j] = B.ravel()[9 tp[b] + 3 j + i]
+        flat = np.arange(n)
+        b, i, j = flat // 9, (flat // 3) % 3, flat % 3
+        transposed = 9 * pat.transpose_permutation[b] + 3 * j + i
+        dtype = np.int32 if n < 2**31 else np.int64
+        return {
+            "groups": tuple(jnp.asarray(g) for g in a.groups),
+            "blocks": jnp.asarray(a.value_index(flat).astype(dtype)),
+            "csr": jnp.asarray(a.value_index(perm).astype(dtype)),
+            "csr_t": jnp.asarray(a.value_index(transposed[perm]).astype(dtype)),
+        }
+
+    def _hessian_values(self, s, t, which, layouts):
+        plan = self._device_plan
+        return _hessian_values(
+            jnp.asarray(s),
+            jnp.asarray(t),
+            self._faces,
+            self._hinges,
+            plan["groups"],
+            tuple(plan[layout] for layout in layouts),
+            self.mu,
+            self.lam,
+            self.eta,
+            which=tuple(which),
+            zero_row=self._assembly.needs_zero_row,
         )
 
     # --- values and gradients ---
@@ -214,34 +224,29 @@ class ShellEnergy:
         "11" = W_,11 (both in s), "22" = W_,22 (both in t), "12" = W_,12 (row s, column t);
         W_,21 is the transpose of W_,12 (`pattern.transpose_data`).
         """
-        face_idx, hinge_idx = self._scatter
-        blocks = _hessian_blocks(
-            jnp.asarray(s),
-            jnp.asarray(t),
-            *self._args()[:2],
-            face_idx,
-            hinge_idx,
-            self.mu,
-            self.lam,
-            self.eta,
-            which=tuple(which),
-            n_blocks=self.pattern.n_blocks,
-        )
-        return tuple(np.asarray(b) for b in blocks)
+        which = tuple(which)
+        for name in which:
+            if name not in ("11", "12", "22"):
+                raise ValueError(f"unknown Hessian block {name!r}; use '11', '12' or '22'")
+        values = self._hessian_values(s, t, which, ("blocks",) * len(which))
+        return tuple(np.asarray(v).reshape(-1, 3, 3) for v in values)
+
+    def _csr(self, s, t, name, layout="csr"):
+        (values,) = self._hessian_values(s, t, (name,), (layout,))
+        return self.pattern.csr_from_values(np.asarray(values))
 
     def hess11(self, s, t) -> sp.csr_matrix:
         """W_,11[s, t] as a (3M, 3M) sparse matrix, dofs ordered (x0, y0, z0, x1, ...)."""
-        return self.pattern.to_csr(self.hessian_blocks(s, t, ("11",))[0])
+        return self._csr(s, t, "11")
 
     def hess22(self, s, t) -> sp.csr_matrix:
         """W_,22[s, t] as a (3M, 3M) sparse matrix."""
-        return self.pattern.to_csr(self.hessian_blocks(s, t, ("22",))[0])
+        return self._csr(s, t, "22")
 
     def hess12(self, s, t) -> sp.csr_matrix:
         """W_,12[s, t]: rows = dofs of s, columns = dofs of t."""
-        return self.pattern.to_csr(self.hessian_blocks(s, t, ("12",))[0])
+        return self._csr(s, t, "12")
 
     def hess21(self, s, t) -> sp.csr_matrix:
         """W_,21[s, t] = W_,12[s, t]^T: rows = dofs of t, columns = dofs of s."""
-        data = self.hessian_blocks(s, t, ("12",))[0]
-        return self.pattern.to_csr(self.pattern.transpose_data(data))
+        return self._csr(s, t, "12", "csr_t")

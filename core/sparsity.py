@@ -62,8 +62,45 @@ class BlockPattern:
             shape=(3 * self.n_rows, 3 * self.n_cols),
         )
 
+    @cached_property
+    def csr_structure(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(perm, indices, indptr) of the scalar CSR matrix: csr.data = data.ravel()[perm].
+
+        Same matrix, entries and (sorted) order as `to_bsr(data).tocsr()`, explicit zeros kept.
+        """
+        per_row = np.diff(self.indptr)  # blocks in each block row
+        p = np.arange(self.n_blocks)
+        r = self.rows
+        a = np.arange(3)[None, :, None]
+        b = np.arange(3)[None, None, :]
+        pos = (
+            (9 * self.indptr[r])[:, None, None]
+            + a * (3 * per_row[r])[:, None, None]
+            + (3 * (p - self.indptr[r]))[:, None, None]
+            + b
+        )
+        perm = np.empty(9 * self.n_blocks, dtype=np.int64)
+        perm[pos.ravel()] = np.arange(9 * self.n_blocks)
+        idx_dtype = np.int32 if 9 * self.n_blocks < 2**31 and 3 * self.n_cols < 2**31 else np.int64
+        indices = (3 * self.cols[perm // 9] + perm % 3).astype(idx_dtype)
+        indptr = np.r_[0, np.cumsum(np.repeat(3 * per_row, 3))].astype(idx_dtype)
+        for arr in (perm, indices, indptr):
+            arr.setflags(write=False)
+        return perm, indices, indptr
+
+    def csr_from_values(self, values: np.ndarray) -> sp.csr_matrix:
+        """CSR matrix from values already in CSR data order (see `csr_structure`)."""
+        _, indices, indptr = self.csr_structure
+        m = sp.csr_matrix(
+            (np.asarray(values), indices.copy(), indptr.copy()),
+            shape=(3 * self.n_rows, 3 * self.n_cols),
+        )
+        m.has_sorted_indices = True
+        return m
+
     def to_csr(self, data: np.ndarray) -> sp.csr_matrix:
-        return self.to_bsr(data).tocsr()
+        perm = self.csr_structure[0]
+        return self.csr_from_values(np.asarray(data).reshape(-1)[perm])
 
     def transpose_data(self, data: np.ndarray) -> np.ndarray:
         """Block values of the transposed matrix on the same (symmetric) pattern."""
@@ -76,3 +113,48 @@ def element_block_indices(pattern: BlockPattern, elements: np.ndarray) -> np.nda
     r = np.repeat(elements, k, axis=1)
     c = np.tile(elements, (1, k))
     return pattern.block_index(r.ravel(), c.ravel()).reshape(elements.shape[0], k, k)
+
+
+@dataclass(frozen=True, eq=False)
+class Assembly:
+    """Plan to sum element block contributions into a pattern without a scatter.
+
+    Contributions are the rows of the concatenation over the element arrays (in the order given)
+    of their (n, k, k) vertex blocks, row-major. Pattern blocks are grouped by their number of
+    contributions c; each group is one gather (n_c, c) and a sum, and `inverse` puts the grouped
+    blocks back into pattern order.
+    """
+
+    groups: tuple[np.ndarray, ...]
+    inverse: np.ndarray
+    n_contributions: int
+    needs_zero_row: bool  # some block has no contribution: its group points at row n_contributions
+
+    @classmethod
+    def build(cls, pattern: BlockPattern, *elements: np.ndarray) -> Assembly:
+        idx = np.concatenate([element_block_indices(pattern, e).ravel() for e in elements])
+        order = np.argsort(idx, kind="stable")
+        count = np.bincount(idx, minlength=pattern.n_blocks)
+        start = np.r_[0, np.cumsum(count)[:-1]]
+        groups, placed = [], []
+        for c in np.unique(count):
+            blocks = np.flatnonzero(count == c)
+            if c == 0:  # a block no element touches (cannot happen for element patterns)
+                groups.append(np.full((blocks.size, 1), idx.size, dtype=np.int64))
+            else:
+                groups.append(order[start[blocks][:, None] + np.arange(c)[None, :]])
+            placed.append(blocks)
+        inverse = np.empty(pattern.n_blocks, dtype=np.int64)
+        inverse[np.concatenate(placed)] = np.arange(pattern.n_blocks)
+        idx_dtype = np.int32 if idx.size < 2**31 - 1 else np.int64
+        return cls(
+            tuple(g.astype(idx_dtype) for g in groups),
+            inverse.astype(idx_dtype),
+            int(idx.size),
+            bool(count.min() == 0),
+        )
+
+    def value_index(self, flat_positions: np.ndarray) -> np.ndarray:
+        """Map positions into pattern-ordered block data (P*9 flat) to the grouped layout."""
+        flat_positions = np.asarray(flat_positions)
+        return self.inverse[flat_positions // 9].astype(np.int64) * 9 + flat_positions % 9
