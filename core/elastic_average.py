@@ -14,9 +14,8 @@ import scipy.sparse as sp
 
 from .deformation_energy import DeformationEnergy
 from .errors import ParameterError
-from .kkt import far_apart_vertices
+from .gauge import align_to_references, gauge_dofs
 from .newton import NewtonOptions, NewtonReport, newton_minimize
-from .rigid import rigid_constraint_matrix
 
 
 class ElasticAverageObjective:
@@ -68,12 +67,10 @@ def minimize_single_shape(
     options: NewtonOptions = NewtonOptions(),
     callback=None,
 ) -> tuple[np.ndarray, NewtonReport]:
-    """Newton on one free shape, its rigid motion fixed against the start x0."""
+    """Newton on one free shape; the result is rigidly aligned to the start x0 (`gauge.py`)."""
     x0 = np.asarray(x0, dtype=np.float64)
-    C = rigid_constraint_matrix(x0, energy.topology.faces)
-    pinned = (3 * far_apart_vertices(x0)[:, None] + np.arange(3)).ravel()
-    x, report = newton_minimize(objective, x0.ravel(), C, pinned, options, callback)
-    return x.reshape(x0.shape), report
+    x, report = newton_minimize(objective, x0.ravel(), gauge_dofs(x0), options, callback)
+    return align_to_references(x.reshape((1,) + x0.shape), x0[None], energy.topology.faces)[0], report
 
 
 def elastic_average(

@@ -14,10 +14,9 @@ from .deformation_energy import DeformationEnergy
 from .elastic_average import ElasticAverageObjective, minimize_single_shape
 from .errors import ParameterError
 from .initial_paths import INITIAL_PATHS
-from .kkt import far_apart_vertices
+from .gauge import align_to_references, stacked_gauge_dofs
 from .newton import NewtonOptions, NewtonReport, newton_minimize
 from .path_energy import PathObjective, euler_lagrange_residual, path_energy
-from .rigid import rigid_constraint_matrix
 from .shooting import shoot_backward, shoot_forward
 from .topology import check_vertices
 
@@ -126,22 +125,17 @@ def geodesic(
     if K == 1:
         return Geodesic(energy, nodes, NewtonReport(converged=True))
     inner = nodes[1:-1]
-    n_free, n = K - 1, a.size
-    C = np.zeros((6 * n_free, n_free * n))
-    pinned = []
-    pins = far_apart_vertices(a)
-    for i in range(n_free):
-        C[6 * i : 6 * i + 6, i * n : (i + 1) * n] = rigid_constraint_matrix(inner[i], topo.faces)
-        pinned.append(i * n + (3 * pins[:, None] + np.arange(3)).ravel())
     objective = PathObjective(energy, a, b, K)
     # The path gradient is K times the Euler-Lagrange residual of eq. 23.
     newton_options = dataclasses.replace(options, tol=options.tol * K)
     x, report = newton_minimize(
-        objective, inner.ravel(), C, np.concatenate(pinned), newton_options, callback
+        objective, inner.ravel(), stacked_gauge_dofs(inner), newton_options, callback
     )
     report.gradient_norm /= K
     report.initial_gradient_norm /= K
-    return Geodesic(energy, objective.nodes(x), report)
+    nodes = objective.nodes(x)
+    nodes[1:-1] = align_to_references(nodes[1:-1], inner, topo.faces)
+    return Geodesic(energy, nodes, report)
 
 
 def interpolate(

@@ -1,43 +1,31 @@
-r"""Sparse symmetric positive definite (SPD) factorisations behind one interface, and the exact
-gauge-constrained Newton (KKT) solve built on them.
+r"""Sparse symmetric positive definite (SPD) factorisations behind one interface.
 
-Backends (`available_backends()` lists the importable ones, fastest first):
+Backends, in `BACKEND_PREFERENCE` order (`available_backends()` lists the importable ones); times
+are for the cactus K = 4 path Hessian plus pinning (n = 47,349, 4.3 M nonzeros, 2 CPUs), see
+benchmarks/RESULTS_linear_solvers.md:
 
-  "pardiso"   MKL PARDISO through pypardiso (mtype 2, real SPD, supernodal, multithreaded).
-              x86_64 only (the `mkl` wheel). Symbolic analysis (phase 11) is reusable: `SPDSolver`
-              refactorises a fixed pattern with the numeric phase 22 only.
+  "pardiso"   MKL PARDISO through pypardiso (mtype 2: real SPD, supernodal, multithreaded); ~0.5 s
+              numeric factorisation + ~0.5 s analysis. x86_64 only (the `mkl` wheel, ~700 MB). The
+              symbolic analysis (phase 11) is reusable: `SPDSolver.factorize` runs phase 22 only.
   "scipy"     SuperLU (`scipy.sparse.linalg.splu`) used as an LDL^T: symmetric MMD ordering on
               A + A^T, SymmetricMode, no pivoting (diag_pivot_thresh=0), so P A P^T = L U with
-              U = D L^T and positive definiteness is read off the signs of diag(U). Always available.
-              No reusable analysis (SuperLU's Python interface has no refactorisation).
-  "cholespy"  CHOLMOD inside cholespy (self-contained wheel, all platforms). In the cholespy build the
-              factorisation is simplicial (no BLAS), which makes it slower than SuperLU on shell
-              Hessians; no reusable analysis (the constructor does analysis + factorisation).
-  "qdldl"     QDLDL (AMD + up-looking LDL^T, single thread); PD is checked on D. `update()` reuses
-              the symbolic analysis, but numeric factorisation dominates, so the saving is small.
+              U = D L^T, and positive definiteness is read off the signs of diag(U) (they give the
+              inertia). ~5 s but ~1 GB (stores L and U). Always available; no reusable analysis
+              (scipy exposes no SuperLU refactorisation).
+  "cholespy"  CHOLMOD inside cholespy (self-contained wheels for every platform); ~7 s, ~430 MB: the
+              cholespy build factorises simplicially (no BLAS). Batched solves are fast. No reusable
+              analysis (its constructor does analysis + factorisation in one).
+  "qdldl"     QDLDL (AMD + up-looking LDL^T, one thread), PD checked on D; ~10 s. `update()` reuses
+              the symbolic analysis, but the numeric factorisation is what costs.
 
 `factorize_spd(A)` factorises once. `SPDSolver(pattern)` is the per-pattern object for Newton loops:
-it does the symbolic analysis once and `factorize(A)` then reuses it when the backend allows
+it analyses once and `factorize(A)` reuses the analysis where the backend allows
 (`reuses_analysis`). Every backend raises `FactorizationError` when A is not (numerically) positive
-definite; all work in float64.
+definite; everything is float64. cholespy's CHOLMOD also prints a warning to stderr on failure.
 
-`factorize_kkt_pinned` / `PinnedKKTFactor.solve` solve the Newton system with the rigid-motion gauge
-constraints exactly, using only an SPD factorisation (method "pinned + low-rank correction"):
-
-    [[H, C^T], [C, 0]] [dx; lam] = [r; c]
-
-H (n x n, symmetric, PSD with the gauge null space, already shifted by tau I if wanted), C (m x n).
-Pinning: A = H + S with S = alpha E E^T, E the unit columns of a few pinned dofs (3 far-apart,
-non-collinear vertices per shape: 9 dofs), so that A is SPD. With U = [E, C^T] (n x p),
-Z = A^{-1} U and D = diag(alpha^{-1} I_{|E|}, 0_m), the KKT system is equivalent to
-
-    A dx = r + U w,   w = [alpha E^T dx; -lam]
-    (U^T Z - D) w = [0; c] - U^T A^{-1} r,    dx = A^{-1} r + Z w,    lam = -w_C.
-
-This is exact (no regularisation): it is Woodbury's identity for H = A - S combined with the
-constraint elimination. Cost: one SPD factorisation, p + 1 solves (p = 15 per free shape) and a p x p
-dense solve. If H is indefinite on the constraint null space the pinned A is usually indefinite too
-and the factorisation raises `FactorizationError`: raise tau and retry.
+The exact gauge-constrained Newton (KKT) solve built on these factors ("pinned + Woodbury") lives
+in `core.kkt.GaugedSystem`; benchmarks/RESULTS_linear_solvers.md compares it with factorising the
+indefinite KKT matrix directly.
 """
 
 from __future__ import annotations
@@ -46,7 +34,6 @@ import importlib.util
 import weakref
 
 import numpy as np
-import scipy.linalg as sla
 import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 
@@ -54,21 +41,24 @@ from .errors import FactorizationError, SolverError
 
 __all__ = [
     "BACKEND_PREFERENCE",
-    "PinnedKKTFactor",
     "SPDFactor",
     "SPDSolver",
     "available_backends",
     "default_backend",
-    "factorize_kkt_pinned",
     "factorize_spd",
-    "pin_vertices",
-    "rigid_motion_constraints",
 ]
 
-# Fastest first, as measured on the cactus K=4 path Hessian (benchmarks/RESULTS_linear_solvers.md).
-BACKEND_PREFERENCE = ("pardiso", "scipy", "cholespy", "qdldl")
+# Best first, as measured on the cactus K=4 path Hessian (benchmarks/RESULTS_linear_solvers.md):
+# scipy beats cholespy by ~30 % on a pinned-KKT Newton step but needs ~2.4x its memory.
+BACKEND_PREFERENCE = ("cvxopt", "pardiso", "scipy", "cholespy", "qdldl")
 
-_MODULES = {"pardiso": "pypardiso", "scipy": "scipy", "cholespy": "cholespy", "qdldl": "qdldl"}
+_MODULES = {
+    "cvxopt": "cvxopt",
+    "pardiso": "pypardiso",
+    "scipy": "scipy",
+    "cholespy": "cholespy",
+    "qdldl": "qdldl",
+}
 _available_cache: dict[str, bool] = {}
 
 
@@ -106,7 +96,7 @@ def _resolve(backend: str | None) -> str:
     return backend
 
 
-# --- input checks -----------------------------------------------------------------------------------
+# --- input checks ---
 
 
 def _as_csr(A, check_symmetric: bool) -> sp.csr_matrix:
@@ -127,12 +117,17 @@ def _as_csr(A, check_symmetric: bool) -> sp.csr_matrix:
             f"matrix is not positive definite: diagonal entry {bad[0]} is {diag[bad[0]]:.3e} "
             f"({bad.size} non-positive diagonal entries)"
         )
-    if check_symmetric and A.shape[0]:
-        asym = abs(A - A.T).max() if A.nnz else 0.0
-        scale = abs(A).max()
-        if asym > 1e-10 * scale:
+    if check_symmetric and A.nnz:
+        # probe with random vectors: x.(A y) - y.(A x) = x.((A - A^T) y); two matvecs instead of a
+        # transpose (which costs ~10x a matvec); misses only asymmetries far below the tolerance
+        rng = np.random.default_rng(12345)
+        x, y = rng.standard_normal((2, A.shape[0]))
+        asym = abs(x @ (A @ y) - y @ (A @ x))
+        scale = np.linalg.norm(A.data) * np.linalg.norm(x) * np.linalg.norm(y)
+        if asym > 1e-12 * scale:
             raise FactorizationError(
-                f"matrix is not symmetric: max |A - A^T| = {asym:.3e} (max |A| = {scale:.3e})"
+                f"matrix is not symmetric: |x.(A - A^T) y| = {asym:.3e} for random x, y "
+                f"(|A|_F |x| |y| = {scale:.3e})"
             )
     return A
 
@@ -148,22 +143,23 @@ def _not_pd(backend: str, detail: str) -> FactorizationError:
     return FactorizationError(f"matrix is not positive definite ({backend}: {detail})")
 
 
-# --- backends -----------------------------------------------------------------------------------------
-# Each backend is a small class: __init__(A_csr) analyses (and, if it cannot be separated, factorises),
-# factorize(A_csr) computes the numeric factor of a matrix with the analysed pattern, solve(b).
+# --- backends ---
+# Each backend is a small class: __init__(Pu) analyses the pattern (upper triangle, CSR, values 1)
+# where the backend can separate that; factorize(A, Au) computes the numeric factor from the full
+# symmetric CSR matrix A or its upper triangle Au (same pattern); solve(b), b (n,) or (n, k).
 
 
 class _SciPyBackend:
     reuses_analysis = False
 
-    def __init__(self, A):
-        self.n = A.shape[0]
+    def __init__(self, Pu):
+        self.n = Pu.shape[0]
         self._lu = None
 
-    def factorize(self, A):
+    def factorize(self, A, Au):
         try:
             lu = spla.splu(
-                A.tocsc(),
+                A.T,  # CSC of A^T = A, no conversion
                 permc_spec="MMD_AT_PLUS_A",
                 diag_pivot_thresh=0.0,
                 options={"SymmetricMode": True},
@@ -185,11 +181,11 @@ class _SciPyBackend:
 class _CholespyBackend:
     reuses_analysis = False
 
-    def __init__(self, A):
-        self.n = A.shape[0]
+    def __init__(self, Pu):
+        self.n = Pu.shape[0]
         self._solver = None
 
-    def factorize(self, A):
+    def factorize(self, A, Au):
         import cholespy
 
         try:
@@ -210,17 +206,66 @@ class _CholespyBackend:
         return x
 
 
+class _CvxoptBackend:
+    """CHOLMOD (supernodal, with BLAS) from cvxopt's self-contained wheels; lower triangle in CSC.
+
+    The symbolic analysis (fill-reducing ordering, supernodes) is done once per pattern in
+    __init__; `factorize` is CHOLMOD's numeric phase only.
+    """
+
+    reuses_analysis = True
+
+    def __init__(self, Pu):
+        import cvxopt
+        import cvxopt.cholmod
+
+        self.n = Pu.shape[0]
+        # Upper-triangle CSR arrays read as CSC are the lower triangle: row = indices, col = row ptr.
+        counts = np.diff(Pu.indptr)
+        I = cvxopt.matrix(Pu.indices.astype(np.int64).tolist(), tc="i")
+        J = cvxopt.matrix(np.repeat(np.arange(self.n), counts).tolist(), tc="i")
+        # One matrix object whose values are overwritten per factorisation (CCS order = Pu order).
+        self._matrix = cvxopt.spmatrix(cvxopt.matrix(np.ascontiguousarray(Pu.data)), I, J,
+                                       (self.n, self.n))
+        cvxopt.cholmod.options["supernodal"] = 2
+        self._symbolic = cvxopt.cholmod.symbolic(self._matrix, uplo="L")
+        self._factor = None
+
+    def factorize(self, A, Au):
+        import cvxopt.cholmod
+
+        import cvxopt
+
+        self._factor = None
+        F = self._symbolic
+        self._matrix.V = cvxopt.matrix(np.ascontiguousarray(Au.data))
+        try:
+            cvxopt.cholmod.numeric(self._matrix, F)
+        except ArithmeticError as exc:
+            raise _not_pd("cvxopt/CHOLMOD", "not positive definite") from exc
+        self._factor = F
+
+    def solve(self, b):
+        import cvxopt
+        import cvxopt.cholmod
+
+        B = cvxopt.matrix(np.asfortranarray(b.reshape(self.n, -1)))
+        cvxopt.cholmod.solve(self._factor, B)
+        x = np.array(B)
+        return x[:, 0] if b.ndim == 1 else x
+
+
 class _QDLDLBackend:
     reuses_analysis = True
 
-    def __init__(self, A):
-        self.n = A.shape[0]
+    def __init__(self, Pu):
+        self.n = Pu.shape[0]
         self._solver = None
 
-    def factorize(self, A):
+    def factorize(self, A, Au):
         import qdldl
 
-        Au = sp.triu(A, format="csc")
+        Au = Au.tocsc()
         try:
             if self._solver is None:
                 self._solver = qdldl.Solver(Au, upper=True)
@@ -256,23 +301,15 @@ class _PardisoBackend:
 
     reuses_analysis = True
 
-    def __init__(self, A):
+    def __init__(self, Pu):
         import pypardiso
 
-        self.n = A.shape[0]
+        self.n = Pu.shape[0]
         self._ps = pypardiso.PyPardisoSolver(mtype=2)
         self._finalizer = weakref.finalize(self, _pardiso_release, self._ps)
-        Au = self._upper(A)
-        self._indptr, self._indices = Au.indptr.copy(), Au.indices.copy()
-        self._ps._check_A(Au)
-        self._call(11, Au, np.zeros((self.n, 1)))
-        self._factorized = False
-
-    @staticmethod
-    def _upper(A):
-        Au = sp.triu(A, format="csr")
-        Au.sort_indices()
-        return Au
+        self._ps._check_A(Pu)  # sets iparm(12) for CSR, rejects empty rows
+        self._Au = None
+        self._call(11, Pu, np.zeros((self.n, 1)))
 
     def _call(self, phase, Au, b):
         import pypardiso
@@ -285,16 +322,10 @@ class _PardisoBackend:
                 raise _not_pd("pardiso", "zero or negative pivot (error -4)") from exc
             raise FactorizationError(f"PARDISO phase {phase} failed: {exc}") from exc
 
-    def factorize(self, A):
-        Au = self._upper(A)
-        if not (
-            np.array_equal(Au.indptr, self._indptr) and np.array_equal(Au.indices, self._indices)
-        ):
-            raise ValueError("matrix pattern differs from the analysed one")
-        self._factorized = False
-        self._Au = Au
+    def factorize(self, A, Au):
+        self._Au = None
         self._call(22, Au, np.zeros((self.n, 1)))
-        self._factorized = True
+        self._Au = Au  # phase 33 reads the matrix for iterative refinement
 
     def solve(self, b):
         squeeze = b.ndim == 1
@@ -304,6 +335,7 @@ class _PardisoBackend:
 
 
 _BACKENDS = {
+    "cvxopt": _CvxoptBackend,
     "pardiso": _PardisoBackend,
     "scipy": _SciPyBackend,
     "cholespy": _CholespyBackend,
@@ -311,7 +343,7 @@ _BACKENDS = {
 }
 
 
-# --- public interface -------------------------------------------------------------------------------
+# --- public interface ---
 
 
 class SPDFactor:
@@ -359,11 +391,12 @@ class SPDSolver:
         if P.shape[0] != P.shape[1]:
             raise FactorizationError(f"matrix must be square, got shape {P.shape}")
         self.n = P.shape[0]
+        self._full = (P.indptr.copy(), P.indices.copy())
+        rows = np.repeat(np.arange(self.n), np.diff(P.indptr))
+        self._upper = np.flatnonzero(P.indices >= rows)
         Pu = sp.triu(P, format="csr")
         self._pattern = (Pu.indptr.copy(), Pu.indices.copy())
-        if self.backend == "pardiso":  # needs a matrix with a full diagonal for the analysis
-            Pu = sp.csr_matrix((np.ones(Pu.nnz), Pu.indices, Pu.indptr), shape=P.shape)
-            Pu = Pu + Pu.T - sp.diags(Pu.diagonal())
+        Pu = sp.csr_matrix((np.ones(Pu.nnz), Pu.indices, Pu.indptr), shape=P.shape)
         self._impl = _BACKENDS[self.backend](Pu) if self.n else None
         self._generation = 0
 
@@ -376,143 +409,24 @@ class SPDSolver:
         A = _as_csr(A, self.check_symmetric)
         if A.shape != (self.n, self.n):
             raise ValueError(f"matrix shape {A.shape} differs from the solver's {(self.n, self.n)}")
-        Au = sp.triu(A, format="csr")
         if not (
-            np.array_equal(Au.indptr, self._pattern[0])
-            and np.array_equal(Au.indices, self._pattern[1])
+            np.array_equal(A.indptr, self._full[0]) and np.array_equal(A.indices, self._full[1])
         ):
             raise ValueError("matrix sparsity pattern differs from the SPDSolver's pattern")
+        Au = sp.csr_matrix(
+            (A.data[self._upper], self._pattern[1], self._pattern[0]), shape=A.shape
+        )
         self._generation += 1
         if self.n:
-            self._impl.factorize(A)
+            self._impl.factorize(A, Au)
         return SPDFactor(self, self._generation)
 
 
 def factorize_spd(A, backend: str | None = None, *, check_symmetric: bool = True) -> SPDFactor:
     """Factorise the sparse SPD matrix A once; `backend=None` takes `default_backend()`.
 
-    Raises FactorizationError if A is not square, not symmetric (relative 1e-10, when
-    `check_symmetric`), has a non-positive diagonal entry, or is not positive definite.
+    Raises FactorizationError if A is not square, not symmetric (random-probe test, relative 1e-12,
+    when `check_symmetric`), has a non-positive diagonal entry, or is not positive definite.
     """
     solver = SPDSolver(A, backend, check_symmetric=check_symmetric)
     return solver.factorize(A)
-
-
-# --- exact gauge-constrained Newton solve ------------------------------------------------------------
-
-
-def rigid_motion_constraints(x_ref: np.ndarray, masses: np.ndarray) -> sp.csr_matrix:
-    """C (6, 3M) with C dx = [sum_i m_i dx_i ; sum_i m_i x_ref_i x dx_i] (dofs x0, y0, z0, x1, ...).
-
-    Rows 0-2: mass-weighted translation; rows 3-5: linearised rotation about the origin.
-    """
-    x = np.asarray(x_ref, dtype=np.float64)
-    m = np.asarray(masses, dtype=np.float64)
-    M = x.shape[0]
-    C = np.zeros((6, M, 3))
-    for a in range(3):
-        C[a, :, a] = m
-    # (x cross dx)_a = eps_abc x_b dx_c
-    C[3, :, 1], C[3, :, 2] = -m * x[:, 2], m * x[:, 1]
-    C[4, :, 0], C[4, :, 2] = m * x[:, 2], -m * x[:, 0]
-    C[5, :, 0], C[5, :, 1] = -m * x[:, 1], m * x[:, 0]
-    return sp.csr_matrix(C.reshape(6, 3 * M))
-
-
-def pin_vertices(x: np.ndarray) -> np.ndarray:
-    """Three far-apart, non-collinear vertices of x (M, 3): farthest from the centroid (a), farthest
-    from a (b), farthest from the line ab (c)."""
-    x = np.asarray(x, dtype=np.float64)
-    a = int(np.argmax(np.sum((x - x.mean(axis=0)) ** 2, axis=1)))
-    b = int(np.argmax(np.sum((x - x[a]) ** 2, axis=1)))
-    u = (x[b] - x[a]) / max(np.linalg.norm(x[b] - x[a]), np.finfo(float).tiny)
-    c = int(np.argmax(np.linalg.norm(np.cross(x - x[a], u), axis=1)))
-    return np.array([a, b, c], dtype=np.int64)
-
-
-class PinnedKKTFactor:
-    """Factorisation of [[H, C^T], [C, 0]] via the pinned SPD matrix A = H + alpha E E^T (see the
-    module docstring). `solve(r, c=None) -> (dx, lam)`."""
-
-    def __init__(self, factor: SPDFactor, C_scaled, row_scale, pin_dofs, alpha, Z, small_lu):
-        self.factor = factor
-        self._C = C_scaled
-        self._row_scale = row_scale
-        self.pin_dofs = pin_dofs
-        self.alpha = alpha
-        self._Z = Z
-        self._small = small_lu
-
-    @property
-    def backend(self) -> str:
-        return self.factor.backend
-
-    def solve(self, r, c=None) -> tuple[np.ndarray, np.ndarray]:
-        """dx, lam with H dx + C^T lam = r and C dx = c (c = 0 when omitted); r of shape (n,)."""
-        r = np.asarray(r, dtype=np.float64)
-        m = self._C.shape[0]
-        y = self.factor.solve(r)
-        rhs = -np.concatenate([y[self.pin_dofs], self._C @ y])
-        if c is not None:
-            rhs[self.pin_dofs.size :] += self._row_scale * np.asarray(c, dtype=np.float64)
-        w = sla.lu_solve(self._small, rhs)
-        dx = y + self._Z @ w
-        lam = -w[self.pin_dofs.size :] * self._row_scale if m else np.zeros(0)
-        return dx, lam
-
-
-def factorize_kkt_pinned(
-    H,
-    C,
-    pin_dofs,
-    *,
-    alpha: float | None = None,
-    backend: str | None = None,
-    solver: SPDSolver | None = None,
-) -> PinnedKKTFactor:
-    """Prepare the exact solve of [[H, C^T], [C, 0]] [dx; lam] = [r; c] (module docstring).
-
-    H: sparse symmetric (n, n), including any tau I shift; C: (m, n) constraint rows (sparse or
-    dense); pin_dofs: the dof indices of E (e.g. `3 * pin_vertices(x)[:, None] + [0, 1, 2]`, per free
-    shape, offset by the shape's first dof); alpha: pin stiffness, default mean(diag H).
-    `solver`: an `SPDSolver` on the pattern of H + alpha E E^T to reuse the analysis across Newton
-    steps (its current factor is replaced). Raises FactorizationError if H + alpha E E^T is not PD,
-    SolverError if the small p x p system is singular (constraints dependent or not fixing the
-    null space of H).
-    """
-    H = sp.csr_matrix(H, dtype=np.float64)
-    n = H.shape[0]
-    pins = np.unique(np.asarray(pin_dofs, dtype=np.int64).ravel())
-    if pins.size and (pins[0] < 0 or pins[-1] >= n):
-        raise ValueError(f"pin dofs must lie in [0, {n})")
-    if alpha is None:
-        alpha = float(H.diagonal().mean())
-    if not np.isfinite(alpha) or alpha <= 0:
-        raise ValueError(f"alpha must be a finite number > 0, got {alpha}")
-    A = H + sp.csr_matrix((np.full(pins.size, alpha), (pins, pins)), shape=(n, n))
-    factor = solver.factorize(A) if solver is not None else factorize_spd(A, backend)
-
-    C = sp.csr_matrix(C, dtype=np.float64)
-    if C.shape[1] != n:
-        raise ValueError(f"C must have {n} columns, got shape {C.shape}")
-    row_norm = np.sqrt(np.asarray(C.multiply(C).sum(axis=1)).ravel())
-    if np.any(row_norm == 0):
-        raise ValueError("C has a zero row")
-    row_scale = 1.0 / row_norm  # scaling the constraint rows leaves dx unchanged
-    Cs = sp.diags(row_scale) @ C
-    U = np.zeros((n, pins.size + C.shape[0]))
-    U[pins, np.arange(pins.size)] = 1.0
-    U[:, pins.size :] = Cs.T.toarray()
-    Z = factor.solve(U)
-    small = np.vstack([Z[pins], (Cs @ Z)])
-    small[np.arange(pins.size), np.arange(pins.size)] -= 1.0 / alpha
-    small = 0.5 * (small + small.T)  # symmetric in exact arithmetic
-    lu = sla.lu_factor(small, check_finite=True)
-    rcond = np.abs(np.diag(lu[0])).min() / max(np.abs(np.diag(lu[0])).max(), np.finfo(float).tiny)
-    if not rcond > 1e-14:
-        raise SolverError(
-            f"pinned KKT: the {small.shape[0]} x {small.shape[0]} correction system is singular "
-            f"(pivot ratio {rcond:.1e}); are the constraints independent and do they fix the null "
-            "space of H?"
-        )
-    return PinnedKKTFactor(factor, Cs, row_scale, pins, alpha, Z, lu)

@@ -1,9 +1,10 @@
 """Newton's method for smooth energies of shapes, modulo rigid motions.
 
-Minimises f(x) over x in R^n subject to C (x - x0) = 0 (the rigid gauge of every free shape, see
-`rigid.py`). Each step solves the KKT system with H regularised by tau I until it is positive
-definite on ker C (`kkt.GaugedSystem`), then backtracks (Armijo) and rejects non-finite energies,
-which is how a step that collapses a triangle is refused.
+Minimises f(x) over x in R^n with the gauge dofs of every free shape held fixed (`gauge.py`). Each
+step factorises the reduced Hessian by sparse Cholesky (the symbolic analysis once per solve, the
+pattern never changes), regularised by tau I until it is positive definite and the step descends,
+then backtracks (Armijo) and rejects non-finite energies, which is how a step that collapses a
+triangle is refused.
 """
 
 from __future__ import annotations
@@ -17,7 +18,7 @@ import numpy as np
 import scipy.sparse as sp
 
 from .errors import ConvergenceError, FactorizationError, ParameterError
-from .kkt import GaugedSystem
+from .linear_solvers import SPDSolver
 
 
 class Objective(Protocol):
@@ -72,24 +73,25 @@ class NewtonOptions:
 def newton_minimize(
     objective: Objective,
     x0: np.ndarray,
-    constraints: np.ndarray,
-    pinned_dofs: np.ndarray,
+    fixed_dofs: np.ndarray,
     options: NewtonOptions = NewtonOptions(),
     callback: Callable[[NewtonReport], None] | None = None,
 ) -> tuple[np.ndarray, NewtonReport]:
-    """argmin f(x) subject to constraints (x - x0) = 0, by damped, regularised Newton.
+    """argmin f(x) with the dofs `fixed_dofs` held at their values in x0 (the rigid gauge, see
+    `gauge.py`), by damped Newton with the Hessian regularised until it is positive definite.
 
     Returns (x, report); raises ConvergenceError (with `.report`) when the tolerance is not met.
     """
     start = time.perf_counter()
     rep = NewtonReport()
     x = np.array(x0, dtype=np.float64).ravel()
+    fixed = np.asarray(fixed_dofs, dtype=np.int64)
     f = objective.value(x)
     if not np.isfinite(f):
         raise ConvergenceError("initial guess has a non-finite energy (a degenerate triangle?)", rep)
-    g = objective.gradient(x)
+    g = _free(objective.gradient(x), fixed)
     rep.initial_gradient_norm = float(np.linalg.norm(g))
-    tau = 0.0
+    tau, system = 0.0, None
     while True:
         gnorm = float(np.linalg.norm(g))
         rep.energy, rep.gradient_norm = float(f), gnorm
@@ -105,7 +107,9 @@ def newton_minimize(
         t0 = time.perf_counter()
         H = objective.hessian(x).tocsr()
         rep.seconds_assembly += time.perf_counter() - t0
-        dx, tau = _regularised_step(H, g, constraints, pinned_dofs, tau, options, rep)
+        if system is None:
+            system = ReducedSystem(H, fixed, options.backend)
+        dx, tau = _regularised_step(system, H, g, tau, rep)
         t0 = time.perf_counter()
         slope = float(g @ dx)
         step, accepted = 1.0, False
@@ -117,7 +121,7 @@ def newton_minimize(
                 break
             if np.isfinite(f_new) and abs(f_new - f) <= 1e-14 * max(abs(f), 1e-300):
                 # Energy differences are at round-off: judge the step by the gradient instead.
-                g_new = objective.gradient(x_new)
+                g_new = _free(objective.gradient(x_new), fixed)
                 if np.linalg.norm(g_new) < gnorm:
                     accepted = True
                     break
@@ -127,7 +131,7 @@ def newton_minimize(
             rep.message = f"line search stalled at iteration {rep.iterations} (|grad| = {gnorm:.3e})"
             break
         x, f = x_new, f_new
-        g = objective.gradient(x)
+        g = _free(objective.gradient(x), fixed)
         rep.iterations += 1
         tau = tau / 10.0 if tau > 0 else 0.0
     rep.seconds = time.perf_counter() - start
@@ -136,25 +140,64 @@ def newton_minimize(
     return x, rep
 
 
-def _regularised_step(H, g, C, pinned_dofs, tau, options, rep):
-    """Descent direction from the KKT system with H + tau I, raising tau until one exists."""
-    scale = float(np.mean(np.abs(H.diagonal()))) or 1.0
-    identity = sp.identity(H.shape[0], format="csr")
+def _free(g: np.ndarray, fixed: np.ndarray) -> np.ndarray:
+    """The gradient in the free dofs (zero at the gauge dofs, which do not move)."""
+    g = np.array(g, dtype=np.float64)
+    g[fixed] = 0.0
+    return g
+
+
+class ReducedSystem:
+    """Newton matrices with the gauge dofs eliminated, factorised on one fixed sparsity pattern.
+
+    Rows and columns of the fixed dofs are zeroed and their diagonal set to a typical diagonal
+    value; the stored pattern never changes, so the symbolic factorisation is done once.
+    """
+
+    def __init__(self, H: sp.csr_matrix, fixed: np.ndarray, backend: str | None):
+        n = H.shape[0]
+        is_fixed = np.zeros(n, dtype=bool)
+        is_fixed[fixed] = True
+        rows = np.repeat(np.arange(n), np.diff(H.indptr))
+        self.indptr, self.indices = H.indptr.copy(), H.indices.copy()
+        diagonal = rows == self.indices
+        if np.count_nonzero(diagonal) != n:
+            raise FactorizationError("Hessian pattern must store the whole diagonal")
+        self.diagonal = np.flatnonzero(diagonal)
+        self.killed = np.flatnonzero(is_fixed[rows] | is_fixed[self.indices])
+        self.fixed_diagonal = np.flatnonzero(diagonal & is_fixed[rows])
+        self.fixed = fixed
+        self.solver = SPDSolver(H, backend, check_symmetric=False)
+
+    def matrix(self, H: sp.csr_matrix, tau: float) -> sp.csr_matrix:
+        data = np.array(H.data, dtype=np.float64)
+        scale = float(np.mean(np.abs(data[self.diagonal]))) or 1.0
+        data[self.killed] = 0.0
+        data[self.fixed_diagonal] = scale
+        if tau:
+            data[self.diagonal] += tau * scale
+        return sp.csr_matrix((data, self.indices, self.indptr), shape=H.shape)
+
+
+def _regularised_step(system: ReducedSystem, H, g, tau, rep):
+    """Newton direction of the reduced system with H + tau * scale * I, raising tau until the
+    matrix is positive definite and the direction descends."""
     for _ in range(40):
         t0 = time.perf_counter()
         try:
-            system = GaugedSystem(H + tau * identity if tau > 0 else H, C, pinned_dofs, options.backend)
+            factor = system.solver.factorize(system.matrix(H, tau))
         except FactorizationError:
             rep.seconds_factorisation += time.perf_counter() - t0
-            tau = max(10.0 * tau, 1e-8 * scale)
+            tau = max(10.0 * tau, 1e-8)
             rep.regularisations += 1
             continue
         rep.seconds_factorisation += time.perf_counter() - t0
         t0 = time.perf_counter()
-        dx, _ = system.solve(-g)
+        dx = factor.solve(-g)
+        dx[system.fixed] = 0.0
         rep.seconds_solve += time.perf_counter() - t0
         if np.all(np.isfinite(dx)) and g @ dx < 0:
             return dx, tau
-        tau = max(10.0 * tau, 1e-8 * scale)
+        tau = max(10.0 * tau, 1e-8)
         rep.regularisations += 1
     raise ConvergenceError("no descent direction found even with strong regularisation", rep)

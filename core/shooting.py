@@ -4,11 +4,11 @@ Forward:  given s_{k-1}, s_k find s_{k+1} with  W_,2[s_{k-1}, s_k] + W_,1[s_k, s
 Backward: given s_k, s_{k+1} find s_{k-1} with the same equation.
 Both are square nonlinear systems in 3M unknowns with a 6-dimensional rigid gauge (W_,1[s, t] is
 invariant under rigid motions of t, W_,2[s, t] under those of s) and 6 equations that hold for every
-candidate (the residual is orthogonal to the rigid motions of s_k). Newton solves the bordered system
-    [J   B] [dx]   [-F]
-    [C   0] [mu] = [ 0]
-with J the (unsymmetric) Jacobian W_,12 or W_,21, B the rigid fields at s_k, C the gauge of the
-unknown, by sparse LU; steps are damped on |F| and non-finite energies are rejected.
+candidate (the residual is orthogonal to the rigid fields at s_k, so 6 of its components follow
+from the others). Newton drops those 6 equations (at the gauge dofs of s_k) and the 6 gauge dofs of
+the unknown (`gauge.py`), and solves the square reduced system with the unsymmetric Jacobian
+W_,12 or W_,21 by sparse LU; steps are damped on |F| and non-finite energies are rejected. The
+result is checked for folded triangles and rigidly aligned to the starting guess.
 """
 
 from __future__ import annotations
@@ -16,13 +16,13 @@ from __future__ import annotations
 import time
 
 import numpy as np
-import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 
 from .deformation_energy import DeformationEnergy
 from .errors import ConvergenceError, SolverError
 from .newton import NewtonOptions, NewtonReport
-from .rigid import rigid_constraint_matrix
+from .gauge import gauge_dofs
+from .rigid import align_rigidly
 
 
 def _folded_faces(x: np.ndarray, ref: np.ndarray, faces: np.ndarray) -> int:
@@ -43,9 +43,8 @@ def _solve_shooting(energy, residual, jacobian, admissible, x0, anchor, options)
     rep = NewtonReport()
     x = np.array(x0, dtype=np.float64)
     n = x.size
-    C = rigid_constraint_matrix(x0, faces)
-    B = rigid_constraint_matrix(anchor, faces).T
-    border = sp.csr_matrix(C)
+    keep_rows = np.setdiff1d(np.arange(n), gauge_dofs(anchor))
+    keep_cols = np.setdiff1d(np.arange(n), gauge_dofs(x0))
     F = residual(x)
     if not (np.all(np.isfinite(F)) and admissible(x)):
         raise SolverError("shooting: the initial guess is degenerate (non-finite energy)")
@@ -64,14 +63,14 @@ def _solve_shooting(energy, residual, jacobian, admissible, x0, anchor, options)
         J = jacobian(x)
         rep.seconds_assembly += time.perf_counter() - t0
         t0 = time.perf_counter()
-        kkt = sp.bmat([[J, sp.csr_matrix(B)], [border, None]], format="csc")
         try:
-            lu = spla.splu(kkt)
+            lu = spla.splu(J[keep_rows][:, keep_cols].tocsc())
         except RuntimeError as exc:
             raise SolverError(f"shooting: singular Jacobian ({exc})") from exc
         rep.seconds_factorisation += time.perf_counter() - t0
         t0 = time.perf_counter()
-        dx = lu.solve(np.concatenate([-F, np.zeros(6)]))[:n]
+        dx = np.zeros(n)
+        dx[keep_cols] = lu.solve(-F[keep_rows])
         rep.seconds_solve += time.perf_counter() - t0
         t0 = time.perf_counter()
         step = 1.0
@@ -97,7 +96,7 @@ def _solve_shooting(energy, residual, jacobian, admissible, x0, anchor, options)
         raise SolverError(
             f"geodesic shooting folded {folded} triangle(s) over: the step is too long for the mesh"
         )
-    return x, rep
+    return align_rigidly(x, x0, faces), rep
 
 
 def _shooting_tol(options: NewtonOptions, scale: float) -> NewtonOptions:
