@@ -51,7 +51,10 @@ def run_case(name, paths, K, init, backend):
         "factorisation": r.seconds_factorisation,
         "solve": r.seconds_solve,
         "line_search": r.seconds_line_search,
-        "other": total - r.seconds_assembly - r.seconds_factorisation - r.seconds_solve
+        "other": total
+        - r.seconds_assembly
+        - r.seconds_factorisation
+        - r.seconds_solve
         - r.seconds_line_search,
         "residual": g.residual,
         "path_energy": g.path_energy,
@@ -74,11 +77,25 @@ def main():
     if args.json:
         print(json.dumps(rows, indent=1))
         return
-    cols = ["case", "unknowns", "iterations", "seconds", "assembly", "factorisation", "solve",
-            "line_search", "other", "residual", "path_energy", "warmup_seconds"]
+    cols = [
+        "case",
+        "unknowns",
+        "iterations",
+        "seconds",
+        "assembly",
+        "factorisation",
+        "solve",
+        "line_search",
+        "other",
+        "residual",
+        "path_energy",
+        "warmup_seconds",
+    ]
     print(" | ".join(cols))
     for row in rows:
-        print(" | ".join(f"{row[c]:.3g}" if isinstance(row[c], float) else str(row[c]) for c in cols))
+        print(
+            " | ".join(f"{row[c]:.3g}" if isinstance(row[c], float) else str(row[c]) for c in cols)
+        )
 
 
 if __name__ == "__main__":

@@ -80,7 +80,9 @@ def cmd_geodesic(args) -> dict:
     start = time.perf_counter()
     callback, close = _newton_progress(f"K={args.K} geodesic", args.quiet or args.json)
     try:
-        g = geodesic(energy, a, b, args.K, init=args.init, options=_options(args), callback=callback)
+        g = geodesic(
+            energy, a, b, args.K, init=args.init, options=_options(args), callback=callback
+        )
     finally:
         close()
     seconds = time.perf_counter() - start
@@ -100,7 +102,9 @@ def cmd_geodesic(args) -> dict:
     }
     if args.output:
         inner = [(k, g.nodes[k]) for k in range(1, g.K)]
-        out["written"] = _write_shapes(Path(args.output), inner, topology.faces, "node", args.format)
+        out["written"] = _write_shapes(
+            Path(args.output), inner, topology.faces, "node", args.format
+        )
     return out
 
 
@@ -173,10 +177,18 @@ def _add_energy_params(p):
 
 def _add_solver_params(p):
     p.add_argument("--K", type=int, default=4, help="number of geodesic steps (default 4)")
-    p.add_argument("--init", choices=["rotation", "linear"], default="rotation",
-                   help="starting path: rotation-aware blend (default) or vertex-linear blend")
-    p.add_argument("--tol", type=float, default=1e-8,
-                   help="stop when the Euler-Lagrange residual norm is below this (default 1e-8)")
+    p.add_argument(
+        "--init",
+        choices=["rotation", "linear"],
+        default="rotation",
+        help="starting path: rotation-aware blend (default) or vertex-linear blend",
+    )
+    p.add_argument(
+        "--tol",
+        type=float,
+        default=1e-8,
+        help="stop when the Euler-Lagrange residual norm is below this (default 1e-8)",
+    )
     p.add_argument("--max-iter", type=int, default=50, help="Newton iteration cap (default 50)")
     p.add_argument("--solver", default=None, help="sparse Cholesky backend (default: best found)")
 

@@ -3,8 +3,6 @@
 Pure numerics (numpy, scipy, JAX, trimesh); usable from a notebook with no server.
 """
 
-from types import ModuleType as _ModuleType
-
 from . import jax_config  # noqa: F401  (x64 and the compilation cache, before any kernel)
 from .deformation_energy import DeformationEnergy
 from .elastic_average import ElasticAverageObjective, elastic_average
@@ -41,4 +39,51 @@ from .shell_energy import ShellEnergy
 from .shooting import shoot_backward, shoot_forward
 from .topology import Topology, check_vertices, face_areas, lumped_masses
 
-__all__ = [n for n, v in dict(globals()).items() if not n.startswith("_") and not isinstance(v, _ModuleType)]
+__all__ = [
+    "ConvergenceError",
+    "DeformationEnergy",
+    "DegenerateFaceError",
+    "ElasticAverageObjective",
+    "EmptyMeshError",
+    "FactorizationError",
+    "Geodesic",
+    "IsolatedVertexError",
+    "Mesh",
+    "MeshError",
+    "MeshFormatError",
+    "NewtonOptions",
+    "NewtonReport",
+    "NonFiniteError",
+    "NonManifoldError",
+    "ParameterError",
+    "PathObjective",
+    "ShellEnergy",
+    "ShellPGAError",
+    "SolverError",
+    "Topology",
+    "TopologyMismatchError",
+    "align_rigidly",
+    "check_vertices",
+    "discrete_exp",
+    "discrete_log",
+    "elastic_average",
+    "euler_lagrange_residual",
+    "face_areas",
+    "geodesic",
+    "initial_path",
+    "interpolate",
+    "linear_blend",
+    "load_mesh",
+    "load_mesh_set",
+    "lumped_masses",
+    "mesh_from_arrays",
+    "newton_minimize",
+    "path_energy",
+    "reflect",
+    "rigid_alignment",
+    "rigid_constraint_matrix",
+    "rotation_blend",
+    "save_mesh",
+    "shoot_backward",
+    "shoot_forward",
+]

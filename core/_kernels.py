@@ -72,7 +72,11 @@ def _membrane_density(gs, gt, mu, lam):
     det = det_t / det_s
     area = 0.5 * jnp.sqrt(det_s)
     density = (
-        0.5 * mu * trace + 0.25 * lam * det - (0.5 * mu + 0.25 * lam) * jnp.log(det) - mu - 0.25 * lam
+        0.5 * mu * trace
+        + 0.25 * lam * det
+        - (0.5 * mu + 0.25 * lam) * jnp.log(det)
+        - mu
+        - 0.25 * lam
     )
     return area * density
 
@@ -293,8 +297,6 @@ def _vertex_blocks_face(Huu, Huv, Hvu, Hvv):
     rv0 = _neg(_madd(Hvu, Hvv))  # (2, 0)
     r00 = _madd(Huu, Huv, Hvu, Hvv)
     return [[r00, r0u, r0v], [ru0, Huu, Huv], [rv0, Hvu, Hvv]]
-
-
 
 
 def _stack_face_blocks(B):

@@ -52,6 +52,9 @@ def demo_tubes(n: int = 8, n_around: int = 16, n_along: int = 24, seed: int = 0)
     bends = np.linspace(0.0, np.pi / 2, n)
     twists = rng.uniform(-np.pi / 4, np.pi / 4, n)
     shapes = np.stack(
-        [tube_vertices(n_around, n_along, bend=b, twist=t) for b, t in zip(bends, twists, strict=True)]
+        [
+            tube_vertices(n_around, n_along, bend=b, twist=t)
+            for b, t in zip(bends, twists, strict=True)
+        ]
     )
     return shapes, tube_faces(n_around, n_along)

@@ -70,7 +70,9 @@ def minimize_single_shape(
     """Newton on one free shape; the result is rigidly aligned to the start x0 (`gauge.py`)."""
     x0 = np.asarray(x0, dtype=np.float64)
     x, report = newton_minimize(objective, x0.ravel(), gauge_dofs(x0), options, callback)
-    return align_to_references(x.reshape((1,) + x0.shape), x0[None], energy.topology.faces)[0], report
+    return align_to_references(x.reshape((1,) + x0.shape), x0[None], energy.topology.faces)[
+        0
+    ], report
 
 
 def elastic_average(

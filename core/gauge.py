@@ -58,8 +58,16 @@ def gauge_dofs(x: np.ndarray) -> np.ndarray:
     best, best_sigma = None, -1.0
     for pair in itertools.combinations(range(3), 2):
         for single in range(3):
-            dofs = np.array([3 * v0, 3 * v0 + 1, 3 * v0 + 2, 3 * v1 + pair[0], 3 * v1 + pair[1],
-                             3 * v2 + single])
+            dofs = np.array(
+                [
+                    3 * v0,
+                    3 * v0 + 1,
+                    3 * v0 + 2,
+                    3 * v1 + pair[0],
+                    3 * v1 + pair[1],
+                    3 * v2 + single,
+                ]
+            )
             sigma = np.linalg.svd(fields[dofs], compute_uv=False)[-1]
             if sigma > best_sigma:
                 best, best_sigma = dofs, sigma
@@ -72,7 +80,9 @@ def stacked_gauge_dofs(shapes: np.ndarray) -> np.ndarray:
     return np.concatenate([k * size + gauge_dofs(x) for k, x in enumerate(shapes)])
 
 
-def align_to_references(shapes: np.ndarray, references: np.ndarray, faces: np.ndarray) -> np.ndarray:
+def align_to_references(
+    shapes: np.ndarray, references: np.ndarray, faces: np.ndarray
+) -> np.ndarray:
     """Each shape rigidly moved onto its reference (mass-weighted Procrustes), so that the 6 linear
     gauge constraints of DESIGN.md hold exactly."""
     return np.stack([align_rigidly(x, r, faces) for x, r in zip(shapes, references, strict=True)])

@@ -13,8 +13,8 @@ import numpy as np
 from .deformation_energy import DeformationEnergy
 from .elastic_average import ElasticAverageObjective, minimize_single_shape
 from .errors import ParameterError
-from .initial_paths import INITIAL_PATHS
 from .gauge import align_to_references, stacked_gauge_dofs
+from .initial_paths import INITIAL_PATHS
 from .newton import NewtonOptions, NewtonReport, newton_minimize
 from .path_energy import PathObjective, euler_lagrange_residual, path_energy
 from .shooting import shoot_backward, shoot_forward
@@ -84,7 +84,9 @@ class Geodesic:
         if tau > 1.0 - 1e-12:
             return self.node(m + 1).copy()
         a, b = self.node(m), self.node(m + 1)
-        objective = ElasticAverageObjective(self.energy, undeformed=[(1 - tau, a)], deformed=[(tau, b)])
+        objective = ElasticAverageObjective(
+            self.energy, undeformed=[(1 - tau, a)], deformed=[(tau, b)]
+        )
         start = (1 - tau) * a + tau * b
         return minimize_single_shape(self.energy, objective, start, options)[0]
 
@@ -95,7 +97,11 @@ def initial_path(energy: DeformationEnergy, a, b, K: int, init="rotation") -> np
     if isinstance(init, str):
         if init not in INITIAL_PATHS:
             raise ParameterError(f"init must be one of {sorted(INITIAL_PATHS)}, got '{init}'")
-        inner = INITIAL_PATHS[init](a, b, np.arange(1, K) / K, faces) if K > 1 else np.zeros((0,) + a.shape)
+        inner = (
+            INITIAL_PATHS[init](a, b, np.arange(1, K) / K, faces)
+            if K > 1
+            else np.zeros((0,) + a.shape)
+        )
     else:
         inner = np.asarray(init, dtype=np.float64).reshape((K - 1,) + a.shape)
     return np.concatenate([a[None], inner, b[None]])
@@ -139,7 +145,12 @@ def geodesic(
 
 
 def interpolate(
-    energy: DeformationEnergy, a, b, t: float, K: int = 4, init="rotation",
+    energy: DeformationEnergy,
+    a,
+    b,
+    t: float,
+    K: int = 4,
+    init="rotation",
     options: NewtonOptions = NewtonOptions(),
 ) -> np.ndarray:
     """I(a, b, t) for any real t: the K-geodesic's nodes, eq. 24 in between, shooting outside."""
@@ -163,4 +174,6 @@ def discrete_exp(energy: DeformationEnergy, a, v, K: int = 4) -> np.ndarray:
 
 def reflect(energy: DeformationEnergy, mean, p) -> np.ndarray:
     """Discrete reflection of p at mean: I(mean, p, -1), one backward shooting step."""
-    return shoot_backward(energy, np.asarray(mean, dtype=np.float64), np.asarray(p, dtype=np.float64))[0]
+    return shoot_backward(
+        energy, np.asarray(mean, dtype=np.float64), np.asarray(p, dtype=np.float64)
+    )[0]

@@ -225,16 +225,16 @@ class _CvxoptBackend:
         I = cvxopt.matrix(Pu.indices.astype(np.int64).tolist(), tc="i")
         J = cvxopt.matrix(np.repeat(np.arange(self.n), counts).tolist(), tc="i")
         # One matrix object whose values are overwritten per factorisation (CCS order = Pu order).
-        self._matrix = cvxopt.spmatrix(cvxopt.matrix(np.ascontiguousarray(Pu.data)), I, J,
-                                       (self.n, self.n))
+        self._matrix = cvxopt.spmatrix(
+            cvxopt.matrix(np.ascontiguousarray(Pu.data)), I, J, (self.n, self.n)
+        )
         cvxopt.cholmod.options["supernodal"] = 2
         self._symbolic = cvxopt.cholmod.symbolic(self._matrix, uplo="L")
         self._factor = None
 
     def factorize(self, A, Au):
-        import cvxopt.cholmod
-
         import cvxopt
+        import cvxopt.cholmod
 
         self._factor = None
         F = self._symbolic
@@ -413,9 +413,7 @@ class SPDSolver:
             np.array_equal(A.indptr, self._full[0]) and np.array_equal(A.indices, self._full[1])
         ):
             raise ValueError("matrix sparsity pattern differs from the SPDSolver's pattern")
-        Au = sp.csr_matrix(
-            (A.data[self._upper], self._pattern[1], self._pattern[0]), shape=A.shape
-        )
+        Au = sp.csr_matrix((A.data[self._upper], self._pattern[1], self._pattern[0]), shape=A.shape)
         self._generation += 1
         if self.n:
             self._impl.factorize(A, Au)

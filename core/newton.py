@@ -88,7 +88,9 @@ def newton_minimize(
     fixed = np.asarray(fixed_dofs, dtype=np.int64)
     f = objective.value(x)
     if not np.isfinite(f):
-        raise ConvergenceError("initial guess has a non-finite energy (a degenerate triangle?)", rep)
+        raise ConvergenceError(
+            "initial guess has a non-finite energy (a degenerate triangle?)", rep
+        )
     g = _free(objective.gradient(x), fixed)
     rep.initial_gradient_norm = float(np.linalg.norm(g))
     tau, system = 0.0, None
@@ -128,7 +130,9 @@ def newton_minimize(
             step *= 0.5
         rep.seconds_line_search += time.perf_counter() - t0
         if not accepted:
-            rep.message = f"line search stalled at iteration {rep.iterations} (|grad| = {gnorm:.3e})"
+            rep.message = (
+                f"line search stalled at iteration {rep.iterations} (|grad| = {gnorm:.3e})"
+            )
             break
         x, f = x_new, f_new
         g = _free(objective.gradient(x), fixed)

@@ -55,7 +55,11 @@ def membrane_element(xs, xt, mu, lam):
     det = det_t / det_s
     area = 0.5 * jnp.sqrt(det_s)
     density = (
-        0.5 * mu * trace + 0.25 * lam * det - (0.5 * mu + 0.25 * lam) * jnp.log(det) - mu - 0.25 * lam
+        0.5 * mu * trace
+        + 0.25 * lam * det
+        - (0.5 * mu + 0.25 * lam) * jnp.log(det)
+        - mu
+        - 0.25 * lam
     )
     return area * density
 
@@ -206,7 +210,9 @@ class ShellEnergy:
 
     def energy_batch(self, S, T) -> np.ndarray:
         """W[S_i, T_i] for stacks S, T (n, M, 3), vectorised over pairs."""
-        return np.asarray(_energy_batch_jit(jnp.asarray(S), jnp.asarray(T), *self._args(), self.eta))
+        return np.asarray(
+            _energy_batch_jit(jnp.asarray(S), jnp.asarray(T), *self._args(), self.eta)
+        )
 
     def grad1(self, s, t) -> np.ndarray:
         """W_,1[s, t]: derivative in the undeformed shape, (M, 3)."""

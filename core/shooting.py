@@ -20,8 +20,8 @@ import scipy.sparse.linalg as spla
 
 from .deformation_energy import DeformationEnergy
 from .errors import ConvergenceError, SolverError
-from .newton import NewtonOptions, NewtonReport
 from .gauge import gauge_dofs
+from .newton import NewtonOptions, NewtonReport
 from .rigid import align_rigidly
 
 

@@ -45,7 +45,9 @@ class Topology:
         """Build and check the connectivity; raises a `MeshError` subclass naming the problem."""
         faces = np.asarray(faces)
         if faces.ndim != 2 or faces.shape[1] != 3:
-            raise MeshError(f"faces must be an (F, 3) array of vertex indices, got shape {faces.shape}")
+            raise MeshError(
+                f"faces must be an (F, 3) array of vertex indices, got shape {faces.shape}"
+            )
         if faces.shape[0] < 1:
             raise EmptyMeshError("mesh has no faces")
         if not np.issubdtype(faces.dtype, np.integer):
@@ -57,8 +59,10 @@ class Topology:
             raise MeshError(
                 f"face indices must lie in [0, {n_vertices}), found {faces.min()}..{faces.max()}"
             )
-        repeated = (faces[:, 0] == faces[:, 1]) | (faces[:, 1] == faces[:, 2]) | (
-            faces[:, 0] == faces[:, 2]
+        repeated = (
+            (faces[:, 0] == faces[:, 1])
+            | (faces[:, 1] == faces[:, 2])
+            | (faces[:, 0] == faces[:, 2])
         )
         if repeated.any():
             bad = np.flatnonzero(repeated)

@@ -30,10 +30,11 @@ def run_cli(*args, check=True):
 @pytest.fixture(scope="module")
 def tube_files(tmp_path_factory):
     d = tmp_path_factory.mktemp("tubes")
-    faces = tube_faces(10, 12)
+    # The tube size of test_geodesic.py: the subprocesses find its kernels in the compilation cache.
+    faces = tube_faces(12, 16)
     a, b = d / "a.ply", d / "b.obj.gz"
-    save_mesh(a, tube_vertices(10, 12), faces)
-    save_mesh(b, tube_vertices(10, 12, bend=0.8, twist=0.3), faces)
+    save_mesh(a, tube_vertices(12, 16), faces)
+    save_mesh(b, tube_vertices(12, 16, bend=0.8, twist=0.3), faces)
     return a, b
 
 
@@ -69,7 +70,9 @@ def test_geodesic_json_and_written_nodes(tube_files, tmp_path):
 def test_interpolate_extrapolates(tube_files, tmp_path):
     a, b = tube_files
     target = tmp_path / "beyond.off"
-    out = json.loads(run_cli("interpolate", a, b, "--t", 1.5, "--K", 2, "-o", target, "--json").stdout)
+    out = json.loads(
+        run_cli("interpolate", a, b, "--t", 1.5, "--K", 2, "-o", target, "--json").stdout
+    )
     beyond = load_mesh(target).vertices
     assert np.all(np.isfinite(beyond))
     assert out["energy_from_start"] > 0
