@@ -1,1 +1,1 @@
-"""shellpga.service."""
+"""shellpga.service: the FastAPI app, gRPC server, jobs and stores. Filled by the service issue."""
