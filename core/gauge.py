@@ -24,8 +24,10 @@ from .rigid import align_rigidly
 
 
 def rigid_fields(x: np.ndarray) -> np.ndarray:
-    """(3M, 6) infinitesimal rigid motions at x: 3 translations, 3 rotations about the centroid."""
+    """(3M, 6) infinitesimal rigid motions at x: 3 translations, 3 rotations about the centroid,
+    the rotations divided by the shape's radius so that all six fields have unit scale."""
     c = x - x.mean(0)
+    c = c / (np.linalg.norm(c, axis=1).max() or 1.0)
     n = x.shape[0]
     fields = np.zeros((n, 3, 6))
     for k in range(3):

@@ -193,7 +193,7 @@ class _CholespyBackend:
                 self.n,
                 A.indptr.astype(np.int32),
                 A.indices.astype(np.int32),
-                np.ascontiguousarray(A.data),
+                np.array(A.data),  # a writable copy: the binding rejects read-only arrays
                 cholespy.MatrixType.CSR,
             )
         except ValueError as exc:  # "Matrix is not positive definite!"
@@ -222,8 +222,8 @@ class _CvxoptBackend:
         self.n = Pu.shape[0]
         # Upper-triangle CSR arrays read as CSC are the lower triangle: row = indices, col = row ptr.
         counts = np.diff(Pu.indptr)
-        I = cvxopt.matrix(Pu.indices.astype(np.int64).tolist(), tc="i")
-        J = cvxopt.matrix(np.repeat(np.arange(self.n), counts).tolist(), tc="i")
+        I = cvxopt.matrix(Pu.indices.astype(np.int64))
+        J = cvxopt.matrix(np.repeat(np.arange(self.n, dtype=np.int64), counts))
         # One matrix object whose values are overwritten per factorisation (CCS order = Pu order).
         self._matrix = cvxopt.spmatrix(
             cvxopt.matrix(np.ascontiguousarray(Pu.data)), I, J, (self.n, self.n)
