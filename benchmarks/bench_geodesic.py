@@ -32,7 +32,8 @@ def run_case(name, paths, K, init, backend):
     energy = ShellEnergy(topology)
     options = NewtonOptions(tol=1e-8, backend=backend)
     t0 = time.perf_counter()
-    geodesic(energy, shapes[0], shapes[1], K=2, init=init, options=options)  # compiles the kernels
+    # K = 3 has an inner pair: it compiles every Hessian variant the K-geodesic uses.
+    geodesic(energy, shapes[0], shapes[1], K=3, init=init, options=options)
     warmup = time.perf_counter() - t0
     t0 = time.perf_counter()
     g = geodesic(energy, shapes[0], shapes[1], K=K, init=init, options=options)
