@@ -29,8 +29,7 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
-jax.config.update("jax_enable_x64", True)
-
+from . import jax_config  # noqa: F401  (float64 before any kernel is traced)
 
 # --- small vector algebra on 3-tuples of arrays ---------------------------------------------------
 

@@ -23,12 +23,14 @@ import jax.numpy as jnp
 import numpy as np
 import scipy.sparse as sp
 
-from . import _kernels
+from . import (
+    _kernels,
+    jax_config,  # noqa: F401  (float64 before any kernel is traced)
+)
+from ._kernels import _membrane_density
 from .errors import ParameterError
 from .sparsity import Assembly, BlockPattern
 from .topology import Topology
-
-jax.config.update("jax_enable_x64", True)
 
 DEFAULT_MU = 1.0
 DEFAULT_LAM = 1.0
@@ -47,21 +49,7 @@ def _first_fundamental_form(x):
 
 def membrane_element(xs, xt, mu, lam):
     """a_s * W_m(g_s^{-1} g_t) for one face; +inf as the deformed triangle degenerates."""
-    s11, s12, s22 = _first_fundamental_form(xs)
-    t11, t12, t22 = _first_fundamental_form(xt)
-    det_s = s11 * s22 - s12 * s12
-    det_t = t11 * t22 - t12 * t12
-    trace = (s22 * t11 - 2.0 * s12 * t12 + s11 * t22) / det_s
-    det = det_t / det_s
-    area = 0.5 * jnp.sqrt(det_s)
-    density = (
-        0.5 * mu * trace
-        + 0.25 * lam * det
-        - (0.5 * mu + 0.25 * lam) * jnp.log(det)
-        - mu
-        - 0.25 * lam
-    )
-    return area * density
+    return _membrane_density(_first_fundamental_form(xs), _first_fundamental_form(xt), mu, lam)
 
 
 def dihedral_angle(x):
