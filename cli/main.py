@@ -40,6 +40,19 @@ def _newton_progress(desc: str, quiet: bool):
     return callback, bar.close
 
 
+def _solve_geodesic(energy, a, b, args, label: str):
+    """The K-geodesic from a to b with the CLI's options, a progress bar while Newton runs."""
+    from shellpga.core import geodesic
+
+    callback, close = _newton_progress(label, args.quiet or args.json)
+    try:
+        return geodesic(
+            energy, a, b, args.K, init=args.init, options=_options(args), callback=callback
+        )
+    finally:
+        close()
+
+
 def cmd_energy(args) -> dict:
     a, b, topology = _load_pair(args)
     energy = _energy_from_args(args, topology)
@@ -73,18 +86,10 @@ def _options(args):
 
 
 def cmd_geodesic(args) -> dict:
-    from shellpga.core import geodesic
-
     a, b, topology = _load_pair(args)
     energy = _energy_from_args(args, topology)
     start = time.perf_counter()
-    callback, close = _newton_progress(f"K={args.K} geodesic", args.quiet or args.json)
-    try:
-        g = geodesic(
-            energy, a, b, args.K, init=args.init, options=_options(args), callback=callback
-        )
-    finally:
-        close()
+    g = _solve_geodesic(energy, a, b, args, f"K={args.K} geodesic")
     seconds = time.perf_counter() - start
     out = {
         "path_energy": g.path_energy,
@@ -109,12 +114,12 @@ def cmd_geodesic(args) -> dict:
 
 
 def cmd_interpolate(args) -> dict:
-    from shellpga.core import geodesic, save_mesh
+    from shellpga.core import save_mesh
 
     a, b, topology = _load_pair(args)
     energy = _energy_from_args(args, topology)
     start = time.perf_counter()
-    g = geodesic(energy, a, b, args.K, init=args.init, options=_options(args))
+    g = _solve_geodesic(energy, a, b, args, f"K={args.K} geodesic")
     shape = g.at(args.t, _options(args))
     save_mesh(args.output, shape, topology.faces)
     return {
@@ -128,7 +133,7 @@ def cmd_interpolate(args) -> dict:
 
 def cmd_demo(args) -> dict:
     """Generated tubes: the geodesic from the straight to the most bent one, and extrapolation."""
-    from shellpga.core import ShellEnergy, Topology, geodesic, path_energy, save_mesh
+    from shellpga.core import ShellEnergy, Topology, path_energy, save_mesh
     from shellpga.core.demo_shapes import demo_tubes
     from shellpga.core.initial_paths import linear_blend
 
@@ -137,11 +142,7 @@ def cmd_demo(args) -> dict:
     energy = ShellEnergy(topology, mu=args.mu, lam=args.lam, eta=args.eta)
     a, b = shapes[0], shapes[-1]
     start = time.perf_counter()
-    callback, close = _newton_progress(f"demo: K={args.K} geodesic", args.quiet or args.json)
-    try:
-        g = geodesic(energy, a, b, args.K, options=_options(args), callback=callback)
-    finally:
-        close()
+    g = _solve_geodesic(energy, a, b, args, f"demo: K={args.K} geodesic")
     blend = linear_blend(a, b, np.arange(args.K + 1) / args.K, faces)
     beyond = g.at(1.25)
     out = {
