@@ -180,9 +180,9 @@ def _add_solver_params(p):
     p.add_argument("--K", type=int, default=4, help="number of geodesic steps (default 4)")
     p.add_argument(
         "--init",
-        choices=["rotation", "linear"],
+        choices=["rotation", "linear", "nric"],
         default="rotation",
-        help="starting path: rotation-aware blend (default) or vertex-linear blend",
+        help="starting path: rotation-aware blend (default), vertex-linear blend, or edge-length and dihedral-angle (NRIC) blend",
     )
     p.add_argument(
         "--tol",

@@ -92,7 +92,8 @@ class Geodesic:
 
 
 def initial_path(energy: DeformationEnergy, a, b, K: int, init="rotation") -> np.ndarray:
-    """Starting nodes (K+1, M, 3) for a geodesic solve: 'linear', 'rotation' or given inner nodes."""
+    """Starting nodes (K+1, M, 3) for a geodesic solve: 'linear', 'rotation', 'nric' or given inner
+    nodes (see `initial_paths.py`)."""
     faces = energy.topology.faces
     if isinstance(init, str):
         if init not in INITIAL_PATHS:
@@ -121,7 +122,8 @@ def geodesic(
     All inner shapes are solved at once by Newton on the block-tridiagonal system, each with its
     rigid gauge fixed by 6 constraints against its starting shape. options.tol bounds the 2-norm of
     the Euler-Lagrange residual (eq. 23). init: 'rotation' (default; per-face rotation blending),
-    'linear' (vertex blend after rigid alignment) or an array of the K-1 inner shapes.
+    'linear' (vertex blend after rigid alignment), 'nric' (edge lengths and dihedral angles
+    blended, shapes reconstructed) or an array of the K-1 inner shapes.
     """
     K = _check_K(K)
     topo = energy.topology

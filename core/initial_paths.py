@@ -1,12 +1,19 @@
-r"""Starting paths for geodesic solves: vertex-linear and rotation-aware blends.
+r"""Starting paths for geodesic solves: vertex-linear, rotation-aware and NRIC blends.
 
-For large articulations the vertex-linear blend shrinks and folds the moving parts (on the cactus
-its path energy is about twice that of the geodesic, mostly bending). The rotation-aware blend
+For large articulations the vertex-linear blend shrinks and folds the moving parts (on the most
+distant cactus pair, 2 -> 8 with K = 4, its path energy is 0.78 against the geodesic's 0.12, almost
+all of it bending). The rotation-aware blend
 interpolates the deformation of every face in polar form, A_f = R_f S_f:
     T_f(t) = exp(t log R_f) ((1 - t) I + t S_f),
 then reconstructs the shape whose edges best match the blended edges in the least-squares sense
     min_x sum_f a_f sum_{(i, j) in f} |x_i - x_j - T_f(t) (a_i - a_j)|^2
 (one sparse Poisson-type solve, factorised once for all t), with the mass centre blended linearly.
+
+The NRIC blend (`nric_blend`) interpolates the rotation-invariant coordinates instead, edge lengths
+and dihedral angles, and reconstructs each shape from them by nonlinear least squares (sparse
+Levenberg-Marquardt) started from the rotation blend. It matches the bending of the end shapes far
+better: on cactus2 -> cactus8 (K = 4) its path energy is 0.19 against 0.68 (rotation) and 0.78
+(linear).
 """
 
 from __future__ import annotations
@@ -209,7 +216,7 @@ class _NormalEquations:
 
 #: Default relative weight of dihedral-angle errors (radians) against relative edge-length errors
 #: in `nric_blend` (see there).
-NRIC_BENDING_WEIGHT = 10.0
+NRIC_BENDING_WEIGHT = 1.0
 #: Default weight of the log face-area errors (a barrier against degenerate triangles).
 NRIC_AREA_WEIGHT = 0.25
 
@@ -246,7 +253,7 @@ class _NRICProblem:
 
 
 def _objective(residuals: list[np.ndarray]) -> float:
-    f = float(sum(r @ r for r in residuals))
+    f = float(sum(np.sum(r * r) for r in residuals))
     return f if np.isfinite(f) else np.inf
 
 
@@ -261,7 +268,7 @@ def _levenberg_marquardt(problem: _NRICProblem, system: _NormalEquations, x0, ma
     f = _objective(residuals)
     if not np.isfinite(f):
         raise SolverError("nric_blend: the starting shape has degenerate faces")
-    lam = 1e-3
+    lam, nu = 1e-3, 2.0
     it = 0
     for it in range(1, max_iter + 1):  # noqa: B007
         if f == 0.0:
@@ -276,19 +283,23 @@ def _levenberg_marquardt(problem: _NRICProblem, system: _NormalEquations, x0, ma
             try:
                 step = system.solver.factorize(system.matrix(damped)).solve(-grad)
             except FactorizationError:
-                lam *= 10.0
+                lam, nu = lam * nu, 2.0 * nu
                 continue
             trial = x + step.reshape(x.shape)
             f_trial = _objective(problem.residuals(trial)) if np.all(np.isfinite(trial)) else np.inf
-            if f_trial < f:
+            # decrease predicted by the Gauss-Newton model |r + J step|^2
+            predicted = -(2.0 * grad @ step + step @ (system.matrix(data) @ step))
+            if f_trial < f and predicted > 0:
                 accepted = True
                 break
-            lam *= 4.0
+            lam, nu = lam * nu, 2.0 * nu
         if not accepted:  # no damped step decreases f: (numerically) stationary
             break
         decrease = f - f_trial
+        rho = decrease / predicted
+        lam = max(lam * max(1.0 / 3.0, 1.0 - (2.0 * rho - 1.0) ** 3), 1e-12)  # Nielsen's update
+        nu = 2.0
         x, f = trial, f_trial
-        lam = max(lam / 3.0, 1e-12)
         residuals, jacobians = problem.residuals(x, with_jacobian=True)
         if decrease <= rtol * (f + decrease):
             break
@@ -304,7 +315,7 @@ def nric_blend(
     bending_weight: float = NRIC_BENDING_WEIGHT,
     area_weight: float = NRIC_AREA_WEIGHT,
     max_iter: int = 50,
-    rtol: float = 1e-5,
+    rtol: float = 1e-3,
 ) -> np.ndarray:
     r"""Shapes at parameters ts between a (t = 0) and b (t = 1) blended in rotation-invariant
     coordinates (NRIC): edge lengths and dihedral angles are interpolated linearly,

@@ -115,10 +115,12 @@ def shoot_forward(
 ) -> tuple[np.ndarray, NewtonReport]:
     """s_next with W_,2[s_prev, s_cur] + W_,1[s_cur, s_next] = 0 (one discrete exp step).
 
-    options.tol is relative to |W_,2[s_prev, s_cur]|. Start: s_cur + (s_cur - s_prev) or x0.
+    options.tol is relative to |W_,2[s_prev, s_cur]|. Start: s_cur + (s_cur - s_prev), with s_prev
+    rigidly aligned to s_cur first (the shapes may sit in different rigid placements), or x0.
     """
     rhs = energy.grad2(s_prev, s_cur)
-    x0 = 2.0 * s_cur - s_prev if x0 is None else x0
+    if x0 is None:
+        x0 = 2.0 * s_cur - align_rigidly(s_prev, s_cur, energy.topology.faces)
     pattern = energy.pattern
 
     def residual(x):
@@ -145,7 +147,8 @@ def shoot_backward(
 ) -> tuple[np.ndarray, NewtonReport]:
     """s_prev with W_,2[s_prev, s_cur] + W_,1[s_cur, s_next] = 0 (a discrete exp step backwards)."""
     rhs = energy.grad1(s_cur, s_next)
-    x0 = 2.0 * s_cur - s_next if x0 is None else x0
+    if x0 is None:
+        x0 = 2.0 * s_cur - align_rigidly(s_next, s_cur, energy.topology.faces)
     pattern = energy.pattern
 
     def residual(x):
