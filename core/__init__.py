@@ -30,7 +30,7 @@ from .geodesic import (
     interpolate,
     reflect,
 )
-from .initial_paths import linear_blend, rotation_blend
+from .initial_paths import linear_blend, nric_blend, rotation_blend
 from .mesh_io import Mesh, load_mesh, load_mesh_set, mesh_from_arrays, save_mesh
 from .newton import NewtonOptions, NewtonReport, newton_minimize
 from .path_energy import PathObjective, euler_lagrange_residual, path_energy
@@ -78,6 +78,7 @@ __all__ = [
     "lumped_masses",
     "mesh_from_arrays",
     "newton_minimize",
+    "nric_blend",
     "path_energy",
     "reflect",
     "rigid_alignment",

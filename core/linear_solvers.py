@@ -1,9 +1,11 @@
 r"""Sparse symmetric positive definite (SPD) factorisations behind one interface.
 
 Backends, in `BACKEND_PREFERENCE` order (`available_backends()` lists the importable ones); times
-are for the cactus K = 4 path Hessian plus pinning (n = 47,349, 4.3 M nonzeros, 2 CPUs), see
-benchmarks/RESULTS_linear_solvers.md:
+are for the cactus K = 4 path Hessian with the gauge dofs eliminated (n = 47,349, 4.3 M
+nonzeros, 2 CPUs), see BENCHMARKS.md and benchmarks/RESULTS_linear_solvers.md:
 
+  "cvxopt"    CHOLMOD (supernodal, BLAS) from cvxopt's self-contained wheels (every platform): the
+              default. ~0.7 s numeric factorisation, symbolic analysis once per pattern.
   "pardiso"   MKL PARDISO through pypardiso (mtype 2: real SPD, supernodal, multithreaded); ~0.5 s
               numeric factorisation + ~0.5 s analysis. x86_64 only (the `mkl` wheel, ~700 MB). The
               symbolic analysis (phase 11) is reusable: `SPDSolver.factorize` runs phase 22 only.
@@ -23,9 +25,9 @@ it analyses once and `factorize(A)` reuses the analysis where the backend allows
 (`reuses_analysis`). Every backend raises `FactorizationError` when A is not (numerically) positive
 definite; everything is float64. cholespy's CHOLMOD also prints a warning to stderr on failure.
 
-The exact gauge-constrained Newton (KKT) solve built on these factors ("pinned + Woodbury") lives
-in `core.kkt.GaugedSystem`; benchmarks/RESULTS_linear_solvers.md compares it with factorising the
-indefinite KKT matrix directly.
+The Newton matrices handed to these factorisations are the gauge-reduced Hessians of
+`core.newton.ReducedSystem`; benchmarks/RESULTS_linear_solvers.md compares that with KKT
+formulations of the rigid gauge.
 """
 
 from __future__ import annotations
