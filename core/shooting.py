@@ -106,6 +106,35 @@ def _shooting_tol(options: NewtonOptions, scale: float) -> NewtonOptions:
     )
 
 
+def _shoot(energy, s_cur, other, rhs, x0, options, forward: bool):
+    """The unknown x next to s_cur (after it if forward, before it if not); `other` is the known
+    shape on the far side of s_cur, `rhs` its fixed term of the Euler-Lagrange equation."""
+    if x0 is None:
+        x0 = 2.0 * s_cur - align_rigidly(other, s_cur, energy.topology.faces)
+    pattern = energy.pattern
+
+    def pair(x):  # (undeformed, deformed) of the energy term that contains x
+        return (s_cur, x) if forward else (x, s_cur)
+
+    def residual(x):
+        g = energy.grad1(s_cur, x) if forward else energy.grad2(x, s_cur)
+        return (g + rhs).ravel()
+
+    def jacobian(x):
+        blocks = energy.hessian_blocks(*pair(x), ("12",))[0]
+        # forward: d/dx W_,1[s_cur, x] = W_,12[s_cur, x]; backward: d/dx W_,2[x, s_cur] =
+        # W_,21[x, s_cur] = W_,12[x, s_cur]^T. Rows are the dofs of s_cur either way.
+        return pattern.to_csr(blocks if forward else pattern.transpose_data(blocks))
+
+    def admissible(x):
+        return np.isfinite(energy.energy(*pair(x)))
+
+    scale = float(np.linalg.norm(rhs)) or 1.0
+    return _solve_shooting(
+        energy, residual, jacobian, admissible, x0, s_cur, _shooting_tol(options, scale)
+    )
+
+
 def shoot_forward(
     energy: DeformationEnergy,
     s_prev: np.ndarray,
@@ -119,23 +148,7 @@ def shoot_forward(
     rigidly aligned to s_cur first (the shapes may sit in different rigid placements), or x0.
     """
     rhs = energy.grad2(s_prev, s_cur)
-    if x0 is None:
-        x0 = 2.0 * s_cur - align_rigidly(s_prev, s_cur, energy.topology.faces)
-    pattern = energy.pattern
-
-    def residual(x):
-        return (energy.grad1(s_cur, x) + rhs).ravel()
-
-    def jacobian(x):
-        return pattern.to_csr(energy.hessian_blocks(s_cur, x, ("12",))[0])
-
-    def admissible(x):
-        return np.isfinite(energy.energy(s_cur, x))
-
-    scale = float(np.linalg.norm(rhs)) or 1.0
-    return _solve_shooting(
-        energy, residual, jacobian, admissible, x0, s_cur, _shooting_tol(options, scale)
-    )
+    return _shoot(energy, s_cur, s_prev, rhs, x0, options, forward=True)
 
 
 def shoot_backward(
@@ -145,23 +158,8 @@ def shoot_backward(
     x0: np.ndarray | None = None,
     options: NewtonOptions = NewtonOptions(tol=1e-10),
 ) -> tuple[np.ndarray, NewtonReport]:
-    """s_prev with W_,2[s_prev, s_cur] + W_,1[s_cur, s_next] = 0 (a discrete exp step backwards)."""
+    """s_prev with W_,2[s_prev, s_cur] + W_,1[s_cur, s_next] = 0 (a discrete exp step backwards).
+
+    options.tol is relative to |W_,1[s_cur, s_next]|; start as in `shoot_forward`, mirrored."""
     rhs = energy.grad1(s_cur, s_next)
-    if x0 is None:
-        x0 = 2.0 * s_cur - align_rigidly(s_next, s_cur, energy.topology.faces)
-    pattern = energy.pattern
-
-    def residual(x):
-        return (energy.grad2(x, s_cur) + rhs).ravel()
-
-    def jacobian(x):
-        # d/dx W_,2[x, s_cur] = W_,21[x, s_cur] = W_,12[x, s_cur]^T (rows: dofs of s_cur).
-        return pattern.to_csr(pattern.transpose_data(energy.hessian_blocks(x, s_cur, ("12",))[0]))
-
-    def admissible(x):
-        return np.isfinite(energy.energy(x, s_cur))
-
-    scale = float(np.linalg.norm(rhs)) or 1.0
-    return _solve_shooting(
-        energy, residual, jacobian, admissible, x0, s_cur, _shooting_tol(options, scale)
-    )
+    return _shoot(energy, s_cur, s_next, rhs, x0, options, forward=False)
