@@ -232,3 +232,12 @@ def test_rotation_start_on_the_most_distant_cactus_pair():
     g = geodesic(energy, a, b, K=4, init="rotation")
     assert g.residual < 1e-8
     assert g.path_energy <= rotation
+
+
+def test_degenerate_start_is_refused_with_a_clear_error(tubes):
+    energy, a, b = tubes
+    inner = initial_path(energy, a, b, 2, "linear")[1:-1].copy()
+    f = energy.topology.faces[0]
+    inner[0, f[1]] = inner[0, f[0]]  # collapse one triangle of the start
+    with pytest.raises(ConvergenceError, match="non-finite"):
+        geodesic(energy, a, b, K=2, init=inner)
