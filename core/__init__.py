@@ -21,6 +21,8 @@ from .errors import (
     SolverError,
     TopologyMismatchError,
 )
+from .executor import Executor, LocalExecutor
+from .frechet_mean import Spider, frechet_mean
 from .geodesic import (
     Geodesic,
     discrete_exp,
@@ -68,6 +70,10 @@ __all__ = [
     "discrete_log",
     "elastic_average",
     "euler_lagrange_residual",
+    "Executor",
+    "LocalExecutor",
+    "Spider",
+    "frechet_mean",
     "face_areas",
     "geodesic",
     "initial_path",

@@ -1,0 +1,125 @@
+"""Discrete Fréchet mean over a spider of K-geodesics, and the elastic average it starts from."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from conftest import require_data
+from shellpga.core import (
+    ConvergenceError,
+    ParameterError,
+    ShellEnergy,
+    Topology,
+    align_rigidly,
+    elastic_average,
+    geodesic,
+    load_mesh_set,
+)
+from shellpga.core.demo_shapes import tube_faces, tube_vertices
+from shellpga.core.executor import LocalExecutor
+from shellpga.core.frechet_mean import frechet_mean
+from shellpga.core.rigid import random_rigid_motion
+
+
+@pytest.fixture(scope="module")
+def tubes():
+    """Three tubes on one connectivity (the size of test_geodesic's, sharing compiled kernels)."""
+    faces = tube_faces(12, 16)
+    shapes = np.stack(
+        [
+            tube_vertices(12, 16),
+            tube_vertices(12, 16, bend=1.0, twist=0.4),
+            tube_vertices(12, 16, bend=0.5, twist=-0.3),
+        ]
+    )
+    return ShellEnergy(Topology.from_faces(faces, shapes.shape[1])), shapes
+
+
+@pytest.fixture(scope="module")
+def spider4(tubes):
+    energy, shapes = tubes
+    return frechet_mean(energy, shapes, K=4)
+
+
+def test_rigid_copies_have_that_shape_as_mean(tubes):
+    energy, shapes = tubes
+    rng = np.random.default_rng(5)
+    copies = []
+    for _ in range(4):
+        R, t = random_rigid_motion(rng, scale=3.0)
+        copies.append(shapes[2] @ R.T + t)
+    spider = frechet_mean(energy, np.stack(copies), K=2)
+    assert spider.functional < 1e-12
+    assert np.abs(align_rigidly(spider.mean, shapes[2]) - shapes[2]).max() < 1e-7
+
+
+def test_two_shapes_mean_is_the_geodesic_midpoint(tubes):
+    energy, shapes = tubes
+    a, b = shapes[0], shapes[1]
+    spider = frechet_mean(energy, np.stack([a, b]), K=2)
+    midpoint = geodesic(energy, a, b, K=4).nodes[2]
+    # Arms run towards the mean, the geodesic from a to b: W is not symmetric, so the two agree to
+    # third order in the distance (measured 5.7e-4 of the shapes' difference).
+    err = np.abs(align_rigidly(spider.mean, midpoint) - midpoint).max() / np.abs(a - b).max()
+    assert err < 2e-3
+
+
+def test_spider_solves_the_euler_lagrange_equations(tubes, spider4):
+    energy, shapes = tubes
+    assert spider4.K == 4
+    assert spider4.arm_residuals.max() < 1e-8
+    assert spider4.mean_residual < 1e-8
+    np.testing.assert_array_equal(spider4.inputs, shapes)
+    np.testing.assert_array_equal(spider4.arms[:, -1], np.broadcast_to(spider4.mean, shapes.shape))
+    # The functional decreases along the cascade K = 1, 2, 4 and its rounds.
+    values = [v for _, v, _ in spider4.history]
+    assert np.all(np.diff(values) <= 1e-15)
+
+
+def test_k1_mean_is_the_elastic_average(tubes):
+    energy, shapes = tubes
+    spider = frechet_mean(energy, shapes, K=1)
+    average, _ = elastic_average(energy, shapes)
+    assert np.abs(align_rigidly(spider.mean, average) - average).max() < 1e-8
+    assert spider.functional == pytest.approx(
+        np.mean([energy.energy(s, spider.mean) for s in shapes]), rel=1e-12
+    )
+
+
+def test_executor_with_threads_gives_the_same_mean(tubes, spider4):
+    energy, shapes = tubes
+    spider = frechet_mean(energy, shapes, K=4, executor=LocalExecutor(workers=2))
+    assert np.abs(spider.mean - spider4.mean).max() < 1e-9
+
+
+def test_k_not_a_power_of_two(tubes):
+    energy, shapes = tubes
+    spider = frechet_mean(energy, shapes[:2], K=3)
+    assert spider.K == 3 and spider.arm_residuals.max() < 1e-8
+
+
+def test_alternating_only_reports_non_convergence(tubes):
+    energy, shapes = tubes
+    with pytest.raises(ConvergenceError, match="alternating rounds"):
+        frechet_mean(energy, shapes, K=2, alternating_rounds=2, coupled=False)
+
+
+def test_bad_weights_are_rejected(tubes):
+    energy, shapes = tubes
+    with pytest.raises(ParameterError):
+        frechet_mean(energy, shapes, K=2, weights=[1.0, -1.0, 1.0])
+    with pytest.raises(ParameterError):
+        frechet_mean(energy, shapes, K=2, weights=[0.0, 0.0, 0.0])
+    with pytest.raises(ParameterError):
+        frechet_mean(energy, shapes, K=0)
+
+
+@pytest.mark.slow
+def test_cactus_elastic_average_test_vector():
+    """GOAST: min_m sum_i W[cactus_i, m], i = 0..9, unit weights, reaches 1.5108733563e-1."""
+    root = require_data("goast/cactus")
+    shapes, topology = load_mesh_set([root / f"cactus{i}.ply" for i in range(10)])
+    energy = ShellEnergy(topology)
+    _, report = elastic_average(energy, shapes, weights=np.ones(10))
+    assert report.energy == pytest.approx(1.5108733563e-1, rel=1e-6)
+    assert report.gradient_norm < 1e-8
