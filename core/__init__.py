@@ -36,6 +36,7 @@ from .initial_paths import linear_blend, nric_blend, rotation_blend
 from .mesh_io import Mesh, load_mesh, load_mesh_set, mesh_from_arrays, save_mesh
 from .newton import NewtonOptions, NewtonReport, newton_minimize
 from .path_energy import PathObjective, euler_lagrange_residual, path_energy
+from .pga import PrincipalVariations, Spectrum, gram_matrix, principal_variations, spectrum
 from .rigid import align_rigidly, rigid_alignment, rigid_constraint_matrix
 from .shell_energy import ShellEnergy
 from .shooting import shoot_backward, shoot_forward
@@ -86,6 +87,11 @@ __all__ = [
     "newton_minimize",
     "nric_blend",
     "path_energy",
+    "PrincipalVariations",
+    "Spectrum",
+    "gram_matrix",
+    "principal_variations",
+    "spectrum",
     "reflect",
     "rigid_alignment",
     "rigid_constraint_matrix",

@@ -99,10 +99,13 @@ def _solve_shooting(energy, residual, jacobian, admissible, x0, anchor, options)
     return align_rigidly(x, x0, faces), rep
 
 
-def _shooting_tol(options: NewtonOptions, scale: float) -> NewtonOptions:
-    # The residual is a difference of two gradients of size `scale`: a relative stopping rule.
+def _shooting_tol(options: NewtonOptions, scale: float, unit: float) -> NewtonOptions:
+    # The residual is a difference of two gradients of size `scale`: a relative stopping rule, with
+    # a round-off floor relative to `unit`, the gradient of a unit stretch (for steps of ~zero size).
     return NewtonOptions(
-        tol=max(options.tol * scale, 1e-15), max_iter=options.max_iter, min_step=options.min_step
+        tol=max(options.tol * scale, 1e-13 * unit),
+        max_iter=options.max_iter,
+        min_step=options.min_step,
     )
 
 
@@ -129,9 +132,10 @@ def _shoot(energy, s_cur, other, rhs, x0, options, forward: bool):
     def admissible(x):
         return np.isfinite(energy.energy(*pair(x)))
 
-    scale = float(np.linalg.norm(rhs)) or 1.0
+    scale = float(np.linalg.norm(rhs))
+    unit = 100.0 * float(np.linalg.norm(energy.grad2(s_cur, 1.01 * s_cur)))
     return _solve_shooting(
-        energy, residual, jacobian, admissible, x0, s_cur, _shooting_tol(options, scale)
+        energy, residual, jacobian, admissible, x0, s_cur, _shooting_tol(options, scale, unit)
     )
 
 

@@ -12,12 +12,14 @@ from shellpga.core import (
     Topology,
     align_rigidly,
     elastic_average,
+    euler_lagrange_residual,
     geodesic,
     load_mesh_set,
 )
 from shellpga.core.demo_shapes import tube_faces, tube_vertices
 from shellpga.core.executor import LocalExecutor
 from shellpga.core.frechet_mean import frechet_mean
+from shellpga.core.pga import gram_matrix, principal_variations
 from shellpga.core.rigid import random_rigid_motion
 
 
@@ -123,3 +125,53 @@ def test_cactus_elastic_average_test_vector():
     _, report = elastic_average(energy, shapes, weights=np.ones(10))
     assert report.energy == pytest.approx(1.5108733563e-1, rel=1e-6)
     assert report.gradient_norm < 1e-8
+
+
+# --- Gram matrix, spectrum, principal variations --------------------------------------------------
+
+
+def test_gram_matrix_is_symmetric_psd_and_rigid_invariant(tubes, spider4):
+    energy, shapes = tubes
+    G = gram_matrix(energy, spider4)
+    np.testing.assert_array_equal(G, G.T)
+    eig = np.linalg.eigvalsh(G)
+    # PSD up to the time discretisation: for 3 shapes one eigenvalue is ~0 in the limit K -> inf
+    # (the logs at the mean sum to zero); at K = 4 it is -2.8e-4 of the largest.
+    assert eig.min() > -1e-3 * eig.max()
+    rng = np.random.default_rng(11)
+    moved = []
+    for s in shapes:
+        R, t = random_rigid_motion(rng, scale=2.0)
+        moved.append(s @ R.T + t)
+    G_moved = gram_matrix(energy, frechet_mean(energy, np.stack(moved), K=4))
+    assert np.abs(G_moved - G).max() < 1e-7 * np.abs(G).max()
+
+
+def test_rigid_copies_give_zero_gram_and_no_variations(tubes):
+    energy, shapes = tubes
+    rng = np.random.default_rng(2)
+    copies = []
+    for _ in range(3):
+        R, t = random_rigid_motion(rng)
+        copies.append(shapes[1] @ R.T + t)
+    spider = frechet_mean(energy, np.stack(copies), K=2)
+    assert np.abs(gram_matrix(energy, spider)).max() < 1e-10
+    with pytest.raises(ParameterError, match="modes of variation"):
+        principal_variations(energy, spider, J=1)
+
+
+def test_principal_variations_and_reflections_form_3_geodesics(tubes, spider4):
+    energy, _ = tubes
+    pv = principal_variations(energy, spider4, J=2)
+    assert pv.variations.shape == (2,) + spider4.mean.shape
+    lam = pv.spectrum.eigenvalues
+    assert np.all(np.diff(lam) <= 0) and lam[1] > 0
+    assert pv.spectrum.compactness[-1] == pytest.approx(1.0)
+    for p, r in zip(pv.variations, pv.reflections, strict=True):
+        chain = np.stack([r, spider4.mean, p])
+        scale = np.linalg.norm(energy.grad1(spider4.mean, p))
+        assert np.linalg.norm(euler_lagrange_residual(energy, chain)) < 1e-8 * max(scale, 1.0)
+        # a variation is a genuine deformation of the mean, of the size of one arm step
+        assert energy.energy(spider4.mean, p) > 0
+    with pytest.raises(ParameterError, match="J must be"):
+        principal_variations(energy, spider4, J=3)

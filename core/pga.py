@@ -1,0 +1,131 @@
+r"""Time-discrete PGA from a Fréchet-mean spider: approximate Gram matrix, spectrum, principal
+variations and their reflections (paper section 4, eqs. 11 and 14).
+
+With a_i = the node of arm i one step from the mean m (sigma = 1/K),
+    G_ij = ( W[m, a_i] + W[m, a_j] - (W[a_i, a_j] + W[a_j, a_i]) / 2 ) / (2 n sigma^2)     (eq. 11)
+is symmetric by construction. For an eigenvector w_j (scaled so that sum_i |w_ji| = 1)
+    p_j = argmin_p sum_i |w_ji| W[b_i, p],   b_i = a_i if w_ji >= 0, else a_i reflected at m  (eq. 14)
+and p_-j = the reflection of p_j at m, so that (p_-j, m, p_j) is a discrete 3-geodesic.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from .deformation_energy import DeformationEnergy
+from .elastic_average import ElasticAverageObjective, minimize_single_shape
+from .errors import ParameterError
+from .executor import Executor, LocalExecutor
+from .frechet_mean import Spider
+from .geodesic import reflect
+from .newton import NewtonOptions
+
+
+def gram_matrix(energy: DeformationEnergy, spider: Spider) -> np.ndarray:
+    """The approximate Gram matrix G (n, n) of eq. 11, sigma = 1/K, from W evaluations only."""
+    n, K = spider.arms.shape[0], spider.K
+    near = spider.arms[:, -2]
+    mean = np.broadcast_to(spider.mean, near.shape)
+    to_mean = energy.energy_batch(mean, near)  # W[m, a_i]
+    i, j = np.triu_indices(n, k=1)
+    cross = np.zeros((n, n))
+    if i.size:
+        cross[i, j] = energy.energy_batch(near[i], near[j])
+        cross[j, i] = energy.energy_batch(near[j], near[i])
+    sym = 0.5 * (cross + cross.T)
+    return (to_mean[:, None] + to_mean[None, :] - sym) * K**2 / (2.0 * n)
+
+
+@dataclass
+class Spectrum:
+    """Eigenvalues (descending, clipped at 0) and orthonormal eigenvectors (columns) of G."""
+
+    eigenvalues: np.ndarray
+    eigenvectors: np.ndarray
+
+    @property
+    def compactness(self) -> np.ndarray:
+        """Fraction of the total variance captured by the first J modes, J = 1..n."""
+        total = self.eigenvalues.sum()
+        return np.cumsum(self.eigenvalues) / total if total > 0 else np.zeros_like(self.eigenvalues)
+
+    def modes_for(self, fraction: float) -> int:
+        """The smallest J whose modes capture at least `fraction` of the variance."""
+        if not 0 < fraction <= 1:
+            raise ParameterError(f"variance fraction must lie in (0, 1], got {fraction}")
+        return int(np.searchsorted(self.compactness, fraction - 1e-12) + 1)
+
+
+def spectrum(G: np.ndarray) -> Spectrum:
+    """Eigenpairs of G, descending; each eigenvector's largest entry made positive (a fixed sign)."""
+    values, vectors = np.linalg.eigh(G)
+    order = np.argsort(values)[::-1]
+    values, vectors = values[order], vectors[:, order]
+    signs = np.sign(vectors[np.argmax(np.abs(vectors), axis=0), np.arange(vectors.shape[1])])
+    return Spectrum(np.clip(values, 0.0, None), vectors * np.where(signs == 0, 1.0, signs))
+
+
+@dataclass
+class PrincipalVariations:
+    """p_j (J, M, 3) and their reflections p_-j (J, M, 3) at the mean, for the first J modes."""
+
+    variations: np.ndarray
+    reflections: np.ndarray
+    spectrum: Spectrum
+
+
+def principal_variations(
+    energy: DeformationEnergy,
+    spider: Spider,
+    J: int,
+    options: NewtonOptions = NewtonOptions(),
+    executor: Executor | None = None,
+    relative_floor: float = 1e-10,
+) -> PrincipalVariations:
+    """The first J principal variations (eq. 14) and their reflections; 1 <= J <= n - 1.
+
+    Raises ParameterError when J is out of range or the data has no variation there: the J-th
+    eigenvalue below `relative_floor` times the largest, or below 1e-12 times the energy of a unit
+    stretch of the mean (n rigid copies of one shape).
+    """
+    n = spider.arms.shape[0]
+    if int(J) != J or not 1 <= J <= max(n - 1, 1):
+        raise ParameterError(f"J must be an integer in [1, {max(n - 1, 1)}], got {J}")
+    J = int(J)
+    spec = spectrum(gram_matrix(energy, spider))
+    top = spec.eigenvalues[0]
+    unit = 1e4 * energy.energy(spider.mean, 1.01 * spider.mean)  # ~ W of a unit stretch
+    floor = max(relative_floor * top, 1e-12 * unit)
+    if not top > 0 or spec.eigenvalues[J - 1] <= floor:
+        raise ParameterError(
+            f"the data has fewer than {J} modes of variation: eigenvalues "
+            f"{np.array2string(spec.eigenvalues[:J], precision=3)} (all shapes equal up to rigid "
+            "motions?)"
+        )
+    executor = executor or LocalExecutor()
+    mean, near = spider.mean, spider.arms[:, -2]
+    needs_reflection = sorted(
+        {i for j in range(J) for i in np.flatnonzero(spec.eigenvectors[:, j] < 0)}
+    )
+    reflected = dict(
+        zip(
+            needs_reflection,
+            executor.map(lambda i: reflect(energy, mean, near[i]), needs_reflection),
+            strict=True,
+        )
+    )
+
+    def variation(j):
+        w = spec.eigenvectors[:, j]
+        weights = np.abs(w) / np.abs(w).sum()
+        anchors = [near[i] if w[i] >= 0 else reflected[i] for i in range(n)]
+        objective = ElasticAverageObjective(
+            energy, undeformed=[(a, s) for a, s in zip(weights, anchors, strict=True) if a > 0]
+        )
+        return minimize_single_shape(energy, objective, mean, options)[0]
+
+    variations = np.stack(executor.map(variation, range(J)))
+    reflections = np.stack(executor.map(lambda p: reflect(energy, mean, p), list(variations)))
+    return PrincipalVariations(variations, reflections, spec)
