@@ -91,11 +91,14 @@ def newton_minimize(
         raise ConvergenceError(
             "initial guess has a non-finite energy (a degenerate triangle?)", rep
         )
-    g = _free(objective.gradient(x), fixed)
-    rep.initial_gradient_norm = float(np.linalg.norm(g))
+    g_full = objective.gradient(x)
+    g = _free(g_full, fixed)
+    rep.initial_gradient_norm = float(np.linalg.norm(g_full))
     tau, system = 0.0, None
     while True:
-        gnorm = float(np.linalg.norm(g))
+        # Converged on the whole gradient: its gauge components vanish with the free ones (the
+        # energy is rigid-invariant) but can lag them where the gauge dofs are poorly conditioned.
+        gnorm = float(np.linalg.norm(g_full))
         rep.energy, rep.gradient_norm = float(f), gnorm
         rep.history.append((float(f), gnorm))
         if callback is not None:
@@ -123,8 +126,7 @@ def newton_minimize(
                 break
             if np.isfinite(f_new) and abs(f_new - f) <= 1e-14 * max(abs(f), 1e-300):
                 # Energy differences are at round-off: judge the step by the gradient instead.
-                g_new = _free(objective.gradient(x_new), fixed)
-                if np.linalg.norm(g_new) < gnorm:
+                if np.linalg.norm(objective.gradient(x_new)) < gnorm:
                     accepted = True
                     break
             step *= 0.5
@@ -135,7 +137,8 @@ def newton_minimize(
             )
             break
         x, f = x_new, f_new
-        g = _free(objective.gradient(x), fixed)
+        g_full = objective.gradient(x)
+        g = _free(g_full, fixed)
         rep.iterations += 1
         tau = tau / 10.0 if tau > 0 else 0.0
     rep.seconds = time.perf_counter() - start
