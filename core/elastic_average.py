@@ -16,6 +16,7 @@ from .deformation_energy import DeformationEnergy
 from .errors import ParameterError
 from .gauge import align_to_references, gauge_dofs
 from .newton import NewtonOptions, NewtonReport, newton_minimize
+from .rigid import align_rigidly
 
 
 class ElasticAverageObjective:
@@ -73,6 +74,16 @@ def minimize_single_shape(
     return align_to_references(x.reshape((1,) + x0.shape), x0[None], energy.topology.faces)[
         0
     ], report
+
+
+def weighted_midpoint(
+    energy: DeformationEnergy, a, b, tau: float, options: NewtonOptions = NewtonOptions()
+) -> np.ndarray:
+    """argmin_q (1 - tau) W[a, q] + tau W[q, b] (paper eq. 24), 0 < tau < 1, started at the vertex
+    blend of a and b rigidly aligned to a."""
+    objective = ElasticAverageObjective(energy, undeformed=[(1 - tau, a)], deformed=[(tau, b)])
+    start = (1 - tau) * a + tau * align_rigidly(b, a, energy.topology.faces)
+    return minimize_single_shape(energy, objective, start, options)[0]
 
 
 def elastic_average(

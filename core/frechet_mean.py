@@ -18,14 +18,13 @@ import numpy as np
 import scipy.sparse as sp
 
 from .deformation_energy import DeformationEnergy
-from .elastic_average import ElasticAverageObjective, minimize_single_shape
+from .elastic_average import ElasticAverageObjective, minimize_single_shape, weighted_midpoint
 from .errors import ConvergenceError, ParameterError
 from .executor import Executor, LocalExecutor
 from .gauge import align_to_references, stacked_gauge_dofs
 from .geodesic import _check_K, geodesic
 from .newton import NewtonOptions, newton_minimize
 from .path_energy import PathObjective, euler_lagrange_residual, path_energy
-from .rigid import align_rigidly
 from .topology import check_vertices
 
 
@@ -98,21 +97,13 @@ def _mean_update(energy, arms, weights, options) -> np.ndarray:
     return minimize_single_shape(energy, objective, arms[0, -1], options)[0]
 
 
-def _midpoint(energy, a, b, options) -> np.ndarray:
-    """argmin_q W[a, q] / 2 + W[q, b] / 2 (eq. 24 at tau = 1/2), started at the vertex midpoint of
-    a and b rigidly aligned to a."""
-    objective = ElasticAverageObjective(energy, undeformed=[(0.5, a)], deformed=[(0.5, b)])
-    start = 0.5 * (a + align_rigidly(b, a, energy.topology.faces))
-    return minimize_single_shape(energy, objective, start, options)[0]
-
-
 def _refine(energy, arm, options) -> np.ndarray:
     """Arm with K nodes -> 2K: old nodes kept at even indices, midpoints in between."""
     K = arm.shape[0] - 1
     out = np.empty((2 * K + 1,) + arm.shape[1:])
     out[0::2] = arm
     for k in range(K):
-        out[2 * k + 1] = _midpoint(energy, arm[k], arm[k + 1], options)
+        out[2 * k + 1] = weighted_midpoint(energy, arm[k], arm[k + 1], 0.5, options)
     return out
 
 

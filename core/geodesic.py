@@ -11,7 +11,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from .deformation_energy import DeformationEnergy
-from .elastic_average import ElasticAverageObjective, minimize_single_shape
+from .elastic_average import weighted_midpoint
 from .errors import ParameterError
 from .gauge import align_to_references, stacked_gauge_dofs
 from .initial_paths import INITIAL_PATHS
@@ -83,12 +83,7 @@ class Geodesic:
             return self.node(m).copy()
         if tau > 1.0 - 1e-12:
             return self.node(m + 1).copy()
-        a, b = self.node(m), self.node(m + 1)
-        objective = ElasticAverageObjective(
-            self.energy, undeformed=[(1 - tau, a)], deformed=[(tau, b)]
-        )
-        start = (1 - tau) * a + tau * b
-        return minimize_single_shape(self.energy, objective, start, options)[0]
+        return weighted_midpoint(self.energy, self.node(m), self.node(m + 1), tau, options)
 
 
 def initial_path(energy: DeformationEnergy, a, b, K: int, init="rotation") -> np.ndarray:

@@ -99,3 +99,19 @@ def closed_mesh():
 def open_mesh():
     """A small random open mesh: 6 x 6 grid on the unit square with perturbed z (fixed seed)."""
     return random_open_mesh()
+
+
+# --- generated tubes ------------------------------------------------------------------------------
+
+#: One tube resolution for every test that uses tubes: they then share compiled JAX kernels.
+TUBE_SIZE = (12, 16)
+
+
+def tube_family(*bends_twists):
+    """Tubes of `TUBE_SIZE` with the given (bend, twist) pairs: (ShellEnergy, (n, M, 3))."""
+    from shellpga.core import ShellEnergy
+    from shellpga.core.demo_shapes import tube_faces, tube_vertices
+
+    faces = tube_faces(*TUBE_SIZE)
+    shapes = np.stack([tube_vertices(*TUBE_SIZE, bend=b, twist=t) for b, t in bends_twists])
+    return ShellEnergy(Topology.from_faces(faces, shapes.shape[1])), shapes

@@ -10,7 +10,7 @@ import sys
 
 import numpy as np
 import pytest
-from conftest import require_data
+from conftest import require_data, tube_family
 from shellpga.core import load_mesh, save_mesh
 from shellpga.core.demo_shapes import tube_faces, tube_vertices
 
@@ -30,11 +30,11 @@ def run_cli(*args, check=True):
 @pytest.fixture(scope="module")
 def tube_files(tmp_path_factory):
     d = tmp_path_factory.mktemp("tubes")
-    # The tube size of test_geodesic.py: the subprocesses find its kernels in the compilation cache.
-    faces = tube_faces(12, 16)
+    # TUBE_SIZE: the subprocesses find the other tests' kernels in the compilation cache.
+    energy, shapes = tube_family((0.0, 0.0), (0.8, 0.3))
     a, b = d / "a.ply", d / "b.obj.gz"
-    save_mesh(a, tube_vertices(12, 16), faces)
-    save_mesh(b, tube_vertices(12, 16, bend=0.8, twist=0.3), faces)
+    save_mesh(a, shapes[0], energy.topology.faces)
+    save_mesh(b, shapes[1], energy.topology.faces)
     return a, b
 
 

@@ -4,19 +4,17 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from conftest import require_data
+from conftest import require_data, tube_family
 from shellpga.core import (
     ConvergenceError,
     ParameterError,
     ShellEnergy,
-    Topology,
     align_rigidly,
     elastic_average,
     euler_lagrange_residual,
     geodesic,
     load_mesh_set,
 )
-from shellpga.core.demo_shapes import tube_faces, tube_vertices
 from shellpga.core.executor import LocalExecutor
 from shellpga.core.frechet_mean import frechet_mean
 from shellpga.core.pga import gram_matrix, principal_variations
@@ -25,16 +23,8 @@ from shellpga.core.rigid import random_rigid_motion
 
 @pytest.fixture(scope="module")
 def tubes():
-    """Three tubes on one connectivity (the size of test_geodesic's, sharing compiled kernels)."""
-    faces = tube_faces(12, 16)
-    shapes = np.stack(
-        [
-            tube_vertices(12, 16),
-            tube_vertices(12, 16, bend=1.0, twist=0.4),
-            tube_vertices(12, 16, bend=0.5, twist=-0.3),
-        ]
-    )
-    return ShellEnergy(Topology.from_faces(faces, shapes.shape[1])), shapes
+    """Three tubes on one connectivity."""
+    return tube_family((0.0, 0.0), (1.0, 0.4), (0.5, -0.3))
 
 
 @pytest.fixture(scope="module")

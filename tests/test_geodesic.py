@@ -4,13 +4,12 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from conftest import require_data
+from conftest import require_data, tube_family
 from shellpga.core import (
     ConvergenceError,
     NewtonOptions,
     ParameterError,
     ShellEnergy,
-    Topology,
     TopologyMismatchError,
     discrete_exp,
     discrete_log,
@@ -25,18 +24,14 @@ from shellpga.core import (
     shoot_backward,
     shoot_forward,
 )
-from shellpga.core.demo_shapes import tube_faces, tube_vertices
 from shellpga.core.rigid import random_rigid_motion
 
 
 @pytest.fixture(scope="module")
 def tubes():
     """A straight tube and a bent, twisted one (192 vertices): (energy, a, b)."""
-    faces = tube_faces(12, 16)
-    a = tube_vertices(12, 16, bend=0.0, twist=0.0)
-    b = tube_vertices(12, 16, bend=1.0, twist=0.4)
-    energy = ShellEnergy(Topology.from_faces(faces, a.shape[0]))
-    return energy, a, b
+    energy, shapes = tube_family((0.0, 0.0), (1.0, 0.4))
+    return energy, shapes[0], shapes[1]
 
 
 @pytest.fixture(scope="module")
