@@ -1,0 +1,417 @@
+r"""Groupwise decimation: one coarse connectivity for a whole set of corresponding meshes.
+
+All n shapes of a model share one face array, so they are decimated together (paper section 8):
+every vertex v carries, per shape s, the Garland-Heckbert quadric
+
+    Q_v^s = sum_{f at v} area_s(f) * p_f^s (p_f^s)^T,   p_f^s = (n_f^s, -n_f^s . x_f^s)  (unit normal)
+
+(plus plane quadrics perpendicular to boundary edges, which pin the boundary curve), and the
+half-edge collapse u -> v (u disappears, v keeps its position in every shape) costs
+
+    cost(u -> v) = sum_s  h_v^s^T (Q_u^s + Q_v^s) h_v^s,   h_v^s = (x_v^s, 1),
+
+the quadric error summed over the whole set. The same collapses are applied to every shape, so the
+coarse vertices are a subset `kept` of the input vertices, identical for all shapes: correspondence
+survives, and restriction to the coarse mesh is plain indexing.
+
+A collapse is refused when it would break the mesh or hurt the elasticity solver run on it later:
+the link condition fails (non-manifold result), a vertex next to the edge would drop below valence 3,
+a boundary vertex would leave the boundary (boundary vertices only collapse along boundary edges),
+or, in ANY shape, a changed face turns by more than `acos(min_normal_cos)`, loses (almost) all its
+area, or gets a quality 4 sqrt(3) A / sum l^2 below `min_quality` and below that of the worst face
+it replaces.
+"""
+
+from __future__ import annotations
+
+import heapq
+import warnings
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from .errors import MeshError, ParameterError
+from .topology import Topology
+
+#: Weight of the boundary-edge planes relative to the face planes (GH97 use a large penalty).
+BOUNDARY_WEIGHT = 10.0
+
+
+@dataclass(frozen=True, eq=False)
+class Decimation:
+    """Result of `decimate_groupwise`: coarse vertex c is input vertex `kept[c]` in every shape.
+
+    kept          (m,) int64, ascending
+    faces         (Fc, 3) int64 coarse faces on coarse vertex ids, oriented like the input
+    fine_vertices M, the input vertex count
+    fine_faces    (F, 3) int64 input faces
+    collapses     number of half-edge collapses done (= M - m)
+    max_cost      largest summed quadric error of a performed collapse
+    target        the requested vertex count; `reached` says whether m <= target
+    rejections    how many candidate collapses each guard refused (statistics)
+    """
+
+    kept: np.ndarray
+    faces: np.ndarray
+    fine_vertices: int
+    fine_faces: np.ndarray
+    collapses: int = 0
+    max_cost: float = 0.0
+    target: int = 0
+    rejections: dict = field(default_factory=dict)
+
+    @property
+    def n_vertices(self) -> int:
+        return int(self.kept.shape[0])
+
+    @property
+    def reached(self) -> bool:
+        return self.n_vertices <= self.target
+
+    @property
+    def removed(self) -> np.ndarray:
+        """(M - m,) ascending input ids of the vertices the decimation removed."""
+        mask = np.ones(self.fine_vertices, dtype=bool)
+        mask[self.kept] = False
+        return np.flatnonzero(mask)
+
+    def topology(self) -> Topology:
+        """The coarse connectivity as a validated `Topology`."""
+        return Topology.from_faces(self.faces, self.n_vertices)
+
+    def restrict(self, shapes: np.ndarray) -> np.ndarray:
+        """Fine shapes (..., M, 3) -> coarse shapes (..., m, 3): the kept vertices, unmoved."""
+        shapes = np.asarray(shapes, dtype=np.float64)
+        if shapes.ndim < 2 or shapes.shape[-2:] != (self.fine_vertices, 3):
+            raise MeshError(
+                f"restrict: expected shapes (..., {self.fine_vertices}, 3), got {shapes.shape}"
+            )
+        return shapes[..., self.kept, :]
+
+    def to_arrays(self) -> dict[str, np.ndarray]:
+        """Plain arrays for the model file (inverse: `from_arrays`)."""
+        return {
+            "kept": self.kept,
+            "faces": self.faces,
+            "fine_vertices": np.asarray(self.fine_vertices, dtype=np.int64),
+            "fine_faces": self.fine_faces,
+            "collapses": np.asarray(self.collapses, dtype=np.int64),
+            "max_cost": np.asarray(self.max_cost, dtype=np.float64),
+            "target": np.asarray(self.target, dtype=np.int64),
+        }
+
+    @classmethod
+    def from_arrays(cls, arrays) -> Decimation:
+        """Rebuild from `to_arrays` output; checks the indices are consistent."""
+        try:
+            kept = np.asarray(arrays["kept"], dtype=np.int64)
+            faces = np.asarray(arrays["faces"], dtype=np.int64)
+            fine_vertices = int(arrays["fine_vertices"])
+            fine_faces = np.asarray(arrays["fine_faces"], dtype=np.int64)
+        except KeyError as exc:
+            raise MeshError(f"decimation arrays lack {exc}") from exc
+        if kept.ndim != 1 or np.any(np.diff(kept) <= 0) or kept.size == 0:
+            raise MeshError("decimation: kept must be a non-empty ascending array of vertex ids")
+        if kept[0] < 0 or kept[-1] >= fine_vertices:
+            raise MeshError(f"decimation: kept ids must lie in [0, {fine_vertices})")
+        if faces.ndim != 2 or faces.shape[1] != 3 or faces.min() < 0 or faces.max() >= kept.size:
+            raise MeshError("decimation: coarse faces must index the kept vertices")
+        for arr in (kept, faces, fine_faces):
+            arr.setflags(write=False)
+        return cls(
+            kept,
+            faces,
+            fine_vertices,
+            fine_faces,
+            int(arrays.get("collapses", fine_vertices - kept.size)),
+            float(arrays.get("max_cost", 0.0)),
+            int(arrays.get("target", kept.size)),
+        )
+
+
+def _identity(faces: np.ndarray, m: int, target: int) -> Decimation:
+    kept = np.arange(m, dtype=np.int64)
+    faces = np.array(faces, dtype=np.int64)
+    for arr in (kept, faces):
+        arr.setflags(write=False)
+    return Decimation(kept, faces, m, faces, 0, 0.0, target, {})
+
+
+def _quality(p: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Triangles p (..., 3, 3) -> (normal*2A (..., 3), area (...), quality 4 sqrt3 A / sum l^2)."""
+    e0 = p[..., 1, :] - p[..., 0, :]
+    e1 = p[..., 2, :] - p[..., 1, :]
+    e2 = p[..., 0, :] - p[..., 2, :]
+    n = _cross(e0, -e2)
+    area = 0.5 * np.sqrt(np.sum(n * n, axis=-1))
+    lsq = np.sum(e0 * e0 + e1 * e1 + e2 * e2, axis=-1)
+    return n, area, 4.0 * np.sqrt(3.0) * area / np.maximum(lsq, 1e-300)
+
+
+def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """a x b over the last axis (np.cross costs more in axis bookkeeping on these small arrays)."""
+    out = np.empty(np.broadcast_shapes(a.shape, b.shape))
+    out[..., 0] = a[..., 1] * b[..., 2] - a[..., 2] * b[..., 1]
+    out[..., 1] = a[..., 2] * b[..., 0] - a[..., 0] * b[..., 2]
+    out[..., 2] = a[..., 0] * b[..., 1] - a[..., 1] * b[..., 0]
+    return out
+
+
+def _initial_quadrics(X: np.ndarray, faces: np.ndarray, boundary_edges: np.ndarray) -> np.ndarray:
+    """Summed-area plane quadrics per vertex and shape, (M, n, 4, 4); X is (M, n, 3)."""
+    M, n, _ = X.shape
+    p = X[faces]  # (F, 3, n, 3)
+    cross = np.cross(p[:, 1] - p[:, 0], p[:, 2] - p[:, 0])  # (F, n, 3)
+    dbl = np.linalg.norm(cross, axis=-1)
+    unit = cross / np.maximum(dbl, 1e-300)[..., None]
+    plane = np.concatenate([unit, -np.einsum("fsi,fsi->fs", unit, p[:, 0])[..., None]], -1)
+    Kf = 0.5 * dbl[..., None, None] * plane[..., :, None] * plane[..., None, :]  # (F, n, 4, 4)
+    Q = np.zeros((M, n, 4, 4))
+    for k in range(3):
+        np.add.at(Q, faces[:, k], Kf)
+    if boundary_edges.size:
+        # The plane through a boundary edge, perpendicular to its face: keeps the boundary curve.
+        a, b = boundary_edges[:, 0], boundary_edges[:, 1]
+        xa, xb = X[a], X[b]
+        face_of = _boundary_face_normals(X, faces, boundary_edges)
+        d = xb - xa
+        m = np.cross(d, face_of)
+        mn = np.linalg.norm(m, axis=-1)
+        m = m / np.maximum(mn, 1e-300)[..., None]
+        plane = np.concatenate([m, -np.einsum("esi,esi->es", m, xa)[..., None]], -1)
+        w = BOUNDARY_WEIGHT * np.einsum("esi,esi->es", d, d)
+        Kb = w[..., None, None] * plane[..., :, None] * plane[..., None, :]
+        np.add.at(Q, a, Kb)
+        np.add.at(Q, b, Kb)
+    return Q
+
+
+def _boundary_face_normals(X, faces, boundary_edges):
+    """Unit normal (E_b, n, 3) of the face each boundary edge belongs to."""
+    M = X.shape[0]
+    a = faces.ravel()
+    b = np.roll(faces, -1, axis=1).ravel()
+    key = a * M + b
+    order = np.argsort(key)
+    pos = np.searchsorted(key[order], boundary_edges[:, 0] * M + boundary_edges[:, 1])
+    f = order[pos] // 3
+    p = X[faces[f]]  # (E_b, 3, n, 3)
+    c = np.cross(p[:, 1] - p[:, 0], p[:, 2] - p[:, 0])
+    return c / np.maximum(np.linalg.norm(c, axis=-1), 1e-300)[..., None]
+
+
+def decimate_groupwise(
+    shapes,
+    faces,
+    target_vertices: int = 1000,
+    progress: Callable[[int, int], None] | None = None,
+    *,
+    min_normal_cos: float = 0.2,
+    min_quality: float = 0.3,
+) -> Decimation:
+    """Decimate n corresponding meshes (n, M, 3) on one face array (F, 3) to `target_vertices`.
+
+    Half-edge collapses u -> v by increasing summed quadric error sum_s (Q_u^s + Q_v^s)(x_v^s)
+    (Garland-Heckbert, area-weighted, summed over the set; heap with lazy invalidation), the same
+    collapses for every shape. target >= M returns the identity; a target that no admissible
+    collapse sequence reaches stops at the smallest count reached, with a warning, and
+    `result.reached` False. `progress(done, total)` is called as collapses proceed.
+    """
+    X = np.asarray(shapes, dtype=np.float64)
+    if X.ndim == 2:
+        X = X[None]
+    if X.ndim != 3 or X.shape[2] != 3 or X.shape[0] < 1:
+        raise MeshError(f"shapes must be an (n, M, 3) array, got shape {np.shape(shapes)}")
+    if not np.all(np.isfinite(X)):
+        raise MeshError("shapes contain NaN or inf")
+    M = X.shape[1]
+    topology = Topology.from_faces(faces, M)
+    if isinstance(target_vertices, bool) or int(target_vertices) != target_vertices:
+        raise ParameterError(f"target_vertices must be an integer, got {target_vertices!r}")
+    target = int(target_vertices)
+    if target < 4:
+        raise ParameterError(f"target_vertices must be >= 4, got {target}")
+    if not (-1.0 < min_normal_cos < 1.0):
+        raise ParameterError(f"min_normal_cos must lie in (-1, 1), got {min_normal_cos}")
+    if not (0.0 <= min_quality < 1.0):
+        raise ParameterError(f"min_quality must lie in [0, 1), got {min_quality}")
+    if target >= M:
+        return _identity(topology.faces, M, target)
+
+    F = np.array(topology.faces, dtype=np.int64)
+    Xt = np.ascontiguousarray(X.transpose(1, 0, 2))  # (M, n, 3): a vertex's positions together
+    Q = _initial_quadrics(Xt, F, topology.boundary_edges)
+    diag2 = float(np.max(np.sum(np.ptp(X, axis=1) ** 2, axis=-1)))
+    area_eps = 1e-12 * diag2
+
+    face_alive = np.ones(F.shape[0], dtype=bool)
+    vfaces: list[set[int]] = [set() for _ in range(M)]
+    for f, (a, b, c) in enumerate(F.tolist()):
+        vfaces[a].add(f)
+        vfaces[b].add(f)
+        vfaces[c].add(f)
+    alive = np.ones(M, dtype=bool)
+    on_boundary = np.zeros(M, dtype=bool)
+    bnb: dict[int, set[int]] = {}  # boundary neighbours of each boundary vertex
+    for a, b in topology.boundary_edges.tolist():
+        on_boundary[a] = on_boundary[b] = True
+        bnb.setdefault(a, set()).add(b)
+        bnb.setdefault(b, set()).add(a)
+    stamp = np.zeros(M, dtype=np.int64)
+    rejections = {"link": 0, "valence": 0, "boundary": 0, "flip": 0, "area": 0, "quality": 0}
+
+    def neighbours(a: int) -> set[int]:
+        out: set[int] = set()
+        for f in vfaces[a]:
+            out.update(F[f].tolist())
+        out.discard(a)
+        return out
+
+    def costs(U: np.ndarray, V: np.ndarray) -> np.ndarray:
+        h = np.concatenate([Xt[V], np.ones(Xt[V].shape[:-1] + (1,))], axis=-1)  # (K, n, 4)
+        return np.einsum("kni,knij,knj->k", h, Q[U] + Q[V], h)
+
+    def push(pairs) -> None:
+        if not pairs:
+            return
+        U = np.fromiter((p[0] for p in pairs), dtype=np.int64, count=len(pairs))
+        V = np.fromiter((p[1] for p in pairs), dtype=np.int64, count=len(pairs))
+        c = costs(U, V)
+        su, sv = stamp[U], stamp[V]
+        for k in range(len(pairs)):
+            heapq.heappush(heap, (float(c[k]), int(U[k]), int(V[k]), int(su[k]), int(sv[k])))
+
+    def admissible(u: int, v: int) -> tuple[bool, list[int], list[int]]:
+        """Whether u -> v may collapse; returns the faces it removes and those it rewrites."""
+        shared, moved = [], []
+        for f in vfaces[u]:
+            (shared if v in F[f] else moved).append(f)
+        if not shared:
+            return False, shared, moved
+        boundary_edge = on_boundary[u] and v in bnb.get(u, ())
+        if on_boundary[u] and not boundary_edge:
+            rejections["boundary"] += 1
+            return False, shared, moved
+        if on_boundary[u] and on_boundary[v] and not boundary_edge:
+            rejections["boundary"] += 1
+            return False, shared, moved
+        if not on_boundary[u] and on_boundary[v] and len(shared) != 2:
+            rejections["boundary"] += 1
+            return False, shared, moved
+        opposite = set()
+        for f in shared:
+            opposite.update(F[f].tolist())
+        opposite -= {u, v}
+        nu, nv = neighbours(u), neighbours(v)
+        if (nu & nv) != opposite:
+            rejections["link"] += 1
+            return False, shared, moved
+        if len(nu | nv) - 2 < 3 or any(
+            len(vfaces[w]) - 1 < (2 if on_boundary[w] else 3) for w in opposite
+        ):
+            rejections["valence"] += 1
+            return False, shared, moved
+        if on_boundary[u] and len(bnb[u] | bnb[v]) - 2 < 2:
+            rejections["boundary"] += 1  # the boundary loop would shrink below a triangle
+            return False, shared, moved
+        if not moved:
+            return True, shared, moved
+        old = F[moved]  # (k, 3)
+        new = np.where(old == u, v, old)
+        p_old = Xt[old].transpose(2, 0, 1, 3)  # (n, k, 3, 3)
+        p_new = Xt[new].transpose(2, 0, 1, 3)
+        n_old, a_old, q_old = _quality(p_old)
+        n_new, a_new, q_new = _quality(p_new)
+        if np.any(a_new <= area_eps):
+            rejections["area"] += 1
+            return False, shared, moved
+        cosines = np.sum(n_old * n_new, axis=-1) / (4.0 * a_old * a_new)
+        if np.any(cosines < min_normal_cos):
+            rejections["flip"] += 1
+            return False, shared, moved
+        worst_old = np.min(q_old, axis=1, keepdims=True)
+        if np.any(q_new < np.minimum(min_quality, worst_old)):
+            rejections["quality"] += 1
+            return False, shared, moved
+        return True, shared, moved
+
+    edges = topology.edges
+    heap: list = []
+    c0 = costs(np.r_[edges[:, 0], edges[:, 1]], np.r_[edges[:, 1], edges[:, 0]])
+    E = edges.shape[0]
+    heap = [
+        (float(c0[k]), int(a), int(b), 0, 0)
+        for k, (a, b) in enumerate(
+            zip(
+                np.r_[edges[:, 0], edges[:, 1]].tolist(),
+                np.r_[edges[:, 1], edges[:, 0]].tolist(),
+                strict=True,
+            )
+        )
+    ]
+    assert len(heap) == 2 * E
+    heapq.heapify(heap)
+
+    n_alive, done, total, max_cost = M, 0, M - target, 0.0
+    while n_alive > target and heap:
+        cost, u, v, su, sv = heapq.heappop(heap)
+        if not (alive[u] and alive[v]) or stamp[u] != su or stamp[v] != sv:
+            continue
+        ok, shared, moved = admissible(u, v)
+        if not ok:
+            continue
+        # Collapse u -> v: drop the faces on the edge, rewrite u's other faces to v.
+        for f in shared:
+            face_alive[f] = False
+            for w in F[f].tolist():
+                vfaces[w].discard(f)
+        for f in moved:
+            row = F[f]
+            row[row == u] = v
+            vfaces[v].add(f)
+        vfaces[u].clear()
+        alive[u] = False
+        Q[v] += Q[u]
+        if on_boundary[u]:
+            (w,) = bnb.pop(u) - {v}
+            bnb[v].discard(u)
+            bnb[v].add(w)
+            bnb[w].discard(u)
+            bnb[w].add(v)
+        n_alive -= 1
+        done += 1
+        max_cost = max(max_cost, cost)
+        ring = neighbours(v)
+        touched = ring | {v}
+        for a in touched:
+            stamp[a] += 1
+        pairs = set()
+        for a in touched:
+            for b in ring if a == v else neighbours(a):
+                pairs.add((a, b))
+                pairs.add((b, a))
+        push(list(pairs))  # every entry at a touched vertex is now stale
+        if progress is not None and (done % 256 == 0 or n_alive <= target):
+            progress(done, total)
+
+    if n_alive > target:
+        warnings.warn(
+            f"decimate_groupwise: stopped at {n_alive} vertices, no admissible collapse left to "
+            f"reach the target {target}",
+            RuntimeWarning,
+            stacklevel=2,
+        )
+        if progress is not None:
+            progress(done, total)
+    kept = np.flatnonzero(alive).astype(np.int64)
+    index = np.full(M, -1, dtype=np.int64)
+    index[kept] = np.arange(kept.size)
+    coarse = index[F[face_alive]]
+    if np.any(coarse < 0):  # an internal invariant: a live face on a removed vertex
+        raise MeshError("decimation produced a face on a removed vertex (internal error)")
+    Topology.from_faces(coarse, kept.size)  # manifold, oriented, no isolated vertex
+    fine = np.array(topology.faces, dtype=np.int64)
+    for arr in (kept, coarse, fine):
+        arr.setflags(write=False)
+    return Decimation(kept, coarse, M, fine, done, float(max_cost), target, rejections)
