@@ -398,3 +398,57 @@ def element_hessians(s, t, faces, hinges, mu, lam, eta, which):
         name: jnp.concatenate([_stack_face_blocks(face[name]), _stack_hinge_blocks(hinge[name])])
         for name in which
     }
+
+
+def _membrane_derivs_in_gt(gs, gt, mu, lam):
+    """d/dg_t and d^2/dg_t^2 of the membrane density (per face): grad (3,), hess (3, 3) nested."""
+    return _elementwise_derivs(
+        lambda t11, t12, t22, s11, s12, s22: _membrane_density(
+            (s11, s12, s22), (t11, t12, t22), mu, lam
+        ),
+        list(gt) + list(gs),
+        3,
+    )
+
+
+def element_hessian22_sum(S, weights, t, faces, hinges, mu, lam, eta):
+    """Contributions (F*9 + H*16, 9) of sum_i a_i W_,22[S_i, t], S (n, M, 3), a = weights (n,).
+
+    The deformed shape t is shared, so everything that depends on S enters linearly through a few
+    per-element scalars and the chain rule to the vertices runs once, not n times:
+      membrane: sum_i a_i d^2 W_m/dg_t^2 and sum_i a_i dW_m/dg_t (3 + 6 numbers a face);
+      bending:  2 eta [ (sum_i a_i w_i) grad theta grad theta^T
+                        + (sum_i a_i w_i (theta_t - theta_i)) Hess theta ],
+    with w_i = |e|^2 / (area(f) + area(f')) and theta_i the dihedral angle, both of S_i.
+    """
+    ft = _gather(t, faces)
+    ut, vt, gt = _fundamental_forms(*ft)
+
+    def per_shape(s):
+        _, _, gs = _fundamental_forms(*_gather(s, faces))
+        grad, hess = _membrane_derivs_in_gt(gs, gt, mu, lam)
+        xs = _gather(s, hinges)
+        w = _bending_weight(*xs)
+        return grad, hess, w, w * _theta(*xs)
+
+    grad, hess, w, w_theta = jax.tree_util.tree_map(
+        lambda x: jnp.tensordot(weights, x, axes=1), jax.vmap(per_shape)(S)
+    )
+    xt = _flat12(_gather(t, hinges))
+    theta_t = _theta_flat(*xt)
+    gth_t = _theta_grad(*_corners12(xt))
+    grad, hess, ut, vt, w, w_theta, gth_t = _barrier((grad, hess, ut, vt, w, w_theta, gth_t))
+    face = _vertex_blocks_face(*_edge_blocks(hess, grad, ut, vt, ut, vt))
+    hth_t = _barrier(_jacobian_columns(lambda *x: _theta_grad(*_corners12(x)), xt))
+    c = 2.0 * eta * w
+    cd = 2.0 * eta * (theta_t * w - w_theta)
+    hinge = [[c * gth_t[i] * gth_t[j] + cd * hth_t[i][j] for j in range(12)] for i in range(12)]
+    return jnp.concatenate([_stack_face_blocks(face), _stack_hinge_blocks(hinge)])
+
+
+def energy_sum(S, weights, t, faces, hinges, mu, lam, eta):
+    """sum_i a_i W[S_i, t]."""
+    values = jax.vmap(energy, in_axes=(0, None, None, None, None, None, None))(
+        S, t, faces, hinges, mu, lam, eta
+    )
+    return jnp.dot(weights, values)

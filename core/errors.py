@@ -62,3 +62,11 @@ class ConvergenceError(SolverError):
 
 class FactorizationError(SolverError):
     """A sparse factorisation failed (matrix not positive definite or singular)."""
+
+
+class ModelFileError(ShellPGAError, ValueError):
+    """A model file cannot be read: not a model file, truncated, or its checksum does not match."""
+
+
+class ModelVersionError(ModelFileError):
+    """A model file was written in a format version this release does not read."""

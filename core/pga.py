@@ -122,7 +122,7 @@ def principal_variations(
         weights = np.abs(w) / np.abs(w).sum()
         anchors = [near[i] if w[i] >= 0 else reflected[i] for i in range(n)]
         objective = ElasticAverageObjective(
-            energy, undeformed=[(a, s) for a, s in zip(weights, anchors, strict=True) if a > 0]
+            energy, undeformed=list(zip(weights, anchors, strict=True))
         )
         return minimize_single_shape(energy, objective, mean, options)[0]
 

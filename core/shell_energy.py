@@ -86,6 +86,10 @@ _energy_batch_jit = jax.jit(
 )
 
 
+_energy_sum_jit = jax.jit(_kernels.energy_sum)
+_grad2_sum_jit = jax.jit(jax.grad(_kernels.energy_sum, argnums=2))
+
+
 def _assemble(contrib, groups, zero_row):
     """Grouped block sums (P, 9), in the grouped order of the `Assembly`."""
     if zero_row:
@@ -101,6 +105,13 @@ def _hessian_values(s, t, faces, hinges, groups, gathers, mu, lam, eta, which, z
         _assemble(contrib[name], groups, zero_row).reshape(-1)[g]
         for name, g in zip(which, gathers, strict=True)
     )
+
+
+@partial(jax.jit, static_argnames=("zero_row",))
+def _hessian22_sum_values(S, weights, t, faces, hinges, groups, gather, mu, lam, eta, zero_row):
+    """Block values of sum_i a_i W_,22[S_i, t], reordered by `gather`."""
+    contrib = _kernels.element_hessian22_sum(S, weights, t, faces, hinges, mu, lam, eta)
+    return _assemble(contrib, groups, zero_row).reshape(-1)[gather]
 
 
 class ShellEnergy:
@@ -209,6 +220,42 @@ class ShellEnergy:
     def grad2(self, s, t) -> np.ndarray:
         """W_,2[s, t]: derivative in the deformed shape, (M, 3)."""
         return np.asarray(_grad2_jit(jnp.asarray(s), jnp.asarray(t), *self._args(), self.eta))
+
+    # --- sums over many undeformed shapes (elastic averages) ---
+
+    def energy_sum(self, S, t, weights) -> float:
+        """sum_i a_i W[S_i, t] for S (n, M, 3), a = weights (n,)."""
+        return float(
+            _energy_sum_jit(
+                jnp.asarray(S), jnp.asarray(weights), jnp.asarray(t), *self._args(), self.eta
+            )
+        )
+
+    def grad2_sum(self, S, t, weights) -> np.ndarray:
+        """sum_i a_i W_,2[S_i, t], (M, 3)."""
+        return np.asarray(
+            _grad2_sum_jit(
+                jnp.asarray(S), jnp.asarray(weights), jnp.asarray(t), *self._args(), self.eta
+            )
+        )
+
+    def hessian22_sum_blocks(self, S, t, weights) -> np.ndarray:
+        """Block values (P, 3, 3) of sum_i a_i W_,22[S_i, t]: one vertex chain rule for all i."""
+        plan = self._device_plan
+        values = _hessian22_sum_values(
+            jnp.asarray(S),
+            jnp.asarray(weights, dtype=jnp.float64),
+            jnp.asarray(t),
+            self._faces,
+            self._hinges,
+            plan["groups"],
+            plan["blocks"],
+            self.mu,
+            self.lam,
+            self.eta,
+            zero_row=self._assembly.needs_zero_row,
+        )
+        return np.asarray(values).reshape(-1, 3, 3)
 
     # --- Hessians ---
 

@@ -305,6 +305,24 @@ def test_hessian_blocks_match_methods(closed_case):
         c.W.hessian_blocks(c.s, c.t, which=("21",))
 
 
+@pytest.mark.parametrize("mesh", ["closed_mesh", "open_mesh"])
+def test_sums_over_undeformed_shapes(request, mesh):
+    """energy_sum, grad2_sum and hessian22_sum_blocks equal the weighted sums of single terms (the
+    batched kernel shares the chain rule of t; a zero weight must contribute nothing)."""
+    s, topology = request.getfixturevalue(mesh)
+    W = ShellEnergy(topology, eta=0.3)
+    rng = np.random.default_rng(3)
+    S = np.stack([_deformed(s, rng, noise=0.03) for _ in range(4)])
+    t = _deformed(s, rng, noise=0.03)
+    a = np.array([0.5, 0.0, 1.5, 0.25])
+    value = sum(ai * W.energy(si, t) for ai, si in zip(a, S, strict=True))
+    grad = sum(ai * W.grad2(si, t) for ai, si in zip(a, S, strict=True))
+    blocks = sum(ai * W.hessian_blocks(si, t, ("22",))[0] for ai, si in zip(a, S, strict=True))
+    assert W.energy_sum(S, t, a) == pytest.approx(value, rel=1e-13)
+    assert np.abs(W.grad2_sum(S, t, a) - grad).max() <= 1e-13 * np.abs(grad).max()
+    assert np.abs(W.hessian22_sum_blocks(S, t, a) - blocks).max() <= 1e-13 * np.abs(blocks).max()
+
+
 def test_checkers_catch_wrong_derivatives(closed_case):
     """The finite-difference checks fail on plausible bugs, by far more than their tolerance."""
     c = closed_case
