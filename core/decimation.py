@@ -17,7 +17,8 @@ survives, and restriction to the coarse mesh is plain indexing.
 A collapse is refused when it would break the mesh or hurt the elasticity solver run on it later:
 the link condition fails (non-manifold result), a vertex next to the edge would drop below valence 3,
 a boundary vertex would leave the boundary (boundary vertices only collapse along boundary edges),
-or, in ANY shape, a changed face turns by more than `acos(min_normal_cos)`, loses (almost) all its
+or, in ANY shape, a changed face turns by more than `acos(min_normal_cos)` (against itself before
+the collapse and against the input vertex normals at its corners), loses (almost) all its
 area, or gets a quality 4 sqrt(3) A / sum l^2 below `min_quality` and below that of the worst face
 it replaces.
 """
@@ -187,6 +188,16 @@ def _initial_quadrics(X: np.ndarray, faces: np.ndarray, boundary_edges: np.ndarr
     return Q
 
 
+def _vertex_normals(X: np.ndarray, faces: np.ndarray) -> np.ndarray:
+    """Area-weighted unit vertex normals (M, n, 3) of X (M, n, 3)."""
+    p = X[faces]
+    cross = _cross(p[:, 1] - p[:, 0], p[:, 2] - p[:, 0])
+    out = np.zeros(X.shape)
+    for k in range(3):
+        np.add.at(out, faces[:, k], cross)
+    return out / np.maximum(np.linalg.norm(out, axis=-1, keepdims=True), 1e-300)
+
+
 def _boundary_face_normals(X, faces, boundary_edges):
     """Unit normal (E_b, n, 3) of the face each boundary edge belongs to."""
     M = X.shape[0]
@@ -244,6 +255,7 @@ def decimate_groupwise(
     Q = _initial_quadrics(Xt, F, topology.boundary_edges)
     diag2 = float(np.max(np.sum(np.ptp(X, axis=1) ** 2, axis=-1)))
     area_eps = 1e-12 * diag2
+    VN = _vertex_normals(Xt, F)
 
     face_alive = np.ones(F.shape[0], dtype=bool)
     vfaces: list[set[int]] = [set() for _ in range(M)]
@@ -259,7 +271,15 @@ def decimate_groupwise(
         bnb.setdefault(a, set()).add(b)
         bnb.setdefault(b, set()).add(a)
     stamp = np.zeros(M, dtype=np.int64)
-    rejections = {"link": 0, "valence": 0, "boundary": 0, "flip": 0, "area": 0, "quality": 0}
+    rejections = {
+        "link": 0,
+        "valence": 0,
+        "boundary": 0,
+        "flip": 0,
+        "surface": 0,
+        "area": 0,
+        "quality": 0,
+    }
 
     def neighbours(a: int) -> set[int]:
         out: set[int] = set()
@@ -329,6 +349,13 @@ def decimate_groupwise(
         cosines = np.sum(n_old * n_new, axis=-1) / (4.0 * a_old * a_new)
         if np.any(cosines < min_normal_cos):
             rejections["flip"] += 1
+            return False, shared, moved
+        # Against the input surface too: steps that each turn a face a little must not add up
+        # to a flip. The corners are input vertices, whose input normals are at hand.
+        corner = VN[new].transpose(2, 0, 1, 3)  # (n, k, 3, 3)
+        surface = np.sum(n_new[:, :, None, :] * corner, axis=-1) / (2.0 * a_new[..., None])
+        if np.any(surface < min_normal_cos):
+            rejections["surface"] += 1
             return False, shared, moved
         worst_old = np.min(q_old, axis=1, keepdims=True)
         if np.any(q_new < np.minimum(min_quality, worst_old)):
