@@ -1,4 +1,5 @@
-"""The `shellpga` command line: energies, geodesics, interpolation, and a self-contained demo."""
+"""The `shellpga` command line: energies, geodesics, interpolation, a self-contained demo, and PGA
+models (build, info, export, mean; see `model_commands`)."""
 
 from __future__ import annotations
 
@@ -9,6 +10,8 @@ import time
 from pathlib import Path
 
 import numpy as np
+
+from . import model_commands
 
 EXIT_INPUT = 2  # bad input or parameters
 EXIT_SOLVER = 3  # a solve did not converge
@@ -184,6 +187,10 @@ def _add_solver_params(p):
         default="rotation",
         help="starting path: rotation-aware blend (default), vertex-linear blend, or edge-length and dihedral-angle (NRIC) blend",
     )
+    _add_newton_params(p)
+
+
+def _add_newton_params(p):
     p.add_argument(
         "--tol",
         type=float,
@@ -229,6 +236,8 @@ def build_parser() -> argparse.ArgumentParser:
     _add_solver_params(p)
     p.set_defaults(run=cmd_demo)
 
+    model_commands.add_commands(sub, _add_energy_params, _add_newton_params)
+
     for p in sub.choices.values():
         p.add_argument("--json", action="store_true", help="print one JSON object")
         p.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
@@ -241,6 +250,8 @@ def _print_human(result: dict):
             value = f"{value:.10e}"
         elif isinstance(value, dict):
             value = ", ".join(f"{k} {v:.3f}s" for k, v in value.items())
+        elif isinstance(value, list) and value and isinstance(value[0], float):
+            value = " ".join(f"{v:.4e}" for v in value)
         print(f"{key:>28}: {value}")
 
 

@@ -1,9 +1,11 @@
-"""shellpga.core: discrete shells, their energy, and the discrete geodesic calculus.
+"""shellpga.core: discrete shells, their energy, the discrete geodesic calculus, and PGA models.
 
 Pure numerics (numpy, scipy, JAX, trimesh); usable from a notebook with no server.
 """
 
 from . import jax_config  # noqa: F401  (x64 and the compilation cache, before any kernel)
+from .build import BuildOptions, MultiresolutionMean, build_model, multiresolution_mean
+from .decimation import Decimation, decimate_groupwise
 from .deformation_energy import DeformationEnergy
 from .elastic_average import ElasticAverageObjective, elastic_average
 from .errors import (
@@ -14,6 +16,8 @@ from .errors import (
     IsolatedVertexError,
     MeshError,
     MeshFormatError,
+    ModelFileError,
+    ModelVersionError,
     NonFiniteError,
     NonManifoldError,
     ParameterError,
@@ -34,9 +38,12 @@ from .geodesic import (
 )
 from .initial_paths import linear_blend, nric_blend, rotation_blend
 from .mesh_io import Mesh, load_mesh, load_mesh_set, mesh_from_arrays, save_mesh
+from .model import FORMAT_VERSION, ShapeModel
+from .model_file import load_model, model_digest, read_model_metadata, save_model
 from .newton import NewtonOptions, NewtonReport, newton_minimize
 from .path_energy import PathObjective, euler_lagrange_residual, path_energy
 from .pga import PrincipalVariations, Spectrum, gram_matrix, principal_variations, spectrum
+from .prolongation import Prolongation, relax_fine
 from .rigid import align_rigidly, rigid_alignment, rigid_constraint_matrix
 from .shell_energy import ShellEnergy
 from .shooting import shoot_backward, shoot_forward
@@ -99,4 +106,20 @@ __all__ = [
     "save_mesh",
     "shoot_backward",
     "shoot_forward",
+    "BuildOptions",
+    "Decimation",
+    "FORMAT_VERSION",
+    "ModelFileError",
+    "ModelVersionError",
+    "MultiresolutionMean",
+    "Prolongation",
+    "ShapeModel",
+    "build_model",
+    "decimate_groupwise",
+    "load_model",
+    "model_digest",
+    "multiresolution_mean",
+    "read_model_metadata",
+    "relax_fine",
+    "save_model",
 ]

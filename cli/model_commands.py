@@ -1,0 +1,278 @@
+"""`shellpga build | info | export | mean`: building PGA models, inspecting and sampling them."""
+
+from __future__ import annotations
+
+import re
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+MESH_SUFFIXES = (".ply", ".obj", ".off", ".stl")
+
+
+def _natural_key(path: Path):
+    """cactus2 before cactus10."""
+    return [int(t) if t.isdigit() else t for t in re.split(r"(\d+)", path.name)]
+
+
+def mesh_paths(items) -> list[Path]:
+    """Mesh files from a list of files and folders (a folder: its mesh files, naturally sorted)."""
+    from shellpga.core.errors import MeshFormatError
+
+    paths: list[Path] = []
+    for item in items:
+        p = Path(item)
+        if p.is_dir():
+            found = sorted(
+                (
+                    f
+                    for f in p.iterdir()
+                    if f.is_file()
+                    and any(
+                        f.name.lower().endswith(s + z) for s in MESH_SUFFIXES for z in ("", ".gz")
+                    )
+                ),
+                key=_natural_key,
+            )
+            if not found:
+                raise MeshFormatError(
+                    f"{p}: folder holds no mesh files ({', '.join(MESH_SUFFIXES)})"
+                )
+            paths += found
+        else:
+            paths.append(p)
+    return paths
+
+
+def _stage_bar(quiet: bool):
+    """A tqdm bar over the build's overall fraction with the stage as its description."""
+    from tqdm import tqdm
+
+    bar = tqdm(
+        total=1.0,
+        disable=quiet,
+        file=sys.stderr,
+        bar_format="{desc:<14} {percentage:3.0f}%|{bar}| {elapsed}<{remaining}",
+        leave=False,
+    )
+
+    def progress(stage: str, fraction: float):
+        bar.set_description_str(stage)
+        bar.n = round(fraction, 4)
+        bar.refresh()
+
+    return progress, bar.close
+
+
+def _build_options(args, **extra):
+    from shellpga.core import NewtonOptions
+    from shellpga.core.build import BuildOptions
+
+    return BuildOptions(
+        K=args.K,
+        coarse_vertices=None if args.coarse in (None, 0) else args.coarse,
+        mu=args.mu,
+        lam=args.lam,
+        eta=args.eta,
+        newton=NewtonOptions(tol=args.tol, max_iter=args.max_iter, backend=args.solver),
+        **extra,
+    )
+
+
+def _executor(args):
+    from shellpga.core import LocalExecutor
+
+    return LocalExecutor(args.workers)
+
+
+def cmd_build(args) -> dict:
+    from shellpga.core import load_mesh_set
+    from shellpga.core.build import build_model
+    from shellpga.core.model_file import save_model
+
+    paths = mesh_paths(args.meshes)
+    shapes, topology = load_mesh_set(paths)
+    options = _build_options(
+        args,
+        J=args.J,
+        variance=args.variance,
+        fine_relaxation=args.fine_relaxation,
+        name=args.name or Path(args.output).stem,
+    )
+    progress, close = _stage_bar(args.quiet or args.json)
+    try:
+        model = build_model(shapes, topology.faces, options, _executor(args), progress)
+    finally:
+        close()
+    digest = save_model(model, args.output)
+    return {**_summary(model), "digest": digest, "written": str(args.output)}
+
+
+def _summary(model) -> dict:
+    s = model.stats
+    return {
+        "name": model.name,
+        "n": model.n,
+        "vertices": model.vertices,
+        "coarse_vertices": model.coarse_vertices,
+        "K": model.K,
+        "J": model.J,
+        "eigenvalues": [float(v) for v in model.eigenvalues[: max(model.J, 1)]],
+        "compactness": [float(c) for c in model.compactness[: model.J]],
+        "energy": s.get("energy"),
+        "arm_residual": s.get("arm_residual"),
+        "mean_residual": s.get("mean_residual"),
+        **model.energy_params,
+        "seconds": s.get("seconds", {}).get("total"),
+        "stage_seconds": {k: v for k, v in s.get("seconds", {}).items() if k != "total"},
+    }
+
+
+def cmd_info(args) -> dict:
+    from shellpga.core.model_file import load_model, model_digest
+
+    model = load_model(args.model)
+    return {
+        **_summary(model),
+        "all_eigenvalues": [float(v) for v in model.eigenvalues],
+        "digest": model_digest(model),
+        "file_bytes": Path(args.model).stat().st_size,
+    }
+
+
+def principal_geodesic_point(model, j: int, t: float, options=None):
+    """The shape at parameter t on the j-th principal geodesic (p_-j, mean, p_j), t in [-1, 1] or
+    beyond: nodes at t = -1, 0, 1, eq. 24 between them, shooting outside. Solved on the coarse
+    mesh and prolonged; the stored (possibly fine-relaxed) shapes at the nodes themselves."""
+    from shellpga.core import Geodesic, NewtonOptions
+    from shellpga.core.build import coarse_energy, model_prolongation
+    from shellpga.core.errors import ParameterError
+
+    if not 1 <= j <= model.J:
+        raise ParameterError(f"variation index must lie in [1, {model.J}], got {j}")
+    if not np.isfinite(t):
+        raise ParameterError(f"t must be a finite number, got {t}")
+    for node, fine in (
+        (-1.0, model.reflections[j - 1]),
+        (0.0, model.mean),
+        (1.0, model.variations[j - 1]),
+    ):
+        if abs(t - node) < 1e-12:
+            return fine
+    nodes = np.stack(
+        [model.reflections_coarse[j - 1], model.mean_coarse, model.variations_coarse[j - 1]]
+    )
+    path = Geodesic(coarse_energy(model), nodes)
+    coarse = path.at((t + 1.0) / 2.0, options or NewtonOptions())
+    return model_prolongation(model)(coarse)
+
+
+def cmd_export(args) -> dict:
+    from shellpga.core import save_mesh
+    from shellpga.core.errors import ParameterError
+    from shellpga.core.model_file import load_model
+
+    what = args.what
+    if what[0] == "mean" and len(what) == 1:
+        j, t = None, 0.0
+    elif what[0] == "variation" and len(what) == 2 and what[1].lstrip("+-").isdigit():
+        j, t = int(what[1]), args.t
+    else:
+        raise ParameterError("--what takes 'mean' or 'variation J' (J = 1 .. the model's J)")
+    model = load_model(args.model)
+    start = time.perf_counter()
+    x = model.mean if j is None else principal_geodesic_point(model, j, t)
+    save_mesh(args.output, x, model.faces)
+    return {
+        "what": "mean" if j is None else "variation",
+        "j": j,
+        "t": t,
+        "vertices": model.vertices,
+        "written": str(args.output),
+        "seconds": time.perf_counter() - start,
+    }
+
+
+def cmd_mean(args) -> dict:
+    from shellpga.core import load_mesh_set, save_mesh
+    from shellpga.core.build import multiresolution_mean
+
+    shapes, topology = load_mesh_set(mesh_paths(args.meshes))
+    progress, close = _stage_bar(args.quiet or args.json)
+    start = time.perf_counter()
+    try:
+        result = multiresolution_mean(
+            shapes, topology.faces, _build_options(args), _executor(args), progress
+        )
+    finally:
+        close()
+    spider = result.spider
+    out = {
+        "n": shapes.shape[0],
+        "vertices": topology.n_vertices,
+        "coarse_vertices": result.decimation.n_vertices,
+        "K": spider.K,
+        "energy": result.energy_value,
+        "arm_residual": float(spider.arm_residuals.max()),
+        "mean_residual": spider.mean_residual,
+        "seconds": time.perf_counter() - start,
+        "stage_seconds": result.seconds,
+    }
+    if args.output:
+        save_mesh(args.output, result.mean, topology.faces)
+        out["written"] = str(args.output)
+    return out
+
+
+def add_commands(sub, add_energy_params, add_newton_params) -> None:
+    """Register build, info, export and mean on the `shellpga` sub-parser collection."""
+
+    def add_mean_params(p, coarse_default):
+        p.add_argument(
+            "meshes", nargs="+", help="mesh files of one connectivity, or folders of them"
+        )
+        p.add_argument("--K", type=int, default=4, help="geodesic steps per arm (default 4)")
+        p.add_argument(
+            "--coarse",
+            type=int,
+            default=coarse_default,
+            help="vertex count to decimate all inputs to (0: none; default %(default)s)",
+        )
+        p.add_argument(
+            "--workers", type=int, default=1, help="threads for the independent tasks (default 1)"
+        )
+        add_energy_params(p)
+        add_newton_params(p)
+
+    p = sub.add_parser("build", help="build a PGA model (Fréchet mean, Gram matrix, variations)")
+    add_mean_params(p, 1000)
+    p.add_argument("--J", type=int, default=None, help="number of modes (default min(10, n - 1))")
+    p.add_argument(
+        "--variance", type=float, default=None, help="or: smallest J capturing this fraction"
+    )
+    p.add_argument("--fine-relaxation", action="store_true", help="relax at the input resolution")
+    p.add_argument("--name", default=None, help="model name (default: the output file's stem)")
+    p.add_argument("-o", "--output", required=True, help="model file to write (.spga)")
+    p.set_defaults(run=cmd_build)
+
+    p = sub.add_parser("info", help="summary of a model file")
+    p.add_argument("model")
+    p.set_defaults(run=cmd_info)
+
+    p = sub.add_parser("export", help="the mean, or a shape along a principal geodesic, as a mesh")
+    p.add_argument("model")
+    p.add_argument(
+        "--what", nargs="+", default=["mean"], metavar="WHAT", help="'mean' or 'variation J'"
+    )
+    p.add_argument(
+        "--t", type=float, default=1.0, help="position on the principal geodesic (1: p_J, -1: p_-J)"
+    )
+    p.add_argument("-o", "--output", required=True, help="mesh file to write")
+    p.set_defaults(run=cmd_export)
+
+    p = sub.add_parser("mean", help="discrete Fréchet mean of a set of meshes")
+    add_mean_params(p, 0)
+    p.add_argument("-o", "--output", help="mesh file for the mean")
+    p.set_defaults(run=cmd_mean)

@@ -1,0 +1,344 @@
+r"""Building a PGA shape model from n meshes of one connectivity (paper sections 4 and 8).
+
+Stages, each timed in the model's build statistics:
+  1. decimation   all n inputs decimated together to about `coarse_vertices` (`decimation.py`);
+  2. mean         the discrete Fréchet mean with K-geodesic arms on the coarse mesh
+                  (`frechet_mean.py`: cascadic in K, alternating rounds, coupled Newton);
+  3. variations   Gram matrix (eq. 11), spectrum, J principal variations and reflections (`pga.py`);
+  4. prolongation mean and variations back to the input resolution (`prolongation.py`), optionally
+                  relaxed there: the mean as argmin sum_i w_i W[s_i, x], the variations as
+                  argmin W[mean, x], with the kept (coarse) vertices held.
+`progress(stage, fraction)` reports the overall fraction done in [0, 1]; an exception raised from
+it aborts the build (that is how a service cancels a job).
+"""
+
+from __future__ import annotations
+
+import resource
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from .decimation import Decimation, decimate_groupwise
+from .elastic_average import ElasticAverageObjective
+from .errors import ParameterError
+from .executor import Executor, LocalExecutor
+from .frechet_mean import frechet_mean
+from .model import ShapeModel
+from .newton import NewtonOptions
+from .path_energy import path_energy
+from .pga import gram_matrix, principal_variations, spectrum
+from .prolongation import Prolongation, relax_fine
+from .shell_energy import DEFAULT_ETA, DEFAULT_LAM, DEFAULT_MU, ShellEnergy
+from .topology import Topology, check_vertices
+
+#: Overall progress at the start of each stage (the mean dominates the cost).
+_STAGE_START = {"decimation": 0.0, "mean": 0.05, "variations": 0.8, "prolongation": 0.92}
+
+
+@dataclass(frozen=True)
+class BuildOptions:
+    """Parameters of a model build.
+
+    K: arm length of the Fréchet-mean spider (sigma = 1/K in eq. 11).
+    J: number of principal variations, 1 <= J <= n - 1; or None with `variance` set: the smallest J
+       capturing that fraction of the variance; both None: min(10, n - 1).
+    coarse_vertices: target vertex count of the groupwise decimation; None or >= M: no decimation.
+    mu, lam, eta: the shell energy's parameters.
+    fine_relaxation: relax the prolonged mean and variations at the input resolution.
+    """
+
+    K: int = 4
+    J: int | None = None
+    variance: float | None = None
+    coarse_vertices: int | None = 1000
+    mu: float = DEFAULT_MU
+    lam: float = DEFAULT_LAM
+    eta: float = DEFAULT_ETA
+    newton: NewtonOptions = field(default_factory=NewtonOptions)
+    alternating_rounds: int = 3
+    coupled: bool = True
+    fine_relaxation: bool = False
+    name: str = "model"
+
+    def __post_init__(self):
+        if int(self.K) != self.K or self.K < 1:
+            raise ParameterError(f"K must be a positive integer, got {self.K}")
+        if self.J is not None and (int(self.J) != self.J or self.J < 1):
+            raise ParameterError(f"J must be a positive integer, got {self.J}")
+        if self.J is not None and self.variance is not None:
+            raise ParameterError("give J or a variance fraction, not both")
+        if self.variance is not None and not 0 < self.variance <= 1:
+            raise ParameterError(f"variance fraction must lie in (0, 1], got {self.variance}")
+        if self.coarse_vertices is not None and (
+            int(self.coarse_vertices) != self.coarse_vertices or self.coarse_vertices < 4
+        ):
+            raise ParameterError(
+                f"coarse_vertices must be an integer >= 4 (or None), got {self.coarse_vertices}"
+            )
+        if int(self.alternating_rounds) != self.alternating_rounds or self.alternating_rounds < 1:
+            raise ParameterError(
+                f"alternating_rounds must be a positive integer, got {self.alternating_rounds}"
+            )
+
+
+def _mean_rounds(K: int, rounds: int) -> int:
+    """Upper bound on the number of alternating rounds of the cascade 1, 2, 4, ..., K."""
+    levels, k = 0, 2
+    while k < K:
+        levels, k = levels + 1, 2 * k
+    return 1 + (levels + (K > 1)) * rounds
+
+
+def _choose_J(options: BuildOptions, eigenvalues: np.ndarray, n: int) -> int:
+    if options.J is not None:
+        if options.J > max(n - 1, 1):
+            raise ParameterError(f"J must be an integer in [1, {max(n - 1, 1)}], got {options.J}")
+        return int(options.J)
+    if options.variance is not None:
+        total = eigenvalues.sum()
+        if not total > 0:
+            raise ParameterError(
+                "the data has no variation (all shapes equal up to rigid motions?)"
+            )
+        J = int(np.searchsorted(np.cumsum(eigenvalues) / total, options.variance - 1e-12) + 1)
+        return min(J, max(n - 1, 1))
+    return min(10, max(n - 1, 1))
+
+
+def _peak_memory_mb() -> float:
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0  # kB on Linux
+
+
+@dataclass
+class MultiresolutionMean:
+    """The Fréchet mean of a set solved on its groupwise-decimated version, and what it took."""
+
+    decimation: Decimation
+    energy: ShellEnergy  # on the coarse mesh
+    spider: object  # frechet_mean.Spider, on the coarse mesh
+    prolongation: Prolongation
+    mean: np.ndarray  # (M, 3), prolonged
+    seconds: dict
+
+    @property
+    def energy_value(self) -> float:
+        """The spider functional with unit weights: sum_i E[arm_i] (K = 1: sum_i W[s_i, mean])."""
+        return float(sum(path_energy(self.energy, a) for a in self.spider.arms))
+
+
+def _check_shapes(shapes, faces) -> tuple[np.ndarray, Topology]:
+    shapes = np.asarray(shapes)
+    if shapes.ndim != 3 or shapes.shape[0] < 2:
+        raise ParameterError(f"need at least 2 shapes (n, M, 3), got shape {shapes.shape}")
+    topology = Topology.from_faces(np.asarray(faces), shapes.shape[1])
+    shapes = np.stack(
+        [check_vertices(s, topology, name=f"shape {i}") for i, s in enumerate(shapes)]
+    )
+    return shapes, topology
+
+
+def _reporter(progress):
+    def report(stage: str, within: float = 0.0):
+        if progress is None:
+            return
+        stages = list(_STAGE_START)
+        lo = _STAGE_START[stage]
+        i = stages.index(stage)
+        hi = _STAGE_START[stages[i + 1]] if i + 1 < len(stages) else 1.0
+        progress(stage, lo + (hi - lo) * min(max(within, 0.0), 1.0))
+
+    return report
+
+
+def multiresolution_mean(
+    shapes,
+    faces,
+    options: BuildOptions = BuildOptions(),
+    executor: Executor | None = None,
+    progress: Callable[[str, float], None] | None = None,
+) -> MultiresolutionMean:
+    """Stages 1-2 (and the prolongation of the mean): decimate all shapes together, solve the
+    Fréchet mean on the coarse mesh, prolong it to the input resolution."""
+    shapes, topology = _check_shapes(shapes, faces)
+    M = shapes.shape[1]
+    report = _reporter(progress)
+    seconds: dict[str, float] = {}
+
+    t0 = time.perf_counter()
+    report("decimation")
+    target = options.coarse_vertices
+    decimation = decimate_groupwise(
+        shapes,
+        topology.faces,
+        target_vertices=M if target is None or target >= M else int(target),
+        progress=lambda done, total: report("decimation", done / max(total, 1)),
+    )
+    coarse = decimation.restrict(shapes)
+    coarse_topology = Topology.from_faces(decimation.faces, decimation.n_vertices)
+    energy = ShellEnergy(coarse_topology, mu=options.mu, lam=options.lam, eta=options.eta)
+    seconds["decimation"] = time.perf_counter() - t0
+
+    t0 = time.perf_counter()
+    report("mean")
+    total_rounds = _mean_rounds(options.K, options.alternating_rounds)
+    done = [0]
+
+    def on_round(stage, spider):
+        done[0] += 1
+        report("mean", done[0] / total_rounds)
+
+    spider = frechet_mean(
+        energy,
+        coarse,
+        K=options.K,
+        options=options.newton,
+        alternating_rounds=options.alternating_rounds,
+        coupled=options.coupled,
+        executor=executor or LocalExecutor(),
+        callback=on_round,
+    )
+    seconds["mean"] = time.perf_counter() - t0
+    prolongation = Prolongation.fit(decimation, shapes)
+    return MultiresolutionMean(
+        decimation, energy, spider, prolongation, prolongation(spider.mean), seconds
+    )
+
+
+def build_model(
+    shapes,
+    faces,
+    options: BuildOptions = BuildOptions(),
+    executor: Executor | None = None,
+    progress: Callable[[str, float], None] | None = None,
+) -> ShapeModel:
+    """A `ShapeModel` from n >= 2 shapes (n, M, 3) on the connectivity `faces` (see module doc)."""
+    t_start = time.perf_counter()
+    shapes, topology = _check_shapes(shapes, faces)
+    n = shapes.shape[0]
+    executor = executor or LocalExecutor()
+    report = _reporter(progress)
+    base = multiresolution_mean(shapes, topology.faces, options, executor, progress)
+    decimation, energy, spider, prolong = (
+        base.decimation,
+        base.energy,
+        base.spider,
+        base.prolongation,
+    )
+    seconds = dict(base.seconds)
+
+    # 3. Gram matrix, spectrum, principal variations
+    t0 = time.perf_counter()
+    report("variations")
+    G = gram_matrix(energy, spider)
+    spec = spectrum(G)
+    J = _choose_J(options, spec.eigenvalues, n)
+    pv = principal_variations(energy, spider, J, options=options.newton, executor=executor)
+    seconds["variations"] = time.perf_counter() - t0
+
+    # 4. prolongation
+    t0 = time.perf_counter()
+    report("prolongation")
+    mean = base.mean
+    variations, reflections = prolong(pv.variations), prolong(pv.reflections)
+    if options.fine_relaxation and decimation.removed.size:
+        mean, variations, reflections = _relax_fine(
+            shapes,
+            topology,
+            options,
+            decimation,
+            spider.weights,
+            mean,
+            variations,
+            reflections,
+            executor,
+        )
+    seconds["prolongation"] = time.perf_counter() - t0
+    seconds["total"] = time.perf_counter() - t_start
+    report("prolongation", 1.0)
+
+    target = options.coarse_vertices
+    stats = {
+        "seconds": seconds,
+        "functional": spider.functional,
+        "energy": base.energy_value,
+        "arm_residual": float(spider.arm_residuals.max()),
+        "mean_residual": spider.mean_residual,
+        "rounds": spider.rounds,
+        "history": [[int(k), float(v), float(r)] for k, v, r in spider.history],
+        "tolerance": options.newton.tol,
+        "compactness": [float(c) for c in spec.compactness[:J]],
+        "decimation": {
+            "target": None if target is None else int(target),
+            "reached": bool(decimation.reached),
+            "collapses": int(decimation.collapses),
+            "max_cost": float(decimation.max_cost),
+        },
+        "fine_relaxation": bool(options.fine_relaxation),
+        "peak_memory_mb": _peak_memory_mb(),
+    }
+    return ShapeModel(
+        faces=topology.faces,
+        coarse_faces=np.asarray(decimation.faces, dtype=np.int64),
+        kept=np.asarray(decimation.kept, dtype=np.int64),
+        energy_params=energy.params,
+        K=int(options.K),
+        inputs=shapes,
+        weights=np.asarray(spider.weights, dtype=np.float64),
+        arms=spider.arms,
+        mean=mean,
+        gram=G,
+        eigenvalues=spec.eigenvalues,
+        eigenvectors=spec.eigenvectors,
+        variations_coarse=pv.variations,
+        reflections_coarse=pv.reflections,
+        variations=variations,
+        reflections=reflections,
+        prolongation=prolong.to_arrays(),
+        name=options.name,
+        stats=stats,
+    )
+
+
+def _relax_fine(shapes, topology, options, decimation, weights, mean, variations, reflections, ex):
+    """Fine-level relaxation, kept vertices held: the mean as the elastic average of the inputs,
+    every variation against the relaxed mean."""
+    fine = ShellEnergy(topology, mu=options.mu, lam=options.lam, eta=options.eta)
+    mean = relax_fine(
+        fine,
+        None,
+        mean,
+        decimation.kept,
+        options.newton,
+        objective=ElasticAverageObjective(fine, undeformed=list(zip(weights, shapes, strict=True))),
+    )
+    relaxed = ex.map(
+        lambda x: relax_fine(fine, mean, x, decimation.kept, options.newton),
+        list(variations) + list(reflections),
+    )
+    J = variations.shape[0]
+    return mean, np.stack(relaxed[:J]), np.stack(relaxed[J:])
+
+
+def model_decimation(model: ShapeModel) -> Decimation:
+    """The model's decimation map (kept ids and coarse faces) as a `Decimation`."""
+    return Decimation(
+        kept=model.kept,
+        faces=model.coarse_faces,
+        fine_vertices=model.vertices,
+        fine_faces=model.faces,
+    )
+
+
+def model_prolongation(model: ShapeModel) -> Prolongation:
+    """The model's coarse -> fine operator."""
+    return Prolongation.from_arrays(model.prolongation, model_decimation(model))
+
+
+def coarse_energy(model: ShapeModel) -> ShellEnergy:
+    """The shell energy on the model's coarse mesh, with the model's parameters."""
+    return ShellEnergy(
+        Topology.from_faces(model.coarse_faces, model.coarse_vertices), **model.energy_params
+    )
