@@ -22,7 +22,6 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from .decimation import Decimation, decimate_groupwise
-from .elastic_average import ElasticAverageObjective
 from .errors import ParameterError
 from .executor import Executor, LocalExecutor
 from .frechet_mean import frechet_mean
@@ -307,12 +306,7 @@ def _relax_fine(shapes, topology, options, decimation, weights, mean, variations
     every variation against the relaxed mean."""
     fine = ShellEnergy(topology, mu=options.mu, lam=options.lam, eta=options.eta)
     mean = relax_fine(
-        fine,
-        None,
-        mean,
-        decimation.kept,
-        options.newton,
-        objective=ElasticAverageObjective(fine, undeformed=list(zip(weights, shapes, strict=True))),
+        fine, list(zip(weights, shapes, strict=True)), mean, decimation.kept, options.newton
     )
     relaxed = ex.map(
         lambda x: relax_fine(fine, mean, x, decimation.kept, options.newton),

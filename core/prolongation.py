@@ -198,22 +198,27 @@ def relax_fine(
 ):
     """(b): argmin_x W[reference, x] over the vertices not in `kept`, x[kept] = start[kept].
 
+    `reference` is one shape (M, 3), or weighted shapes [(a_i, s_i), ...] for
+    argmin_x sum_i a_i W[s_i, x] (the mean relaxed as an elastic average of the inputs).
+
     `energy` lives on the fine topology; `start` (M, 3) is typically the detail prolongation (a)
     of a coarse shape, whose kept vertices are the coarse positions. The fixed vertices remove the
     rigid motions, so Newton needs no gauge. Raises `ConvergenceError` when Newton fails.
     """
-    ref = np.asarray(reference, dtype=np.float64)
+    if isinstance(reference, (list, tuple)):
+        undeformed = [(float(a), np.asarray(r, dtype=np.float64)) for a, r in reference]
+    else:
+        undeformed = [(1.0, np.asarray(reference, dtype=np.float64))]
     x0 = np.asarray(start, dtype=np.float64)
     M = energy.topology.n_vertices
-    if ref.shape != (M, 3) or x0.shape != (M, 3):
-        raise MeshError(
-            f"relax_fine: reference and start must be ({M}, 3), got {ref.shape}, {x0.shape}"
-        )
+    shapes = {r.shape for _, r in undeformed} | {x0.shape}
+    if shapes != {(M, 3)}:
+        raise MeshError(f"relax_fine: references and start must be ({M}, 3), got {sorted(shapes)}")
     kept = np.asarray(kept, dtype=np.int64)
     if kept.size < 3 or kept.min() < 0 or kept.max() >= M:
         raise ParameterError(f"relax_fine: need at least 3 kept vertex ids in [0, {M})")
     fixed = kept_dofs(kept)
-    objective = _PinnedObjective(ElasticAverageObjective(energy, undeformed=[(1.0, ref)]), fixed)
+    objective = _PinnedObjective(ElasticAverageObjective(energy, undeformed=undeformed), fixed)
     x, report = newton_minimize(objective, x0.ravel(), fixed, options)
     x = x.reshape(M, 3)
     return (x, report) if return_report else x
