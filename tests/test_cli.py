@@ -100,3 +100,105 @@ def test_demo_runs(tmp_path):
     assert out["path_energy"] <= out["linear_blend_path_energy"]
     assert out["residual"] < 1e-8
     assert (tmp_path / "extrapolated_1.25.ply").exists()
+
+
+# --- models: build, info, export, mean -------------------------------------------------------------
+
+
+@pytest.fixture(scope="module")
+def tube_folder(tmp_path_factory):
+    """Four tubes of `TUBE_SIZE` as files in one folder (names sort naturally: tube2 < tube10)."""
+    d = tmp_path_factory.mktemp("tube_set")
+    energy, shapes = tube_family((0.0, 0.0), (1.0, 0.4), (0.5, -0.3), (1.4, -0.2))
+    for i, name in enumerate(("tube1.ply", "tube2.obj", "tube10.ply", "tube11.off")):
+        save_mesh(d / name, shapes[i], energy.topology.faces)
+    return d, energy, shapes
+
+
+@pytest.fixture(scope="module")
+def built_model(tube_folder, tmp_path_factory):
+    d, _, _ = tube_folder
+    path = tmp_path_factory.mktemp("model") / "tubes.spga"
+    out = json.loads(
+        run_cli("build", d, "--K", 2, "--J", 2, "--coarse", 120, "-o", path, "--json").stdout
+    )
+    return path, out
+
+
+def test_build_json_summary(built_model, tube_folder):
+    path, out = built_model
+    for key in ("n", "vertices", "coarse_vertices", "K", "J", "eigenvalues", "seconds", "energy"):
+        assert key in out, key
+    assert (out["n"], out["vertices"], out["coarse_vertices"], out["K"], out["J"]) == (
+        4,
+        192,
+        120,
+        2,
+        2,
+    )
+    assert len(out["eigenvalues"]) == 2 and out["eigenvalues"][0] >= out["eigenvalues"][1] > 0
+    assert out["arm_residual"] < 1e-8 and out["seconds"] > 0
+    from shellpga.core import load_model
+
+    model = load_model(path)
+    _, _, shapes = tube_folder
+    # natural order of the file names (text formats round-trip to the last bit only mostly)
+    np.testing.assert_allclose(model.inputs, shapes, rtol=1e-15, atol=1e-15)
+    assert model.name == "tubes"
+
+
+def test_info_reads_the_model(built_model):
+    path, built = built_model
+    out = json.loads(run_cli("info", path, "--json").stdout)
+    for key in ("n", "vertices", "coarse_vertices", "K", "J", "eigenvalues", "seconds", "digest"):
+        assert out[key] == built[key], key
+    human = run_cli("info", path).stdout
+    assert "eigenvalues" in human and "coarse_vertices" in human
+
+
+def test_export_mean_and_principal_geodesic(built_model, tmp_path):
+    from shellpga.core import load_model
+
+    path, _ = built_model
+    model = load_model(path)
+    run_cli("export", path, "--what", "mean", "-o", tmp_path / "mean.ply")
+    np.testing.assert_array_equal(load_mesh(tmp_path / "mean.ply").vertices, model.mean)
+    run_cli("export", path, "--what", "variation", 2, "--t", -1, "-o", tmp_path / "r2.ply")
+    np.testing.assert_array_equal(load_mesh(tmp_path / "r2.ply").vertices, model.reflections[1])
+    out = json.loads(
+        run_cli(
+            "export", path, "--what", "variation", 1, "--t", 1.5, "-o", tmp_path / "v.ply", "--json"
+        ).stdout
+    )
+    assert out["j"] == 1 and out["t"] == 1.5
+    beyond = load_mesh(tmp_path / "v.ply").vertices
+    assert np.all(np.isfinite(beyond)) and np.abs(beyond - model.variations[0]).max() > 0
+    proc = run_cli("export", path, "--what", "variation", 3, "-o", tmp_path / "x.ply", check=False)
+    assert proc.returncode == 2 and "variation index" in proc.stderr
+    proc = run_cli("export", path, "--what", "median", "-o", tmp_path / "x.ply", check=False)
+    assert proc.returncode == 2 and "--what" in proc.stderr
+
+
+def test_damaged_model_file_exits_2(built_model, tmp_path):
+    path, _ = built_model
+    damaged = tmp_path / "damaged.spga"
+    data = bytearray(path.read_bytes())
+    data[len(data) // 2] ^= 0xFF
+    damaged.write_bytes(bytes(data))
+    proc = run_cli("info", damaged, check=False)
+    assert proc.returncode == 2 and "damaged.spga" in proc.stderr
+    truncated = tmp_path / "truncated.spga"
+    truncated.write_bytes(path.read_bytes()[:1000])
+    proc = run_cli("info", truncated, check=False)
+    assert proc.returncode == 2 and "truncated" in proc.stderr
+
+
+def test_mean_energy_is_the_spider_functional(tube_folder, tmp_path):
+    d, energy, shapes = tube_folder
+    out = json.loads(run_cli("mean", d, "--K", 1, "-o", tmp_path / "m.ply", "--json").stdout)
+    mean = load_mesh(tmp_path / "m.ply").vertices
+    assert (out["n"], out["vertices"], out["coarse_vertices"], out["K"]) == (4, 192, 192, 1)
+    # K = 1: sum_i W[s_i, mean], unit weights
+    assert out["energy"] == pytest.approx(sum(energy.energy(s, mean) for s in shapes), rel=1e-10)
+    proc = run_cli("mean", d / "tube1.ply", check=False)
+    assert proc.returncode == 2 and "at least 2 shapes" in proc.stderr
