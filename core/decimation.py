@@ -380,6 +380,7 @@ def decimate_groupwise(
     assert len(heap) == 2 * E
     heapq.heapify(heap)
 
+    rejected_at: dict[int, set[tuple[int, int]]] = {}  # refused pairs, by both endpoints
     n_alive, done, total, max_cost = M, 0, M - target, 0.0
     while n_alive > target and heap:
         cost, u, v, su, sv = heapq.heappop(heap)
@@ -387,6 +388,8 @@ def decimate_groupwise(
             continue
         ok, shared, moved = admissible(u, v)
         if not ok:
+            rejected_at.setdefault(u, set()).add((u, v))
+            rejected_at.setdefault(v, set()).add((u, v))
             continue
         # Collapse u -> v: drop the faces on the edge, rewrite u's other faces to v.
         for f in shared:
@@ -409,16 +412,17 @@ def decimate_groupwise(
         n_alive -= 1
         done += 1
         max_cost = max(max_cost, cost)
+        # Only costs with v in them changed (Q_v did): those entries go stale. Elsewhere the
+        # heap entries stay valid (admissibility is checked when popped); what may have become
+        # admissible are the refused pairs at a vertex whose faces changed.
         ring = neighbours(v)
-        touched = ring | {v}
-        for a in touched:
-            stamp[a] += 1
-        pairs = set()
-        for a in touched:
-            for b in ring if a == v else neighbours(a):
-                pairs.add((a, b))
-                pairs.add((b, a))
-        push(list(pairs))  # every entry at a touched vertex is now stale
+        stamp[v] += 1
+        pairs = {(v, w) for w in ring} | {(w, v) for w in ring}
+        for a in ring | {v, u}:
+            for pair in rejected_at.pop(a, ()):
+                if alive[pair[0]] and alive[pair[1]]:
+                    pairs.add(pair)
+        push(list(pairs))
         if progress is not None and (done % 256 == 0 or n_alive <= target):
             progress(done, total)
 
