@@ -165,3 +165,36 @@ def test_principal_variations_and_reflections_form_3_geodesics(tubes, spider4):
         assert energy.energy(spider4.mean, p) > 0
     with pytest.raises(ParameterError, match="J must be"):
         principal_variations(energy, spider4, J=3)
+
+
+# --- solvers: Schur-complement coupled Newton, reduced Newton, direct coupled Newton --------------
+
+
+def test_schur_and_direct_coupled_newton_reach_the_same_mean(tubes, spider4):
+    """The default (one round per level, Schur-complement Newton) against the direct coupled
+    Newton on the whole factorised system after three alternating rounds per level."""
+    energy, shapes = tubes
+    direct = frechet_mean(energy, shapes, K=4, method="direct")
+    assert np.abs(align_rigidly(spider4.mean, direct.mean) - direct.mean).max() < 1e-8
+    for spider in (spider4, direct):
+        assert spider.arm_residuals.max() <= 1e-8
+        assert spider.mean_residual <= 1e-8
+    with pytest.raises(ParameterError, match="method"):
+        frechet_mean(energy, shapes, K=2, method="lu")
+
+
+def test_reduced_newton_on_the_mean_meets_the_stopping_rule(tubes, spider4):
+    """Newton on F(m) with the arms relaxed at every step, from a one-round state at K = 4."""
+    from shellpga.core.frechet_mean import Spider, mean_newton
+
+    energy, shapes = tubes
+    rough = frechet_mean(energy, shapes, K=4, alternating_rounds=1, method="direct", coupled=True)
+    start = Spider(energy, rough.weights, rough.arms.copy())
+    # perturb the mean and re-run from there
+    start.arms[:, -1] += 1e-3 * np.sin(np.arange(start.mean.size)).reshape(start.mean.shape)
+    spider, report = mean_newton(energy, start, tol=1e-9)
+    assert report.converged and report.iterations <= 10
+    assert spider.arm_residuals.max() <= 1e-9 and spider.mean_residual <= 1e-9
+    assert np.abs(align_rigidly(spider.mean, spider4.mean) - spider4.mean).max() < 1e-8
+    values = [v for _, v, _ in spider.history]
+    assert np.all(np.diff(values) <= 1e-15)
