@@ -83,12 +83,14 @@ class BuildOptions:
             )
 
 
-def _mean_rounds(K: int, rounds: int) -> int:
-    """Upper bound on the number of alternating rounds of the cascade 1, 2, 4, ..., K."""
+def _mean_rounds(K: int, rounds: int, schur: bool) -> int:
+    """About how many callbacks the Fréchet mean makes for the cascade 1, 2, 4, ..., K."""
     levels, k = 0, 2
     while k < K:
         levels, k = levels + 1, 2 * k
-    return 1 + (levels + (K > 1)) * rounds
+    levels += K > 1
+    # one alternating round a level, then ~4 Newton steps; or up to `rounds` rounds a level
+    return 1 + levels + 4 * (K > 1) if schur else 1 + levels * rounds
 
 
 def _choose_J(options: BuildOptions, eigenvalues: np.ndarray, n: int) -> int:
@@ -182,7 +184,7 @@ def multiresolution_mean(
 
     t0 = time.perf_counter()
     report("mean")
-    total_rounds = _mean_rounds(options.K, options.alternating_rounds)
+    total_rounds = _mean_rounds(options.K, options.alternating_rounds, options.coupled)
     done = [0]
 
     def on_round(stage, spider):

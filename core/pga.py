@@ -18,9 +18,9 @@ from .deformation_energy import DeformationEnergy
 from .elastic_average import ElasticAverageObjective, minimize_single_shape
 from .errors import ParameterError
 from .executor import Executor, LocalExecutor
-from .frechet_mean import Spider
 from .geodesic import reflect
 from .newton import NewtonOptions
+from .spider import Spider
 
 
 def gram_matrix(energy: DeformationEnergy, spider: Spider) -> np.ndarray:

@@ -185,7 +185,8 @@ def test_schur_and_direct_coupled_newton_reach_the_same_mean(tubes, spider4):
 
 def test_reduced_newton_on_the_mean_meets_the_stopping_rule(tubes, spider4):
     """Newton on F(m) with the arms relaxed at every step, from a one-round state at K = 4."""
-    from shellpga.core.frechet_mean import Spider, mean_newton
+    from shellpga.core.spider import Spider
+    from shellpga.core.spider_newton import mean_newton
 
     energy, shapes = tubes
     rough = frechet_mean(energy, shapes, K=4, alternating_rounds=1, method="direct", coupled=True)
