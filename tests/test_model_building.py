@@ -188,3 +188,16 @@ def test_gram_matrix_converges_in_K():
     assert d2 < d1
     assert 1.8 < d1 / d2 < 4.5  # at least first order; second order would give ~4
     assert d2 < 1e-3 * np.abs(G[8]).max()
+
+
+def test_J_from_a_variance_fraction():
+    from shellpga.core.build import _choose_J
+
+    lam = np.array([5.0, 3.0, 1.5, 0.5, 0.0])  # compactness 0.5, 0.8, 0.95, 1, 1
+    assert _choose_J(BuildOptions(variance=0.8), lam, 5) == 2
+    assert _choose_J(BuildOptions(variance=0.81), lam, 5) == 3
+    assert _choose_J(BuildOptions(variance=1.0), lam, 5) == 4
+    assert _choose_J(BuildOptions(J=3), lam, 5) == 3
+    assert _choose_J(BuildOptions(), lam, 5) == 4  # min(10, n - 1)
+    with pytest.raises(ParameterError, match="no variation"):
+        _choose_J(BuildOptions(variance=0.5), np.zeros(5), 5)
