@@ -12,7 +12,7 @@ import numpy as np
 
 from .deformation_energy import DeformationEnergy
 from .elastic_average import weighted_midpoint
-from .errors import ParameterError
+from .errors import ParameterError, SolverError
 from .gauge import align_to_references, stacked_gauge_dofs
 from .initial_paths import INITIAL_PATHS
 from .newton import NewtonOptions, NewtonReport, newton_minimize
@@ -169,8 +169,25 @@ def discrete_exp(energy: DeformationEnergy, a, v, K: int = 4) -> np.ndarray:
     return nodes[K]
 
 
-def reflect(energy: DeformationEnergy, mean, p) -> np.ndarray:
-    """Discrete reflection of p at mean: I(mean, p, -1), one backward shooting step."""
-    return shoot_backward(
-        energy, np.asarray(mean, dtype=np.float64), np.asarray(p, dtype=np.float64)
-    )[0]
+def reflect(
+    energy: DeformationEnergy, mean, p, options: NewtonOptions = NewtonOptions()
+) -> np.ndarray:
+    """Discrete reflection of p at mean: I(mean, p, -1).
+
+    One backward shooting step, so that (reflection, mean, p) is a discrete 3-geodesic. When p is
+    too far from the mean for one step to converge (or it folds a triangle), the K-geodesic from
+    the mean to p is extrapolated to t = -1 in K short steps instead, K = 2, 4, 8: the same point
+    up to the time discretisation.
+    """
+    mean = np.asarray(mean, dtype=np.float64)
+    p = np.asarray(p, dtype=np.float64)
+    try:
+        return shoot_backward(energy, mean, p)[0]
+    except SolverError as exc:
+        failure = exc
+    for K in (2, 4, 8):
+        try:
+            return geodesic(energy, mean, p, K, options=options).node(-K)
+        except SolverError as exc:
+            failure = exc
+    raise SolverError(f"reflection at the mean failed in 1 to 8 shooting steps: {failure}")

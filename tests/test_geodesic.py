@@ -10,6 +10,7 @@ from shellpga.core import (
     NewtonOptions,
     ParameterError,
     ShellEnergy,
+    SolverError,
     TopologyMismatchError,
     discrete_exp,
     discrete_log,
@@ -154,6 +155,40 @@ def test_reflection_is_a_backward_shooting_step(tubes):
     assert np.linalg.norm(euler_lagrange_residual(energy, chain)) < 1e-9
     # A reflection is about as far from the mean as the reflected shape.
     assert energy.energy(mean, r) == pytest.approx(energy.energy(mean, b), rel=0.2)
+
+
+def test_reflection_falls_back_to_short_steps(tubes, monkeypatch):
+    """When one backward shooting step fails, the reflection extrapolates the K-geodesic from the
+    mean in K short steps: the same point up to the time discretisation."""
+    import importlib
+
+    # the module, not the function `geodesic` that shadows its name in shellpga.core
+    geodesic_module = importlib.import_module("shellpga.core.geodesic")
+
+    energy, a, b = tubes
+    mean = interpolate(energy, a, b, 0.5, K=2)
+    one_step = reflect(energy, mean, b)
+    real = geodesic_module.shoot_backward
+    calls = []
+
+    def fails_once(*args, **kwargs):
+        calls.append(1)
+        if len(calls) == 1:
+            raise SolverError("shooting line search stalled (simulated)")
+        return real(*args, **kwargs)
+
+    monkeypatch.setattr(geodesic_module, "shoot_backward", fails_once)
+    r = reflect(energy, mean, b)
+    assert len(calls) == 3  # the failed step, then two short ones (K = 2)
+    size = np.abs(b - mean).max()
+    assert np.abs(_aligned(r, one_step) - one_step).max() < 0.05 * size
+
+    def always_fails(*args, **kwargs):
+        raise SolverError("simulated")
+
+    monkeypatch.setattr(geodesic_module, "shoot_backward", always_fails)
+    with pytest.raises(SolverError, match="reflection at the mean failed"):
+        reflect(energy, mean, b)
 
 
 def test_exp_inverts_log(tubes):
