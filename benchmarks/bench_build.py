@@ -42,6 +42,7 @@ def main():
     p.add_argument("--J", type=int, default=10)
     p.add_argument("--coarse", type=int, default=1000)
     p.add_argument("--tol", type=float, default=1e-8)
+    p.add_argument("--max-iter", type=int, default=200)
     p.add_argument("--repeat", type=int, default=2)
     p.add_argument("--json", action="store_true")
     args = p.parse_args()
@@ -50,7 +51,7 @@ def main():
         K=args.K,
         J=min(args.J, shapes.shape[0] - 1),
         coarse_vertices=args.coarse,
-        newton=NewtonOptions(tol=args.tol),
+        newton=NewtonOptions(tol=args.tol, max_iter=args.max_iter),
     )
     rows = []
     for run in range(args.repeat):

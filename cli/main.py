@@ -197,7 +197,9 @@ def _add_newton_params(p):
         default=1e-8,
         help="stop when the Euler-Lagrange residual norm is below this (default 1e-8)",
     )
-    p.add_argument("--max-iter", type=int, default=50, help="Newton iteration cap (default 50)")
+    p.add_argument(
+        "--max-iter", type=int, default=50, help="Newton iteration cap (default %(default)s)"
+    )
     p.add_argument("--solver", default=None, help="sparse Cholesky backend (default: best found)")
 
 

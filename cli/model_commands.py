@@ -245,6 +245,7 @@ def add_commands(sub, add_energy_params, add_newton_params) -> None:
         )
         add_energy_params(p)
         add_newton_params(p)
+        p.set_defaults(max_iter=200)  # many distant poses: see BuildOptions.newton
 
     p = sub.add_parser("build", help="build a PGA model (Fréchet mean, Gram matrix, variations)")
     add_mean_params(p, 1000)

@@ -56,7 +56,9 @@ class BuildOptions:
     mu: float = DEFAULT_MU
     lam: float = DEFAULT_LAM
     eta: float = DEFAULT_ETA
-    newton: NewtonOptions = field(default_factory=NewtonOptions)
+    # A cap, not a target: an elastic average of many distant poses (48 horse frames) takes ~90
+    # mostly regularised Newton steps from the medoid.
+    newton: NewtonOptions = field(default_factory=lambda: NewtonOptions(max_iter=200))
     alternating_rounds: int = 3
     coupled: bool = True
     fine_relaxation: bool = False
