@@ -13,8 +13,9 @@ import numpy as np
 import scipy.sparse as sp
 
 from .deformation_energy import DeformationEnergy
-from .errors import ParameterError
+from .errors import ParameterError, SolverError
 from .gauge import align_to_references, gauge_dofs
+from .initial_paths import rotation_blend
 from .newton import NewtonOptions, NewtonReport, newton_minimize
 from .rigid import align_rigidly
 
@@ -92,11 +93,19 @@ def minimize_single_shape(
 def weighted_midpoint(
     energy: DeformationEnergy, a, b, tau: float, options: NewtonOptions = NewtonOptions()
 ) -> np.ndarray:
-    """argmin_q (1 - tau) W[a, q] + tau W[q, b] (paper eq. 24), 0 < tau < 1, started at the vertex
-    blend of a and b rigidly aligned to a."""
+    """argmin_q (1 - tau) W[a, q] + tau W[q, b] (paper eq. 24), 0 < tau < 1, started at the
+    rotation-aware blend of a and b (`initial_paths.rotation_blend`; far better than the vertex
+    blend between distant poses, whose limbs it shrinks), else at the vertex blend."""
     objective = ElasticAverageObjective(energy, undeformed=[(1 - tau, a)], deformed=[(tau, b)])
-    start = (1 - tau) * a + tau * align_rigidly(b, a, energy.topology.faces)
-    return minimize_single_shape(energy, objective, start, options)[0]
+    faces = energy.topology.faces
+    try:
+        start = rotation_blend(a, b, [tau], faces)[0]
+        if not np.isfinite(objective.value(start.ravel())):
+            raise SolverError("degenerate rotation-aware blend")
+        return minimize_single_shape(energy, objective, start, options)[0]
+    except SolverError:
+        start = (1 - tau) * a + tau * align_rigidly(b, a, faces)
+        return minimize_single_shape(energy, objective, start, options)[0]
 
 
 def elastic_average(
