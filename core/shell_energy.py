@@ -5,9 +5,7 @@ s is the undeformed shape, t the deformed one, both (M, 3) on one `Topology`.
 Membrane (per face f, undeformed area a_f, G_f = g_s(f)^{-1} g_t(f) with g the first fundamental form):
     W_mem = sum_f a_f * ( mu/2 tr G + lam/4 det G - (mu/2 + lam/4) log det G - mu - lam/4 )
 Bending (per interior edge e with faces f, f', signed dihedral angle theta):
-    W_bend = sum_e wrap(theta_t(e) - theta_s(e))^2 * |e_s|^2 / (a_s(f) + a_s(f'))
-(wrap to [-pi, pi]: a hinge folding past +-pi, the branch cut of the signed angle, turns the short
-way round, so W stays continuous there; GOAST does not wrap, which only matters for |dtheta| > pi)
+    W_bend = sum_e (theta_t(e) - theta_s(e))^2 * |e_s|^2 / (a_s(f) + a_s(f'))
 (Heeren et al. 2018, eq. 8; the bending weight has no factor 3, as in GOAST, so `eta` equals GOAST's
 `bendWeight`.)
 
@@ -71,7 +69,7 @@ def bending_element(xs, xt):
     area_sum = 0.5 * (
         jnp.linalg.norm(jnp.cross(e, xs[2] - xs[0])) + jnp.linalg.norm(jnp.cross(e, xs[3] - xs[0]))
     )
-    delta = _kernels.wrap_angle(dihedral_angle(xt) - dihedral_angle(xs))
+    delta = dihedral_angle(xt) - dihedral_angle(xs)
     return delta * delta * jnp.dot(e, e) / area_sum
 
 

@@ -16,7 +16,6 @@ from scipy.sparse.linalg import norm as spnorm
 from shellpga.core.errors import ParameterError
 from shellpga.core.mesh_io import load_mesh_set
 from shellpga.core.shell_energy import ShellEnergy
-from shellpga.core.topology import Topology
 
 # Test vectors (DESIGN.md; mu = lam = 1, eta = 1e-3; GOAST's value and an independent numpy one).
 W_01 = 3.3472197219e-2
@@ -569,32 +568,3 @@ def test_inverted_triangle_stays_finite(open_mesh):
     mem, bend = W.energy_parts(s, t)
     assert np.isfinite(mem) and np.isfinite(bend)
     assert bend > 100 * W.energy_parts(s, _deformed(s, np.random.default_rng(2), 1e-3))[1]
-
-
-def _hinge(angle):
-    """Two triangles on the edge (0, 1) along x, the wing 3 turned by `angle` about that edge."""
-    wing = np.array([0.5, -np.cos(angle), np.sin(angle)])
-    return np.array([[0.0, 0.0, 0.0], [1.0, 0.0, 0.0], [0.5, 1.0, 0.0], wing])
-
-
-def test_bending_is_continuous_across_a_full_fold():
-    """A hinge folding past +-pi (the branch cut of the signed dihedral angle) turns the short way
-    round: folding from pi - 0.05 to pi + 0.05 costs as much as from pi - 0.15 to pi - 0.05, not
-    the (2 pi)^2 jump of an unwrapped angle difference; derivatives stay exact there."""
-    topology = Topology.from_faces(np.array([[0, 1, 2], [1, 0, 3]]), 4)
-    W = ShellEnergy(topology, eta=1.0)
-    s = _hinge(np.pi - 0.05)
-    across = W.energy_parts(s, _hinge(np.pi + 0.05))[1]
-    same_side = W.energy_parts(_hinge(np.pi - 0.15), s)[1]
-    assert across == pytest.approx(same_side, rel=0.05)
-    assert across < 0.1
-    t = _hinge(np.pi + 0.05)
-    rng = np.random.default_rng(0)
-    directions = [rng.normal(size=t.shape) for _ in range(3)]
-    assert gradient_error(lambda x: W.energy(s, x), lambda x: W.grad2(s, x), t, directions) < 1e-6
-    assert gradient_error(lambda x: W.energy(x, t), lambda x: W.grad1(x, t), s, directions) < 1e-6
-    assert hessian_error(lambda x: W.grad2(s, x).ravel(), W.hess22(s, t), t, directions) < 1e-6
-    both = W.hessian22_sum_blocks(np.stack([s, s]), t, np.array([0.5, 0.5]))
-    np.testing.assert_allclose(
-        W.pattern.to_csr(both).toarray(), W.hess22(s, t).toarray(), atol=1e-12
-    )
