@@ -7,8 +7,6 @@ import sys
 import time
 from pathlib import Path
 
-import numpy as np
-
 MESH_SUFFIXES = (".ply", ".obj", ".off", ".stl")
 
 
@@ -142,35 +140,8 @@ def cmd_info(args) -> dict:
     }
 
 
-def principal_geodesic_point(model, j: int, t: float, options=None):
-    """The shape at parameter t on the j-th principal geodesic (p_-j, mean, p_j), t in [-1, 1] or
-    beyond: nodes at t = -1, 0, 1, eq. 24 between them, shooting outside. Solved on the coarse
-    mesh and prolonged; the stored (possibly fine-relaxed) shapes at the nodes themselves."""
-    from shellpga.core import Geodesic, NewtonOptions
-    from shellpga.core.build import coarse_energy, model_prolongation
-    from shellpga.core.errors import ParameterError
-
-    if not 1 <= j <= model.J:
-        raise ParameterError(f"variation index must lie in [1, {model.J}], got {j}")
-    if not np.isfinite(t):
-        raise ParameterError(f"t must be a finite number, got {t}")
-    for node, fine in (
-        (-1.0, model.reflections[j - 1]),
-        (0.0, model.mean),
-        (1.0, model.variations[j - 1]),
-    ):
-        if abs(t - node) < 1e-12:
-            return fine
-    nodes = np.stack(
-        [model.reflections_coarse[j - 1], model.mean_coarse, model.variations_coarse[j - 1]]
-    )
-    path = Geodesic(coarse_energy(model), nodes)
-    coarse = path.at((t + 1.0) / 2.0, options or NewtonOptions())
-    return model_prolongation(model)(coarse)
-
-
 def cmd_export(args) -> dict:
-    from shellpga.core import save_mesh
+    from shellpga.core import principal_geodesic_point, save_mesh
     from shellpga.core.errors import ParameterError
     from shellpga.core.model_file import load_model
 

@@ -4,7 +4,13 @@ Pure numerics (numpy, scipy, JAX, trimesh); usable from a notebook with no serve
 """
 
 from . import jax_config  # noqa: F401  (x64 and the compilation cache, before any kernel)
-from .build import BuildOptions, MultiresolutionMean, build_model, multiresolution_mean
+from .build import (
+    BuildOptions,
+    MultiresolutionMean,
+    build_model,
+    multiresolution_mean,
+    principal_geodesic_point,
+)
 from .decimation import Decimation, decimate_groupwise
 from .deformation_energy import DeformationEnergy
 from .elastic_average import ElasticAverageObjective, elastic_average
@@ -119,6 +125,7 @@ __all__ = [
     "load_model",
     "model_digest",
     "multiresolution_mean",
+    "principal_geodesic_point",
     "read_model_metadata",
     "relax_fine",
     "save_model",

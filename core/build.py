@@ -25,6 +25,7 @@ from .decimation import Decimation, decimate_groupwise
 from .errors import ParameterError
 from .executor import Executor, LocalExecutor
 from .frechet_mean import frechet_mean
+from .geodesic import Geodesic
 from .model import ShapeModel
 from .newton import NewtonOptions
 from .path_energy import path_energy
@@ -340,3 +341,28 @@ def coarse_energy(model: ShapeModel) -> ShellEnergy:
     return ShellEnergy(
         Topology.from_faces(model.coarse_faces, model.coarse_vertices), **model.energy_params
     )
+
+
+def principal_geodesic_point(
+    model: ShapeModel, j: int, t: float, options: NewtonOptions | None = None
+) -> np.ndarray:
+    """The shape at parameter t on the j-th principal geodesic (p_-j, mean, p_j), t in [-1, 1] or
+    beyond: nodes at t = -1, 0, 1, eq. 24 between them, shooting outside. Solved on the coarse
+    mesh and prolonged; the stored (possibly fine-relaxed) shapes at the nodes themselves."""
+    if not 1 <= j <= model.J:
+        raise ParameterError(f"variation index must lie in [1, {model.J}], got {j}")
+    if not np.isfinite(t):
+        raise ParameterError(f"t must be a finite number, got {t}")
+    for node, fine in (
+        (-1.0, model.reflections[j - 1]),
+        (0.0, model.mean),
+        (1.0, model.variations[j - 1]),
+    ):
+        if abs(t - node) < 1e-12:
+            return fine
+    nodes = np.stack(
+        [model.reflections_coarse[j - 1], model.mean_coarse, model.variations_coarse[j - 1]]
+    )
+    path = Geodesic(coarse_energy(model), nodes)
+    coarse = path.at((t + 1.0) / 2.0, options or NewtonOptions())
+    return model_prolongation(model)(coarse)

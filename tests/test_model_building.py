@@ -201,3 +201,21 @@ def test_J_from_a_variance_fraction():
     assert _choose_J(BuildOptions(), lam, 5) == 4  # min(10, n - 1)
     with pytest.raises(ParameterError, match="no variation"):
         _choose_J(BuildOptions(variance=0.5), np.zeros(5), 5)
+
+
+def test_principal_geodesic_points(model):
+    from shellpga.core import principal_geodesic_point
+
+    np.testing.assert_array_equal(principal_geodesic_point(model, 1, 1.0), model.variations[0])
+    np.testing.assert_array_equal(principal_geodesic_point(model, 2, -1.0), model.reflections[1])
+    np.testing.assert_array_equal(principal_geodesic_point(model, 2, 0.0), model.mean)
+    half = principal_geodesic_point(model, 1, 0.5)
+    # kept vertices: the coarse eq. 24 point between the mean and p_1, the rest prolonged
+    energy = coarse_energy(model)
+    assert energy.energy(model.mean_coarse, half[model.kept]) < energy.energy(
+        model.mean_coarse, model.variations_coarse[0]
+    )
+    with pytest.raises(ParameterError, match="variation index"):
+        principal_geodesic_point(model, 3, 0.5)
+    with pytest.raises(ParameterError, match="finite"):
+        principal_geodesic_point(model, 1, float("nan"))
