@@ -29,7 +29,7 @@ from .geodesic import Geodesic
 from .model import ShapeModel
 from .newton import NewtonOptions
 from .path_energy import path_energy
-from .pga import gram_matrix, principal_variations, spectrum
+from .pga import Spectrum, gram_matrix, principal_variations, spectrum
 from .prolongation import Prolongation, relax_fine
 from .shell_energy import DEFAULT_ETA, DEFAULT_LAM, DEFAULT_MU, ShellEnergy
 from .topology import Topology, check_vertices
@@ -102,12 +102,11 @@ def _choose_J(options: BuildOptions, eigenvalues: np.ndarray, n: int) -> int:
             raise ParameterError(f"J must be an integer in [1, {max(n - 1, 1)}], got {options.J}")
         return int(options.J)
     if options.variance is not None:
-        total = eigenvalues.sum()
-        if not total > 0:
+        if not eigenvalues.sum() > 0:
             raise ParameterError(
                 "the data has no variation (all shapes equal up to rigid motions?)"
             )
-        J = int(np.searchsorted(np.cumsum(eigenvalues) / total, options.variance - 1e-12) + 1)
+        J = Spectrum(eigenvalues, np.eye(eigenvalues.size)).modes_for(options.variance)
         return min(J, max(n - 1, 1))
     return min(10, max(n - 1, 1))
 
@@ -167,6 +166,11 @@ def multiresolution_mean(
     """Stages 1-2 (and the prolongation of the mean): decimate all shapes together, solve the
     Fréchet mean on the coarse mesh, prolong it to the input resolution."""
     shapes, topology = _check_shapes(shapes, faces)
+    return _multiresolution_mean(shapes, topology, options, executor, progress)
+
+
+def _multiresolution_mean(shapes, topology, options, executor, progress) -> MultiresolutionMean:
+    """`multiresolution_mean` on shapes already checked against `topology`."""
     M = shapes.shape[1]
     report = _reporter(progress)
     seconds: dict[str, float] = {}
@@ -181,7 +185,7 @@ def multiresolution_mean(
         progress=lambda done, total: report("decimation", done / max(total, 1)),
     )
     coarse = decimation.restrict(shapes)
-    coarse_topology = Topology.from_faces(decimation.faces, decimation.n_vertices)
+    coarse_topology = decimation.topology()
     energy = ShellEnergy(coarse_topology, mu=options.mu, lam=options.lam, eta=options.eta)
     seconds["decimation"] = time.perf_counter() - t0
 
@@ -224,7 +228,7 @@ def build_model(
     n = shapes.shape[0]
     executor = executor or LocalExecutor()
     report = _reporter(progress)
-    base = multiresolution_mean(shapes, topology.faces, options, executor, progress)
+    base = _multiresolution_mean(shapes, topology, options, executor, progress)
     decimation, energy, spider, prolong = (
         base.decimation,
         base.energy,

@@ -39,3 +39,34 @@ class DeformationEnergy(Protocol):
 
     def hessian_blocks(self, s, t, which: tuple[str, ...] = ("11", "12", "22")) -> tuple:
         """Block values (P, 3, 3) on `pattern` of W_,11, W_,12 (rows s), W_,22, as requested."""
+
+
+# --- sums over many undeformed shapes sharing one deformed shape (elastic averages, the mean) ---
+# An energy may provide batched versions (`ShellEnergy` does: one vertex chain rule for all i);
+# any other falls back to summing single terms, so the statistics work with every energy.
+
+
+def energy_sum(energy: DeformationEnergy, S, t, weights) -> float:
+    """sum_i a_i W[S_i, t]."""
+    if hasattr(energy, "energy_sum"):
+        return energy.energy_sum(S, t, weights)
+    T = np.broadcast_to(t, np.shape(S))
+    return float(np.asarray(weights) @ energy.energy_batch(S, T))
+
+
+def grad2_sum(energy: DeformationEnergy, S, t, weights) -> np.ndarray:
+    """sum_i a_i W_,2[S_i, t], (M, 3)."""
+    if hasattr(energy, "grad2_sum"):
+        return energy.grad2_sum(S, t, weights)
+    return sum(a * energy.grad2(s, t) for a, s in zip(weights, S, strict=True) if a)
+
+
+def hessian22_sum_blocks(energy: DeformationEnergy, S, t, weights) -> np.ndarray:
+    """Block values (P, 3, 3) of sum_i a_i W_,22[S_i, t] on `energy.pattern`."""
+    if hasattr(energy, "hessian22_sum_blocks"):
+        return energy.hessian22_sum_blocks(S, t, weights)
+    data = np.zeros((energy.pattern.n_blocks, 3, 3))
+    for a, s in zip(weights, S, strict=True):
+        if a:
+            data += a * energy.hessian_blocks(s, t, ("22",))[0]
+    return data

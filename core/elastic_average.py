@@ -12,7 +12,12 @@ from __future__ import annotations
 import numpy as np
 import scipy.sparse as sp
 
-from .deformation_energy import DeformationEnergy
+from .deformation_energy import (
+    DeformationEnergy,
+    energy_sum,
+    grad2_sum,
+    hessian22_sum_blocks,
+)
 from .errors import ParameterError, SolverError
 from .gauge import align_to_references, gauge_dofs
 from .initial_paths import rotation_blend
@@ -31,30 +36,19 @@ class ElasticAverageObjective:
         if not weights or min(weights) < 0 or not np.all(np.isfinite(weights)) or sum(weights) <= 0:
             raise ParameterError(f"weights must be finite, >= 0 and not all zero, got {weights}")
         self.shape = (self.undeformed or self.deformed)[0][1].shape
-        # Many undeformed shapes: one batched kernel sums them (every weight kept, zeros included,
-        # so the compiled kernel depends on n only).
-        self._batched = len(self.undeformed) > 1 and hasattr(energy, "hessian22_sum_blocks")
-        if self._batched:
-            self._S = np.stack([s for _, s in self.undeformed])
-            self._a = np.array([a for a, _ in self.undeformed])
+        self._S = np.stack([s for _, s in self.undeformed]) if self.undeformed else None
+        self._a = np.array([a for a, _ in self.undeformed])
 
     def value(self, x: np.ndarray) -> float:
         q = x.reshape(self.shape)
-        if self._batched:
-            first = self.energy.energy_sum(self._S, q, self._a)
-        else:
-            first = sum(a * self.energy.energy(s, q) for a, s in self.undeformed if a)
+        first = energy_sum(self.energy, self._S, q, self._a) if self.undeformed else 0.0
         return float(first + sum(b * self.energy.energy(q, t) for b, t in self.deformed if b))
 
     def gradient(self, x: np.ndarray) -> np.ndarray:
         q = x.reshape(self.shape)
-        if self._batched:
-            g = self.energy.grad2_sum(self._S, q, self._a)
-        else:
-            g = np.zeros(self.shape)
-            for a, s in self.undeformed:
-                if a:
-                    g += a * self.energy.grad2(s, q)
+        g = np.zeros(self.shape)
+        if self.undeformed:
+            g += grad2_sum(self.energy, self._S, q, self._a)
         for b, t in self.deformed:
             if b:
                 g += b * self.energy.grad1(q, t)
@@ -62,13 +56,9 @@ class ElasticAverageObjective:
 
     def hessian(self, x: np.ndarray) -> sp.spmatrix:
         q = x.reshape(self.shape)
-        if self._batched:
-            data = self.energy.hessian22_sum_blocks(self._S, q, self._a)
-        else:
-            data = np.zeros((self.energy.pattern.n_blocks, 3, 3))
-            for a, s in self.undeformed:
-                if a:
-                    data += a * self.energy.hessian_blocks(s, q, ("22",))[0]
+        data = np.zeros((self.energy.pattern.n_blocks, 3, 3))
+        if self.undeformed:
+            data += hessian22_sum_blocks(self.energy, self._S, q, self._a)
         for b, t in self.deformed:
             if b:
                 data += b * self.energy.hessian_blocks(q, t, ("11",))[0]

@@ -81,7 +81,6 @@ class ShapeModel:
     @property
     def compactness(self) -> np.ndarray:
         """Fraction of the variance captured by the first j modes, j = 1..n."""
-        total = self.eigenvalues.sum()
-        if total <= 0:
-            return np.zeros_like(self.eigenvalues)
-        return np.cumsum(self.eigenvalues) / total
+        from .pga import Spectrum  # pga pulls in the solvers; the model itself needs only numpy
+
+        return Spectrum(self.eigenvalues, self.eigenvectors).compactness

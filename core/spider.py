@@ -12,11 +12,11 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from .deformation_energy import DeformationEnergy
+from .deformation_energy import DeformationEnergy, grad2_sum
 from .elastic_average import ElasticAverageObjective, minimize_single_shape, weighted_midpoint
 from .errors import ConvergenceError
 from .geodesic import geodesic
-from .path_energy import euler_lagrange_residual, path_energy
+from .path_energy import euler_lagrange_residual
 
 
 @dataclass
@@ -44,21 +44,14 @@ class Spider:
     @property
     def functional(self) -> float:
         """sum_i w_i E[arm_i] (with unit weights and K = 1: sum_i W[s_i, mean])."""
-        return float(
-            sum(
-                w * path_energy(self.energy, a)
-                for w, a in zip(self.weights, self.arms, strict=True)
-            )
-        )
+        return spider_value(self.energy, self.arms, self.weights)
 
     @property
     def mean_residual(self) -> float:
         """|sum_i w_i W_,2[s^i_{K-1}, mean]| (eq. 25)."""
-        g = sum(
-            w * self.energy.grad2(a[-2], a[-1])
-            for w, a in zip(self.weights, self.arms, strict=True)
+        return float(
+            np.linalg.norm(grad2_sum(self.energy, self.arms[:, -2], self.mean, self.weights))
         )
-        return float(np.linalg.norm(g))
 
     @property
     def arm_residuals(self) -> np.ndarray:
@@ -84,7 +77,7 @@ def spider_residuals(energy, arms, weights):
     """Euler-Lagrange residuals of every arm (n, K-1, M, 3) (eq. 23) and of the mean (M, 3)
     (eq. 25, sum_i w_i W_,2[s^i_{K-1}, mean])."""
     arm = np.stack([euler_lagrange_residual(energy, a) for a in arms])
-    return arm, energy.grad2_sum(arms[:, -2], arms[0, -1], weights)
+    return arm, grad2_sum(energy, arms[:, -2], arms[0, -1], weights)
 
 
 def mean_update(energy, arms, weights, options) -> np.ndarray:

@@ -18,7 +18,7 @@ from dataclasses import dataclass, field
 import numpy as np
 import scipy.sparse as sp
 
-from .deformation_energy import DeformationEnergy
+from .deformation_energy import DeformationEnergy, grad2_sum, hessian22_sum_blocks
 from .errors import ConvergenceError, FactorizationError, ParameterError
 from .executor import Executor, LocalExecutor
 from .gauge import align_to_references, gauge_dofs, stacked_gauge_dofs
@@ -281,7 +281,7 @@ def schur_newton(
             lambda item: _arm_linearisation(energy, item[0], item[1]),
             list(zip(arms, weights, strict=True)),
         )
-        H_mean = pattern.to_csr(energy.hessian22_sum_blocks(arms[:, -2], arms[0, -1], K * weights))
+        H_mean = pattern.to_csr(hessian22_sum_blocks(energy, arms[:, -2], arms[0, -1], K * weights))
         rep.seconds_linearisation += time.perf_counter() - t0
         t0 = time.perf_counter()
         for blk, (H, _) in zip(arm_blocks, lin, strict=True):
@@ -455,7 +455,7 @@ def mean_newton(
     f = spider_value(energy, arms, weights)
     while True:
         el = np.stack([euler_lagrange_residual(energy, a) for a in arms])
-        gm = energy.grad2_sum(arms[:, -2], arms[0, -1], weights)
+        gm = grad2_sum(energy, arms[:, -2], arms[0, -1], weights)
         rep.arm_residual = float(np.linalg.norm(el.reshape(n, -1), axis=1).max())
         rep.mean_residual = float(np.linalg.norm(gm))
         spider.arms = arms
@@ -480,7 +480,7 @@ def mean_newton(
             lambda item: _arm_linearisation(energy, item[0], item[1]),
             list(zip(arms, weights, strict=True)),
         )
-        H_mean = pattern.to_csr(energy.hessian22_sum_blocks(arms[:, -2], arms[0, -1], K * weights))
+        H_mean = pattern.to_csr(hessian22_sum_blocks(energy, arms[:, -2], arms[0, -1], K * weights))
         for blk, (H, _) in zip(arm_blocks, lin, strict=True):
             blk.factorize(H)
         mean_block.factorize(H_mean)
