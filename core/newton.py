@@ -124,8 +124,13 @@ def newton_minimize(
             if np.isfinite(f_new) and f_new <= f + options.armijo * step * slope:
                 accepted = True
                 break
-            if np.isfinite(f_new) and abs(f_new - f) <= 1e-14 * max(abs(f), 1e-300):
-                # Energy differences are at round-off: judge the step by the gradient instead.
+            if (
+                np.isfinite(f_new)
+                and abs(f_new - f) <= 1e-12 * max(abs(f), 1e-300)
+                and abs(slope) <= 1e-10 * max(abs(f), 1e-300)
+            ):
+                # Energy differences are at round-off (a sum of many element terms carries a
+                # relative error of ~1e-13): judge the step by the gradient instead.
                 if np.linalg.norm(objective.gradient(x_new)) < gnorm:
                     accepted = True
                     break

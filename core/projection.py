@@ -1,0 +1,369 @@
+r"""Nonlinear projection onto a model's submanifold, and reconstruction from (alpha, rho).
+
+P[s] (paper section 5) in three steps, all on the model's coarse mesh:
+  scaling        s_loc = I(mean, s, rho)                                         (eq. 17)
+  local proj.    q = argmin_{q in C^J} W[s_loc, q],  q = q[alpha]                 (eqs. 18, 19)
+  rescaling      P[s] = I(mean, q, 1 / rho)                                       (eq. 20)
+and (alpha, rho), 2J + 1 numbers, name the result: `reconstruct(alpha, rho)` = P[s].
+
+Where this departs from the paper, and why (DESIGN.md, "Known pitfall"):
+- The scale. Eq. 17 takes rho = kappa min_j dist(mean, p_j) / dist(mean, s); on the cactus the
+  weakest variations lie so close to the mean that 1/rho reached 73-239 and the rescaling folded
+  triangles. Here rho starts at min(1, kappa max_j dist(mean, p_j) / dist(mean, s)) and is halved
+  while the local projection ends on the boundary of C^J (alpha_0 = 0): the largest scale, within
+  a factor 2, at which s_loc projects to an interior point, so the rescaling is as short as it can be.
+  dist is estimated by sqrt(W).
+- The local projection is solved to a stopping rule by Gauss-Newton on the canonical coordinates
+  beta (`polyhedron.py`): gradient from the adjoint equations 27-28, curvature
+  T^T W_,22[s_loc, q] T with T = dq/dbeta, Levenberg damping and an Armijo line search, projected
+  onto |beta|_1 <= 1.
+- The rescaling shoots in ceil((1/rho) / max_step) equal steps from the mean (the first step an
+  eq. 24 point between mean and q), each checked for folded triangles, halving the steps on failure.
+- The result is never worse than the mean: if W[s, P[s]] > W[s, mean] the projection returns the
+  mean (alpha = 0, rho = 1) and says so in its statistics.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from .elastic_average import weighted_midpoint
+from .errors import ConvergenceError, ParameterError, SolverError
+from .model_space import ModelSpace, as_model_space
+from .newton import NewtonOptions
+from .polyhedron import Polyhedron, alpha_from_coordinates, check_alpha, coordinates_from_alpha
+from .rigid import rigid_alignment
+from .shooting import shoot_forward
+from .topology import lumped_masses
+
+
+@dataclass(frozen=True)
+class ProjectionOptions:
+    """kappa: scale factor of eq. 17 (see the module docstring); max_iter, tol: Gauss-Newton on
+    beta, stopped when the predicted decrease falls below tol * W[s_loc, q]; max_step: longest
+    rescaling step in units of dist(mean, q); halvings: most reductions of rho; newton: the inner
+    solves (polyhedron points, scaling)."""
+
+    kappa: float = 0.5
+    max_iter: int = 50
+    tol: float = 1e-8
+    max_step: float = 1.0
+    halvings: int = 8
+    newton: NewtonOptions = NewtonOptions(tol=1e-9, max_iter=100)
+
+    def __post_init__(self):
+        for name in ("kappa", "tol", "max_step"):
+            value = getattr(self, name)
+            if not (np.isfinite(value) and value > 0):
+                raise ParameterError(f"{name} must be a positive number, got {value}")
+        if self.kappa > 1:
+            raise ParameterError(f"kappa must lie in (0, 1], got {self.kappa}")
+        if int(self.max_iter) != self.max_iter or self.max_iter < 1:
+            raise ParameterError(f"max_iter must be a positive integer, got {self.max_iter}")
+        if int(self.halvings) != self.halvings or self.halvings < 0:
+            raise ParameterError(f"halvings must be a non-negative integer, got {self.halvings}")
+
+
+@dataclass
+class LocalProjection:
+    """argmin over C^J of W[s_loc, q]: coordinates beta, weights alpha, the point q, and whether
+    the minimiser lies on the boundary |beta|_1 = 1 of the polyhedron."""
+
+    beta: np.ndarray
+    q: np.ndarray
+    energy: float
+    on_boundary: bool
+    iterations: int
+    converged: bool
+
+    @property
+    def alpha(self) -> np.ndarray:
+        return alpha_from_coordinates(self.beta)
+
+
+def project_l1_ball(v: np.ndarray, radius: float = 1.0) -> np.ndarray:
+    """Euclidean projection of v onto {|x|_1 <= radius} (sort-based, Duchi et al. 2008)."""
+    if np.abs(v).sum() <= radius:
+        return v.copy()
+    u = np.sort(np.abs(v))[::-1]
+    cs = np.cumsum(u)
+    k = np.arange(1, u.size + 1)
+    r = np.nonzero(u * k > cs - radius)[0][-1]
+    theta = (cs[r] - radius) / (r + 1.0)
+    return np.sign(v) * np.maximum(np.abs(v) - theta, 0.0)
+
+
+def local_projection(
+    poly: Polyhedron,
+    s_loc: np.ndarray,
+    beta0: np.ndarray | None = None,
+    q0: np.ndarray | None = None,
+    options: ProjectionOptions = ProjectionOptions(),
+) -> LocalProjection:
+    """argmin_{|beta|_1 <= 1} W[s_loc, q[alpha(beta)]] (eq. 18) by projected Gauss-Newton."""
+    energy, J = poly.energy, poly.J
+    beta = np.zeros(J) if beta0 is None else project_l1_ball(np.asarray(beta0, dtype=np.float64))
+    q, _ = poly.point(alpha_from_coordinates(beta), q0, options.newton)
+    f = energy.energy(s_loc, q)
+    damping, converged, it = 1e-6, False, 0
+    # A trial point far from q either converges in a few Newton steps from q or is backtracked.
+    trial_newton = dataclasses.replace(options.newton, max_iter=min(options.newton.max_iter, 25))
+    for it in range(1, options.max_iter + 1):
+        T = poly.tangents(beta, q).reshape(J, -1)
+        g_s = energy.grad2(s_loc, q).ravel()
+        H_s = energy.pattern.to_csr(energy.hessian_blocks(s_loc, q, ("22",))[0])
+        grad = T @ g_s
+        B = T @ (H_s @ T.T)
+        B = 0.5 * (B + B.T)
+        scale = max(float(np.max(np.diag(B))), 1e-300)
+        accepted = False
+        while damping < 1e8:
+            try:
+                d = np.linalg.solve(B + damping * scale * np.eye(J), -grad)
+            except np.linalg.LinAlgError:
+                damping *= 10.0
+                continue
+            target = project_l1_ball(beta + d)
+            d = target - beta
+            predicted = -(grad @ d + 0.5 * d @ B @ d)
+            if predicted <= options.tol * max(f, 1e-300):
+                converged = True
+                break
+            step = 1.0
+            while step > 1e-4:
+                trial = beta + step * d
+                try:
+                    q_new, _ = poly.point(alpha_from_coordinates(trial), q, trial_newton)
+                    f_new = energy.energy(s_loc, q_new)
+                except (ConvergenceError, SolverError):
+                    f_new = np.inf
+                if np.isfinite(f_new) and f_new <= f - 1e-4 * step * predicted:
+                    accepted = True
+                    break
+                step *= 0.5
+            if accepted:
+                break
+            damping *= 10.0
+        if converged or not accepted:
+            converged = converged or abs(f) < 1e-300
+            break
+        beta, q, f = trial, q_new, f_new
+        damping = max(damping / 10.0, 1e-9)
+    on_boundary = bool(np.abs(beta).sum() >= 1.0 - 1e-9)
+    if not converged and not on_boundary:
+        raise ConvergenceError(
+            f"local projection did not converge in {it} Gauss-Newton iterations "
+            f"(W[s_loc, q] = {f:.6e})"
+        )
+    return LocalProjection(beta, q, float(f), on_boundary, it, converged)
+
+
+def rescale(
+    energy, mean: np.ndarray, q: np.ndarray, t: float, options: ProjectionOptions = ProjectionOptions()
+) -> np.ndarray:
+    """I(mean, q, t), t >= 1, by geodesic shooting from the mean in equal steps of at most
+    `options.max_step` (in units of dist(mean, q)); steps are halved (twice) if one folds a
+    triangle or fails to converge."""
+    if t < 1.0:
+        raise ParameterError(f"rescaling factor 1/rho must be >= 1, got {t}")
+    if t - 1.0 < 1e-12:
+        return q
+    failure = None
+    for refine in (1, 2, 4):
+        steps = math.ceil(t / options.max_step * refine - 1e-9)
+        tau = t / steps
+        try:
+            first = q if abs(tau - 1.0) < 1e-12 else weighted_midpoint(
+                energy, mean, q, tau, options.newton
+            )
+            nodes = [mean, first]
+            for _ in range(steps - 1):
+                nodes.append(shoot_forward(energy, nodes[-2], nodes[-1])[0])
+            return nodes[-1]
+        except SolverError as exc:
+            failure = exc
+    raise SolverError(f"rescaling by 1/rho = {t:.4g} failed even in small steps: {failure}")
+
+
+def rigid_transform(source: np.ndarray, target: np.ndarray, faces: np.ndarray) -> np.ndarray:
+    """4x4 matrix of the mass-weighted rigid motion taking `source` onto `target`."""
+    R, b = rigid_alignment(source, target, lumped_masses(target, faces))
+    T = np.eye(4)
+    T[:3, :3], T[:3, 3] = R, b
+    return T
+
+
+def apply_rigid(T: np.ndarray, x: np.ndarray) -> np.ndarray:
+    return x @ T[:3, :3].T + T[:3, 3]
+
+
+@dataclass
+class Projection:
+    """P[s] and its name (alpha, rho).
+
+    mesh: P[s] in the model's frame, at the resolution of the input (fine, or coarse when a coarse
+    shape was given); rigid: the 4x4 motion placing it onto the input (`aligned_mesh`);
+    residual: W[s, P[s]] at that resolution; mean_residual: W[s, mean] there; coarse: P[s] on the
+    coarse mesh; local: q = P_loc[s_loc] on the coarse mesh; stats: iterations, timings, scale
+    halvings and a note when the projection fell back to the mean.
+    """
+
+    alpha: np.ndarray
+    rho: float
+    mesh: np.ndarray
+    rigid: np.ndarray
+    residual: float
+    mean_residual: float
+    coarse: np.ndarray
+    local: np.ndarray
+    stats: dict = field(default_factory=dict)
+
+    @property
+    def beta(self) -> np.ndarray:
+        return coordinates_from_alpha(self.alpha)
+
+    @property
+    def aligned_mesh(self) -> np.ndarray:
+        """P[s] rigidly placed onto the input shape."""
+        return apply_rigid(self.rigid, self.mesh)
+
+
+def _as_levels(space: ModelSpace, shape) -> tuple[np.ndarray, np.ndarray | None]:
+    """(coarse shape, fine shape or None) from a shape at either resolution."""
+    x = np.asarray(shape, dtype=np.float64)
+    if x.ndim == 2 and x.shape[0] == space.model.vertices:
+        fine = space.check_fine(x, name="shape to project")
+        return space.restrict(fine), fine if space.is_multiresolution else None
+    if x.ndim == 2 and x.shape[0] == space.model.coarse_vertices:
+        from .topology import check_vertices
+
+        return check_vertices(x, space.coarse_topology, name="coarse shape to project"), None
+    from .errors import TopologyMismatchError
+
+    raise TopologyMismatchError(
+        f"shape to project has shape {x.shape}; the model's meshes have {space.model.vertices} "
+        f"(input) or {space.model.coarse_vertices} (coarse) vertices"
+    )
+
+
+def project(
+    model,
+    shape: np.ndarray,
+    options: ProjectionOptions = ProjectionOptions(),
+    warm: Projection | None = None,
+) -> Projection:
+    """P[s] for a shape s at the model's input (or coarse) resolution; `warm`, a previous
+    projection of a similar shape, starts the scale and the local projection."""
+    space = as_model_space(model)
+    start = time.perf_counter()
+    s_coarse, s_fine = _as_levels(space, shape)
+    energy, poly = space.coarse_energy, space.coarse_polyhedron
+    mean = poly.mean
+    stats = {"halvings": 0, "iterations": 0, "fell_back_to_mean": False, "message": ""}
+    distance = math.sqrt(max(energy.energy(mean, s_coarse), 0.0))
+    if distance == 0.0:
+        beta, q, rho = np.zeros(space.J), mean, 1.0
+        local = None
+    else:
+        rho = min(1.0, options.kappa * float(space.corner_distances.max()) / distance)
+        beta0 = q0 = None
+        if warm is not None:
+            beta0 = warm.beta * min(rho / warm.rho, 1.0)
+            q0 = warm.local
+        t0 = time.perf_counter()
+        for halving in range(options.halvings + 1):
+            s_loc = s_coarse if rho == 1.0 else weighted_midpoint(
+                energy, mean, s_coarse, rho, options.newton
+            )
+            stats["seconds_scaling"] = stats.get("seconds_scaling", 0.0) + time.perf_counter() - t0
+            t0 = time.perf_counter()
+            local = local_projection(poly, s_loc, beta0, q0, options)
+            stats["seconds_local"] = stats.get("seconds_local", 0.0) + time.perf_counter() - t0
+            stats["iterations"] += local.iterations
+            t0 = time.perf_counter()
+            if not local.on_boundary or halving == options.halvings:
+                break
+            stats["halvings"] += 1
+            rho *= 0.5
+            beta0, q0 = 0.5 * local.beta, local.q
+        beta, q = local.beta, local.q
+        if local.on_boundary:
+            stats["message"] = "local projection on the boundary of the polyhedron at the smallest scale"
+    t0 = time.perf_counter()
+    try:
+        P = rescale(energy, mean, q, 1.0 / rho, options)
+        failure = None
+    except SolverError as exc:
+        P, failure = None, exc
+    stats["seconds_rescaling"] = time.perf_counter() - t0
+    mean_residual_coarse = energy.energy(s_coarse, mean)
+    residual_coarse = energy.energy(s_coarse, P) if P is not None else np.inf
+    if not residual_coarse <= mean_residual_coarse * (1.0 + 1e-12):
+        stats["fell_back_to_mean"] = True
+        stats["message"] = (
+            f"rescaling failed ({failure}); " if failure else
+            f"W[s, P[s]] = {residual_coarse:.6e} exceeded W[s, mean] = {mean_residual_coarse:.6e}; "
+        ) + "returned the mean (alpha = 0, rho = 1)"
+        beta, q, rho, P, residual_coarse = np.zeros(space.J), mean, 1.0, mean, mean_residual_coarse
+    alpha = alpha_from_coordinates(beta)
+    stats["residual_coarse"] = float(residual_coarse)
+    stats["mean_residual_coarse"] = float(mean_residual_coarse)
+    if s_fine is None:
+        mesh, residual, mean_residual, target = P, residual_coarse, mean_residual_coarse, s_coarse
+        faces = space.model.coarse_faces
+    else:
+        fine = space.fine_energy
+        mesh = space.prolong(P)
+        mean_fine = space.prolong(mean)
+        residual, mean_residual = fine.energy(s_fine, mesh), fine.energy(s_fine, mean_fine)
+        target, faces = s_fine, space.model.faces
+    stats["seconds"] = time.perf_counter() - start
+    return Projection(
+        alpha=alpha,
+        rho=float(rho),
+        mesh=mesh,
+        rigid=rigid_transform(mesh, target, faces),
+        residual=float(residual),
+        mean_residual=float(mean_residual),
+        coarse=P,
+        local=q,
+        stats=stats,
+    )
+
+
+def reconstruct(
+    model,
+    alpha,
+    rho: float,
+    level: str = "coarse",
+    options: ProjectionOptions = ProjectionOptions(),
+) -> np.ndarray:
+    """The mesh named by (alpha, rho): I(mean, q[alpha], 1 / rho), in the model's frame.
+
+    level 'coarse': solved on the coarse mesh (as `project` does), returned coarse; 'full': that
+    shape prolonged to the input resolution (what `project` returns for a full-resolution input);
+    'fine': the polyhedron point and the rescaling solved again on the input mesh, started from
+    the prolonged coarse solution (slower; more accurate where the prolongation's detail encoding
+    is not enough)."""
+    space = as_model_space(model)
+    alpha = check_alpha(alpha, space.J)
+    if not (np.isfinite(rho) and 0.0 < rho <= 1.0 + 1e-12):
+        raise ParameterError(f"rho must lie in (0, 1], got {rho}")
+    rho = min(float(rho), 1.0)
+    if level not in ("coarse", "full", "fine"):
+        raise ParameterError(f"level must be 'coarse', 'full' or 'fine', got {level!r}")
+    poly = space.coarse_polyhedron
+    q, _ = poly.point(alpha, None, options.newton)
+    P = rescale(space.coarse_energy, poly.mean, q, 1.0 / rho, options)
+    if level == "coarse":
+        return P
+    if level == "full" or not space.is_multiresolution:
+        return space.prolong(P)
+    fine = space.fine_polyhedron
+    q_fine, _ = fine.point(alpha, space.prolong(q), options.newton)
+    return rescale(space.fine_energy, fine.mean, q_fine, 1.0 / rho, options)
