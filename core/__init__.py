@@ -13,6 +13,7 @@ from .build import (
 )
 from .decimation import Decimation, decimate_groupwise
 from .deformation_energy import DeformationEnergy
+from .editing import Edit, edit
 from .elastic_average import ElasticAverageObjective, elastic_average
 from .errors import (
     ConvergenceError,
@@ -32,6 +33,7 @@ from .errors import (
     TopologyMismatchError,
 )
 from .executor import Executor, LocalExecutor
+from .fitting import FitOptions, Fitter, FrameFit, fit_markers
 from .frechet_mean import Spider, frechet_mean
 from .geodesic import (
     Geodesic,
@@ -46,9 +48,12 @@ from .initial_paths import linear_blend, nric_blend, rotation_blend
 from .mesh_io import Mesh, load_mesh, load_mesh_set, mesh_from_arrays, save_mesh
 from .model import FORMAT_VERSION, ShapeModel
 from .model_file import load_model, model_digest, read_model_metadata, save_model
+from .model_space import ModelSpace
 from .newton import NewtonOptions, NewtonReport, newton_minimize
 from .path_energy import PathObjective, euler_lagrange_residual, path_energy
 from .pga import PrincipalVariations, Spectrum, gram_matrix, principal_variations, spectrum
+from .polyhedron import Polyhedron
+from .projection import Projection, ProjectionOptions, project, reconstruct
 from .prolongation import Prolongation, relax_fine
 from .rigid import align_rigidly, rigid_alignment, rigid_constraint_matrix
 from .shell_energy import ShellEnergy
@@ -129,4 +134,16 @@ __all__ = [
     "read_model_metadata",
     "relax_fine",
     "save_model",
+    "Edit",
+    "FitOptions",
+    "Fitter",
+    "FrameFit",
+    "ModelSpace",
+    "Polyhedron",
+    "Projection",
+    "ProjectionOptions",
+    "edit",
+    "fit_markers",
+    "project",
+    "reconstruct",
 ]

@@ -16,6 +16,7 @@ from __future__ import annotations
 from functools import cached_property
 
 import numpy as np
+import scipy.sparse as sp
 
 from .build import model_decimation, model_prolongation
 from .decimation import Decimation
@@ -67,6 +68,17 @@ class ModelSpace:
     @cached_property
     def prolongation(self) -> Prolongation:
         return model_prolongation(self.model)
+
+    @cached_property
+    def linear_prolongation(self) -> sp.csr_matrix:
+        """(M, m) sparse: the prolongation without its detail offsets (a kept vertex is itself, a
+        removed one its attachment point, barycentric on a coarse face)."""
+        m, pro = self.model, self.prolongation
+        kept, removed = m.kept, pro.removed
+        rows = np.r_[kept, np.repeat(removed, 3)]
+        cols = np.r_[np.arange(kept.size), m.coarse_faces[pro.face].ravel()]
+        vals = np.r_[np.ones(kept.size), pro.bary.ravel()]
+        return sp.csr_matrix((vals, (rows, cols)), shape=(m.vertices, m.coarse_vertices))
 
     @property
     def is_multiresolution(self) -> bool:

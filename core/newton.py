@@ -152,6 +152,24 @@ def newton_minimize(
     return x, rep
 
 
+class PinnedObjective:
+    """f with some dofs pinned (handles, kept vertices): the gradient's pinned components
+    (reaction forces of the pins, which never vanish) are dropped, so that Newton's stopping rule
+    sees the free ones only."""
+
+    def __init__(self, objective: Objective, fixed: np.ndarray):
+        self.objective, self.fixed = objective, np.asarray(fixed, dtype=np.int64)
+
+    def value(self, x):
+        return self.objective.value(x)
+
+    def gradient(self, x):
+        return _free(self.objective.gradient(x), self.fixed)
+
+    def hessian(self, x):
+        return self.objective.hessian(x)
+
+
 def _free(g: np.ndarray, fixed: np.ndarray) -> np.ndarray:
     """The gradient in the free dofs (zero at the gauge dofs, which do not move)."""
     g = np.array(g, dtype=np.float64)

@@ -61,7 +61,9 @@ def check_alpha(alpha, J: int) -> np.ndarray:
     if a.min() < -1e-9:
         raise ParameterError(f"alpha must be >= 0, got min {a.min():.3g}")
     if a.sum() > 1.0 + 1e-9:
-        raise ParameterError(f"alpha must sum to at most 1 (the mean takes the rest), got {a.sum():.6g}")
+        raise ParameterError(
+            f"alpha must sum to at most 1 (the mean takes the rest), got {a.sum():.6g}"
+        )
     return np.clip(a, 0.0, None)
 
 

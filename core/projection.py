@@ -164,7 +164,11 @@ def local_projection(
 
 
 def rescale(
-    energy, mean: np.ndarray, q: np.ndarray, t: float, options: ProjectionOptions = ProjectionOptions()
+    energy,
+    mean: np.ndarray,
+    q: np.ndarray,
+    t: float,
+    options: ProjectionOptions = ProjectionOptions(),
 ) -> np.ndarray:
     """I(mean, q, t), t >= 1, by geodesic shooting from the mean in equal steps of at most
     `options.max_step` (in units of dist(mean, q)); steps are halved (twice) if one folds a
@@ -178,8 +182,10 @@ def rescale(
         steps = math.ceil(t / options.max_step * refine - 1e-9)
         tau = t / steps
         try:
-            first = q if abs(tau - 1.0) < 1e-12 else weighted_midpoint(
-                energy, mean, q, tau, options.newton
+            first = (
+                q
+                if abs(tau - 1.0) < 1e-12
+                else weighted_midpoint(energy, mean, q, tau, options.newton)
             )
             nodes = [mean, first]
             for _ in range(steps - 1):
@@ -277,8 +283,10 @@ def project(
             q0 = warm.local
         t0 = time.perf_counter()
         for halving in range(options.halvings + 1):
-            s_loc = s_coarse if rho == 1.0 else weighted_midpoint(
-                energy, mean, s_coarse, rho, options.newton
+            s_loc = (
+                s_coarse
+                if rho == 1.0
+                else weighted_midpoint(energy, mean, s_coarse, rho, options.newton)
             )
             stats["seconds_scaling"] = stats.get("seconds_scaling", 0.0) + time.perf_counter() - t0
             t0 = time.perf_counter()
@@ -293,7 +301,9 @@ def project(
             beta0, q0 = 0.5 * local.beta, local.q
         beta, q = local.beta, local.q
         if local.on_boundary:
-            stats["message"] = "local projection on the boundary of the polyhedron at the smallest scale"
+            stats["message"] = (
+                "local projection on the boundary of the polyhedron at the smallest scale"
+            )
     t0 = time.perf_counter()
     try:
         P = rescale(energy, mean, q, 1.0 / rho, options)
@@ -306,8 +316,9 @@ def project(
     if not residual_coarse <= mean_residual_coarse * (1.0 + 1e-12):
         stats["fell_back_to_mean"] = True
         stats["message"] = (
-            f"rescaling failed ({failure}); " if failure else
-            f"W[s, P[s]] = {residual_coarse:.6e} exceeded W[s, mean] = {mean_residual_coarse:.6e}; "
+            f"rescaling failed ({failure}); "
+            if failure
+            else f"W[s, P[s]] = {residual_coarse:.6e} exceeded W[s, mean] = {mean_residual_coarse:.6e}; "
         ) + "returned the mean (alpha = 0, rho = 1)"
         beta, q, rho, P, residual_coarse = np.zeros(space.J), mean, 1.0, mean, mean_residual_coarse
     alpha = alpha_from_coordinates(beta)

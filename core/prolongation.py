@@ -29,7 +29,7 @@ from .decimation import Decimation
 from .deformation_energy import DeformationEnergy
 from .elastic_average import ElasticAverageObjective
 from .errors import MeshError, ParameterError
-from .newton import NewtonOptions, newton_minimize
+from .newton import NewtonOptions, PinnedObjective, newton_minimize
 
 #: Coarse faces (nearest by centroid) searched for each fine vertex's closest point.
 _CANDIDATES = 24
@@ -168,25 +168,6 @@ def kept_dofs(kept: np.ndarray) -> np.ndarray:
     return (3 * kept[:, None] + np.arange(3)).ravel()
 
 
-class _PinnedObjective:
-    """f restricted to the free dofs: the gradient's fixed components (reaction forces of the
-    pins, which never vanish) are dropped, so Newton's stopping rule sees the free ones only."""
-
-    def __init__(self, objective, fixed: np.ndarray):
-        self.objective, self.fixed = objective, fixed
-
-    def value(self, x):
-        return self.objective.value(x)
-
-    def gradient(self, x):
-        g = np.array(self.objective.gradient(x), dtype=np.float64)
-        g[self.fixed] = 0.0
-        return g
-
-    def hessian(self, x):
-        return self.objective.hessian(x)
-
-
 def relax_fine(
     energy: DeformationEnergy,
     reference: np.ndarray,
@@ -218,7 +199,7 @@ def relax_fine(
     if kept.size < 3 or kept.min() < 0 or kept.max() >= M:
         raise ParameterError(f"relax_fine: need at least 3 kept vertex ids in [0, {M})")
     fixed = kept_dofs(kept)
-    objective = _PinnedObjective(ElasticAverageObjective(energy, undeformed=undeformed), fixed)
+    objective = PinnedObjective(ElasticAverageObjective(energy, undeformed=undeformed), fixed)
     x, report = newton_minimize(objective, x0.ravel(), fixed, options)
     x = x.reshape(M, 3)
     return (x, report) if return_report else x

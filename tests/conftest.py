@@ -115,3 +115,37 @@ def tube_family(*bends_twists):
     faces = tube_faces(*TUBE_SIZE)
     shapes = np.stack([tube_vertices(*TUBE_SIZE, bend=b, twist=t) for b, t in bends_twists])
     return ShellEnergy(Topology.from_faces(faces, shapes.shape[1])), shapes
+
+
+# --- one small built model, shared by the tests of everything that uses a model -----------------
+
+#: The training tubes (bend, twist) of `tube_model`; `HELD_OUT_TUBE` is a pose it has not seen.
+MODEL_TUBES = ((0.0, 0.0), (1.0, 0.4), (0.5, -0.3), (1.4, -0.2), (0.3, 0.6))
+HELD_OUT_TUBE = (0.8, 0.1)
+MODEL_COARSE = 120
+
+
+@pytest.fixture(scope="session")
+def tube_model():
+    """A K = 2, J = 2 model of the five `MODEL_TUBES`, solved on 120 coarse vertices; its build
+    progress is recorded in stats["_progress"] (not saved)."""
+    from shellpga.core import BuildOptions, build_model
+
+    energy, shapes = tube_family(*MODEL_TUBES)
+    stages = []
+    built = build_model(
+        shapes,
+        energy.topology.faces,
+        BuildOptions(K=2, J=2, coarse_vertices=MODEL_COARSE, name="tubes"),
+        progress=lambda stage, fraction: stages.append((stage, fraction)),
+    )
+    built.stats["_progress"] = stages
+    return built
+
+
+@pytest.fixture(scope="session")
+def tube_space(tube_model):
+    """The `ModelSpace` of `tube_model` (energies and maps cached across tests)."""
+    from shellpga.core import ModelSpace
+
+    return ModelSpace(tube_model)

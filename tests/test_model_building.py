@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from conftest import tube_family
+from conftest import MODEL_COARSE, MODEL_TUBES, tube_family
 from shellpga.core import (
     BuildOptions,
     ParameterError,
@@ -22,9 +22,9 @@ from shellpga.core.build import coarse_energy, model_prolongation
 from shellpga.core.rigid import random_rigid_motion
 
 #: Five tubes of `TUBE_SIZE` (192 vertices) and one coarse size for every build here, so that the
-#: builds share compiled kernels.
-BENDS_TWISTS = ((0.0, 0.0), (1.0, 0.4), (0.5, -0.3), (1.4, -0.2), (0.3, 0.6))
-COARSE = 120
+#: builds share compiled kernels (the model itself is conftest's session-wide `tube_model`).
+BENDS_TWISTS = MODEL_TUBES
+COARSE = MODEL_COARSE
 
 
 @pytest.fixture(scope="module")
@@ -33,17 +33,8 @@ def tubes():
 
 
 @pytest.fixture(scope="module")
-def model(tubes):
-    energy, shapes = tubes
-    stages = []
-    built = build_model(
-        shapes,
-        energy.topology.faces,
-        BuildOptions(K=2, J=2, coarse_vertices=COARSE, name="tubes"),
-        progress=lambda stage, fraction: stages.append((stage, fraction)),
-    )
-    built.stats["_progress"] = stages  # for the progress test only; not saved
-    return built
+def model(tube_model):
+    return tube_model
 
 
 def test_build_solves_every_stage(model, tubes):
