@@ -70,3 +70,23 @@ class ModelFileError(ShellPGAError, ValueError):
 
 class ModelVersionError(ModelFileError):
     """A model file was written in a format version this release does not read."""
+
+
+class MarkerError(ShellPGAError, ValueError):
+    """A marker layout (where markers sit on the mesh) is malformed or does not fit the mesh."""
+
+
+class MarkerFileError(MarkerError):
+    """A file of recorded marker frames cannot be read (format, truncation, shape, labels)."""
+
+
+class SequenceError(ShellPGAError, ValueError):
+    """A fitted motion sequence is inconsistent (shapes, non-finite values, bad metadata)."""
+
+
+class SequenceFileError(SequenceError):
+    """A sequence file cannot be read: not a sequence file, truncated, or corrupted."""
+
+
+class SequenceVersionError(SequenceFileError):
+    """A sequence file was written in a format version this release does not read."""
