@@ -21,6 +21,8 @@ from .errors import (
     EmptyMeshError,
     FactorizationError,
     IsolatedVertexError,
+    MarkerError,
+    MarkerFileError,
     MeshError,
     MeshFormatError,
     ModelFileError,
@@ -28,6 +30,9 @@ from .errors import (
     NonFiniteError,
     NonManifoldError,
     ParameterError,
+    SequenceError,
+    SequenceFileError,
+    SequenceVersionError,
     ShellPGAError,
     SolverError,
     TopologyMismatchError,
@@ -45,6 +50,8 @@ from .geodesic import (
     reflect,
 )
 from .initial_paths import linear_blend, nric_blend, rotation_blend
+from .marker_io import MarkerFrames, load_marker_frames
+from .markers import MarkerLayout, match_labels
 from .mesh_io import Mesh, load_mesh, load_mesh_set, mesh_from_arrays, save_mesh
 from .model import FORMAT_VERSION, ShapeModel
 from .model_file import load_model, model_digest, read_model_metadata, save_model
@@ -56,6 +63,7 @@ from .polyhedron import Polyhedron
 from .projection import Projection, ProjectionOptions, project, reconstruct
 from .prolongation import Prolongation, relax_fine
 from .rigid import align_rigidly, rigid_alignment, rigid_constraint_matrix
+from .sequence import FittedSequence, FrameRecord, load_sequence, save_sequence
 from .shell_energy import ShellEnergy
 from .shooting import shoot_backward, shoot_forward
 from .topology import Topology, check_vertices, face_areas, lumped_masses
@@ -146,4 +154,17 @@ __all__ = [
     "fit_markers",
     "project",
     "reconstruct",
+    "FittedSequence",
+    "FrameRecord",
+    "MarkerError",
+    "MarkerFileError",
+    "MarkerFrames",
+    "MarkerLayout",
+    "SequenceError",
+    "SequenceFileError",
+    "SequenceVersionError",
+    "load_marker_frames",
+    "load_sequence",
+    "match_labels",
+    "save_sequence",
 ]
