@@ -365,6 +365,8 @@ def load_marker_frames(
     if labels is not None and len(labels) != xyz.shape[1]:
         raise MarkerFileError(f"{name}: {len(labels)} labels for {xyz.shape[1]} markers")
     if names is not None:
+        if isinstance(names, (str, bytes)):
+            raise MarkerFileError(f"names must be a list of labels, got the string {names!r}")
         names = [str(s) for s in names]
         if labels is None:
             raise MarkerFileError(

@@ -223,7 +223,12 @@ class MarkerLayout:
 
     @classmethod
     def from_json(cls, source) -> MarkerLayout:
-        """A layout from its JSON form: a dict (parsed JSON) or the path of a JSON file."""
+        """A layout from its JSON form: a dict (parsed JSON) or the path of a JSON file.
+
+        A `MarkerLayout` is returned as it is (so callers may accept either).
+        """
+        if isinstance(source, MarkerLayout):
+            return source
         if isinstance(source, (str, os.PathLike)):
             path = Path(source)
             try:

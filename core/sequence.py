@@ -481,9 +481,9 @@ def _metadata(path: Path, zf: zipfile.ZipFile) -> dict:
     if type(version) is not int:
         raise SequenceFileError(f"{path}: format_version is {version!r}, not an integer")
     if version != SEQUENCE_FORMAT_VERSION:
-        hint = "newer" if version > SEQUENCE_FORMAT_VERSION else "older"
+        hint = "a newer" if version > SEQUENCE_FORMAT_VERSION else "an older"
         raise SequenceVersionError(
-            f"{path}: sequence file has format version {version} (written by a {hint} shellpga); "
+            f"{path}: sequence file has format version {version} (written by {hint} shellpga); "
             f"this release (shellpga {_shellpga_version()}) reads version {SEQUENCE_FORMAT_VERSION}"
         )
     missing = [k for k in _REQUIRED if k not in meta]
