@@ -105,6 +105,10 @@ class ModelSpace:
         mean = np.broadcast_to(poly.mean, poly.corners.shape)
         return np.sqrt(np.maximum(self.coarse_energy.energy_batch(mean, poly.corners), 0.0))
 
+    def rescale_step(self, options) -> float:
+        """Longest rescaling step (sqrt(W) units): options.max_step times the model's scale."""
+        return options.max_step * float(self.corner_distances.max())
+
     def check_fine(self, vertices, name: str = "mesh") -> np.ndarray:
         """A shape at the input resolution (M, 3), validated against the model's topology."""
         return check_vertices(vertices, self.fine_topology, name=name)

@@ -9,16 +9,19 @@ and (alpha, rho), 2J + 1 numbers, name the result: `reconstruct(alpha, rho)` = P
 Where this departs from the paper, and why (DESIGN.md, "Known pitfall"):
 - The scale. Eq. 17 takes rho = kappa min_j dist(mean, p_j) / dist(mean, s); on the cactus the
   weakest variations lie so close to the mean that 1/rho reached 73-239 and the rescaling folded
-  triangles. Here rho starts at min(1, kappa max_j dist(mean, p_j) / dist(mean, s)) and is halved
-  while the local projection ends on the boundary of C^J (alpha_0 = 0): the largest scale, within
-  a factor 2, at which s_loc projects to an interior point, so the rescaling is as short as it can be.
-  dist is estimated by sqrt(W).
+  triangles. Here rho starts at min(1, kappa max_j dist(mean, p_j) / dist(mean, s)), kappa = 1 by
+  default (C^J lies within max_j dist(mean, p_j) of the mean, so a farther s_loc cannot project to
+  an interior point), and is reduced while the local projection ends on the boundary of C^J
+  (alpha_0 = 0), each time by the factor that brings the Gauss-Newton model's unconstrained
+  minimiser to |beta|_1 = 0.8: about the largest scale at which s_loc projects to an interior
+  point, so that the rescaling is as short as it can be. dist is estimated by sqrt(W).
 - The local projection is solved to a stopping rule by Gauss-Newton on the canonical coordinates
   beta (`polyhedron.py`): gradient from the adjoint equations 27-28, curvature
   T^T W_,22[s_loc, q] T with T = dq/dbeta, Levenberg damping and an Armijo line search, projected
   onto |beta|_1 <= 1.
-- The rescaling shoots in ceil((1/rho) / max_step) equal steps from the mean (the first step an
-  eq. 24 point between mean and q), each checked for folded triangles, halving the steps on failure.
+- The rescaling shoots from the mean in equal steps no longer than the model's own scale
+  max_k dist(mean, p_k) (the first node an eq. 24 point between mean and q), each checked for
+  folded triangles, halving the steps on failure.
 - The result is never worse than the mean: if W[s, P[s]] > W[s, mean] the projection returns the
   mean (alpha = 0, rho = 1) and says so in its statistics.
 """
@@ -37,8 +40,8 @@ from .errors import ConvergenceError, ParameterError, SolverError
 from .model_space import ModelSpace, as_model_space
 from .newton import NewtonOptions
 from .polyhedron import Polyhedron, alpha_from_coordinates, check_alpha, coordinates_from_alpha
-from .rigid import rigid_alignment
-from .shooting import shoot_forward
+from .rigid import align_rigidly, rigid_alignment
+from .shooting import shoot_forward, shoot_fraction
 from .topology import lumped_masses
 
 
@@ -46,14 +49,15 @@ from .topology import lumped_masses
 class ProjectionOptions:
     """kappa: scale factor of eq. 17 (see the module docstring); max_iter, tol: Gauss-Newton on
     beta, stopped when the predicted decrease falls below tol * W[s_loc, q]; max_step: longest
-    rescaling step in units of dist(mean, q); halvings: most reductions of rho; newton: the inner
+    rescaling step in units of the model's scale max_k dist(mean, p_k); scale_reductions: most
+    reductions of rho; newton: the inner
     solves (polyhedron points, scaling)."""
 
-    kappa: float = 0.5
+    kappa: float = 1.0
     max_iter: int = 50
     tol: float = 1e-8
     max_step: float = 1.0
-    halvings: int = 8
+    scale_reductions: int = 8
     newton: NewtonOptions = NewtonOptions(tol=1e-9, max_iter=100)
 
     def __post_init__(self):
@@ -65,14 +69,18 @@ class ProjectionOptions:
             raise ParameterError(f"kappa must lie in (0, 1], got {self.kappa}")
         if int(self.max_iter) != self.max_iter or self.max_iter < 1:
             raise ParameterError(f"max_iter must be a positive integer, got {self.max_iter}")
-        if int(self.halvings) != self.halvings or self.halvings < 0:
-            raise ParameterError(f"halvings must be a non-negative integer, got {self.halvings}")
+        if int(self.scale_reductions) != self.scale_reductions or self.scale_reductions < 0:
+            raise ParameterError(
+                f"scale_reductions must be a non-negative integer, got {self.scale_reductions}"
+            )
 
 
 @dataclass
 class LocalProjection:
     """argmin over C^J of W[s_loc, q]: coordinates beta, weights alpha, the point q, and whether
-    the minimiser lies on the boundary |beta|_1 = 1 of the polyhedron."""
+    the minimiser lies on the boundary |beta|_1 = 1 of the polyhedron; unconstrained_l1 is
+    |beta|_1 of the last Gauss-Newton model's unconstrained minimiser (how far outside C^J the
+    best point would lie: `project` shrinks rho by it)."""
 
     beta: np.ndarray
     q: np.ndarray
@@ -80,6 +88,7 @@ class LocalProjection:
     on_boundary: bool
     iterations: int
     converged: bool
+    unconstrained_l1: float = float("nan")
 
     @property
     def alpha(self) -> np.ndarray:
@@ -110,7 +119,7 @@ def local_projection(
     beta = np.zeros(J) if beta0 is None else project_l1_ball(np.asarray(beta0, dtype=np.float64))
     q, _ = poly.point(alpha_from_coordinates(beta), q0, options.newton)
     f = energy.energy(s_loc, q)
-    damping, converged, it = 1e-6, False, 0
+    damping, converged, it, unconstrained = 1e-6, False, 0, float("nan")
     # A trial point far from q either converges in a few Newton steps from q or is backtracked.
     trial_newton = dataclasses.replace(options.newton, max_iter=min(options.newton.max_iter, 25))
     for it in range(1, options.max_iter + 1):
@@ -121,6 +130,10 @@ def local_projection(
         B = T @ (H_s @ T.T)
         B = 0.5 * (B + B.T)
         scale = max(float(np.max(np.diag(B))), 1e-300)
+        try:
+            unconstrained = float(np.abs(beta + np.linalg.solve(B, -grad)).sum())
+        except np.linalg.LinAlgError:
+            unconstrained = float("inf")
         accepted = False
         while damping < 1e8:
             try:
@@ -160,7 +173,7 @@ def local_projection(
             f"local projection did not converge in {it} Gauss-Newton iterations "
             f"(W[s_loc, q] = {f:.6e})"
         )
-    return LocalProjection(beta, q, float(f), on_boundary, it, converged)
+    return LocalProjection(beta, q, float(f), on_boundary, it, converged, unconstrained)
 
 
 def rescale(
@@ -168,29 +181,37 @@ def rescale(
     mean: np.ndarray,
     q: np.ndarray,
     t: float,
+    step_length: float,
     options: ProjectionOptions = ProjectionOptions(),
 ) -> np.ndarray:
-    """I(mean, q, t), t >= 1, by geodesic shooting from the mean in equal steps of at most
-    `options.max_step` (in units of dist(mean, q)); steps are halved (twice) if one folds a
-    triangle or fails to converge."""
+    """I(mean, q, t), t >= 1, by geodesic shooting from the mean in N equal steps of length at
+    most `step_length` (in sqrt(W) units), N = ceil(t dist(mean, q) / step_length): the first
+    node y_1 = I(mean, q, h), h = t / N (an eq. 24 point if h < 1, a fractional shooting step
+    from q if h > 1), then N - 1 shooting steps from (mean, y_1). The steps are halved (twice) if
+    one folds a triangle or fails to converge. The result is rigidly placed onto the mean (the
+    model frame)."""
     if t < 1.0:
         raise ParameterError(f"rescaling factor 1/rho must be >= 1, got {t}")
+    faces = energy.topology.faces
+    q = align_rigidly(q, mean, faces)  # the model frame: every result placed onto the mean
     if t - 1.0 < 1e-12:
         return q
+    length = t * math.sqrt(max(energy.energy(mean, q), 0.0))
     failure = None
     for refine in (1, 2, 4):
-        steps = math.ceil(t / options.max_step * refine - 1e-9)
-        tau = t / steps
+        steps = max(1, math.ceil(length / step_length * refine - 1e-6))
+        h = t / steps
         try:
-            first = (
-                q
-                if abs(tau - 1.0) < 1e-12
-                else weighted_midpoint(energy, mean, q, tau, options.newton)
-            )
+            if abs(h - 1.0) < 1e-12:
+                first = q
+            elif h < 1.0:
+                first = weighted_midpoint(energy, mean, q, h, options.newton)
+            else:
+                first = shoot_fraction(energy, mean, q, h - 1.0)[0]
             nodes = [mean, first]
             for _ in range(steps - 1):
                 nodes.append(shoot_forward(energy, nodes[-2], nodes[-1])[0])
-            return nodes[-1]
+            return align_rigidly(nodes[-1], mean, faces)
         except SolverError as exc:
             failure = exc
     raise SolverError(f"rescaling by 1/rho = {t:.4g} failed even in small steps: {failure}")
@@ -270,7 +291,7 @@ def project(
     s_coarse, s_fine = _as_levels(space, shape)
     energy, poly = space.coarse_energy, space.coarse_polyhedron
     mean = poly.mean
-    stats = {"halvings": 0, "iterations": 0, "fell_back_to_mean": False, "message": ""}
+    stats = {"scale_reductions": 0, "iterations": 0, "fell_back_to_mean": False, "message": ""}
     distance = math.sqrt(max(energy.energy(mean, s_coarse), 0.0))
     if distance == 0.0:
         beta, q, rho = np.zeros(space.J), mean, 1.0
@@ -282,7 +303,7 @@ def project(
             beta0 = warm.beta * min(rho / warm.rho, 1.0)
             q0 = warm.local
         t0 = time.perf_counter()
-        for halving in range(options.halvings + 1):
+        for reduction in range(options.scale_reductions + 1):
             s_loc = (
                 s_coarse
                 if rho == 1.0
@@ -294,11 +315,15 @@ def project(
             stats["seconds_local"] = stats.get("seconds_local", 0.0) + time.perf_counter() - t0
             stats["iterations"] += local.iterations
             t0 = time.perf_counter()
-            if not local.on_boundary or halving == options.halvings:
+            if not local.on_boundary or reduction == options.scale_reductions:
                 break
-            stats["halvings"] += 1
-            rho *= 0.5
-            beta0, q0 = 0.5 * local.beta, local.q
+            stats["scale_reductions"] += 1
+            # beta grows about linearly with rho: aim at |beta|_1 = 0.8 (at least halve when
+            # the estimate is unusable, at most shrink by 0.9 so the loop makes progress).
+            b = local.unconstrained_l1
+            factor = float(np.clip(0.8 / b, 0.05, 0.9)) if np.isfinite(b) and b > 0 else 0.5
+            rho *= factor
+            beta0, q0 = factor * local.beta, local.q
         beta, q = local.beta, local.q
         if local.on_boundary:
             stats["message"] = (
@@ -306,7 +331,7 @@ def project(
             )
     t0 = time.perf_counter()
     try:
-        P = rescale(energy, mean, q, 1.0 / rho, options)
+        P = rescale(energy, mean, q, 1.0 / rho, space.rescale_step(options), options)
         failure = None
     except SolverError as exc:
         P, failure = None, exc
@@ -370,11 +395,13 @@ def reconstruct(
         raise ParameterError(f"level must be 'coarse', 'full' or 'fine', got {level!r}")
     poly = space.coarse_polyhedron
     q, _ = poly.point(alpha, None, options.newton)
-    P = rescale(space.coarse_energy, poly.mean, q, 1.0 / rho, options)
+    P = rescale(space.coarse_energy, poly.mean, q, 1.0 / rho, space.rescale_step(options), options)
     if level == "coarse":
         return P
     if level == "full" or not space.is_multiresolution:
         return space.prolong(P)
     fine = space.fine_polyhedron
     q_fine, _ = fine.point(alpha, space.prolong(q), options.newton)
-    return rescale(space.fine_energy, fine.mean, q_fine, 1.0 / rho, options)
+    return rescale(
+        space.fine_energy, fine.mean, q_fine, 1.0 / rho, space.rescale_step(options), options
+    )

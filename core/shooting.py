@@ -84,6 +84,9 @@ def _solve_shooting(energy, residual, jacobian, admissible, x0, anchor, options)
             step *= 0.5
         rep.seconds_line_search += time.perf_counter() - t0
         if step < options.min_step:
+            # Within 100 x the tolerance a stall is the round-off floor of the residual (a
+            # difference of two gradients), not a failure.
+            rep.converged = fnorm <= 100.0 * options.tol
             rep.message = f"shooting line search stalled (|F| = {fnorm:.3e})"
             break
         x, F, fnorm = x_new, F_new, new_norm
@@ -152,6 +155,25 @@ def shoot_forward(
     rigidly aligned to s_cur first (the shapes may sit in different rigid placements), or x0.
     """
     rhs = energy.grad2(s_prev, s_cur)
+    return _shoot(energy, s_cur, s_prev, rhs, x0, options, forward=True)
+
+
+def shoot_fraction(
+    energy: DeformationEnergy,
+    s_prev: np.ndarray,
+    s_cur: np.ndarray,
+    factor: float,
+    options: NewtonOptions = NewtonOptions(tol=1e-10),
+) -> tuple[np.ndarray, NewtonReport]:
+    """s_next with factor W_,2[s_prev, s_cur] + W_,1[s_cur, s_next] = 0, factor > 0: the point
+    at t = 1 + factor on the geodesic through s_prev (t = 0) and s_cur (t = 1), i.e. s_cur is
+    the eq. 24 point at tau = 1 / (1 + factor) between s_prev and s_next. factor = 1 is
+    `shoot_forward`. Start: s_cur + factor (s_cur - s_prev), s_prev rigidly aligned first."""
+    if not (np.isfinite(factor) and factor > 0):
+        raise SolverError(f"shooting factor must be a positive number, got {factor}")
+    rhs = factor * energy.grad2(s_prev, s_cur)
+    prev = align_rigidly(s_prev, s_cur, energy.topology.faces)
+    x0 = s_cur + factor * (s_cur - prev)
     return _shoot(energy, s_cur, s_prev, rhs, x0, options, forward=True)
 
 

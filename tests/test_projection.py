@@ -1,0 +1,197 @@
+"""Projection onto a model's submanifold and reconstruction from (alpha, rho) (paper section 5),
+on conftest's five-tube model (K = 2, J = 2, 192 input and 120 coarse vertices)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from conftest import HELD_OUT_TUBE, MODEL_TUBES, tube_family
+from shellpga.core import (
+    NonFiniteError,
+    ParameterError,
+    ProjectionOptions,
+    TopologyMismatchError,
+    project,
+    reconstruct,
+)
+from shellpga.core.polyhedron import alpha_from_coordinates, check_alpha, coordinates_from_alpha
+from shellpga.core.projection import local_projection, project_l1_ball
+from shellpga.core.rigid import random_rigid_motion
+
+
+@pytest.fixture(scope="module")
+def held_out():
+    return tube_family(HELD_OUT_TUBE)[1][0]
+
+
+def test_canonical_coordinates_round_trip():
+    beta = np.array([0.3, -0.2, 0.0])
+    alpha = alpha_from_coordinates(beta)
+    # order (-J..-1, 1..J): p_-3, p_-2, p_-1, p_1, p_2, p_3
+    np.testing.assert_array_equal(alpha, [0.0, 0.2, 0.0, 0.3, 0.0, 0.0])
+    np.testing.assert_array_equal(coordinates_from_alpha(alpha), beta)
+    with pytest.raises(ParameterError, match="sum to at most 1"):
+        check_alpha([0.6, 0.6], 1)
+    with pytest.raises(ParameterError, match=">= 0"):
+        check_alpha([-0.1, 0.2], 1)
+    with pytest.raises(ParameterError, match="2J = 4"):
+        check_alpha([0.1, 0.2], 2)
+
+
+def test_l1_ball_projection():
+    rng = np.random.default_rng(1)
+    for _ in range(20):
+        v = rng.normal(size=5)
+        p = project_l1_ball(v)
+        assert np.abs(p).sum() <= 1 + 1e-12
+        # optimality: no point of the ball is closer (random feasible points)
+        for _ in range(20):
+            w = rng.normal(size=5)
+            w /= max(np.abs(w).sum(), 1.0)
+            assert np.linalg.norm(v - p) <= np.linalg.norm(v - w) + 1e-12
+
+
+def test_mean_projects_to_the_mean(tube_space):
+    model = tube_space.model
+    mean = tube_space.prolong(model.mean_coarse)
+    p = project(tube_space, mean)
+    np.testing.assert_array_equal(p.alpha, np.zeros(4))
+    assert p.rho == 1.0
+    np.testing.assert_allclose(p.mesh, mean, atol=1e-12)
+    assert p.residual == pytest.approx(0.0, abs=1e-20)
+
+
+def test_adjoint_gradient_matches_finite_differences(tube_space):
+    """dW[s, q(beta)]/dbeta from the adjoint equations (27-28) against central differences."""
+    poly, energy = tube_space.coarse_polyhedron, tube_space.coarse_energy
+    s = tube_family(HELD_OUT_TUBE)[1][0][tube_space.model.kept]
+    beta = np.array([0.25, -0.15])
+    opts = ProjectionOptions().newton
+    q, _ = poly.point(alpha_from_coordinates(beta), None, opts)
+    T = poly.tangents(beta, q).reshape(2, -1)
+    grad = T @ energy.grad2(s, q).ravel()
+    h = 1e-5
+    fd = np.zeros(2)
+    for j in range(2):
+        e = np.zeros(2)
+        e[j] = h
+        qp, _ = poly.point(alpha_from_coordinates(beta + e), q, opts)
+        qm, _ = poly.point(alpha_from_coordinates(beta - e), q, opts)
+        fd[j] = (energy.energy(s, qp) - energy.energy(s, qm)) / (2 * h)
+    np.testing.assert_allclose(grad, fd, rtol=1e-5)
+    # the tangents themselves: dq/dbeta up to a rigid motion (compare after alignment)
+    qp, _ = poly.point(alpha_from_coordinates(beta + [h, 0]), q, opts)
+    qm, _ = poly.point(alpha_from_coordinates(beta - [h, 0]), q, opts)
+    from shellpga.core import align_rigidly
+
+    faces = tube_space.model.coarse_faces
+    dq = (align_rigidly(qp, q, faces) - align_rigidly(qm, q, faces)) / (2 * h)
+    from shellpga.core.gauge import rigid_fields
+
+    R = rigid_fields(q)
+    resid = dq.ravel() - T[0]
+    resid -= R @ np.linalg.lstsq(R, resid, rcond=None)[0]  # modulo infinitesimal rigid motions
+    assert np.linalg.norm(resid) <= 1e-4 * np.linalg.norm(T[0])
+
+
+@pytest.mark.parametrize("alpha", [[0.0, 0.3, 0.0, 0.2], [0.25, 0.0, 0.1, 0.0]])
+def test_shape_made_on_the_model_projects_back(tube_space, alpha):
+    """rho = 1 (a shape inside the scale the projection picks): alpha, rho and mesh recovered."""
+    alpha = np.array(alpha)
+    x = reconstruct(tube_space, alpha, 1.0, level="full")
+    p = project(tube_space, x)
+    assert p.rho == 1.0
+    np.testing.assert_allclose(p.alpha, alpha, atol=2e-4)
+    np.testing.assert_allclose(p.aligned_mesh, x, atol=1e-4)
+    assert p.residual <= 1e-6 * p.mean_residual
+    # reconstruct reproduces the projection from its (alpha, rho)
+    again = reconstruct(tube_space, p.alpha, p.rho, level="full")
+    np.testing.assert_allclose(again, p.mesh, atol=1e-6)
+
+
+def test_opposite_corners_cancel_to_canonical_weights(tube_space):
+    """p_-2 and p_2 together are about the mean: the projection names the point with one of
+    each pair (alpha_-2 = 0.25 - 0.1, alpha_2 = 0), the canonical weights."""
+    x = reconstruct(tube_space, [0.25, 0.0, 0.0, 0.1], 1.0, level="full")
+    p = project(tube_space, x)
+    np.testing.assert_allclose(p.alpha, [0.15, 0.0, 0.0, 0.0], atol=5e-4)
+    assert p.residual <= 1e-4 * p.mean_residual
+
+
+def test_extrapolated_shape_projects_back(tube_space):
+    """rho < 1: the mesh is recovered; its name is the projection's own scale (alpha / rho is
+    about the same point of the tangent polyhedron)."""
+    alpha, rho = np.array([0.0, 0.3, 0.0, 0.2]), 0.6
+    x = reconstruct(tube_space, alpha, rho, level="full")
+    p = project(tube_space, x)
+    assert p.residual <= 1e-4 * p.mean_residual
+    np.testing.assert_allclose(p.aligned_mesh, x, atol=2e-3)
+    np.testing.assert_allclose(p.alpha / p.rho, alpha / rho, atol=0.05)
+    np.testing.assert_allclose(
+        reconstruct(tube_space, p.alpha, p.rho, level="full"), p.mesh, atol=1e-6
+    )
+
+
+def test_projection_is_rigid_invariant(tube_space, held_out):
+    p = project(tube_space, held_out)
+    R, b = random_rigid_motion(np.random.default_rng(3), scale=2.0)
+    q = project(tube_space, held_out @ R.T + b)
+    np.testing.assert_allclose(q.alpha, p.alpha, atol=1e-6)
+    assert q.rho == pytest.approx(p.rho, abs=1e-9)
+    assert q.residual == pytest.approx(p.residual, rel=1e-6)
+    np.testing.assert_allclose(q.aligned_mesh, p.aligned_mesh @ R.T + b, atol=1e-6)
+
+
+def test_projection_is_never_worse_than_the_mean(tube_space, held_out):
+    training = tube_family(*MODEL_TUBES)[1]
+    for s in [held_out, *training]:
+        p = project(tube_space, s)
+        assert p.residual <= p.mean_residual
+        assert p.stats["residual_coarse"] < 0.5 * p.stats["mean_residual_coarse"]
+        assert 0.0 < p.rho <= 1.0 and np.all(p.alpha >= 0) and p.alpha.sum() <= 1.0
+
+
+def test_local_projection_reports_the_boundary(tube_space):
+    """A shape 2.5 times farther out than p_-1: unscaled (rho = 1) it projects onto the boundary
+    |beta|_1 = 1 of C^J, which is what makes `project` shrink rho."""
+    far = reconstruct(tube_space, [0.0, 1.0, 0.0, 0.0], 0.4, level="coarse")
+    loc = local_projection(tube_space.coarse_polyhedron, far)
+    assert loc.on_boundary
+    assert np.abs(loc.beta).sum() == pytest.approx(1.0, abs=1e-9)
+    p = project(tube_space, far)
+    assert p.rho < 1.0 and p.alpha.sum() < 1.0
+    assert p.residual <= 1e-3 * p.mean_residual
+
+
+def test_reconstruct_levels(tube_space):
+    alpha, rho = np.array([0.1, 0.0, 0.2, 0.0]), 0.8
+    coarse = reconstruct(tube_space, alpha, rho, level="coarse")
+    full = reconstruct(tube_space, alpha, rho, level="full")
+    fine = reconstruct(tube_space, alpha, rho, level="fine")
+    model = tube_space.model
+    assert coarse.shape == (model.coarse_vertices, 3) and full.shape == (model.vertices, 3)
+    np.testing.assert_array_equal(full[model.kept], coarse)
+    from shellpga.core import align_rigidly
+
+    # the fine-level solve moves the shape by much less than its size
+    diff = align_rigidly(fine, full, model.faces) - full
+    assert np.sqrt(np.mean(np.sum(diff**2, 1))) < 0.05 * np.ptp(full, axis=0).max()
+
+
+def test_bad_input_is_rejected(tube_space, held_out):
+    with pytest.raises(TopologyMismatchError, match="vertices"):
+        project(tube_space, held_out[:-1])
+    bad = held_out.copy()
+    bad[5, 1] = np.nan
+    with pytest.raises(NonFiniteError):
+        project(tube_space, bad)
+    with pytest.raises(ParameterError, match="rho"):
+        reconstruct(tube_space, np.zeros(4), 0.0)
+    with pytest.raises(ParameterError, match="rho"):
+        reconstruct(tube_space, np.zeros(4), 1.5)
+    with pytest.raises(ParameterError, match="alpha"):
+        reconstruct(tube_space, [0.7, 0.7, 0.0, 0.0], 1.0)
+    with pytest.raises(ParameterError, match="level"):
+        reconstruct(tube_space, np.zeros(4), 1.0, level="medium")
+    with pytest.raises(ParameterError, match="kappa"):
+        ProjectionOptions(kappa=0.0)
