@@ -28,10 +28,11 @@ import numpy as np
 import scipy.sparse as sp
 
 from .anchored_shape import AnchoredObjective, relax_anchored
-from .errors import ParameterError
+from .errors import MarkerError, ParameterError, SequenceError
 from .model_space import ModelSpace, as_model_space
 from .newton import NewtonOptions
-from .projection import Projection, ProjectionOptions, apply_rigid, project
+from .projection import Projection, ProjectionOptions, apply_rigid, project, reconstruct
+from .sequence import FittedSequence
 from .rigid import rigid_alignment
 
 
@@ -97,15 +98,28 @@ def marker_matrix(layout, space: ModelSpace) -> sp.csr_matrix:
     return sp.csr_matrix(layout.matrix(m.vertices, m.faces))
 
 
-def check_markers(markers, L: int) -> np.ndarray:
-    """One frame of markers as (L, 3) float64; a clear error for a wrong shape or NaN/inf."""
+def check_markers(markers, L: int, allow_missing: bool = False) -> tuple[np.ndarray, np.ndarray]:
+    """One frame of markers as (L, 3) float64 and the mask of the markers present. NaN rows are
+    missing samples: an error unless `allow_missing` (recorded files have gaps); inf is always
+    an error."""
     x = np.asarray(markers, dtype=np.float64)
     if x.shape != (L, 3):
-        raise ParameterError(f"a frame must hold {L} markers as an ({L}, 3) array, got {x.shape}")
-    bad = np.flatnonzero(~np.all(np.isfinite(x), axis=1))
-    if bad.size:
-        raise ParameterError(f"marker {bad[0]} of the frame is NaN or inf ({bad.size} in all)")
-    return x
+        raise MarkerError(f"a frame must hold {L} markers as an ({L}, 3) array, got {x.shape}")
+    if np.any(np.isinf(x)):
+        raise MarkerError(f"marker {np.flatnonzero(np.isinf(x).any(1))[0]} of the frame is inf")
+    present = np.all(np.isfinite(x), axis=1)
+    if not allow_missing and not present.all():
+        bad = np.flatnonzero(~present)
+        raise MarkerError(f"marker {bad[0]} of the frame is NaN ({bad.size} in all)")
+    return x, present
+
+
+def _check_spread(points: np.ndarray, what: str) -> None:
+    sv = np.linalg.svd(points - points.mean(0), compute_uv=False) if len(points) >= 3 else None
+    if sv is None or sv[1] <= 1e-9 * max(sv[0], 1e-300):
+        raise MarkerError(
+            f"{what}: at least 3 markers not on one line are needed (they fix the rigid motion)"
+        )
 
 
 class Fitter:
@@ -131,56 +145,52 @@ class Fitter:
         self.reset()
 
     def _check_placement(self):
-        X = self.B_fine @ self.space.model.mean
-        sv = np.linalg.svd(X - X.mean(0), compute_uv=False) if self.L >= 3 else np.zeros(3)
-        if self.L < 3 or sv[1] <= 1e-9 * max(sv[0], 1e-300):
-            raise ParameterError(
-                "markers must be at least 3 points not on one line (they fix the rigid motion)"
-            )
+        _check_spread(self.B_fine @ self.space.model.mean, "marker layout")
 
     def reset(self) -> None:
         """Forget the last frame: the next one starts cold."""
         self._last: tuple[np.ndarray, np.ndarray, Projection] | None = None
 
-    def _offsets(self, s: np.ndarray) -> np.ndarray:
-        if not self._coarse:
-            return np.zeros((self.L, 3))
-        return self.B_fine @ self.space.prolong(s) - self.B @ s
-
     def _fine(self, level_shape: np.ndarray) -> np.ndarray:
         return self.space.prolong(level_shape) if self._coarse else level_shape
 
-    def fit(self, markers) -> FrameFit:
-        """Fit one frame (L, 3); warm-started from the previous frame unless `reset`."""
+    def fit(self, markers, allow_missing: bool = False) -> FrameFit:
+        """Fit one frame (L, 3); warm-started from the previous frame unless `reset`. With
+        `allow_missing`, NaN markers (gaps in a recording) are left out of this frame."""
         start = time.perf_counter()
-        x = check_markers(markers, self.L)
+        x, present = check_markers(markers, self.L, allow_missing)
+        B, B_fine = self.B, self.B_fine
+        if not present.all():
+            _check_spread(x[present], "markers present in this frame")
+            B, B_fine, x = B[present], B_fine[present], x[present]
         opt = self.options
+
+        def offsets(s):
+            return B_fine @ self.space.prolong(s) - B @ s if self._coarse else 0.0
+
         if self._last is None:
-            o = self._offsets(self.mean)
-            R, b = rigid_alignment(self.B @ self.mean + o, x)
+            R, b = rigid_alignment(B @ self.mean + offsets(self.mean), x)
             s = p = self.mean @ R.T + b
-            warm = None
+            proj = None
         else:
-            s, p, warm = self._last
-        history, proj = [], warm
-        for rounds in range(1, opt.max_rounds + 1):
-            objective = AnchoredObjective(self.energy, p, opt.gamma, self.B, self._offsets(s), x)
+            s, p, proj = self._last
+        history = []
+        for rounds in range(1, opt.max_rounds + 1):  # noqa: B007 (rounds is reported)
+            objective = AnchoredObjective(self.energy, p, opt.gamma, B, offsets(s), x)
             s, _ = relax_anchored(objective, s, options=opt.newton)
             proj = project(self.space, s, opt.projection, warm=proj)
             p = proj.aligned_mesh
-            misfit = objective.misfit(s)
-            history.append(float(np.sum(misfit**2)) + opt.gamma * proj.residual)
+            history.append(float(np.sum(objective.misfit(s) ** 2)) + opt.gamma * proj.residual)
             if len(history) > 1 and abs(history[-2] - history[-1]) <= opt.tol * history[-1]:
                 break
         self._last = (s, p, proj)
         fit_rms = float(np.sqrt(np.mean(np.sum(objective.misfit(s) ** 2, axis=1))))
-        rigid = proj.rigid
-        mesh = apply_rigid(rigid, self._fine(proj.mesh))
-        marker_rms = float(np.sqrt(np.mean(np.sum((self.B_fine @ mesh - x) ** 2, axis=1))))
-        frame = FrameFit(
+        mesh = apply_rigid(proj.rigid, self._fine(proj.mesh))
+        marker_rms = float(np.sqrt(np.mean(np.sum((B_fine @ mesh - x) ** 2, axis=1))))
+        return FrameFit(
             alpha=proj.alpha,
             rho=proj.rho,
-            rigid=rigid,
+            rigid=proj.rigid,
             marker_rms=marker_rms,
             fit_rms=fit_rms,
             fit_residual=proj.residual,
@@ -190,7 +200,48 @@ class Fitter:
             mesh=mesh,
             projection=proj,
         )
-        return frame
+
+    def new_sequence(self) -> FittedSequence:
+        """An empty compressed sequence for this fitter's model, layout and options."""
+        opt = self.options
+        return FittedSequence(
+            model_id=self.space.digest,
+            model_name=self.space.model.name,
+            layout=self.layout,
+            gamma=opt.gamma,
+            resolution=opt.level,
+            options={"max_rounds": opt.max_rounds, "tol": opt.tol, "kappa": opt.projection.kappa},
+        )
+
+    def fit_frames(
+        self, frames, allow_missing: bool = False, progress=None, sequence=None
+    ) -> FittedSequence:
+        """Fit every frame of (F, L, 3) in order, warm-started, into a `FittedSequence`
+        (appended to `sequence` when given); progress(done, total) after each frame."""
+        frames = np.asarray(frames, dtype=np.float64)
+        if frames.ndim != 3:
+            raise MarkerError(f"marker frames must be (frames, L, 3), got shape {frames.shape}")
+        seq = self.new_sequence() if sequence is None else sequence
+        for k, markers in enumerate(frames):
+            f = self.fit(markers, allow_missing)
+            seq.append(f.alpha, f.rho, f.rigid, f.marker_rms, f.fit_residual, f.seconds)
+            if progress is not None:
+                progress(k + 1, frames.shape[0])
+        return seq
+
+
+def reconstruct_frame(model, sequence: FittedSequence, k: int, level: str = "full") -> np.ndarray:
+    """The mesh of frame k of a compressed sequence, placed on that frame's markers: the
+    reconstruction of its (alpha, rho) moved by its rigid motion ('full': input resolution)."""
+    space = as_model_space(model)
+    if sequence.model_id != space.digest:
+        raise SequenceError(
+            f"the sequence was fitted to model {sequence.model_id[:12]}, not {space.digest[:12]}"
+        )
+    if not 0 <= int(k) < sequence.frames:
+        raise ParameterError(f"frame {k} is out of range: the sequence has {sequence.frames}")
+    x = reconstruct(space, sequence.alpha[k], float(sequence.rho[k]), level=level)
+    return apply_rigid(sequence.rigid[k], x)
 
 
 def fit_markers(model, layout, markers, options: FitOptions = FitOptions()) -> FrameFit:

@@ -46,6 +46,13 @@ class ModelSpace:
         return self.model.J
 
     @cached_property
+    def digest(self) -> str:
+        """The model's content digest (`model_file.model_digest`): its id in files and servers."""
+        from .model_file import model_digest
+
+        return model_digest(self.model)
+
+    @cached_property
     def coarse_topology(self) -> Topology:
         return Topology.from_faces(self.model.coarse_faces, self.model.coarse_vertices)
 
