@@ -82,7 +82,9 @@ def smooth_displacement(faces: np.ndarray, x: np.ndarray, ids: np.ndarray, targe
     d[ids] = targets - x[ids]
     rhs = -(Q[free][:, ids] @ d[ids])
     d[free] = spla.splu((Q[free][:, free] + 1e-12 * sp.eye(free.size)).tocsc()).solve(rhs)
-    return x + d
+    out = x + d
+    out[ids] = targets  # exactly, not up to the round-off of x + (targets - x)
+    return out
 
 
 @dataclass
