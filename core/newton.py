@@ -9,7 +9,10 @@ triangle is refused.
 
 from __future__ import annotations
 
+import hashlib
+import threading
 import time
+from collections import OrderedDict
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Protocol
@@ -113,7 +116,7 @@ def newton_minimize(
         H = objective.hessian(x).tocsr()
         rep.seconds_assembly += time.perf_counter() - t0
         if system is None:
-            system = ReducedSystem(H, fixed, options.backend)
+            system = ReducedSystem(H, fixed, options.backend, shared=True)
         dx, tau = _regularised_step(system, H, g, tau, rep)
         t0 = time.perf_counter()
         slope = float(g @ dx)
@@ -184,7 +187,9 @@ class ReducedSystem:
     value; the stored pattern never changes, so the symbolic factorisation is done once.
     """
 
-    def __init__(self, H: sp.csr_matrix, fixed: np.ndarray, backend: str | None):
+    def __init__(
+        self, H: sp.csr_matrix, fixed: np.ndarray, backend: str | None, shared: bool = False
+    ):
         n = H.shape[0]
         is_fixed = np.zeros(n, dtype=bool)
         is_fixed[fixed] = True
@@ -197,7 +202,11 @@ class ReducedSystem:
         self.killed = np.flatnonzero(is_fixed[rows] | is_fixed[self.indices])
         self.fixed_diagonal = np.flatnonzero(diagonal & is_fixed[rows])
         self.fixed = fixed
-        self.solver = SPDSolver(H, backend, check_symmetric=False)
+        # shared: the thread's solver for this pattern (`_pattern_solver`), for callers that use
+        # each factor before the next factorisation; holders of several factors need their own.
+        self.solver = (
+            _pattern_solver(H, backend) if shared else SPDSolver(H, backend, check_symmetric=False)
+        )
 
     def matrix(self, H: sp.csr_matrix, tau: float) -> sp.csr_matrix:
         data = np.array(H.data, dtype=np.float64)
@@ -207,6 +216,29 @@ class ReducedSystem:
         if tau:
             data[self.diagonal] += tau * scale
         return sp.csr_matrix((data, self.indices, self.indptr), shape=H.shape)
+
+
+_SOLVERS = threading.local()
+
+
+def _pattern_solver(H: sp.csr_matrix, backend: str | None) -> SPDSolver:
+    """An `SPDSolver` for H's sparsity pattern, reused across the Newton solves of one thread
+    (its symbolic analysis costs as much as a few numeric factorisations on a 1000-vertex mesh,
+    and projections and fits run many short solves on one pattern). Per thread, because a solver
+    holds one numeric factor at a time."""
+    cache = getattr(_SOLVERS, "cache", None)
+    if cache is None:
+        cache = _SOLVERS.cache = OrderedDict()
+    digest = hashlib.blake2b(H.indptr.tobytes(), digest_size=16)
+    digest.update(H.indices.tobytes())
+    key = (H.shape, H.nnz, backend, digest.digest())
+    solver = cache.pop(key, None)
+    if solver is None:
+        solver = SPDSolver(H, backend, check_symmetric=False)
+    cache[key] = solver
+    while len(cache) > 8:
+        cache.popitem(last=False)
+    return solver
 
 
 def _regularised_step(system: ReducedSystem, H, g, tau, rep):

@@ -112,7 +112,7 @@ class Polyhedron:
         w = self.weights(alpha_from_coordinates(beta))
         H = energy.pattern.to_csr(hessian22_sum_blocks(energy, self.shapes, q, w))
         fixed = gauge_dofs(q)
-        system = ReducedSystem(H, fixed, None)
+        system = ReducedSystem(H, fixed, None, shared=True)
         try:
             factor = system.solver.factorize(system.matrix(H, 0.0))
         except FactorizationError as exc:

@@ -113,8 +113,12 @@ def local_projection(
     beta0: np.ndarray | None = None,
     q0: np.ndarray | None = None,
     options: ProjectionOptions = ProjectionOptions(),
+    stop_at_boundary: bool = False,
 ) -> LocalProjection:
-    """argmin_{|beta|_1 <= 1} W[s_loc, q[alpha(beta)]] (eq. 18) by projected Gauss-Newton."""
+    """argmin_{|beta|_1 <= 1} W[s_loc, q[alpha(beta)]] (eq. 18) by projected Gauss-Newton.
+
+    stop_at_boundary: return as soon as an iterate is on |beta|_1 = 1 with the unconstrained
+    minimiser beyond it (the caller will shrink the scale and solve again anyway)."""
     energy, J = poly.energy, poly.J
     beta = np.zeros(J) if beta0 is None else project_l1_ball(np.asarray(beta0, dtype=np.float64))
     q, _ = poly.point(alpha_from_coordinates(beta), q0, options.newton)
@@ -167,6 +171,8 @@ def local_projection(
             break
         beta, q, f = trial, q_new, f_new
         damping = max(damping / 10.0, 1e-9)
+        if stop_at_boundary and np.abs(beta).sum() >= 1.0 - 1e-9 and unconstrained > 1.0:
+            break
     on_boundary = bool(np.abs(beta).sum() >= 1.0 - 1e-9)
     if not converged and not on_boundary:
         raise ConvergenceError(
@@ -311,11 +317,12 @@ def project(
             )
             stats["seconds_scaling"] = stats.get("seconds_scaling", 0.0) + time.perf_counter() - t0
             t0 = time.perf_counter()
-            local = local_projection(poly, s_loc, beta0, q0, options)
+            last_try = reduction == options.scale_reductions
+            local = local_projection(poly, s_loc, beta0, q0, options, not last_try)
             stats["seconds_local"] = stats.get("seconds_local", 0.0) + time.perf_counter() - t0
             stats["iterations"] += local.iterations
             t0 = time.perf_counter()
-            if not local.on_boundary or reduction == options.scale_reductions:
+            if not local.on_boundary or last_try:
                 break
             stats["scale_reductions"] += 1
             # beta grows about linearly with rho: aim at |beta|_1 = 0.8 (at least halve when
