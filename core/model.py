@@ -84,3 +84,22 @@ class ShapeModel:
         from .pga import Spectrum  # pga pulls in the solvers; the model itself needs only numpy
 
         return Spectrum(self.eigenvalues, self.eigenvectors).compactness
+
+
+def truncated(model: ShapeModel, J: int) -> ShapeModel:
+    """The model with its first J principal variations only (1 <= J <= model.J): the first
+    modes do not depend on how many are kept, so one build serves every smaller J."""
+    import dataclasses
+
+    if int(J) != J or not 1 <= J <= model.J:
+        from .errors import ParameterError
+
+        raise ParameterError(f"J must be an integer in [1, {model.J}], got {J}")
+    return dataclasses.replace(
+        model,
+        variations_coarse=model.variations_coarse[:J],
+        reflections_coarse=model.reflections_coarse[:J],
+        variations=model.variations[:J],
+        reflections=model.reflections[:J],
+        name=f"{model.name}-J{J}",
+    )

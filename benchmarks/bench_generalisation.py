@@ -1,0 +1,162 @@
+"""Leave-one-out generalisation on the cactus (the paper's Fig. 9) against linear PCA.
+
+    .venv/bin/python benchmarks/bench_generalisation.py [--n 15] [--leave-out 0,1,...] [--K 4]
+        [--coarse 1000] [--models DIR] [--json]
+
+For every left-out pose i: a model of the other n-1 poses (K, J = n-2 modes, coarse vertices) is
+built once (or read from --models DIR when a build of the same setting is there; new builds are
+written there), and for J = 1 .. n-2 the left-out pose is projected onto its first J modes
+(`core.model.truncated`). Reported per J, averaged over the left-out poses:
+  - mean vertex error of P[s] after rigid alignment, in % of the bounding-box diagonal, and the
+    energy W[s, P[s]] (input resolution);
+  - the same for linear PCA at the same J: the n-1 poses Procrustes-aligned to their mean,
+    principal components of the vertex coordinates, the left-out pose aligned to the PCA mean
+    and projected orthogonally;
+  - the mean's error, and projection times.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+
+from _data import data_file  # noqa: E402
+from shellpga.core import (  # noqa: E402
+    BuildOptions,
+    ModelSpace,
+    ShellEnergy,
+    Topology,
+    align_rigidly,
+    build_model,
+    load_mesh_set,
+    load_model,
+    project,
+    save_model,
+)
+from shellpga.core.model import truncated  # noqa: E402
+
+
+def vertex_error(x, target, faces, diagonal):
+    """Mean vertex distance after rigid alignment, % of the bounding-box diagonal."""
+    aligned = align_rigidly(x, target, faces)
+    return 100.0 * float(np.mean(np.linalg.norm(aligned - target, axis=1))) / diagonal
+
+
+def pca_reconstruction(train, faces, s, J, rounds=5):
+    """Linear PCA baseline: generalised Procrustes of `train`, J components, s projected."""
+    mean = train[0]
+    for _ in range(rounds):
+        aligned = np.stack([align_rigidly(x, mean, faces) for x in train])
+        mean = aligned.mean(0)
+    X = (aligned - mean).reshape(len(train), -1)
+    _, _, vt = np.linalg.svd(X, full_matrices=False)
+    basis = vt[:J]
+    y = (align_rigidly(s, mean, faces) - mean).ravel()
+    return mean + (basis.T @ (basis @ y)).reshape(mean.shape)
+
+
+def main():
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
+    p.add_argument("--n", type=int, default=15)
+    p.add_argument("--leave-out", default=None, help="comma-separated poses (default: all)")
+    p.add_argument("--K", type=int, default=4)
+    p.add_argument("--coarse", type=int, default=1000)
+    p.add_argument("--models", default=None, help="folder to cache the leave-one-out builds")
+    p.add_argument("--json", action="store_true")
+    args = p.parse_args()
+    paths = [data_file(f"goast/cactus/cactus{i}.ply") for i in range(args.n)]
+    shapes, topology = load_mesh_set(paths)
+    faces = topology.faces
+    fine = ShellEnergy(Topology.from_faces(faces, shapes.shape[1]))
+    Jmax = args.n - 2
+    left_out = range(args.n) if args.leave_out is None else map(int, args.leave_out.split(","))
+    folder = Path(args.models) if args.models else None
+    if folder:
+        folder.mkdir(parents=True, exist_ok=True)
+    rows = []
+    for i in left_out:
+        train = np.delete(shapes, i, axis=0)
+        s = shapes[i]
+        diagonal = float(np.linalg.norm(np.ptp(s, axis=0)))
+        cached = folder / f"loo{i}_n{args.n}_K{args.K}_c{args.coarse}.spga" if folder else None
+        t0 = time.perf_counter()
+        if cached is not None and cached.exists():
+            model = load_model(cached)
+        else:
+            model = build_model(
+                train, faces, BuildOptions(K=args.K, J=Jmax, coarse_vertices=args.coarse)
+            )
+            if cached is not None:
+                save_model(model, cached)
+        build_seconds = time.perf_counter() - t0
+        mean_err = vertex_error(model.mean, s, faces, diagonal)
+        mean_energy = fine.energy(s, model.mean)
+        for J in range(1, Jmax + 1):
+            space = ModelSpace(truncated(model, J))
+            t0 = time.perf_counter()
+            proj = project(space, s)
+            seconds = time.perf_counter() - t0
+            pca = pca_reconstruction(train, faces, s, J)
+            row = {
+                "left_out": i,
+                "J": J,
+                "pga_error": vertex_error(proj.aligned_mesh, s, faces, diagonal),
+                "pga_energy": proj.residual,
+                "pca_error": vertex_error(pca, s, faces, diagonal),
+                "pca_energy": float(fine.energy(s, pca)),
+                "mean_error": mean_err,
+                "mean_energy": float(mean_energy),
+                "rho": proj.rho,
+                "fell_back_to_mean": proj.stats["fell_back_to_mean"],
+                "seconds": seconds,
+                "build_seconds": build_seconds,
+            }
+            rows.append(row)
+            print(json.dumps(row), file=sys.stderr, flush=True)
+    table = []
+    for J in range(1, Jmax + 1):
+        sel = [r for r in rows if r["J"] == J]
+        table.append(
+            {
+                "J": J,
+                "poses": len(sel),
+                **{
+                    k: float(np.mean([r[k] for r in sel]))
+                    for k in (
+                        "pga_error",
+                        "pca_error",
+                        "pga_energy",
+                        "pca_energy",
+                        "mean_error",
+                        "mean_energy",
+                        "seconds",
+                    )
+                },
+                "pga_better": int(sum(r["pga_error"] < r["pca_error"] for r in sel)),
+                "fell_back": int(sum(r["fell_back_to_mean"] for r in sel)),
+            }
+        )
+    if args.json:
+        print(json.dumps({"table": table, "rows": rows}))
+    else:
+        print(
+            f"{'J':>3} {'PGA err %':>10} {'PCA err %':>10} {'PGA W':>10} {'PCA W':>10} "
+            f"{'mean err %':>10} {'better':>7} {'s/proj':>7}"
+        )
+        for r in table:
+            print(
+                f"{r['J']:>3} {r['pga_error']:>10.3f} {r['pca_error']:>10.3f} "
+                f"{r['pga_energy']:>10.3e} {r['pca_energy']:>10.3e} {r['mean_error']:>10.3f} "
+                f"{r['pga_better']:>3}/{r['poses']:<3} {r['seconds']:>7.2f}"
+            )
+
+
+if __name__ == "__main__":
+    main()

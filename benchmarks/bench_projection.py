@@ -1,0 +1,158 @@
+"""Projection time per shape and marker-fitting time per frame on the cactus model.
+
+    .venv/bin/python benchmarks/bench_projection.py [--model cactus.spga] [--markers 40]
+        [--frames 8] [--levels coarse,full] [--json]
+
+The model: K = 4, J = 10, 1000 coarse vertices on the 15 cactus poses (read from --model when
+the file exists, else built and written there). Projection: every pose, twice (the first call of
+a process compiles the kernels; the second is reported). Fitting: `--markers` vertex markers
+(random, seed 0) sampled from a motion through poses the model has not seen exactly (vertex
+blends of rigidly aligned poses 0 -> 3 -> 8), each frame fitted cold (a fresh start) and in a
+warm-started stream; per frame the time, the rounds of the alternation, the RMS marker error of
+the reconstruction and its mean vertex error to the true frame (% of the bounding-box diagonal).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+
+from _data import data_file  # noqa: E402
+from shellpga.core import (  # noqa: E402
+    BuildOptions,
+    FitOptions,
+    Fitter,
+    MarkerLayout,
+    ModelSpace,
+    align_rigidly,
+    build_model,
+    load_mesh_set,
+    load_model,
+    project,
+    save_model,
+)
+
+
+def motion(shapes, faces, poses, frames):
+    """`frames` vertex blends along the rigidly aligned poses."""
+    keys = [shapes[poses[0]]]
+    for k in poses[1:]:
+        keys.append(align_rigidly(shapes[k], keys[-1], faces))
+    t = np.linspace(0.0, len(keys) - 1, frames)
+    out = []
+    for x in t:
+        k = min(int(x), len(keys) - 2)
+        u = x - k
+        out.append((1 - u) * keys[k] + u * keys[k + 1])
+    return np.stack(out)
+
+
+def main():
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
+    p.add_argument("--model", default=None)
+    p.add_argument("--markers", type=int, default=40)
+    p.add_argument("--frames", type=int, default=8)
+    p.add_argument("--levels", default="coarse,full")
+    p.add_argument("--json", action="store_true")
+    args = p.parse_args()
+    shapes, topology = load_mesh_set([data_file(f"goast/cactus/cactus{i}.ply") for i in range(15)])
+    faces = topology.faces
+    if args.model and Path(args.model).exists():
+        model = load_model(args.model)
+    else:
+        model = build_model(shapes, faces, BuildOptions(K=4, J=10, coarse_vertices=1000))
+        if args.model:
+            save_model(model, args.model)
+    space = ModelSpace(model)
+    diagonal = float(np.linalg.norm(np.ptp(model.mean, axis=0)))
+
+    def error(x, target):
+        return (
+            100
+            * float(np.mean(np.linalg.norm(align_rigidly(x, target, faces) - target, axis=1)))
+            / diagonal
+        )
+
+    out = {"projection": [], "fitting": {}}
+    for i, s in enumerate(shapes):
+        project(space, s)
+        t0 = time.perf_counter()
+        proj = project(space, s)
+        out["projection"].append(
+            {
+                "pose": i,
+                "seconds": time.perf_counter() - t0,
+                "residual": proj.residual,
+                "mean_residual": proj.mean_residual,
+                "error": error(proj.aligned_mesh, s),
+                "mean_error": error(model.mean, s),
+                "rho": proj.rho,
+                "fell_back_to_mean": proj.stats["fell_back_to_mean"],
+            }
+        )
+        print(json.dumps(out["projection"][-1]), file=sys.stderr, flush=True)
+    truth = motion(shapes, faces, [0, 3, 8], args.frames)
+    rng = np.random.default_rng(0)
+    layout = MarkerLayout.from_vertex_ids(rng.choice(model.vertices, args.markers, replace=False))
+    frames = layout.positions(truth)
+    for level in args.levels.split(","):
+        opts = FitOptions(level=level)
+        stream, cold = Fitter(space, layout, opts), Fitter(space, layout, opts)
+        stream.fit(frames[0])  # compile
+        stream.reset()
+        rows = []
+        for k, x in enumerate(frames):
+            cold.reset()
+            t0 = time.perf_counter()
+            fc = cold.fit(x)
+            tc = time.perf_counter() - t0
+            t0 = time.perf_counter()
+            fw = stream.fit(x)
+            tw = time.perf_counter() - t0
+            rows.append(
+                {
+                    "frame": k,
+                    "cold_seconds": tc,
+                    "warm_seconds": tw,
+                    "cold_rounds": fc.rounds,
+                    "warm_rounds": fw.rounds,
+                    "cold_marker_rms": fc.marker_rms,
+                    "warm_marker_rms": fw.marker_rms,
+                    "warm_error": error(fw.mesh, truth[k]),
+                    "mean_error": error(model.mean, truth[k]),
+                }
+            )
+            print(json.dumps({"level": level, **rows[-1]}), file=sys.stderr, flush=True)
+        out["fitting"][level] = rows
+    if args.json:
+        print(json.dumps(out))
+        return
+    proj = out["projection"]
+    secs = [r["seconds"] for r in proj]
+    print(
+        f"projection: {np.median(secs):.2f} s median, {max(secs):.2f} s max over {len(proj)} poses; "
+        f"error {np.mean([r['error'] for r in proj]):.3f} % (mean {np.mean([r['mean_error'] for r in proj]):.3f} %); "
+        f"fell back to the mean {sum(r['fell_back_to_mean'] for r in proj)}x"
+    )
+    for level, rows in out["fitting"].items():
+        warm = [r["warm_seconds"] for r in rows[1:]]
+        cold = [r["cold_seconds"] for r in rows]
+        print(
+            f"fitting ({level}, {args.markers} markers): cold {np.median(cold):.2f} s/frame, "
+            f"warm {np.median(warm):.2f} s/frame (median, frames 2..); rounds cold "
+            f"{np.mean([r['cold_rounds'] for r in rows]):.1f}, warm "
+            f"{np.mean([r['warm_rounds'] for r in rows[1:]]):.1f}; error "
+            f"{np.mean([r['warm_error'] for r in rows]):.3f} % (mean {np.mean([r['mean_error'] for r in rows]):.3f} %), "
+            f"marker rms {np.mean([r['warm_marker_rms'] for r in rows]):.2e}"
+        )
+
+
+if __name__ == "__main__":
+    main()
