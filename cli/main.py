@@ -1,5 +1,6 @@
-"""The `shellpga` command line: energies, geodesics, interpolation, a self-contained demo, and PGA
-models (build, info, export, mean; see `model_commands`)."""
+"""The `shellpga` command line: energies, geodesics, interpolation, a self-contained demo, PGA
+models (build, info, export, mean; see `model_commands`) and their use (project, fit,
+reconstruct; see `use_commands`)."""
 
 from __future__ import annotations
 
@@ -11,7 +12,7 @@ from pathlib import Path
 
 import numpy as np
 
-from . import model_commands
+from . import model_commands, use_commands
 
 EXIT_INPUT = 2  # bad input or parameters
 EXIT_SOLVER = 3  # a solve did not converge
@@ -239,6 +240,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(run=cmd_demo)
 
     model_commands.add_commands(sub, _add_energy_params, _add_newton_params)
+    use_commands.add_commands(sub)
 
     for p in sub.choices.values():
         p.add_argument("--json", action="store_true", help="print one JSON object")

@@ -1,0 +1,446 @@
+"""`shellpga project | fit | reconstruct`: using a built model on meshes and marker recordings.
+
+project       a mesh at the model's input resolution -> its model coordinates (alpha, rho), the
+              residual W[s, P[s]], and optionally P[s] as a mesh placed onto the input
+fit           marker frames (.npy, .csv, .c3d) -> a compressed sequence file (.npz), frame by frame
+reconstruct   a frame of a sequence, or (alpha, rho) given directly, back as a mesh
+
+Lengths: a model lives in whatever units its meshes were in. Marker coordinates must be in the
+same units: `fit --units` names them (C3D files declare their own units and are converted; .npy and
+.csv values are taken as they are unless `--source-units` says what they are in).
+"""
+
+from __future__ import annotations
+
+import sys
+import time
+from pathlib import Path
+
+from .model_commands import MESH_SUFFIXES
+
+#: Marker arrays whose extent differs from the model's at the markers by more than this factor
+#: draw a warning (mm against m is 1000).
+UNITS_WARNING_RATIO = 20.0
+
+
+# --- input and output ---------------------------------------------------------------------------
+
+
+def _load_space(path):
+    """The `ModelSpace` of a model file; a missing or unreadable file is a `ModelFileError`."""
+    from shellpga.core import ModelSpace, load_model
+    from shellpga.core.errors import ModelFileError
+
+    try:
+        model = load_model(path)
+    except OSError as exc:
+        raise ModelFileError(f"{path}: cannot read model file ({exc.strerror or exc})") from exc
+    return ModelSpace(model)
+
+
+def _load_input_mesh(path, space):
+    """Vertices of a mesh file with the model's input connectivity (vertex count and faces)."""
+    import numpy as np
+    from shellpga.core import load_mesh
+    from shellpga.core.errors import TopologyMismatchError
+
+    mesh = load_mesh(path)
+    m = space.model
+    name = Path(path).name
+    n = mesh.vertices.shape[0]
+    if n != m.vertices:
+        hint = " (that is its coarse resolution)" if n == m.coarse_vertices else ""
+        raise TopologyMismatchError(
+            f"{name}: {n} vertices, the model's input meshes have {m.vertices}{hint}"
+        )
+    if not np.array_equal(mesh.faces, m.faces):
+        raise TopologyMismatchError(f"{name}: face array differs from the model's")
+    return mesh.vertices
+
+
+def _check_mesh_output(path) -> Path:
+    """Fail before any work when the output mesh's suffix names no mesh format."""
+    from shellpga.core.errors import MeshFormatError
+
+    p = Path(path)
+    name = p.name.lower()
+    if not any(name.endswith(s + z) for s in MESH_SUFFIXES for z in ("", ".gz")):
+        raise MeshFormatError(
+            f"{p.name}: unknown mesh format; use one of {', '.join(MESH_SUFFIXES)} (optionally .gz)"
+        )
+    return p
+
+
+def _write_mesh(path, vertices, faces) -> str:
+    from shellpga.core import save_mesh
+    from shellpga.core.errors import ShellPGAError
+
+    try:
+        save_mesh(path, vertices, faces)
+    except OSError as exc:
+        raise ShellPGAError(f"{path}: cannot write mesh ({exc.strerror or exc})") from exc
+    return str(path)
+
+
+def _prepare_output_folder(path) -> Path:
+    """The output file's folder, created now (so that a bad path fails before a long fit)."""
+    from shellpga.core.errors import ShellPGAError
+
+    p = Path(path)
+    try:
+        p.parent.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise ShellPGAError(f"{p}: cannot create its folder ({exc.strerror or exc})") from exc
+    if p.is_dir():
+        raise ShellPGAError(f"{p}: is a folder, not a file name")
+    return p
+
+
+# --- project ------------------------------------------------------------------------------------
+
+
+def cmd_project(args) -> dict:
+    from shellpga.core import ProjectionOptions, project, reconstruct
+    from shellpga.core.projection import apply_rigid
+
+    output = _check_mesh_output(args.output) if args.output else None
+    space = _load_space(args.model)
+    vertices = _load_input_mesh(args.mesh, space)
+    p = project(space, vertices, ProjectionOptions())
+    stats = p.stats
+    out = {
+        "alpha": [float(a) for a in p.alpha],
+        "rho": p.rho,
+        "residual": p.residual,
+        "mean_residual": p.mean_residual,
+        "relative_residual": p.residual / p.mean_residual if p.mean_residual > 0 else 0.0,
+        "fell_back_to_mean": bool(stats.get("fell_back_to_mean", False)),
+        "message": stats.get("message", ""),
+        "iterations": int(stats.get("iterations", 0)),
+        "scale_reductions": int(stats.get("scale_reductions", 0)),
+        "seconds": float(stats.get("seconds", 0.0)),
+        "vertices": space.model.vertices,
+        "model_id": space.digest,
+    }
+    if output is not None:
+        if args.level == "fine":
+            start = time.perf_counter()
+            fine = reconstruct(space, p.alpha, p.rho, level="fine")
+            mesh = apply_rigid(p.rigid, fine)
+            out["seconds_fine"] = time.perf_counter() - start
+        else:
+            mesh = p.aligned_mesh
+        out["level"] = args.level
+        out["written"] = _write_mesh(output, mesh, space.model.faces)
+    return out
+
+
+# --- fit ----------------------------------------------------------------------------------------
+
+
+def _frames_bar(total: int, quiet: bool):
+    """A tqdm bar over fitted frames, showing the last frame's marker RMS; (callback, close)."""
+    from tqdm import tqdm
+
+    bar = tqdm(total=total, desc="fit", unit="frame", disable=quiet, file=sys.stderr, leave=False)
+
+    def progress(done: int, total: int, marker_rms: float):
+        bar.set_postfix(marker_rms=f"{marker_rms:.3e}", refresh=False)
+        bar.update(done - bar.n)
+
+    return progress, bar.close
+
+
+def _warn_on_scale(markers, space, layout) -> str | None:
+    """A warning when the markers span a very different size from the model's mean at the
+    markers (the usual sign of markers in mm against a model in m, or the reverse)."""
+    import warnings
+
+    import numpy as np
+
+    points = layout.positions(space.model.mean, space.model.faces)
+    model_size = float(np.ptp(points, axis=0).max())
+    with warnings.catch_warnings():  # a frame of gaps only: its extent is NaN, left out below
+        warnings.simplefilter("ignore", RuntimeWarning)
+        extent = (np.nanmax(markers, axis=1) - np.nanmin(markers, axis=1)).max(axis=1)
+    extent = extent[np.isfinite(extent)]
+    if extent.size == 0 or model_size <= 0:
+        return None
+    ratio = float(np.median(extent)) / model_size
+    if ratio == 0 or 1 / UNITS_WARNING_RATIO <= ratio <= UNITS_WARNING_RATIO:
+        return None
+    return (
+        f"the markers span {ratio:.3g} times the model's size at those markers; "
+        "markers must be in the model's units (see --units and --source-units)"
+    )
+
+
+def cmd_fit(args) -> dict:
+    import numpy as np
+    from shellpga.core import (
+        FitOptions,
+        Fitter,
+        MarkerLayout,
+        load_marker_frames,
+        save_sequence,
+    )
+    from shellpga.core.errors import ConvergenceError, MarkerFileError, ShellPGAError
+
+    options = FitOptions(gamma=args.gamma, level=args.level)  # bad gamma or level: fail first
+    space = _load_space(args.model)
+    layout = MarkerLayout.from_json(args.layout)
+    fitter = Fitter(space, layout, options)  # checks the layout against the model's mesh
+    path = Path(args.recording)
+    kind = path.suffix.lower().lstrip(".")
+    # .npy files have no labels (markers in layout order); .csv and .c3d labels are selected by the
+    # layout's names when it has them.
+    names = layout.names if kind != "npy" else None
+    units = args.units or "m"
+    recording = load_marker_frames(path, names=names, units=units, source_units=args.source_units)
+    markers = recording.positions
+    if recording.L != layout.L:
+        raise MarkerFileError(
+            f"{path.name}: {recording.L} markers per frame, the layout has {layout.L}"
+        )
+    present = recording.present
+    if args.no_gaps and not present.all():
+        k, l = (int(i) for i in np.argwhere(~present)[0])
+        raise MarkerFileError(
+            f"{path.name}: frame {k}, marker {l} is missing (NaN or empty; "
+            f"{int((~present).sum())} samples in all) and --no-gaps is given"
+        )
+    few = present.sum(axis=1) < 3
+    if few.any():
+        k = int(np.argmax(few))
+        raise MarkerFileError(
+            f"{path.name}: frame {k} has {int(present[k].sum())} markers present; at least 3 "
+            f"(not on one line) are needed to place the mesh ({int(few.sum())} such frames)"
+        )
+    warning = _warn_on_scale(markers, space, layout)
+    if warning:
+        print(f"shellpga: warning: {warning}", file=sys.stderr)
+    output = _prepare_output_folder(args.output)  # before the fit, which may be long
+
+    sequence = fitter.new_sequence()
+    bar, close = _frames_bar(recording.frames, args.quiet or args.json)
+    start = time.perf_counter()
+    try:
+        fitter.fit_frames(
+            markers,
+            allow_missing=not args.no_gaps,
+            progress=lambda done, total: bar(done, total, float(sequence.marker_rms[-1])),
+            sequence=sequence,
+        )
+    except ShellPGAError as exc:  # name the frame: the core's message speaks of "the frame"
+        message = f"{path.name}: frame {sequence.frames}: {exc}"
+        if isinstance(exc, ConvergenceError):
+            raise ConvergenceError(message, exc.report) from exc
+        raise type(exc)(message) from exc
+    finally:
+        close()
+    seconds = time.perf_counter() - start
+    try:
+        save_sequence(sequence, output)
+    except OSError as exc:
+        raise ShellPGAError(f"{output}: cannot write sequence ({exc.strerror or exc})") from exc
+    missing = int((~present).sum())
+    return {
+        "frames": sequence.frames,
+        "markers": layout.L,
+        "missing_samples": missing,
+        "seconds": seconds,
+        "seconds_per_frame": float(np.mean(sequence.seconds)),
+        "marker_rms": float(np.mean(sequence.marker_rms)),
+        "marker_rms_max": float(np.max(sequence.marker_rms)),
+        "fit_residual": float(np.mean(sequence.fit_residual)),
+        "gamma": options.gamma,
+        "level": options.level,
+        "units": recording.units if (args.units or kind == "c3d") else None,
+        "source_units": recording.source_units if (args.source_units or kind == "c3d") else None,
+        "rate": recording.rate,
+        "model_id": space.digest,
+        **({"warning": warning} if warning else {}),
+        "written": str(output),
+    }
+
+
+# --- reconstruct --------------------------------------------------------------------------------
+
+
+def _parse_alpha(text: str) -> list[float]:
+    from shellpga.core.errors import ParameterError
+
+    values = []
+    for item in text.split(","):
+        try:
+            values.append(float(item))
+        except ValueError:
+            raise ParameterError(
+                f"--alpha takes comma-separated numbers (a1,a2,...), got {item.strip()!r}"
+            ) from None
+    return values
+
+
+def _load_sequence(path):
+    from shellpga.core import load_sequence
+    from shellpga.core.errors import SequenceFileError
+
+    try:
+        return load_sequence(path)
+    except OSError as exc:
+        raise SequenceFileError(
+            f"{path}: cannot read sequence file ({exc.strerror or exc})"
+        ) from exc
+
+
+def cmd_reconstruct(args) -> dict:
+    from shellpga.core import reconstruct
+    from shellpga.core.errors import ParameterError
+    from shellpga.core.fitting import reconstruct_frame
+
+    if args.sequence is not None:
+        if args.alpha is not None or args.rho is not None:
+            raise ParameterError("give a sequence with --frame, or --alpha (and --rho), not both")
+        if args.frame is None:
+            raise ParameterError("--frame K is needed with a sequence file")
+    elif args.alpha is None:
+        raise ParameterError("give a sequence file with --frame K, or --alpha a1,a2,... [--rho R]")
+    elif args.frame is not None:
+        raise ParameterError("--frame goes with a sequence file, not with --alpha")
+    output = _check_mesh_output(args.output)
+    space = _load_space(args.model)
+    start = time.perf_counter()
+    if args.sequence is not None:
+        sequence = _load_sequence(args.sequence)
+        mesh = reconstruct_frame(space, sequence, args.frame, level=args.level)
+        k = args.frame
+        out = {
+            "frame": k,
+            "frames": sequence.frames,
+            "alpha": [float(a) for a in sequence.alpha[k]],
+            "rho": float(sequence.rho[k]),
+            "marker_rms": float(sequence.marker_rms[k]),
+        }
+    else:
+        alpha = _parse_alpha(args.alpha)
+        rho = 1.0 if args.rho is None else args.rho
+        mesh = reconstruct(space, alpha, rho, level=args.level)
+        out = {"alpha": alpha, "rho": rho}
+    out |= {
+        "level": args.level,
+        "vertices": space.model.vertices,
+        "seconds": time.perf_counter() - start,
+        "written": _write_mesh(output, mesh, space.model.faces),
+    }
+    return out
+
+
+# --- registration -------------------------------------------------------------------------------
+
+
+def add_commands(sub) -> None:
+    """Register project, fit and reconstruct on the `shellpga` sub-parser collection."""
+    p = sub.add_parser(
+        "project",
+        help="project a mesh onto a model: its coordinates (alpha, rho) and residual",
+        description="P[s] of a mesh at the model's input resolution (its connectivity): alpha "
+        "(2J weights of the variations and their reflections), rho, and the residual W[s, P[s]] "
+        "next to W[s, mean].",
+    )
+    p.add_argument("model", help="model file (.spga)")
+    p.add_argument("mesh", help="mesh with the model's input connectivity (ply, obj, off, stl)")
+    p.add_argument(
+        "-o", "--output", help="write P[s], rigidly placed onto the input mesh, to this mesh file"
+    )
+    p.add_argument(
+        "--level",
+        choices=["full", "fine"],
+        default="full",
+        help="for -o: 'full' (default) the coarse projection prolonged to the input resolution; "
+        "'fine' reconstruct(alpha, rho) solved again on the input mesh (slower), moved by the same "
+        "rigid motion onto the input",
+    )
+    p.set_defaults(run=cmd_project)
+
+    p = sub.add_parser(
+        "fit",
+        help="fit a model to recorded marker frames, into a sequence file",
+        description="Fits every frame of a marker recording (eq. 22), warm-started from the last "
+        "frame, and writes the compressed sequence (alpha, rho, rigid motion per frame). Markers "
+        "must be in the model's units (those of the meshes it was built from).",
+    )
+    p.add_argument("model", help="model file (.spga)")
+    p.add_argument(
+        "recording",
+        metavar="markers",
+        help="marker frames: .npy (frames, L, 3) in layout order, .csv (3 columns per marker) or "
+        ".c3d (markers picked by the layout's names)",
+    )
+    p.add_argument(
+        "--markers",
+        dest="layout",
+        required=True,
+        metavar="LAYOUT",
+        help='marker layout JSON: {"vertex_ids": [...]} or {"face_ids": [...], '
+        '"barycentric": [...]}, optionally "names" (to select labelled columns)',
+    )
+    p.add_argument("-o", "--output", required=True, help="sequence file to write (.npz)")
+    p.add_argument(
+        "--gamma",
+        type=float,
+        default=1.0,
+        help="weight of W[s, P[s]] against squared marker distances (default 1)",
+    )
+    p.add_argument(
+        "--level",
+        choices=["coarse", "full"],
+        default="coarse",
+        help="mesh the fit runs on: the model's coarse mesh (default, fast) or its input mesh",
+    )
+    p.add_argument(
+        "--units",
+        choices=["m", "cm", "mm"],
+        default=None,
+        help="units of the model's meshes, which the markers are converted to (default: m for "
+        ".c3d files, which declare their units; .npy and .csv values are taken as they are). It "
+        "must match the units the model was built in",
+    )
+    p.add_argument(
+        "--source-units",
+        choices=["m", "cm", "mm"],
+        default=None,
+        help="units the marker file is in (.npy and .csv declare none: default --units; for "
+        ".c3d this overrides POINT:UNITS)",
+    )
+    p.add_argument(
+        "--no-gaps",
+        action="store_true",
+        help="a NaN (or empty) sample is an error; by default it is a gap, left out of its frame",
+    )
+    p.set_defaults(run=cmd_fit)
+
+    p = sub.add_parser(
+        "reconstruct",
+        help="a frame of a fitted sequence, or (alpha, rho), as a mesh",
+        description="With a sequence: the mesh of frame K placed on its markers. With --alpha "
+        "(and --rho): the shape they name, in the model's frame.",
+    )
+    p.add_argument("model", help="model file (.spga)")
+    p.add_argument("sequence", nargs="?", help="sequence file written by `shellpga fit` (.npz)")
+    p.add_argument("--frame", type=int, default=None, help="frame K of the sequence (0-based)")
+    p.add_argument(
+        "--alpha",
+        default=None,
+        help="or: 2J comma-separated weights a1,a2,... (>= 0, sum <= 1; order p_-J..p_-1, "
+        "p_1..p_J, as `project` prints them)",
+    )
+    p.add_argument("--rho", type=float, default=None, help="with --alpha: the scale (default 1)")
+    p.add_argument("-o", "--output", required=True, help="mesh file to write")
+    p.add_argument(
+        "--level",
+        choices=["full", "fine"],
+        default="full",
+        help="'full' (default): solved on the coarse mesh and prolonged; 'fine': solved again on "
+        "the input mesh (slower)",
+    )
+    p.set_defaults(run=cmd_reconstruct)
