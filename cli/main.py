@@ -271,6 +271,9 @@ def main(argv=None) -> int:
     except ShellPGAError as exc:
         print(f"shellpga: error: {exc}", file=sys.stderr)
         return EXIT_INPUT
+    except OSError as exc:  # a missing or unreadable file, a folder that cannot be written
+        print(f"shellpga: error: {exc.strerror or exc}: {exc.filename or ''}", file=sys.stderr)
+        return EXIT_INPUT
     if args.json:
         print(json.dumps(result))
     else:

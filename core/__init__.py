@@ -38,7 +38,7 @@ from .errors import (
     TopologyMismatchError,
 )
 from .executor import Executor, LocalExecutor
-from .fitting import FitOptions, Fitter, FrameFit, fit_markers
+from .fitting import FitOptions, Fitter, FrameFit, fit_markers, reconstruct_frame
 from .frechet_mean import Spider, frechet_mean
 from .geodesic import (
     Geodesic,
@@ -60,7 +60,7 @@ from .newton import NewtonOptions, NewtonReport, newton_minimize
 from .path_energy import PathObjective, euler_lagrange_residual, path_energy
 from .pga import PrincipalVariations, Spectrum, gram_matrix, principal_variations, spectrum
 from .polyhedron import Polyhedron
-from .projection import Projection, ProjectionOptions, project, reconstruct
+from .projection import Projection, ProjectionOptions, apply_rigid, project, reconstruct
 from .prolongation import Prolongation, relax_fine
 from .rigid import align_rigidly, rigid_alignment, rigid_constraint_matrix
 from .sequence import FittedSequence, FrameRecord, load_sequence, save_sequence
@@ -167,4 +167,6 @@ __all__ = [
     "load_sequence",
     "match_labels",
     "save_sequence",
+    "apply_rigid",
+    "reconstruct_frame",
 ]

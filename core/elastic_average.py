@@ -81,13 +81,24 @@ def minimize_single_shape(
 
 
 def weighted_midpoint(
-    energy: DeformationEnergy, a, b, tau: float, options: NewtonOptions = NewtonOptions()
+    energy: DeformationEnergy,
+    a,
+    b,
+    tau: float,
+    options: NewtonOptions = NewtonOptions(),
+    x0: np.ndarray | None = None,
 ) -> np.ndarray:
-    """argmin_q (1 - tau) W[a, q] + tau W[q, b] (paper eq. 24), 0 < tau < 1, started at the
-    rotation-aware blend of a and b (`initial_paths.rotation_blend`; far better than the vertex
-    blend between distant poses, whose limbs it shrinks), else at the vertex blend."""
+    """argmin_q (1 - tau) W[a, q] + tau W[q, b] (paper eq. 24), 0 < tau < 1, started at x0 (a
+    warm start; the result is placed onto it), else at the rotation-aware blend of a and b
+    (`initial_paths.rotation_blend`; far better than the vertex blend between distant poses,
+    whose limbs it shrinks), else at the vertex blend."""
     objective = ElasticAverageObjective(energy, undeformed=[(1 - tau, a)], deformed=[(tau, b)])
     faces = energy.topology.faces
+    if x0 is not None:
+        try:
+            return minimize_single_shape(energy, objective, x0, options)[0]
+        except SolverError:
+            pass  # a poor warm start: fall back to the cold ones
     try:
         start = rotation_blend(a, b, [tau], faces)[0]
         if not np.isfinite(objective.value(start.ravel())):

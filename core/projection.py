@@ -304,8 +304,9 @@ def project(
         local = None
     else:
         rho = min(1.0, options.kappa * float(space.corner_distances.max()) / distance)
-        beta0 = q0 = None
+        beta0 = q0 = s_loc_start = None
         if warm is not None:
+            s_loc_start = warm.scaled
             beta0 = warm.beta * min(rho / warm.rho, 1.0)
             q0 = warm.local
         t0 = time.perf_counter()
@@ -313,8 +314,9 @@ def project(
             s_loc = (
                 s_coarse
                 if rho == 1.0
-                else weighted_midpoint(energy, mean, s_coarse, rho, options.newton)
+                else weighted_midpoint(energy, mean, s_coarse, rho, options.newton, s_loc_start)
             )
+            s_loc_start = None  # a warm start serves the first scale only
             stats["seconds_scaling"] = stats.get("seconds_scaling", 0.0) + time.perf_counter() - t0
             t0 = time.perf_counter()
             last_try = reduction == options.scale_reductions
@@ -376,6 +378,7 @@ def project(
         coarse=P,
         local=q,
         stats=stats,
+        scaled=None if local is None or rho == 1.0 else s_loc,
     )
 
 
