@@ -242,7 +242,8 @@ class Projection:
     mesh: P[s] in the model's frame, at the resolution of the input (fine, or coarse when a coarse
     shape was given); rigid: the 4x4 motion placing it onto the input (`aligned_mesh`);
     residual: W[s, P[s]] at that resolution; mean_residual: W[s, mean] there; coarse: P[s] on the
-    coarse mesh; local: q = P_loc[s_loc] on the coarse mesh; stats: iterations, timings, scale
+    coarse mesh; local: q = P_loc[s_loc] on the coarse mesh; scaled: s_loc (None when rho = 1);
+    stats: iterations, timings, scale
     halvings and a note when the projection fell back to the mean.
     """
 
@@ -255,6 +256,7 @@ class Projection:
     coarse: np.ndarray
     local: np.ndarray
     stats: dict = field(default_factory=dict)
+    scaled: np.ndarray | None = None
 
     @property
     def beta(self) -> np.ndarray:
