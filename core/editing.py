@@ -7,7 +7,8 @@ is closest to the model's submanifold:
 
 Solved by alternating (the paper's scheme): hold p = P[s] (rigidly placed onto s) and minimise
 W[s, p] over the free vertices (Newton, handles pinned; at least 3 non-collinear handles fix the
-rigid motion), then project s again, until W[s, P[s]] changes by less than `tol` (relative).
+rigid motion), then project s again, until a round moves s by less than `tol` times its
+bounding-box diagonal (RMS over vertices); the alternation is Anderson-accelerated (`anderson.py`).
 The first p is the model's mean placed onto the handles; the first s is p with the handle
 displacements spread smoothly (a bi-Laplacian interpolation), so that Newton starts from an
 untangled shape.
@@ -23,7 +24,8 @@ import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 
 from .anchored_shape import AnchoredObjective, relax_anchored
-from .errors import ParameterError
+from .anderson import Anderson
+from .errors import MeshError, ParameterError
 from .model_space import as_model_space
 from .newton import NewtonOptions
 from .projection import Projection, ProjectionOptions, project
@@ -91,7 +93,8 @@ def smooth_displacement(faces: np.ndarray, x: np.ndarray, ids: np.ndarray, targe
 class Edit:
     """s (the edited mesh, handles met exactly, at the level solved), its projection P[s]
     (`projection.alpha`, `.rho`; `projection.aligned_mesh` is P[s] placed onto s), and how the
-    alternation went: `history` of W[s, P[s]] per round."""
+    alternation went: `history` of W[s, P[s]] per round (accelerated rounds need not decrease
+    it monotonically)."""
 
     shape: np.ndarray
     projection: Projection
@@ -106,8 +109,9 @@ def edit(
     handle_ids,
     handle_positions,
     level: str = "full",
-    max_rounds: int = 10,
+    max_rounds: int = 12,
     tol: float = 1e-4,
+    acceleration: int = 3,
     options: ProjectionOptions = ProjectionOptions(),
     newton: NewtonOptions = NewtonOptions(max_iter=200),
 ) -> Edit:
@@ -142,13 +146,26 @@ def edit(
     R, b = rigid_alignment(mean[ids], targets)
     p = mean @ R.T + b
     s = smooth_displacement(faces, p, ids, targets)
+    s, _ = relax_anchored(AnchoredObjective(energy, p), s, fixed_vertices=ids, options=newton)
+    size = float(np.linalg.norm(np.ptp(s, axis=0)))
     history, converged, proj = [], False, None
-    for rounds in range(1, max_rounds + 1):
-        s, _ = relax_anchored(AnchoredObjective(energy, p), s, fixed_vertices=ids, options=newton)
-        proj = project(space, s, options, warm=proj)
-        p = proj.aligned_mesh
+    mixer, s_plain = Anderson(acceleration), s
+    for rounds in range(1, max_rounds + 1):  # noqa: B007 (rounds is reported)
+        try:
+            proj = project(space, s, options, warm=proj)
+        except MeshError:
+            if rounds == 1 or mixer.depth == 0:
+                raise
+            mixer, s = Anderson(0), s_plain  # an accelerated iterate tangled: go on plainly
+            proj = project(space, s, options, warm=proj)
         history.append(proj.residual)
-        if len(history) > 1 and abs(history[-2] - history[-1]) <= tol * max(history[-1], 1e-300):
+        s_plain, _ = relax_anchored(
+            AnchoredObjective(energy, proj.aligned_mesh), s, fixed_vertices=ids, options=newton
+        )
+        moved = float(np.sqrt(np.mean(np.sum((s_plain - s) ** 2, axis=1)))) / size
+        if moved <= tol:
             converged = True
             break
+        s = mixer.step(s, s_plain)
+        s[ids] = targets  # a combination of iterates meets the handles up to round-off only
     return Edit(s, proj, rounds, converged, history, time.perf_counter() - start)

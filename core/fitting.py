@@ -28,24 +28,28 @@ import numpy as np
 import scipy.sparse as sp
 
 from .anchored_shape import AnchoredObjective, relax_anchored
-from .errors import MarkerError, ParameterError, SequenceError
+from .anderson import Anderson
+from .errors import MarkerError, MeshError, ParameterError, SequenceError
 from .model_space import ModelSpace, as_model_space
 from .newton import NewtonOptions
 from .projection import Projection, ProjectionOptions, apply_rigid, project, reconstruct
-from .sequence import FittedSequence
 from .rigid import rigid_alignment
+from .sequence import FittedSequence
 
 
 @dataclass(frozen=True)
 class FitOptions:
     """gamma: weight of W[s, P[s]] against the squared marker distances (eq. 22); level:
-    'coarse' or 'full'; max_rounds, tol: the alternation's cap and relative stopping rule;
+    'coarse' or 'full'; max_rounds, tol: the alternation's cap and its stopping rule (a round
+    moves s by less than tol times the mesh's bounding-box diagonal, RMS over vertices);
+    acceleration: depth of the Anderson acceleration of the alternation (0: plain);
     projection, newton: the inner solvers."""
 
     gamma: float = 1.0
     level: str = "coarse"
-    max_rounds: int = 8
-    tol: float = 1e-5
+    max_rounds: int = 12
+    tol: float = 1e-4
+    acceleration: int = 3
     projection: ProjectionOptions = ProjectionOptions()
     newton: NewtonOptions = NewtonOptions(max_iter=200)
 
@@ -58,6 +62,10 @@ class FitOptions:
             raise ParameterError(f"max_rounds must be a positive integer, got {self.max_rounds}")
         if not (np.isfinite(self.tol) and self.tol > 0):
             raise ParameterError(f"tol must be a positive number, got {self.tol}")
+        if int(self.acceleration) != self.acceleration or self.acceleration < 0:
+            raise ParameterError(
+                f"acceleration must be a non-negative integer, got {self.acceleration}"
+            )
 
 
 @dataclass
@@ -141,6 +149,7 @@ class Fitter:
             self.energy, self.faces = space.fine_energy, m.faces
             self.mean = space.prolong(space.coarse_polyhedron.mean)
         self._coarse = options.level == "coarse" and space.is_multiresolution
+        self._size = float(np.linalg.norm(np.ptp(self.mean, axis=0)))
         self._check_placement()
         self.reset()
 
@@ -149,7 +158,7 @@ class Fitter:
 
     def reset(self) -> None:
         """Forget the last frame: the next one starts cold."""
-        self._last: tuple[np.ndarray, np.ndarray, Projection] | None = None
+        self._last: tuple[np.ndarray, Projection] | None = None
 
     def _fine(self, level_shape: np.ndarray) -> np.ndarray:
         return self.space.prolong(level_shape) if self._coarse else level_shape
@@ -168,22 +177,36 @@ class Fitter:
         def offsets(s):
             return B_fine @ self.space.prolong(s) - B @ s if self._coarse else 0.0
 
+        def relax(p, s):
+            objective = AnchoredObjective(self.energy, p, opt.gamma, B, offsets(s), x)
+            return relax_anchored(objective, s, options=opt.newton)[0], objective
+
         if self._last is None:
             R, b = rigid_alignment(B @ self.mean + offsets(self.mean), x)
-            s = p = self.mean @ R.T + b
+            p = self.mean @ R.T + b
+            s, objective = relax(p, p)  # the first round, P[s] = the mean
             proj = None
         else:
-            s, p, proj = self._last
-        history = []
+            s, proj = self._last
+        mixer, s_plain = Anderson(opt.acceleration), s
         for rounds in range(1, opt.max_rounds + 1):  # noqa: B007 (rounds is reported)
-            objective = AnchoredObjective(self.energy, p, opt.gamma, B, offsets(s), x)
-            s, _ = relax_anchored(objective, s, options=opt.newton)
-            proj = project(self.space, s, opt.projection, warm=proj)
-            p = proj.aligned_mesh
-            history.append(float(np.sum(objective.misfit(s) ** 2)) + opt.gamma * proj.residual)
-            if len(history) > 1 and abs(history[-2] - history[-1]) <= opt.tol * history[-1]:
+            try:
+                proj = project(self.space, s, opt.projection, warm=proj)
+            except MeshError:
+                if rounds == 1 or mixer.depth == 0:
+                    raise
+                # an accelerated iterate that tangled a triangle: continue unaccelerated
+                mixer = Anderson(0)
+                s = s_plain
+                proj = project(self.space, s, opt.projection, warm=proj)
+            s_plain, objective = relax(proj.aligned_mesh, s)
+            moved = float(np.sqrt(np.mean(np.sum((s_plain - s) ** 2, axis=1)))) / self._size
+            if moved <= opt.tol:
                 break
-        self._last = (s, p, proj)
+            s = mixer.step(s, s_plain)
+        # report the shape that was projected, with its own data term
+        objective = AnchoredObjective(self.energy, proj.aligned_mesh, opt.gamma, B, offsets(s), x)
+        self._last = (s, proj)
         fit_rms = float(np.sqrt(np.mean(np.sum(objective.misfit(s) ** 2, axis=1))))
         mesh = apply_rigid(proj.rigid, self._fine(proj.mesh))
         marker_rms = float(np.sqrt(np.mean(np.sum((B_fine @ mesh - x) ** 2, axis=1))))

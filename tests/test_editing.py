@@ -25,7 +25,7 @@ def handles(tube_space):
 
 @pytest.fixture(scope="module")
 def full_edit(tube_space, target, handles):
-    return edit(tube_space, handles, target[handles], level="full", max_rounds=5)
+    return edit(tube_space, handles, target[handles], level="full", max_rounds=8)
 
 
 def test_edit_meets_its_handles_exactly(full_edit, target, handles):
@@ -37,8 +37,8 @@ def test_handles_of_a_training_shape_give_a_result_close_to_it(full_edit, tube_s
     mean_error = rms_to(tube_space.model.mean, target, faces)
     assert rms_to(full_edit.shape, target, faces) < 0.1 * mean_error
     assert rms_to(full_edit.projection.aligned_mesh, target, faces) < 0.15 * mean_error
-    # the alternation decreases W[s, P[s]] round after round
-    assert np.all(np.diff(full_edit.history) <= 1e-12)
+    # the alternation ends far below where it started (W[s, P[s]])
+    assert full_edit.history[-1] < 0.1 * full_edit.history[0]
     assert full_edit.projection.alpha.shape == (4,) and 0 < full_edit.projection.rho <= 1
 
 
@@ -77,3 +77,19 @@ def test_bad_parameters_are_rejected(tube_space, target, handles):
         edit(tube_space, handles, target[handles], level="fine")
     with pytest.raises(ParameterError, match="max_rounds"):
         edit(tube_space, handles, target[handles], max_rounds=0)
+
+
+def test_anderson_accelerates_a_linear_fixed_point_iteration():
+    from shellpga.core.anderson import Anderson
+
+    rng = np.random.default_rng(0)
+    Q, _ = np.linalg.qr(rng.normal(size=(3, 3)))
+    A = Q @ np.diag([0.9, 0.5, -0.3]) @ Q.T  # contraction, slow along one direction
+    b = rng.normal(size=3)
+    fixed = np.linalg.solve(np.eye(3) - A, b)
+    plain, accelerated, mixer = np.zeros(3), np.zeros(3), Anderson(3)
+    for _ in range(6):
+        plain = A @ plain + b
+        accelerated = mixer.step(accelerated, A @ accelerated + b)
+    assert np.linalg.norm(accelerated - fixed) < 1e-8 * np.linalg.norm(fixed)
+    assert np.linalg.norm(plain - fixed) > 0.1 * np.linalg.norm(fixed)
