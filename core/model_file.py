@@ -29,12 +29,9 @@ from __future__ import annotations
 import dataclasses
 import datetime as _dt
 import hashlib
-import io
 import json
-import math
 import os
 import re
-import tempfile
 import zipfile
 from pathlib import Path
 
@@ -42,6 +39,7 @@ import numpy as np
 
 from .errors import ModelFileError, ModelVersionError
 from .model import FORMAT_VERSION, ShapeModel
+from .safe_files import read_npy, write_atomically
 
 #: Value of `format` in metadata.json.
 FORMAT_NAME = "shellpga-model"
@@ -185,55 +183,28 @@ def model_digest(model: ShapeModel) -> str:
 
 
 def _write_container(path: Path, metadata: dict, arrays: dict[str, np.ndarray]) -> None:
-    """Write the zip atomically: a temporary file beside `path`, fsync, then os.replace."""
-    directory = path.parent
-    fd, tmp_name = tempfile.mkstemp(dir=directory, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "w+b") as f:
-            with zipfile.ZipFile(f, "w", compression=zipfile.ZIP_STORED, allowZip64=True) as zf:
-                info = zipfile.ZipInfo(_METADATA, date_time=_ZIP_DATE)
-                text = json.dumps(metadata, indent=2, ensure_ascii=False) + "\n"
-                zf.writestr(info, text.encode("utf-8"))
-                for entry, a in arrays.items():
-                    info = zipfile.ZipInfo(entry, date_time=_ZIP_DATE)
-                    # zipfile cannot switch to zip64 mid-entry; decide from the size up front.
-                    with zf.open(info, "w", force_zip64=a.nbytes > (1 << 30)) as out:
-                        np.lib.format.write_array(out, a, allow_pickle=False)
-                # Placeholder of the final length; its digits are filled in once the rest is known.
-                zf.comment = _TRAILER_PREFIX + b"0" * _TRAILER_HEX
-            f.flush()
-            size = f.seek(0, os.SEEK_END)
-            f.seek(0)
-            digest = _hash_prefix(f, size - _TRAILER_HEX)
-            f.seek(size - _TRAILER_HEX)
-            f.write(digest.encode("ascii"))
-            f.flush()
-            if hasattr(os, "fchmod"):
-                # mkstemp creates 0600; a model is meant to be readable by a service account.
-                os.fchmod(f.fileno(), 0o644)
-            os.fsync(f.fileno())
-        os.replace(tmp_name, path)
-    except BaseException:
-        try:
-            os.unlink(tmp_name)
-        except FileNotFoundError:
-            pass
-        raise
-    _fsync_directory(directory)
+    """Write the zip atomically (`safe_files.write_atomically`), its trailer digest last."""
 
+    def write(f):
+        with zipfile.ZipFile(f, "w", compression=zipfile.ZIP_STORED, allowZip64=True) as zf:
+            info = zipfile.ZipInfo(_METADATA, date_time=_ZIP_DATE)
+            text = json.dumps(metadata, indent=2, ensure_ascii=False) + "\n"
+            zf.writestr(info, text.encode("utf-8"))
+            for entry, a in arrays.items():
+                info = zipfile.ZipInfo(entry, date_time=_ZIP_DATE)
+                # zipfile cannot switch to zip64 mid-entry; decide from the size up front.
+                with zf.open(info, "w", force_zip64=a.nbytes > (1 << 30)) as out:
+                    np.lib.format.write_array(out, a, allow_pickle=False)
+            # Placeholder of the final length; its digits are filled in once the rest is known.
+            zf.comment = _TRAILER_PREFIX + b"0" * _TRAILER_HEX
+        f.flush()
+        size = f.seek(0, os.SEEK_END)
+        f.seek(0)
+        digest = _hash_prefix(f, size - _TRAILER_HEX)
+        f.seek(size - _TRAILER_HEX)
+        f.write(digest.encode("ascii"))
 
-def _fsync_directory(directory: Path) -> None:
-    # Makes the rename itself durable; not possible everywhere (Windows), and then not needed.
-    try:
-        dir_fd = os.open(directory, os.O_RDONLY)
-    except OSError:
-        return
-    try:
-        os.fsync(dir_fd)
-    except OSError:
-        pass
-    finally:
-        os.close(dir_fd)
+    write_atomically(path, write)
 
 
 def _hash_prefix(f, length: int) -> str:
@@ -359,33 +330,15 @@ def read_model_metadata(path: str | os.PathLike) -> dict:
 
 
 def _read_array(path: Path, zf: zipfile.ZipFile, entry: str, spec: dict) -> np.ndarray:
-    raw = _read_entry(path, zf, entry)
-    buf = io.BytesIO(raw)
-    # The header is parsed and checked before any allocation, so a forged shape cannot make us
-    # allocate more than the entry holds.
     try:
-        version = np.lib.format.read_magic(buf)
-        if version == (1, 0):
-            shape, fortran, dtype = np.lib.format.read_array_header_1_0(buf)
-        elif version == (2, 0):
-            shape, fortran, dtype = np.lib.format.read_array_header_2_0(buf)
-        else:
-            raise ValueError(f"unsupported .npy version {version}")
-    except Exception as exc:
+        a = read_npy(_read_entry(path, zf, entry), _DTYPE_KINDS)
+    except ValueError as exc:
         raise _corrupted(path, f"entry {entry!r}: {_describe(exc)}") from exc
-    if dtype.str != spec.get("dtype") or list(shape) != spec.get("shape"):
+    if a.dtype.str != spec.get("dtype") or list(a.shape) != spec.get("shape"):
         raise ModelFileError(
-            f"{path}: entry {entry!r} holds {dtype.str} {list(shape)}, metadata says "
+            f"{path}: entry {entry!r} holds {a.dtype.str} {list(a.shape)}, metadata says "
             f"{spec.get('dtype')} {spec.get('shape')}"
         )
-    if dtype.kind not in _DTYPE_KINDS or dtype.hasobject:
-        raise ModelFileError(f"{path}: entry {entry!r} has unsupported dtype {dtype}")
-    count = math.prod(shape)
-    offset = buf.tell()
-    if len(raw) - offset != count * dtype.itemsize:
-        raise _corrupted(path, f"entry {entry!r} holds {len(raw) - offset} data bytes")
-    flat = np.frombuffer(raw, dtype=dtype, count=count, offset=offset)
-    a = flat.reshape(shape, order="F" if fortran else "C").copy(order="K")  # writable, own memory
     if _array_sha256(a) != spec.get("sha256"):
         raise ModelFileError(f"{path}: checksum mismatch in entry {entry!r}")
     return a

@@ -22,12 +22,10 @@ from __future__ import annotations
 
 import datetime as _dt
 import hashlib
-import io
 import json
 import math
 import numbers
 import os
-import tempfile
 import zipfile
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -36,6 +34,7 @@ import numpy as np
 
 from .errors import MarkerError, SequenceError, SequenceFileError, SequenceVersionError
 from .markers import MarkerLayout
+from .safe_files import read_npy, write_atomically
 
 __all__ = [
     "SEQUENCE_FORMAT_NAME",
@@ -359,19 +358,6 @@ def _array_sha256(a: np.ndarray) -> str:
     return hashlib.sha256(np.ascontiguousarray(a).reshape(-1).view(np.uint8)).hexdigest()
 
 
-def _fsync_directory(directory: Path) -> None:
-    try:
-        fd = os.open(directory, os.O_RDONLY)
-    except OSError:
-        return
-    try:
-        os.fsync(fd)
-    except OSError:
-        pass
-    finally:
-        os.close(fd)
-
-
 def save_sequence(seq: FittedSequence, path: str | os.PathLike) -> None:
     """Write `seq` to `path` (conventionally `*.npz`) atomically.
 
@@ -400,26 +386,15 @@ def save_sequence(seq: FittedSequence, path: str | os.PathLike) -> None:
     }
     text = json.dumps(metadata, indent=1, ensure_ascii=False, allow_nan=False)
     entries = {_METADATA: np.frombuffer(text.encode("utf-8"), dtype=np.uint8), **arrays}
-    fd, tmp_name = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "wb") as f:
-            with zipfile.ZipFile(f, "w", compression=zipfile.ZIP_STORED, allowZip64=True) as zf:
-                for entry, a in entries.items():
-                    info = zipfile.ZipInfo(entry, date_time=_ZIP_DATE)
-                    with zf.open(info, "w", force_zip64=a.nbytes > (1 << 30)) as out:
-                        np.lib.format.write_array(out, a, allow_pickle=False)
-            f.flush()
-            if hasattr(os, "fchmod"):
-                os.fchmod(f.fileno(), 0o644)  # mkstemp creates 0600
-            os.fsync(f.fileno())
-        os.replace(tmp_name, path)
-    except BaseException:
-        try:
-            os.unlink(tmp_name)
-        except FileNotFoundError:
-            pass
-        raise
-    _fsync_directory(path.parent)
+
+    def write(f):
+        with zipfile.ZipFile(f, "w", compression=zipfile.ZIP_STORED, allowZip64=True) as zf:
+            for entry, a in entries.items():
+                info = zipfile.ZipInfo(entry, date_time=_ZIP_DATE)
+                with zf.open(info, "w", force_zip64=a.nbytes > (1 << 30)) as out:
+                    np.lib.format.write_array(out, a, allow_pickle=False)
+
+    write_atomically(path, write)
 
 
 # --- reading ----------------------------------------------------------------------------------
@@ -443,26 +418,13 @@ def _read_entry(path: Path, zf: zipfile.ZipFile, entry: str, limit: int | None =
 
 
 def _parse_npy(path: Path, entry: str, raw: bytes) -> np.ndarray:
-    """The array of one `.npy` entry; the header is checked against the bytes before allocating."""
-    buf = io.BytesIO(raw)
+    """The array of one `.npy` entry (`safe_files.read_npy`: header checked before allocating)."""
     try:
-        version = np.lib.format.read_magic(buf)
-        if version == (1, 0):
-            shape, fortran, dtype = np.lib.format.read_array_header_1_0(buf)
-        elif version == (2, 0):
-            shape, fortran, dtype = np.lib.format.read_array_header_2_0(buf)
-        else:
-            raise ValueError(f"unsupported .npy version {version}")
-    except Exception as exc:
+        return read_npy(raw, "uf")
+    except ValueError as exc:
+        if "dtype" in str(exc):
+            raise SequenceFileError(f"{path}: entry {entry!r} has {exc}") from exc
         raise _corrupted(path, f"entry {entry!r}: {exc}") from exc
-    if dtype.hasobject or dtype.kind not in "uf":
-        raise SequenceFileError(f"{path}: entry {entry!r} has unsupported dtype {dtype}")
-    count = math.prod(shape)
-    offset = buf.tell()
-    if len(raw) - offset != count * dtype.itemsize:
-        raise _corrupted(path, f"entry {entry!r} holds {len(raw) - offset} data bytes")
-    flat = np.frombuffer(raw, dtype=dtype, count=count, offset=offset)
-    return flat.reshape(shape, order="F" if fortran else "C").copy(order="C")
 
 
 def _metadata(path: Path, zf: zipfile.ZipFile) -> dict:
