@@ -1,0 +1,247 @@
+"""Wire contracts of the REST API, version 1: every request and response body as a pydantic v2 model.
+
+The service (`shellpga.service`) validates requests against these models and serialises its
+responses through them, so the OpenAPI document at /openapi.json is complete. Clients depend on the
+wire format described here, never on an import of this module.
+
+Identifiers: datasets, jobs and fit sessions have 32 lowercase hex digits (random); a model's id is
+its content digest, 64 lowercase hex digits (the SHA-256 `shellpga.core.save_model` returns), so
+the same model has the same id on every server. Where a model id is expected, a model *name* is
+accepted too when exactly one model has it.
+"""
+
+from __future__ import annotations
+
+from datetime import datetime
+from enum import StrEnum
+from typing import Any, Literal
+
+from pydantic import BaseModel, ConfigDict, Field
+
+#: Random ids (datasets, jobs, fit sessions): 32 lowercase hex digits.
+ID_PATTERN = r"^[0-9a-f]{32}$"
+#: Model ids: the content digest, 64 lowercase hex digits.
+MODEL_ID_PATTERN = r"^[0-9a-f]{64}$"
+#: Names (datasets, models): letters, digits, '.', '_', '-'; usable as a model reference in paths.
+NAME_PATTERN = r"^[A-Za-z0-9][A-Za-z0-9._-]{0,63}$"
+
+
+class Scope(StrEnum):
+    """What an API key may do. admin includes fit, fit includes read."""
+
+    read = "read"  # list and fetch datasets, models, jobs, meshes
+    fit = "fit"  # projection, reconstruction, editing, fit sessions
+    admin = "admin"  # upload datasets and models, build, cancel, delete
+
+
+class JobState(StrEnum):
+    queued = "queued"
+    running = "running"
+    succeeded = "succeeded"
+    failed = "failed"
+    cancelled = "cancelled"
+
+
+#: The states a job does not leave.
+TERMINAL_STATES = frozenset({JobState.succeeded, JobState.failed, JobState.cancelled})
+
+
+class MeshFormat(StrEnum):
+    """Mesh encodings of responses: ply (binary, float64 coordinates, bit-exact), obj and off (17
+    significant digits), stl (float32 triangle soup), glb (binary glTF), json (arrays)."""
+
+    ply = "ply"
+    obj = "obj"
+    off = "off"
+    stl = "stl"
+    glb = "glb"
+    json = "json"
+
+
+class _Out(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+
+
+# --- errors --------------------------------------------------------------------------------------
+
+
+class FieldProblem(_Out):
+    loc: str = Field(description="where in the request, e.g. 'body.K' or 'query.t'")
+    message: str
+
+
+class Problem(_Out):
+    """Every 4xx/5xx body. `detail` names the problem in words; `code` is stable for programs."""
+
+    detail: str
+    code: str = Field(
+        description="e.g. not_found, invalid_id, validation_error, mesh_error, parameter_error, "
+        "solver_error, model_file_error, payload_too_large, unauthorized, forbidden, conflict"
+    )
+    errors: list[FieldProblem] | None = Field(
+        default=None, description="per-field problems of a request that failed validation"
+    )
+
+
+# --- health --------------------------------------------------------------------------------------
+
+
+class Health(_Out):
+    status: Literal["ok"] = "ok"
+    version: str
+
+
+class DemoStatus(_Out):
+    state: Literal["off", "building", "ready", "failed", "absent"]
+    model_id: str | None = None
+    job_id: str | None = None
+
+
+class Readiness(_Out):
+    status: Literal["ready"] = "ready"
+    version: str
+    models: int = Field(description="models loaded in memory")
+    jobs: dict[str, int] = Field(description="jobs by state")
+    demo: DemoStatus
+    auth: bool = Field(description="whether API keys are required")
+
+
+# --- datasets ------------------------------------------------------------------------------------
+
+
+class DatasetInfo(_Out):
+    id: str = Field(pattern=ID_PATTERN)
+    name: str
+    n: int = Field(description="number of meshes")
+    vertices: int = Field(description="vertices per mesh (M)")
+    faces: int = Field(description="faces of the common connectivity")
+    files: list[str] = Field(description="the uploaded file names, in order")
+    source: Literal["upload", "demo"]
+    bytes: int = Field(description="stored size")
+    created: datetime
+
+
+class DatasetList(_Out):
+    datasets: list[DatasetInfo]
+
+
+# --- jobs ----------------------------------------------------------------------------------------
+
+
+class JobInfo(_Out):
+    id: str = Field(pattern=ID_PATTERN)
+    kind: str = Field(description="'build' (a model build); other kinds come with other routers")
+    state: JobState
+    stage: str = Field(description="what the job is doing now (a build: decimation, mean, ...)")
+    progress: float = Field(ge=0.0, le=1.0)
+    model_id: str | None = Field(default=None, description="the model a build produced")
+    error: str | None = Field(default=None, description="why the job failed or was cancelled")
+    dataset_id: str | None = None
+    params: dict[str, Any] = Field(description="the job's parameters as accepted")
+    result: dict[str, Any] | None = None
+    cancel_requested: bool = False
+    attempts: int = Field(description="times the job was started (a restart may resume it)")
+    source: Literal["api", "demo"] = "api"
+    created: datetime
+    started: datetime | None = None
+    finished: datetime | None = None
+    updated: datetime
+
+
+class JobList(_Out):
+    jobs: list[JobInfo]
+
+
+class JobAccepted(_Out):
+    job_id: str = Field(pattern=ID_PATTERN)
+    state: JobState
+    href: str = Field(description="the job resource, e.g. /v1/jobs/{job_id}")
+    events: str = Field(description="its progress stream (Server-Sent Events)")
+
+
+# --- models --------------------------------------------------------------------------------------
+
+
+class BuildRequest(BaseModel):
+    """Parameters of a model build (`shellpga.core.BuildOptions`); unknown fields are refused."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    dataset_id: str = Field(description="the dataset to build from (at least 2 meshes)")
+    K: int = Field(default=4, ge=1, le=64, description="geodesic steps per arm of the mean")
+    J: int | None = Field(
+        default=None, ge=1, description="principal variations, 1..n-1 (default min(10, n-1))"
+    )
+    variance: float | None = Field(
+        default=None, gt=0, le=1, description="or: the smallest J capturing this fraction"
+    )
+    coarse_vertices: int | None = Field(
+        default=1000, description="decimation target (>= 4); null: solve at the input resolution"
+    )
+    mu: float = Field(default=1.0, gt=0, allow_inf_nan=False, description="membrane shear weight")
+    lam: float = Field(default=1.0, gt=0, allow_inf_nan=False, description="membrane area weight")
+    eta: float = Field(default=1e-3, ge=0, allow_inf_nan=False, description="bending weight")
+    fine_relaxation: bool = Field(default=False, description="relax at the input resolution")
+    max_iter: int = Field(default=200, ge=1, le=100_000, description="Newton iteration cap")
+    tol: float = Field(default=1e-8, gt=0, allow_inf_nan=False, description="Newton tolerance")
+    name: str | None = Field(
+        default=None, pattern=NAME_PATTERN, description="model name (default: the dataset's)"
+    )
+
+
+class EnergyParams(_Out):
+    mu: float
+    lam: float
+    eta: float
+
+
+class ModelParameters(_Out):
+    """The parameters the model was built with (as recorded in the model file)."""
+
+    K: int
+    J: int
+    coarse_vertices_target: int | None
+    fine_relaxation: bool | None
+    tolerance: float | None
+    mu: float
+    lam: float
+    eta: float
+
+
+class ModelSummary(_Out):
+    id: str = Field(pattern=MODEL_ID_PATTERN, description="the content digest")
+    name: str
+    n: int = Field(description="training shapes")
+    vertices: int = Field(description="vertices at the input resolution (M)")
+    coarse_vertices: int = Field(description="vertices of the coarse mesh it is solved on")
+    K: int
+    J: int
+    source: Literal["build", "upload", "demo", "recovered"]
+    dataset_id: str | None = None
+    job_id: str | None = None
+    bytes: int = Field(description="size of the .spga file")
+    created: datetime
+
+
+class ModelInfo(ModelSummary):
+    faces: int
+    coarse_faces: int
+    eigenvalues: list[float] = Field(description="all n eigenvalues of the Gram matrix, descending")
+    compactness: list[float] = Field(description="variance fraction of the first j modes, j = 1..n")
+    energy_params: EnergyParams
+    parameters: ModelParameters
+    stats: dict[str, Any] = Field(
+        description="build statistics (seconds per stage, residuals, ...)"
+    )
+    format_version: int
+
+
+class ModelList(_Out):
+    models: list[ModelSummary]
+
+
+class MeshJSON(_Out):
+    """A mesh as arrays: vertices (M, 3) and faces (F, 3), vertex order that of the model."""
+
+    vertices: list[list[float]]
+    faces: list[list[int]]

@@ -1,0 +1,153 @@
+"""The FastAPI application: `create_app(settings)`.
+
+Start-up (the lifespan, run before the first request is served; the demo build is only queued,
+so the server answers at once):
+  1. the data directory and store (leftover temporary files removed), the database tables;
+  2. the model registry filled from the store and the models table (`catalog.load_models`);
+  3. each router's `setup(services)` (job kinds), then job recovery (`JobManager.recover`) and
+     the job workers;
+  4. the demo build queued if due (`builds.ensure_demo`).
+Shutdown stops the workers (running jobs are re-queued for the next start).
+
+Routers: `service/routers/<name>.py`, each exposing `router`; health, datasets, jobs and models
+always, projection and fits when their modules exist. Run it with `shellpga serve`, or
+`uvicorn --factory shellpga.service.app:create_app` (settings from SHELLPGA_* then).
+"""
+
+from __future__ import annotations
+
+import importlib
+import importlib.util
+import logging
+from contextlib import asynccontextmanager
+from pathlib import Path
+
+from fastapi import FastAPI
+from starlette.concurrency import run_in_threadpool
+
+from . import errors
+from .builds import ensure_demo
+from .catalog import load_models
+from .db import Database
+from .deps import Services
+from .jobs import JobManager
+from .limits import BodyLimitMiddleware
+from .metrics import Metrics, RequestMetricsMiddleware
+from .registry import ModelRegistry
+from .security import KeyRing, check_bind
+from .settings import Settings
+from .store import Store
+
+log = logging.getLogger("shellpga.service")
+
+#: Routers always present, in the order of the OpenAPI document.
+ROUTERS = ("health", "datasets", "jobs", "models")
+#: Routers included when their module exists (they build on the models).
+OPTIONAL_ROUTERS = ("projection", "fits")
+
+DESCRIPTION = """\
+Statistical shape models of triangle meshes: Principal Geodesic Analysis in the space of discrete
+shells. Upload training meshes as a dataset, build a model as a background job, fetch its mean and
+principal geodesics as meshes, download or upload the model file.
+
+Errors are JSON `{"detail", "code"}` with a message naming the problem. With API keys configured,
+send `Authorization: Bearer <key>`; scopes: read, fit, admin (admin includes fit includes read).
+"""
+
+
+def _router_modules() -> list:
+    modules = []
+    for name in ROUTERS + OPTIONAL_ROUTERS:
+        qualified = f"{__package__}.routers.{name}"
+        if name in OPTIONAL_ROUTERS and importlib.util.find_spec(qualified) is None:
+            continue
+        modules.append(importlib.import_module(qualified))
+    return modules
+
+
+def _configure_logging(level: str) -> None:
+    logger = logging.getLogger("shellpga")
+    if not logger.handlers:
+        handler = logging.StreamHandler()
+        handler.setFormatter(logging.Formatter("%(levelname)s:     %(name)s: %(message)s"))
+        logger.addHandler(handler)
+        logger.propagate = False
+    logger.setLevel(level.upper())
+
+
+def _startup(services: Services, modules) -> None:
+    settings = services.settings
+    Path(settings.data_dir).mkdir(parents=True, exist_ok=True)
+    services.store.init()
+    services.db.create_all()
+    load_models(services)
+    for module in modules:
+        setup = getattr(module, "setup", None)
+        if setup is not None:
+            setup(services)
+    services.jobs.recover()
+    services.jobs.start()
+    ensure_demo(services)
+    services.ready = True
+    log.info(
+        "shellpga service ready: data in %s, %d model(s), auth %s",
+        settings.data_dir,
+        len(services.registry),
+        "on" if services.keys.enabled else "off (loopback clients only)",
+    )
+
+
+def _shutdown(services: Services) -> None:
+    services.ready = False
+    services.jobs.shutdown(services.settings.shutdown_grace_seconds)
+    services.db.dispose()
+
+
+def create_app(settings: Settings | None = None) -> FastAPI:
+    """The app for `settings` (default: from the environment). Raises InsecureConfiguration for
+    a non-loopback host without API keys."""
+    settings = settings if settings is not None else Settings()
+    check_bind(settings)
+    _configure_logging(settings.log_level)
+    metrics = Metrics()
+    db = Database(settings.db_url)
+    services = Services(
+        settings=settings,
+        db=db,
+        store=Store(Path(settings.data_dir)),
+        registry=ModelRegistry(),
+        jobs=JobManager(
+            db,
+            metrics,
+            workers=settings.max_build_jobs,
+            resume=settings.resume_jobs,
+            max_attempts=settings.max_job_attempts,
+        ),
+        metrics=metrics,
+        keys=KeyRing(settings.api_keys),
+    )
+    modules = _router_modules()
+
+    @asynccontextmanager
+    async def lifespan(app: FastAPI):
+        await run_in_threadpool(_startup, services, modules)
+        try:
+            yield
+        finally:
+            await run_in_threadpool(_shutdown, services)
+
+    from .routers.health import VERSION
+
+    app = FastAPI(
+        title="shellpga",
+        version=VERSION,
+        description=DESCRIPTION,
+        lifespan=lifespan,
+    )
+    app.state.services = services
+    errors.install(app)
+    for module in modules:
+        app.include_router(module.router)
+    app.add_middleware(BodyLimitMiddleware, max_bytes=settings.max_upload_bytes)
+    app.add_middleware(RequestMetricsMiddleware, metrics=metrics)
+    return app

@@ -1,0 +1,198 @@
+"""Errors of the service and how every error becomes an HTTP response.
+
+Each response body is an `api.schemas.Problem`: `detail` names the problem, `code` classifies it.
+What core rejects (`shellpga.core.errors`) is the client's input: MeshError, ParameterError,
+MarkerError, SequenceError, ModelFileError -> 422, SolverError -> 422 ("solver error: ..."; the
+input made the solve fail). Unknown ids -> 404, malformed ids -> 422, oversized bodies -> 413.
+Anything else is a bug: 500 with a fixed message, the traceback goes to the server log only.
+"""
+
+from __future__ import annotations
+
+import logging
+
+from fastapi import FastAPI, Request
+from fastapi.exceptions import RequestValidationError
+from fastapi.responses import JSONResponse
+from shellpga.api.schemas import Problem
+from shellpga.core.errors import (
+    MarkerError,
+    MeshError,
+    ModelFileError,
+    ModelVersionError,
+    ParameterError,
+    SequenceError,
+    ShellPGAError,
+    SolverError,
+)
+from starlette.exceptions import HTTPException as StarletteHTTPException
+
+log = logging.getLogger("shellpga.service")
+
+
+class ServiceError(Exception):
+    """An error with an HTTP status; the message is sent to the client as it is."""
+
+    status = 500
+    code = "internal_error"
+
+    def __init__(self, detail: str, *, headers: dict[str, str] | None = None):
+        super().__init__(detail)
+        self.detail = detail
+        self.headers = headers
+
+
+class BadRequest(ServiceError):
+    status, code = 400, "bad_request"
+
+
+class Unauthorized(ServiceError):
+    status, code = 401, "unauthorized"
+
+    def __init__(self, detail: str):
+        super().__init__(detail, headers={"WWW-Authenticate": 'Bearer realm="shellpga"'})
+
+
+class Forbidden(ServiceError):
+    status, code = 403, "forbidden"
+
+
+class NotFound(ServiceError):
+    status, code = 404, "not_found"
+
+
+class NotAcceptable(ServiceError):
+    status, code = 406, "not_acceptable"
+
+
+class Conflict(ServiceError):
+    status, code = 409, "conflict"
+
+
+class PayloadTooLarge(ServiceError):
+    status, code = 413, "payload_too_large"
+
+
+class InvalidInput(ServiceError):
+    status, code = 422, "invalid_input"
+
+
+class InvalidId(ServiceError):
+    status, code = 422, "invalid_id"
+
+
+class NotReady(ServiceError):
+    status, code = 503, "not_ready"
+
+
+class InsecureConfiguration(Exception):
+    """The server would be reachable from other machines without API keys: it refuses to start."""
+
+
+#: core's error classes, most specific first: (class, status, code).
+CORE_ERRORS: tuple[tuple[type[ShellPGAError], int, str], ...] = (
+    (SolverError, 422, "solver_error"),
+    (ModelVersionError, 422, "model_version_error"),
+    (ModelFileError, 422, "model_file_error"),
+    (MeshError, 422, "mesh_error"),
+    (ParameterError, 422, "parameter_error"),
+    (MarkerError, 422, "marker_error"),
+    (SequenceError, 422, "sequence_error"),
+    (ShellPGAError, 422, "invalid_input"),
+)
+
+_HTTP_CODES = {
+    400: "bad_request",
+    401: "unauthorized",
+    403: "forbidden",
+    404: "not_found",
+    405: "method_not_allowed",
+    406: "not_acceptable",
+    409: "conflict",
+    413: "payload_too_large",
+    415: "unsupported_media_type",
+    422: "validation_error",
+    503: "not_ready",
+}
+
+
+def problem(status: int, detail: str, code: str, errors=None, headers=None) -> JSONResponse:
+    body = Problem(detail=detail, code=code, errors=errors).model_dump(exclude_none=True)
+    return JSONResponse(body, status_code=status, headers=headers)
+
+
+def core_error_status(exc: ShellPGAError) -> tuple[int, str, str]:
+    """(status, code, detail) of an error raised by shellpga.core."""
+    for cls, status, code in CORE_ERRORS:
+        if isinstance(exc, cls):
+            detail = str(exc) or type(exc).__name__
+            if cls is SolverError:
+                detail = f"solver error: {detail}"
+            return status, code, detail
+    return 422, "invalid_input", str(exc)  # pragma: no cover (ShellPGAError is last above)
+
+
+def _loc(loc) -> str:
+    return ".".join(str(part) for part in loc)
+
+
+def install(app: FastAPI) -> None:
+    """Register the exception handlers on `app`."""
+
+    @app.exception_handler(ServiceError)
+    async def _service(request: Request, exc: ServiceError):
+        return problem(exc.status, exc.detail, exc.code, headers=exc.headers)
+
+    @app.exception_handler(ShellPGAError)
+    async def _core(request: Request, exc: ShellPGAError):
+        status, code, detail = core_error_status(exc)
+        return problem(status, detail, code)
+
+    @app.exception_handler(RequestValidationError)
+    async def _validation(request: Request, exc: RequestValidationError):
+        errors = []
+        for e in exc.errors():
+            message = str(e.get("msg", "invalid"))
+            ctx = e.get("ctx") or {}
+            if e.get("type") == "json_invalid" and ctx.get("error"):
+                message = f"invalid JSON: {ctx['error']}"
+            elif e.get("type") == "extra_forbidden":
+                message = "unknown field"
+            errors.append({"loc": _loc(e.get("loc", ())), "message": message})
+        detail = "; ".join(f"{e['loc']}: {e['message']}" for e in errors) or "invalid request"
+        return problem(422, detail, "validation_error", errors=errors)
+
+    @app.exception_handler(StarletteHTTPException)
+    async def _http(request: Request, exc: StarletteHTTPException):
+        detail = exc.detail if isinstance(exc.detail, str) else str(exc.detail)
+        if exc.status_code == 404 and detail == "Not Found":
+            detail = f"no such resource: {request.url.path}"
+        return problem(
+            exc.status_code,
+            detail,
+            _HTTP_CODES.get(exc.status_code, "http_error"),
+            headers=getattr(exc, "headers", None),
+        )
+
+    @app.exception_handler(Exception)
+    async def _internal(request: Request, exc: Exception):
+        log.exception("unhandled error in %s %s", request.method, request.url.path)
+        return problem(
+            500, "internal server error (the server log has the details)", "internal_error"
+        )
+
+
+def problem_responses(*statuses: int) -> dict:
+    """OpenAPI `responses=` entries documenting `Problem` bodies for these statuses."""
+    words = {
+        400: "Bad request",
+        401: "Missing or invalid API key",
+        403: "The API key lacks the scope",
+        404: "Unknown id",
+        406: "No acceptable representation",
+        409: "Conflict with the resource's state",
+        413: "Request body too large",
+        422: "Invalid input (the message names the problem)",
+        503: "Not ready",
+    }
+    return {s: {"model": Problem, "description": words.get(s, "Error")} for s in statuses}

@@ -1,0 +1,166 @@
+"""Datasets: training meshes of one connectivity, validated on upload, stored as .npz."""
+
+from __future__ import annotations
+
+import shutil
+from typing import Annotated
+
+from fastapi import APIRouter, Depends, File, Form, Header, Query, Response, UploadFile
+from shellpga.api.schemas import NAME_PATTERN, DatasetInfo, DatasetList, MeshFormat, Scope
+from sqlalchemy import select
+
+from ..db import DatasetRow, utcnow
+from ..deps import Services, get_services
+from ..errors import Conflict, NotFound, problem_responses
+from ..ids import check_id
+from ..meshes import MESH_CONTENT, mesh_response, negotiate, read_mesh_uploads
+from ..security import require
+from ..store import new_id
+
+router = APIRouter(prefix="/v1/datasets", tags=["datasets"])
+
+
+def dataset_info(row: DatasetRow) -> DatasetInfo:
+    return DatasetInfo(
+        id=row.id,
+        name=row.name,
+        n=row.n,
+        vertices=row.vertices,
+        faces=row.faces,
+        files=list(row.files or []),
+        source=row.source,
+        bytes=row.bytes,
+        created=row.created,
+    )
+
+
+def get_dataset_row(services: Services, dataset_id: str) -> DatasetRow:
+    check_id(dataset_id, "dataset")
+    with services.db.session() as s:
+        row = s.get(DatasetRow, dataset_id)
+    if row is None:
+        raise NotFound(f"no dataset with id {dataset_id}")
+    return row
+
+
+@router.post(
+    "",
+    status_code=201,
+    response_model=DatasetInfo,
+    dependencies=[Depends(require(Scope.admin))],
+    responses=problem_responses(401, 403, 413, 422),
+    summary="Upload training meshes (one connectivity)",
+    description="Multipart field `files`: one or more mesh files (PLY, OBJ, OFF, STL, optionally "
+    ".gz; the format from the file name) sharing one connectivity, or a single .npz with "
+    "`vertices` (n, M, 3) and `faces` (F, 3). Validated: same connectivity, finite coordinates, "
+    "manifold, no degenerate faces.",
+)
+def upload_dataset(
+    files: Annotated[list[UploadFile], File(description="mesh files, or one .npz")],
+    name: Annotated[str | None, Form(pattern=NAME_PATTERN)] = None,
+    services: Services = Depends(get_services),
+) -> DatasetInfo:
+    settings = services.settings
+    tmp = services.store.temp_dir()
+    try:
+        shapes, faces, labels = read_mesh_uploads(
+            [(f.filename, f.file) for f in files],
+            tmp,
+            max_meshes=settings.max_dataset_meshes,
+            max_bytes=4 * settings.max_upload_bytes,
+        )
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
+    dataset_id = new_id()
+    size, sha = services.store.put_dataset(dataset_id, shapes, faces, labels)
+    if not name:
+        first = labels[0].split("[")[0]
+        stem = first.split(".")[0] if "." in first else first
+        name = (stem or "dataset")[:64]
+    row = DatasetRow(
+        id=dataset_id,
+        name=name,
+        n=int(shapes.shape[0]),
+        vertices=int(shapes.shape[1]),
+        faces=int(faces.shape[0]),
+        files=labels,
+        source="upload",
+        bytes=size,
+        sha256=sha,
+        created=utcnow(),
+    )
+    with services.db.session() as s:
+        s.add(row)
+        s.commit()
+        return dataset_info(row)
+
+
+@router.get(
+    "",
+    response_model=DatasetList,
+    dependencies=[Depends(require(Scope.read))],
+    responses=problem_responses(401, 403),
+    summary="List datasets",
+)
+def list_datasets(services: Services = Depends(get_services)) -> DatasetList:
+    with services.db.session() as s:
+        rows = s.scalars(select(DatasetRow).order_by(DatasetRow.created)).all()
+        return DatasetList(datasets=[dataset_info(r) for r in rows])
+
+
+@router.get(
+    "/{dataset_id}",
+    response_model=DatasetInfo,
+    dependencies=[Depends(require(Scope.read))],
+    responses=problem_responses(401, 403, 404, 422),
+    summary="A dataset's metadata",
+)
+def get_dataset(dataset_id: str, services: Services = Depends(get_services)) -> DatasetInfo:
+    return dataset_info(get_dataset_row(services, dataset_id))
+
+
+@router.get(
+    "/{dataset_id}/meshes/{index}",
+    dependencies=[Depends(require(Scope.read))],
+    response_class=Response,
+    responses={200: MESH_CONTENT, **problem_responses(401, 403, 404, 406, 422)},
+    summary="One mesh of a dataset",
+)
+def get_dataset_mesh(
+    dataset_id: str,
+    index: int,
+    format: Annotated[MeshFormat | None, Query(description="default: by Accept, else ply")] = None,
+    accept: Annotated[str | None, Header()] = None,
+    services: Services = Depends(get_services),
+) -> Response:
+    row = get_dataset_row(services, dataset_id)
+    if not 0 <= index < row.n:
+        raise NotFound(f"dataset {dataset_id} has meshes 0..{row.n - 1}, not {index}")
+    fmt = negotiate(format, accept)
+    shapes, faces = services.store.load_dataset(dataset_id)
+    return mesh_response(shapes[index], faces, fmt, f"{row.name}-{index}")
+
+
+@router.delete(
+    "/{dataset_id}",
+    status_code=204,
+    response_class=Response,
+    dependencies=[Depends(require(Scope.admin))],
+    responses=problem_responses(401, 403, 404, 409, 422),
+    summary="Delete a dataset (models built from it stay)",
+)
+def delete_dataset(dataset_id: str, services: Services = Depends(get_services)) -> Response:
+    get_dataset_row(services, dataset_id)
+    active = services.jobs.active(dataset_id=dataset_id)
+    if active:
+        raise Conflict(
+            f"dataset {dataset_id} is used by job {active[0]}, still queued or running; cancel "
+            "it first"
+        )
+    services.store.delete_dataset(dataset_id)
+    with services.db.session() as s:
+        row = s.get(DatasetRow, dataset_id)
+        if row is not None:
+            s.delete(row)
+            s.commit()
+    return Response(status_code=204)

@@ -1,0 +1,224 @@
+"""Models: build (as a job), list, metadata, mean and principal-geodesic samples as meshes, the
+.spga file down and up, delete.
+
+`{model_id}` is the model's digest, or the name of exactly one model (`registry.resolve`).
+"""
+
+from __future__ import annotations
+
+import shutil
+import time
+from typing import Annotated
+
+from fastapi import APIRouter, Depends, File, Header, Query, Response, UploadFile
+from fastapi.responses import FileResponse, JSONResponse
+from shellpga.api.schemas import (
+    BuildRequest,
+    JobAccepted,
+    MeshFormat,
+    ModelInfo,
+    ModelList,
+    ModelSummary,
+    Scope,
+)
+from shellpga.core import ModelSpace, load_model, model_digest, principal_geodesic_point
+from shellpga.core.errors import ModelFileError
+from sqlalchemy import func, select
+
+from .. import builds
+from ..catalog import delete_model, model_info, model_summary, record_model
+from ..db import FitSessionRow, ModelRow
+from ..deps import Services, get_services
+from ..errors import Conflict, NotFound, problem_responses
+from ..meshes import MESH_CONTENT, mesh_response, negotiate, safe_name
+from ..security import require
+from .datasets import get_dataset_row
+
+router = APIRouter(prefix="/v1/models", tags=["models"])
+
+MODEL_MEDIA_TYPE = "application/vnd.shellpga.model+zip"
+
+
+def setup(services: Services) -> None:
+    services.jobs.register(builds.KIND, builds.make_runner(services), resumable=True)
+
+
+def _row(services: Services, model_id: str) -> ModelRow:
+    digest = services.registry.resolve(model_id)
+    with services.db.session() as s:
+        row = s.get(ModelRow, digest)
+    if row is None:
+        raise NotFound(f"no model with id {digest}")
+    return row
+
+
+@router.post(
+    "",
+    status_code=202,
+    response_model=JobAccepted,
+    dependencies=[Depends(require(Scope.admin))],
+    responses=problem_responses(401, 403, 404, 422),
+    summary="Build a model from a dataset (a background job)",
+    description="Checks the parameters, then queues a build job and answers at once; follow it "
+    "at `href` (poll) or `events` (Server-Sent Events). The job's `model_id` names the model.",
+)
+def build(request: BuildRequest, services: Services = Depends(get_services)) -> JSONResponse:
+    dataset = get_dataset_row(services, request.dataset_id)
+    params = builds.validate_build(request, dataset)
+    info = services.jobs.submit(builds.KIND, params, dataset_id=dataset.id)
+    href = f"/v1/jobs/{info['id']}"
+    body = JobAccepted(job_id=info["id"], state=info["state"], href=href, events=f"{href}/events")
+    return JSONResponse(body.model_dump(mode="json"), status_code=202, headers={"Location": href})
+
+
+@router.get(
+    "",
+    response_model=ModelList,
+    dependencies=[Depends(require(Scope.read))],
+    responses=problem_responses(401, 403),
+    summary="List models",
+)
+def list_models(services: Services = Depends(get_services)) -> ModelList:
+    with services.db.session() as s:
+        rows = s.scalars(select(ModelRow).order_by(ModelRow.created)).all()
+    return ModelList(models=[ModelSummary(**model_summary(r)) for r in rows])
+
+
+@router.post(
+    "/upload",
+    status_code=201,
+    response_model=ModelInfo,
+    dependencies=[Depends(require(Scope.admin))],
+    responses=problem_responses(401, 403, 413, 422),
+    summary="Upload a model file (.spga)",
+    description="The file is read back completely (`shellpga.core.load_model`: format version, "
+    "every checksum) before it is stored; its id is its content digest, so uploading a model "
+    "the server has changes nothing.",
+)
+def upload_model(
+    file: Annotated[UploadFile, File(description="a .spga model file")],
+    services: Services = Depends(get_services),
+) -> ModelInfo:
+    name = safe_name(file.filename, "model.spga")
+    tmp = services.store.temp_dir()
+    try:
+        path = tmp / "upload.spga"
+        with open(path, "wb") as out:
+            while chunk := file.file.read(1 << 20):
+                out.write(chunk)
+        try:
+            model = load_model(path)
+            ModelSpace(model)  # J >= 1: usable for projection and fitting
+        except ModelFileError as exc:
+            raise type(exc)(str(exc).replace(str(path), name)) from None
+        digest = model_digest(model)
+        size = services.store.adopt_model_file(path, digest)
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
+    row = record_model(services, model, digest, size, source="upload")
+    return ModelInfo(**model_info(row))
+
+
+@router.get(
+    "/{model_id}",
+    response_model=ModelInfo,
+    dependencies=[Depends(require(Scope.read))],
+    responses=problem_responses(401, 403, 404, 409, 422),
+    summary="A model's metadata",
+)
+def get_model(model_id: str, services: Services = Depends(get_services)) -> ModelInfo:
+    return ModelInfo(**model_info(_row(services, model_id)))
+
+
+@router.delete(
+    "/{model_id}",
+    status_code=204,
+    response_class=Response,
+    dependencies=[Depends(require(Scope.admin))],
+    responses=problem_responses(401, 403, 404, 409, 422),
+    summary="Delete a model",
+    description="Refused (409) while fit sessions refer to the model, unless `force` is set.",
+)
+def remove_model(
+    model_id: str,
+    force: bool = False,
+    services: Services = Depends(get_services),
+) -> Response:
+    digest = services.registry.resolve(model_id)
+    with services.db.session() as s:
+        sessions = s.scalar(
+            select(func.count()).select_from(FitSessionRow).where(FitSessionRow.model_id == digest)
+        )
+    if sessions and not force:
+        raise Conflict(
+            f"model {digest} has {sessions} fit session(s); delete them first or pass force=true"
+        )
+    delete_model(services, digest)
+    return Response(status_code=204)
+
+
+@router.get(
+    "/{model_id}/mean",
+    response_class=Response,
+    dependencies=[Depends(require(Scope.read))],
+    responses={200: MESH_CONTENT, **problem_responses(401, 403, 404, 406, 409, 422)},
+    summary="The model's mean shape as a mesh",
+)
+def get_mean(
+    model_id: str,
+    format: Annotated[MeshFormat | None, Query(description="default: by Accept, else ply")] = None,
+    accept: Annotated[str | None, Header()] = None,
+    services: Services = Depends(get_services),
+) -> Response:
+    fmt = negotiate(format, accept)
+    entry = services.registry.entry(model_id)
+    return mesh_response(entry.model.mean, entry.model.faces, fmt, f"{entry.name}-mean")
+
+
+@router.get(
+    "/{model_id}/variations/{j}",
+    response_class=Response,
+    dependencies=[Depends(require(Scope.read))],
+    responses={200: MESH_CONTENT, **problem_responses(401, 403, 404, 406, 409, 422)},
+    summary="A shape on the j-th principal geodesic",
+    description="t = 1: the principal variation p_j; t = -1: its reflection p_-j; t = 0: the "
+    "mean; between nodes by eq. 24, beyond by geodesic shooting (solved on the coarse mesh and "
+    "prolonged).",
+)
+def get_variation(
+    model_id: str,
+    j: int,
+    t: Annotated[float, Query(ge=-10.0, le=10.0, allow_inf_nan=False)] = 1.0,
+    format: Annotated[MeshFormat | None, Query(description="default: by Accept, else ply")] = None,
+    accept: Annotated[str | None, Header()] = None,
+    services: Services = Depends(get_services),
+) -> Response:
+    fmt = negotiate(format, accept)
+    entry = services.registry.entry(model_id)
+    start = time.perf_counter()
+    shape = principal_geodesic_point(entry.model, j, t)
+    services.metrics.model_op_seconds.labels("variation").observe(time.perf_counter() - start)
+    return mesh_response(shape, entry.model.faces, fmt, f"{entry.name}-p{j}-t{t:g}")
+
+
+@router.get(
+    "/{model_id}/file",
+    response_class=FileResponse,
+    dependencies=[Depends(require(Scope.read))],
+    responses={
+        200: {"content": {MODEL_MEDIA_TYPE: {}}, "description": "The .spga model file"},
+        **problem_responses(401, 403, 404, 409, 422),
+    },
+    summary="Download the model file (.spga)",
+)
+def get_model_file(model_id: str, services: Services = Depends(get_services)) -> FileResponse:
+    entry = services.registry.entry(model_id)
+    path = services.store.model_path(entry.id)
+    if not path.exists():
+        raise NotFound(f"model {entry.id}: its file is missing from the store")
+    return FileResponse(
+        path,
+        media_type=MODEL_MEDIA_TYPE,
+        filename=f"{safe_name(entry.name, 'model')}.spga",
+        headers={"ETag": f'"{entry.id}"'},
+    )

@@ -1,0 +1,131 @@
+"""The service's configuration: one pydantic-settings object, environment variables `SHELLPGA_*`.
+
+Every field can be set by the environment (`SHELLPGA_DATA_DIR=/srv/shellpga`, `SHELLPGA_PORT=9000`,
+...) or passed to `Settings(...)` (what `shellpga serve` does with its flags: they win over the
+environment). With nothing set the server runs embedded: a per-user data directory holding the
+model store, the datasets and an SQLite database, bound to loopback only, with a demo model.
+
+API keys (`SHELLPGA_API_KEYS`): a JSON object `{"<key>": ["read", "fit"], ...}`, or the short form
+`<key>:read+fit,<key2>:admin`. A key may be given as `sha256:<64 hex>` (the SHA-256 of the key) so
+the configuration does not hold the secret itself. Scopes: read, fit, admin (admin includes fit,
+fit includes read). Without keys the server serves loopback clients only and refuses to bind any
+other address.
+"""
+
+from __future__ import annotations
+
+import ipaddress
+import json
+from pathlib import Path
+from typing import Annotated
+
+from pydantic import Field, field_validator
+from pydantic_settings import BaseSettings, NoDecode, SettingsConfigDict
+from shellpga.api.schemas import Scope
+
+MiB = 1 << 20
+
+
+def default_data_dir() -> Path:
+    """The per-user data directory (platformdirs: ~/.local/share/shellpga on Linux)."""
+    from platformdirs import user_data_path
+
+    return user_data_path("shellpga", appauthor=False)
+
+
+def is_loopback(host: str) -> bool:
+    """Whether binding `host` exposes the server to this machine only."""
+    if host.lower() == "localhost":
+        return True
+    try:
+        return ipaddress.ip_address(host.strip("[]")).is_loopback
+    except ValueError:
+        return False  # a host name other than localhost: may resolve to anything
+
+
+def _parse_keys(value) -> dict[str, list[str]]:
+    if value is None or value == "":
+        return {}
+    if isinstance(value, dict):
+        return value
+    if isinstance(value, str):
+        text = value.strip()
+        if text.startswith("{"):
+            try:
+                return json.loads(text)
+            except json.JSONDecodeError as exc:
+                raise ValueError(f"api_keys is not valid JSON ({exc.msg})") from None
+        keys: dict[str, list[str]] = {}
+        for item in filter(None, (s.strip() for s in text.split(","))):
+            key, sep, scopes = item.rpartition(":")
+            if not sep or not key:
+                raise ValueError(
+                    "api_keys entries are '<key>:<scope>[+<scope>...]' separated by commas"
+                )
+            keys[key] = [s for s in scopes.split("+") if s]
+        return keys
+    raise ValueError("api_keys must be a JSON object or '<key>:<scopes>,...'")
+
+
+class Settings(BaseSettings):
+    model_config = SettingsConfigDict(env_prefix="SHELLPGA_", extra="ignore")
+
+    data_dir: Path = Field(
+        default_factory=default_data_dir,
+        description="models/, datasets/ and the SQLite database live here",
+    )
+    database_url: str | None = Field(
+        default=None,
+        description="SQLAlchemy URL (e.g. postgresql+psycopg://...); default SQLite in data_dir",
+    )
+    host: str = "127.0.0.1"
+    port: int = Field(default=8000, ge=0, le=65535)
+    log_level: str = "info"
+
+    max_upload_bytes: int = Field(
+        default=256 * MiB, ge=1024, description="any request body (uploads, JSON, batches)"
+    )
+    max_dataset_meshes: int = Field(default=1000, ge=1)
+    max_markers: int = Field(default=10_000, ge=1, description="markers per frame")
+    max_frame_bytes: int = Field(default=4 * MiB, ge=64, description="one WebSocket message")
+    max_batch_frames: int = Field(default=100_000, ge=1, description="frames in one batch request")
+
+    max_build_jobs: int = Field(default=1, ge=1, description="builds running at once")
+    resume_jobs: bool = Field(
+        default=True, description="re-queue jobs a restart interrupted (else mark them failed)"
+    )
+    max_job_attempts: int = Field(
+        default=2, ge=1, description="starts of a job before an interrupted one is marked failed"
+    )
+    shutdown_grace_seconds: float = Field(
+        default=10.0, ge=0, description="how long shutdown waits for running jobs to stop"
+    )
+
+    api_keys: Annotated[dict[str, list[Scope]], NoDecode] = Field(default_factory=dict, repr=False)
+    dask_address: str | None = Field(default=None, description="Dask scheduler (scale-out issue)")
+    demo: bool = Field(default=True, description="build a small demo model on first start")
+
+    @field_validator("api_keys", mode="before")
+    @classmethod
+    def _keys(cls, value):
+        keys = _parse_keys(value)
+        if not isinstance(keys, dict):
+            raise ValueError("api_keys must map keys to lists of scopes")
+        for key, scopes in keys.items():
+            if not isinstance(key, str) or len(key) < 8:
+                raise ValueError("API keys must be strings of at least 8 characters")
+            if not scopes:
+                raise ValueError("every API key needs at least one scope (read, fit, admin)")
+        return keys
+
+    @property
+    def db_url(self) -> str:
+        return self.database_url or f"sqlite:///{Path(self.data_dir) / 'shellpga.db'}"
+
+    @property
+    def auth_enabled(self) -> bool:
+        return bool(self.api_keys)
+
+    @property
+    def loopback_only(self) -> bool:
+        return is_loopback(self.host)

@@ -1,0 +1,169 @@
+"""The file store under the data directory: models by content digest, datasets by id.
+
+    <data_dir>/models/<digest>.spga    one model file each (`shellpga.core.save_model`); the name
+                                       is the model digest, so a file is its own id and the same
+                                       model stored twice is one file
+    <data_dir>/datasets/<id>.npz       vertices (n, M, 3) float64, faces (F, 3) int64, names (n,)
+    <data_dir>/tmp/                    uploads being validated; emptied at start
+
+Every write is atomic: a temporary file in the target directory, fsync, rename, fsync of the
+directory; a crash leaves either the old state or the new, never a partial file. Names are built
+only from validated ids (hex digits), never from client text, so no path can leave the store.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import os
+import re
+import shutil
+import tempfile
+import uuid
+from collections.abc import Callable
+from pathlib import Path
+
+import numpy as np
+from shellpga.core import ShapeModel, load_model, model_digest, save_model
+
+_DIGEST = re.compile(r"[0-9a-f]{64}")
+_ID = re.compile(r"[0-9a-f]{32}")
+
+
+def new_id() -> str:
+    """A fresh random id: 32 lowercase hex digits."""
+    return uuid.uuid4().hex
+
+
+def fsync_directory(directory: Path) -> None:
+    try:
+        fd = os.open(directory, os.O_RDONLY)
+    except OSError:
+        return
+    try:
+        os.fsync(fd)
+    except OSError:
+        pass
+    finally:
+        os.close(fd)
+
+
+def atomic_write(path: Path, write: Callable[[object], None]) -> int:
+    """Write `path` atomically through `write(file)`; returns the size in bytes."""
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    try:
+        with os.fdopen(fd, "wb") as f:
+            write(f)
+            f.flush()
+            os.fchmod(f.fileno(), 0o644)
+            os.fsync(f.fileno())
+            size = f.tell()
+        os.replace(tmp, path)
+    except BaseException:
+        try:
+            os.unlink(tmp)
+        except FileNotFoundError:
+            pass
+        raise
+    fsync_directory(path.parent)
+    return size
+
+
+class Store:
+    def __init__(self, root: Path):
+        self.root = Path(root)
+        self.models_dir = self.root / "models"
+        self.datasets_dir = self.root / "datasets"
+        self.tmp_dir = self.root / "tmp"
+
+    def init(self) -> None:
+        """Create the directories; remove what an interrupted write or upload left behind."""
+        for d in (self.models_dir, self.datasets_dir, self.tmp_dir):
+            d.mkdir(parents=True, exist_ok=True)
+        for d in (self.models_dir, self.datasets_dir):
+            for leftover in d.glob(".*.tmp"):
+                leftover.unlink(missing_ok=True)
+        for leftover in self.tmp_dir.iterdir():
+            if leftover.is_dir():
+                shutil.rmtree(leftover, ignore_errors=True)
+            else:
+                leftover.unlink(missing_ok=True)
+
+    # --- models ---------------------------------------------------------------------------------
+
+    def model_path(self, digest: str) -> Path:
+        if not _DIGEST.fullmatch(digest):
+            raise ValueError(f"not a model digest: {digest!r}")
+        return self.models_dir / f"{digest}.spga"
+
+    def put_model(self, model: ShapeModel) -> tuple[str, int]:
+        """Store a model under its digest; (digest, bytes). Storing it again changes nothing."""
+        digest = model_digest(model)
+        path = self.model_path(digest)
+        if not path.exists():
+            written = save_model(model, path)  # atomic: temporary file, fsync, rename
+            if written != digest:  # pragma: no cover (save_model returns model_digest)
+                raise RuntimeError("model digest changed while saving")
+        return digest, path.stat().st_size
+
+    def adopt_model_file(self, validated: Path, digest: str) -> int:
+        """Move an uploaded model file (already read back by `load_model`) into the store."""
+        path = self.model_path(digest)
+        if path.exists():
+            validated.unlink(missing_ok=True)
+        else:
+            with open(validated, "rb") as f:
+                os.fsync(f.fileno())
+            os.replace(validated, path)
+            fsync_directory(self.models_dir)
+        return path.stat().st_size
+
+    def load_model(self, digest: str) -> ShapeModel:
+        return load_model(self.model_path(digest))
+
+    def model_digests(self) -> list[str]:
+        """Digests of the model files present."""
+        return sorted(p.stem for p in self.models_dir.glob("*.spga") if _DIGEST.fullmatch(p.stem))
+
+    def delete_model(self, digest: str) -> None:
+        self.model_path(digest).unlink(missing_ok=True)
+        fsync_directory(self.models_dir)
+
+    # --- datasets -------------------------------------------------------------------------------
+
+    def dataset_path(self, dataset_id: str) -> Path:
+        if not _ID.fullmatch(dataset_id):
+            raise ValueError(f"not a dataset id: {dataset_id!r}")
+        return self.datasets_dir / f"{dataset_id}.npz"
+
+    def put_dataset(
+        self, dataset_id: str, vertices: np.ndarray, faces: np.ndarray, names: list[str]
+    ) -> tuple[int, str]:
+        """Store (n, M, 3) vertices and (F, 3) faces; (bytes, sha256 of the arrays)."""
+        vertices = np.ascontiguousarray(vertices, dtype=np.float64)
+        faces = np.ascontiguousarray(faces, dtype=np.int64)
+        h = hashlib.sha256()
+        h.update(str(vertices.shape).encode())
+        h.update(vertices.tobytes())
+        h.update(faces.tobytes())
+        size = atomic_write(
+            self.dataset_path(dataset_id),
+            lambda f: np.savez(
+                f, vertices=vertices, faces=faces, names=np.asarray(names, dtype=str)
+            ),
+        )
+        return size, h.hexdigest()
+
+    def load_dataset(self, dataset_id: str) -> tuple[np.ndarray, np.ndarray]:
+        """(vertices (n, M, 3), faces (F, 3)) of a stored dataset."""
+        with np.load(self.dataset_path(dataset_id), allow_pickle=False) as npz:
+            return npz["vertices"], npz["faces"]
+
+    def delete_dataset(self, dataset_id: str) -> None:
+        self.dataset_path(dataset_id).unlink(missing_ok=True)
+        fsync_directory(self.datasets_dir)
+
+    # --- uploads --------------------------------------------------------------------------------
+
+    def temp_dir(self) -> Path:
+        """A fresh directory for one upload (remove it when done; start-up clears leftovers)."""
+        return Path(tempfile.mkdtemp(dir=self.tmp_dir))
