@@ -12,7 +12,7 @@ from pathlib import Path
 
 import numpy as np
 
-from . import model_commands, use_commands
+from . import model_commands, serve_command, use_commands
 
 EXIT_INPUT = 2  # bad input or parameters
 EXIT_SOLVER = 3  # a solve did not converge
@@ -241,6 +241,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     model_commands.add_commands(sub, _add_energy_params, _add_newton_params)
     use_commands.add_commands(sub)
+    serve_command.add_parser(sub)
 
     for p in sub.choices.values():
         p.add_argument("--json", action="store_true", help="print one JSON object")

@@ -1,0 +1,98 @@
+"""`shellpga serve`: the HTTP service (FastAPI on uvicorn) on embedded defaults or SHELLPGA_*.
+
+Flags override the environment, which overrides the defaults (`shellpga.service.settings`): a
+per-user data directory with SQLite, loopback only, and a demo model built at first start.
+Also runnable alone: `python -m shellpga.cli.serve_command [--host H] [--port P]`.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+
+EXIT_CONFIG = 2
+
+
+def add_parser(subparsers) -> argparse.ArgumentParser:
+    """Register `serve` on the `shellpga` sub-parser collection."""
+    p = subparsers.add_parser(
+        "serve",
+        help="run the HTTP service (models, builds as jobs, meshes)",
+        description=__doc__,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    _add_arguments(p)
+    p.set_defaults(run=cmd_serve)
+    return p
+
+
+def _add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--host", default=None, help="address to bind (default 127.0.0.1)")
+    p.add_argument("--port", type=int, default=None, help="port (default 8000)")
+    p.add_argument(
+        "--data-dir", default=None, help="models, datasets and the database (default: per user)"
+    )
+    p.add_argument("--database-url", default=None, help="SQLAlchemy URL (default: SQLite)")
+    p.add_argument(
+        "--no-demo", action="store_true", help="do not build the demo model at first start"
+    )
+    p.add_argument("--log-level", default=None, help="debug, info (default), warning, error")
+
+
+def settings_from_args(args):
+    """`Settings` from the environment, with the given flags on top."""
+    from shellpga.service.settings import Settings
+
+    overrides = {
+        "host": args.host,
+        "port": args.port,
+        "data_dir": args.data_dir,
+        "database_url": args.database_url,
+        "log_level": args.log_level,
+    }
+    overrides = {k: v for k, v in overrides.items() if v is not None}
+    if getattr(args, "no_demo", False):
+        overrides["demo"] = False
+    return Settings(**overrides)
+
+
+def cmd_serve(args) -> dict:
+    """Run the server until interrupted; exits with status 2 for a refused configuration."""
+    import uvicorn
+    from pydantic import ValidationError
+
+    from shellpga.service.app import create_app
+    from shellpga.service.errors import InsecureConfiguration
+
+    try:
+        settings = settings_from_args(args)
+        app = create_app(settings)
+    except ValidationError as exc:
+        problems = "; ".join(
+            f"{'.'.join(str(p) for p in e['loc']) or 'settings'}: {e['msg']}" for e in exc.errors()
+        )
+        print(f"shellpga serve: bad configuration: {problems}", file=sys.stderr)
+        raise SystemExit(EXIT_CONFIG) from None
+    except InsecureConfiguration as exc:
+        print(f"shellpga serve: {exc}", file=sys.stderr)
+        raise SystemExit(EXIT_CONFIG) from None
+    uvicorn.run(
+        app,
+        host=settings.host,
+        port=settings.port,
+        log_level=settings.log_level.lower(),
+        ws_max_size=settings.max_frame_bytes,
+        timeout_graceful_shutdown=max(1, int(settings.shutdown_grace_seconds)),
+    )
+    return {}
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(prog="shellpga serve", description=__doc__)
+    _add_arguments(parser)
+    cmd_serve(parser.parse_args(argv))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
