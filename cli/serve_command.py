@@ -60,7 +60,6 @@ def cmd_serve(args) -> dict:
     """Run the server until interrupted; exits with status 2 for a refused configuration."""
     import uvicorn
     from pydantic import ValidationError
-
     from shellpga.service.app import create_app
     from shellpga.service.errors import InsecureConfiguration
 
