@@ -21,7 +21,7 @@ from pathlib import Path, PurePosixPath, PureWindowsPath
 
 import numpy as np
 from fastapi.responses import JSONResponse, Response
-from shellpga.api.schemas import MeshFormat
+from shellpga.api.schemas import MeshFormat, MeshJSON
 from shellpga.core import (
     Topology,
     check_vertices,
@@ -57,13 +57,11 @@ _ACCEPT: dict[str, MeshFormat] = {
     "application/*": MeshFormat.ply,
 }
 
-#: The OpenAPI `content` of a mesh response.
+#: The OpenAPI description of a mesh response (`responses={200: MESH_CONTENT}`).
 MESH_CONTENT = {
-    "content": {
-        **{MEDIA_TYPES[f]: {} for f in MeshFormat if f is not MeshFormat.json},
-        "application/json": {"schema": {"$ref": "#/components/schemas/MeshJSON"}},
-    },
-    "description": "The mesh, in the requested format",
+    "model": MeshJSON,
+    "content": {MEDIA_TYPES[f]: {} for f in MeshFormat if f is not MeshFormat.json},
+    "description": "The mesh, in the requested format (?format= or the Accept header)",
 }
 
 _SAFE = re.compile(r"[^A-Za-z0-9._-]+")
