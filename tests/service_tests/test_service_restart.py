@@ -1,0 +1,88 @@
+"""Restarts: a server killed (SIGKILL) in the middle of the demo build comes back with every
+stored dataset and model, and the interrupted job is resumed, not left "running"; a clean stop
+(SIGTERM) re-queues what it interrupts; the demo is built once."""
+
+from __future__ import annotations
+
+import sqlite3
+import time
+
+from .helpers import tube_files, wait_job
+
+
+def _db_job(server, job_id):
+    with sqlite3.connect(server.data_dir / "shellpga.db") as db:
+        return db.execute(
+            "SELECT state, stage, attempts FROM jobs WHERE id = ?", (job_id,)
+        ).fetchone()
+
+
+def _wait_progress(client, job_id, at_least, timeout=60.0):
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        info = client.get(f"/v1/jobs/{job_id}").json()
+        if info["state"] == "running" and info["progress"] >= at_least:
+            return info
+        assert info["state"] in ("queued", "running"), info
+        time.sleep(0.05)
+    raise AssertionError(f"job {job_id} did not reach progress {at_least}")
+
+
+def test_restarts_lose_nothing(make_server, model_file):
+    srv = make_server("demo", SHELLPGA_DEMO="1")
+    c = srv.client
+
+    # first start: the demo build is queued at once, the server answers meanwhile
+    jobs = c.get("/v1/jobs").json()["jobs"]
+    assert len(jobs) == 1 and jobs[0]["source"] == "demo" and jobs[0]["kind"] == "build"
+    demo_job = jobs[0]["id"]
+    assert c.get("/readyz").json()["demo"]["state"] == "building"
+    datasets = c.get("/v1/datasets").json()["datasets"]
+    assert [d["name"] for d in datasets] == ["demo-tubes"]
+
+    # data that must survive
+    ds = c.post("/v1/datasets", files=tube_files()[:3], data={"name": "kept"}).json()
+    up = c.post("/v1/models/upload", files={"file": ("tubes.spga", model_file)}).json()
+
+    # SIGKILL in the middle of the build (its mean stage)
+    _wait_progress(c, demo_job, 0.1)
+    srv.kill()
+    state, _, attempts = _db_job(srv, demo_job)
+    assert (state, attempts) == ("running", 1)  # what a crash leaves behind
+
+    srv.start()
+    c = srv.client
+    job = c.get(f"/v1/jobs/{demo_job}").json()
+    assert job["state"] in ("queued", "running"), job
+    assert c.get(f"/v1/datasets/{ds['id']}").json() == ds
+    assert c.get(f"/v1/models/{up['id']}").json()["id"] == up["id"]
+    assert c.get(f"/v1/models/{up['id']}/mean").status_code == 200
+    final = wait_job(c, demo_job, timeout=180)
+    assert final["state"] == "succeeded" and final["attempts"] == 2, final
+    demo = c.get("/readyz").json()["demo"]
+    assert demo["state"] == "ready" and demo["model_id"] == final["model_id"]
+    r = c.get("/v1/models/demo-tubes/mean?format=ply")
+    assert r.status_code == 200 and r.content.startswith(b"ply")
+    assert c.get(f"/v1/models/{final['model_id']}").json()["source"] == "demo"
+
+    # a clean stop in the middle of another build re-queues it (not counted as an attempt)
+    body = {"dataset_id": ds["id"], "K": 2, "J": 1, "coarse_vertices": 120}
+    other = c.post("/v1/models", json=body).json()["job_id"]
+    _wait_progress(c, other, 0.05)
+    assert srv.stop() in (0, -15)  # uvicorn re-raises SIGTERM after its clean shutdown
+    assert "Application shutdown complete" in srv.log()
+    state, stage, attempts = _db_job(srv, other)
+    assert (state, attempts) == ("queued", 0) and "shutdown" in stage
+
+    # next start: the build is resumed (then cancelled here, to save time); no second demo
+    srv.start()
+    c = srv.client
+    info = wait_job(c, other, states={"running"}, timeout=30)
+    assert info["attempts"] == 1
+    assert c.delete(f"/v1/jobs/{other}").status_code in (200, 202)
+    assert wait_job(c, other, timeout=60)["state"] == "cancelled"
+    jobs = c.get("/v1/jobs").json()["jobs"]
+    assert [j["id"] for j in jobs if j["source"] == "demo"] == [demo_job]
+    ids = {m["id"] for m in c.get("/v1/models").json()["models"]}
+    assert ids == {up["id"], final["model_id"]}
+    assert {d["id"] for d in c.get("/v1/datasets").json()["datasets"]} >= {ds["id"]}

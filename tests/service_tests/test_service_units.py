@@ -1,0 +1,233 @@
+"""In-process checks of service parts a real server cannot easily be made to show: the job
+recovery policy in every case, settings parsing, key checks for remote clients, content
+negotiation, ambiguous model names."""
+
+from __future__ import annotations
+
+import hashlib
+
+import pytest
+from pydantic import ValidationError
+from shellpga.api.schemas import MeshFormat, Scope
+from shellpga.service.db import Database, JobRow, utcnow
+from shellpga.service.errors import Conflict, Forbidden, InvalidId, NotAcceptable, NotFound
+from shellpga.service.jobs import JobManager
+from shellpga.service.meshes import negotiate, safe_name
+from shellpga.service.metrics import Metrics
+from shellpga.service.security import KeyRing, authorize
+from shellpga.service.settings import Settings, is_loopback
+
+
+def _manager(tmp_path, **kw):
+    db = Database(f"sqlite:///{tmp_path / 'jobs.db'}")
+    db.create_all()
+    jobs = JobManager(db, Metrics(), **kw)
+    jobs.register("build", lambda ctx: {})
+    jobs.register("once", lambda ctx: {}, resumable=False)
+    return db, jobs
+
+
+def _add(db, job_id, kind, state, attempts, cancel=False):
+    now = utcnow()
+    with db.session() as s:
+        s.add(
+            JobRow(
+                id=job_id,
+                kind=kind,
+                state=state,
+                stage="mean",
+                progress=0.4,
+                params={},
+                attempts=attempts,
+                cancel_requested=cancel,
+                created=now,
+                updated=now,
+            )
+        )
+        s.commit()
+
+
+def _state(db, job_id):
+    with db.session() as s:
+        row = s.get(JobRow, job_id)
+        return row.state, row.error, row.stage
+
+
+def test_recovery_policy(tmp_path):
+    db, jobs = _manager(tmp_path, max_attempts=2)
+    _add(db, "a" * 32, "build", "running", 1)  # crashed once: resumed
+    _add(db, "b" * 32, "build", "running", 2)  # crashed twice: failed
+    _add(db, "c" * 32, "build", "queued", 0)  # never started: resumed
+    _add(db, "d" * 32, "build", "running", 1, cancel=True)  # cancel requested: cancelled
+    _add(db, "e" * 32, "once", "running", 1)  # not resumable: failed
+    _add(db, "f" * 32, "gone", "queued", 0)  # no runner any more: failed
+    _add(db, "0" * 32, "build", "succeeded", 1)  # finished: untouched
+    summary = jobs.recover()
+    assert summary == {"resumed": 2, "failed": 3, "cancelled": 1}
+    assert _state(db, "a" * 32)[0] == "queued" and "resumed" in _state(db, "a" * 32)[2]
+    assert _state(db, "c" * 32)[0] == "queued"
+    state, error, _ = _state(db, "b" * 32)
+    assert state == "failed" and "2 times" in error and "not resumed again" in error
+    assert _state(db, "d" * 32)[0] == "cancelled"
+    assert _state(db, "e" * 32)[:2] == (
+        "failed",
+        "the server restarted while the job was running; submit it again",
+    )
+    assert _state(db, "f" * 32)[0] == "failed"
+    assert _state(db, "0" * 32)[0] == "succeeded"
+    jobs.start()
+    for job_id in ("a" * 32, "c" * 32):
+        for _ in range(200):
+            if _state(db, job_id)[0] == "succeeded":
+                break
+            import time
+
+            time.sleep(0.02)
+        assert _state(db, job_id)[0] == "succeeded"
+    jobs.shutdown(1.0)
+
+
+def test_recovery_without_resume_fails_everything(tmp_path):
+    db, jobs = _manager(tmp_path, resume=False)
+    _add(db, "a" * 32, "build", "running", 1)
+    _add(db, "c" * 32, "build", "queued", 0)
+    assert jobs.recover() == {"resumed": 0, "failed": 2, "cancelled": 0}
+    assert "queued" in _state(db, "c" * 32)[1]
+
+
+def test_failing_runner_reports_without_internals(tmp_path):
+    from shellpga.core.errors import ConvergenceError
+
+    db, jobs = _manager(tmp_path)
+
+    def boom(ctx):
+        raise KeyError("/secret/internal/path")
+
+    def diverge(ctx):
+        ctx.progress("mean", 0.3)
+        raise ConvergenceError("Newton stopped after 200 iterations")
+
+    jobs.register("boom", boom)
+    jobs.register("diverge", diverge)
+    jobs.start()
+    a = jobs.submit("boom", {})["id"]
+    b = jobs.submit("diverge", {})["id"]
+    import time
+
+    for _ in range(200):
+        if _state(db, a)[0] == "failed" and _state(db, b)[0] == "failed":
+            break
+        time.sleep(0.02)
+    state, error, _ = _state(db, a)
+    assert state == "failed" and "KeyError" in error and "/secret" not in error
+    state, error, stage = _state(db, b)
+    assert state == "failed" and error.startswith("solver error: Newton stopped")
+    assert stage == "mean"  # where it stopped
+    jobs.shutdown(1.0)
+
+
+def test_settings_parse_keys_and_defaults(tmp_path, monkeypatch):
+    for key in [k for k in __import__("os").environ if k.startswith("SHELLPGA_")]:
+        monkeypatch.delenv(key)
+    s = Settings()
+    assert s.host == "127.0.0.1" and s.port == 8000 and s.demo is True
+    assert s.db_url.startswith("sqlite:///") and s.db_url.endswith("shellpga.db")
+    assert not s.auth_enabled and s.loopback_only
+    monkeypatch.setenv("SHELLPGA_API_KEYS", '{"abcdefgh1": ["read"], "abcdefgh2": ["admin"]}')
+    monkeypatch.setenv("SHELLPGA_PORT", "9001")
+    monkeypatch.setenv("SHELLPGA_DATA_DIR", str(tmp_path))
+    s = Settings()
+    assert s.api_keys == {"abcdefgh1": [Scope.read], "abcdefgh2": [Scope.admin]}
+    assert s.port == 9001 and s.data_dir == tmp_path
+    assert "abcdefgh" not in repr(s)  # keys never in a repr
+    assert Settings(port=9002).port == 9002  # arguments (CLI flags) win over the environment
+    monkeypatch.setenv("SHELLPGA_API_KEYS", "abcdefgh1:read+fit, abcdefgh2:admin")
+    assert Settings().api_keys == {"abcdefgh1": [Scope.read, Scope.fit], "abcdefgh2": [Scope.admin]}
+    for bad, word in (
+        ("short:read", "8 characters"),
+        ("abcdefgh1:", "scope"),
+        ("abcdefgh1:root", "'read'"),
+    ):
+        monkeypatch.setenv("SHELLPGA_API_KEYS", bad)
+        with pytest.raises(ValidationError, match=word):
+            Settings()
+
+
+def test_loopback():
+    for host in ("127.0.0.1", "::1", "localhost", "127.0.0.2", "[::1]"):
+        assert is_loopback(host), host
+    for host in ("0.0.0.0", "::", "192.168.1.2", "example.org", ""):
+        assert not is_loopback(host), host
+
+
+def test_authorize_remote_and_scopes():
+    class S:
+        keys = KeyRing({})
+
+    assert authorize(S, None, "127.0.0.1", Scope.admin).key == "local"
+    with pytest.raises(Forbidden, match="own machine"):
+        authorize(S, None, "10.0.0.7", Scope.read)
+    S.keys = KeyRing(
+        {"readerkey": [Scope.read], "sha256:" + hashlib.sha256(b"fitterkey").hexdigest(): ["fit"]}
+    )
+    assert Scope.read in authorize(S, "fitterkey", "10.0.0.7", Scope.read).scopes
+    assert authorize(S, "fitterkey", "10.0.0.7", Scope.fit).key != "fitterkey"
+    with pytest.raises(Forbidden, match="'fit'"):
+        authorize(S, "readerkey", "10.0.0.7", Scope.fit)
+
+
+def test_negotiation():
+    assert negotiate(None, None) is MeshFormat.ply
+    assert negotiate(MeshFormat.obj, "model/gltf-binary") is MeshFormat.obj
+    assert negotiate(None, "model/obj;q=0.5, model/gltf-binary;q=0.9") is MeshFormat.glb
+    assert negotiate(None, "text/html, */*;q=0.1") is MeshFormat.ply
+    assert negotiate(None, "application/json") is MeshFormat.json
+    with pytest.raises(NotAcceptable):
+        negotiate(None, "text/html, image/png")
+    with pytest.raises(NotAcceptable):
+        negotiate(None, "model/obj;q=0")
+    assert safe_name("../../etc/passwd", "x") == "passwd"
+    assert safe_name("C:\\Users\\me\\a b.ply", "x") == "a_b.ply"
+    assert safe_name("...", "fallback") == "fallback"
+
+
+def _tiny_model(name="tubes"):
+    import numpy as np
+    from shellpga.core import ShapeModel
+
+    z = np.zeros
+    return ShapeModel(
+        faces=z((1, 3), np.int64),
+        coarse_faces=z((1, 3), np.int64),
+        kept=np.arange(3),
+        energy_params={"mu": 1.0, "lam": 1.0, "eta": 1e-3},
+        K=1,
+        inputs=z((2, 3, 3)),
+        weights=np.full(2, 0.5),
+        arms=z((2, 2, 3, 3)),
+        mean=z((3, 3)),
+        gram=z((2, 2)),
+        eigenvalues=z(2),
+        eigenvectors=np.eye(2),
+        variations_coarse=z((1, 3, 3)),
+        reflections_coarse=z((1, 3, 3)),
+        variations=z((1, 3, 3)),
+        reflections=z((1, 3, 3)),
+        name=name,
+    )
+
+
+def test_registry_names():
+    from shellpga.service.registry import ModelRegistry
+
+    tube_model = _tiny_model()
+    reg = ModelRegistry()
+    reg.add("a" * 64, tube_model)
+    assert reg.resolve("tubes") == "a" * 64 and reg.get("a" * 64).model is tube_model
+    reg.add("b" * 64, tube_model)
+    with pytest.raises(Conflict, match="2 models"):
+        reg.resolve("tubes")
+    with pytest.raises(NotFound):
+        reg.resolve("c" * 64)
+    with pytest.raises(InvalidId):
+        reg.resolve("../tubes")
