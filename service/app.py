@@ -2,7 +2,8 @@
 
 Start-up (the lifespan, run before the first request is served; the demo build is only queued,
 so the server answers at once):
-  1. the data directory and store (leftover temporary files removed), the database tables;
+  1. the data directory (locked for this process: one server per directory) and store
+     (leftover temporary files removed), the database tables;
   2. the model registry filled from the store and the models table (`catalog.load_models`);
   3. each router's `setup(services)` (job kinds), then job recovery (`JobManager.recover`) and
      the job workers;
@@ -78,6 +79,7 @@ def _configure_logging(level: str) -> None:
 def _startup(services: Services, modules) -> None:
     settings = services.settings
     Path(settings.data_dir).mkdir(parents=True, exist_ok=True)
+    services.store.lock()
     services.store.init()
     services.db.create_all()
     load_models(services)
@@ -101,6 +103,7 @@ def _shutdown(services: Services) -> None:
     services.ready = False
     services.jobs.shutdown(services.settings.shutdown_grace_seconds)
     services.db.dispose()
+    services.store.unlock()
 
 
 def create_app(settings: Settings | None = None) -> FastAPI:

@@ -29,6 +29,10 @@ _DIGEST = re.compile(r"[0-9a-f]{64}")
 _ID = re.compile(r"[0-9a-f]{32}")
 
 
+class DataDirInUse(RuntimeError):
+    """The data directory is held by another server process."""
+
+
 def new_id() -> str:
     """A fresh random id: 32 lowercase hex digits."""
     return uuid.uuid4().hex
@@ -74,6 +78,36 @@ class Store:
         self.models_dir = self.root / "models"
         self.datasets_dir = self.root / "datasets"
         self.tmp_dir = self.root / "tmp"
+
+    def lock(self) -> None:
+        """Hold the data directory for this process (an advisory lock, released when the process
+        ends, however it ends): two servers on one directory would take each other's running
+        jobs for crashed ones. Raises DataDirInUse."""
+        self.root.mkdir(parents=True, exist_ok=True)
+        try:
+            import fcntl
+        except ImportError:  # pragma: no cover (Windows: no advisory locks; not guarded)
+            return
+        f = open(self.root / ".lock", "a+")
+        try:
+            fcntl.flock(f.fileno(), fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except OSError:
+            f.close()
+            raise DataDirInUse(
+                f"another shellpga server is using the data directory {self.root}; stop it or "
+                "choose another (--data-dir / SHELLPGA_DATA_DIR)"
+            ) from None
+        f.seek(0)
+        f.truncate()
+        f.write(f"{os.getpid()}\n")
+        f.flush()
+        self._lock_file = f
+
+    def unlock(self) -> None:
+        f = getattr(self, "_lock_file", None)
+        if f is not None:
+            f.close()
+            self._lock_file = None
 
     def init(self) -> None:
         """Create the directories; remove what an interrupted write or upload left behind."""

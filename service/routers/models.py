@@ -31,6 +31,7 @@ from ..db import FitSessionRow, ModelRow
 from ..deps import Services, get_services
 from ..errors import Conflict, NotFound, problem_responses
 from ..meshes import MESH_CONTENT, mesh_response, negotiate, safe_name
+from ..registry import Entry
 from ..security import require
 from .datasets import get_dataset_row
 
@@ -43,8 +44,23 @@ def setup(services: Services) -> None:
     services.jobs.register(builds.KIND, builds.make_runner(services), resumable=True)
 
 
+def _entry(services: Services, model_id: str) -> Entry:
+    """The registry entry of an id or unique name; a 404 that says so while the demo is built."""
+    try:
+        return services.registry.entry(model_id)
+    except NotFound:
+        if model_id == builds.DEMO_NAME:
+            demo = builds.demo_status(services)
+            if demo["state"] == "building":
+                raise NotFound(
+                    f"the demo model {model_id!r} is still being built: follow "
+                    f"/v1/jobs/{demo['job_id']}"
+                ) from None
+        raise
+
+
 def _row(services: Services, model_id: str) -> ModelRow:
-    digest = services.registry.resolve(model_id)
+    digest = _entry(services, model_id).id
     with services.db.session() as s:
         row = s.get(ModelRow, digest)
     if row is None:
@@ -171,7 +187,7 @@ def get_mean(
     services: Services = Depends(get_services),
 ) -> Response:
     fmt = negotiate(format, accept)
-    entry = services.registry.entry(model_id)
+    entry = _entry(services, model_id)
     return mesh_response(entry.model.mean, entry.model.faces, fmt, f"{entry.name}-mean")
 
 
@@ -194,7 +210,7 @@ def get_variation(
     services: Services = Depends(get_services),
 ) -> Response:
     fmt = negotiate(format, accept)
-    entry = services.registry.entry(model_id)
+    entry = _entry(services, model_id)
     start = time.perf_counter()
     shape = principal_geodesic_point(entry.model, j, t)
     services.metrics.model_op_seconds.labels("variation").observe(time.perf_counter() - start)
@@ -212,7 +228,7 @@ def get_variation(
     summary="Download the model file (.spga)",
 )
 def get_model_file(model_id: str, services: Services = Depends(get_services)) -> FileResponse:
-    entry = services.registry.entry(model_id)
+    entry = _entry(services, model_id)
     path = services.store.model_path(entry.id)
     if not path.exists():
         raise NotFound(f"model {entry.id}: its file is missing from the store")

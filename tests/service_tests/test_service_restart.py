@@ -37,6 +37,8 @@ def test_restarts_lose_nothing(make_server, model_file):
     assert len(jobs) == 1 and jobs[0]["source"] == "demo" and jobs[0]["kind"] == "build"
     demo_job = jobs[0]["id"]
     assert c.get("/readyz").json()["demo"]["state"] == "building"
+    r = c.get("/v1/models/demo-tubes/mean")
+    assert r.status_code == 404 and "still being built" in r.json()["detail"]
     datasets = c.get("/v1/datasets").json()["datasets"]
     assert [d["name"] for d in datasets] == ["demo-tubes"]
 

@@ -231,3 +231,15 @@ def test_registry_names():
         reg.resolve("c" * 64)
     with pytest.raises(InvalidId):
         reg.resolve("../tubes")
+
+
+def test_one_server_per_data_directory(tmp_path):
+    from shellpga.service.store import DataDirInUse, Store
+
+    first, second = Store(tmp_path), Store(tmp_path)
+    first.lock()
+    with pytest.raises(DataDirInUse, match="another shellpga server"):
+        second.lock()
+    first.unlock()
+    second.lock()  # free again once the holder lets go (or ends)
+    second.unlock()
