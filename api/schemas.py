@@ -227,7 +227,9 @@ class ModelInfo(ModelSummary):
     faces: int
     coarse_faces: int
     eigenvalues: list[float] = Field(description="all n eigenvalues of the Gram matrix, descending")
-    compactness: list[float] = Field(description="variance fraction of the first j modes, j = 1..n")
+    compactness: list[float | None] = Field(
+        description="variance fraction of the first j modes, j = 1..n (null without variance)"
+    )
     energy_params: EnergyParams
     parameters: ModelParameters
     stats: dict[str, Any] = Field(

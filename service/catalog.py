@@ -15,7 +15,7 @@ import logging
 import math
 import os
 
-from shellpga.core import FORMAT_VERSION, ShapeModel, model_digest
+from shellpga.core import FORMAT_VERSION, ModelSpace, ShapeModel, model_digest
 from shellpga.core.errors import ShellPGAError
 from sqlalchemy import select
 
@@ -161,6 +161,7 @@ def load_models(services) -> dict[str, int]:
             model = services.store.load_model(digest)
             if model_digest(model) != digest:
                 raise ShellPGAError("its content digest does not match its file name")
+            ModelSpace(model)  # usable (J >= 1)
         except (ShellPGAError, OSError) as exc:
             _quarantine(services, digest, f"cannot be loaded ({exc})")
             with services.db.session() as s:

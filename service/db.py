@@ -29,6 +29,7 @@ from typing import Any
 
 from sqlalchemy import (
     JSON,
+    BigInteger,
     Boolean,
     DateTime,
     Float,
@@ -83,7 +84,7 @@ class DatasetRow(Base):
     faces: Mapped[int] = mapped_column(Integer)
     files: Mapped[list[Any]] = mapped_column(JSON)
     source: Mapped[str] = mapped_column(String(16), default="upload")
-    bytes: Mapped[int] = mapped_column(Integer)
+    bytes: Mapped[int] = mapped_column(BigInteger)
     sha256: Mapped[str] = mapped_column(String(64))
     created: Mapped[_dt.datetime] = mapped_column(default=utcnow)
 
@@ -101,7 +102,7 @@ class ModelRow(Base):
     source: Mapped[str] = mapped_column(String(16))
     dataset_id: Mapped[str | None] = mapped_column(String(32), nullable=True)
     job_id: Mapped[str | None] = mapped_column(String(32), nullable=True)
-    bytes: Mapped[int] = mapped_column(Integer)
+    bytes: Mapped[int] = mapped_column(BigInteger)
     info: Mapped[dict[str, Any]] = mapped_column(JSON)
     created: Mapped[_dt.datetime] = mapped_column(default=utcnow)
 

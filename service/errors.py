@@ -176,7 +176,7 @@ def install(app: FastAPI) -> None:
 
     @app.exception_handler(Exception)
     async def _internal(request: Request, exc: Exception):
-        log.exception("unhandled error in %s %s", request.method, request.url.path)
+        # Starlette re-raises after this response is sent, and uvicorn logs the traceback.
         return problem(
             500, "internal server error (the server log has the details)", "internal_error"
         )

@@ -8,7 +8,7 @@ import hashlib
 
 import pytest
 from pydantic import ValidationError
-from shellpga.api.schemas import MeshFormat, Scope
+from shellpga.api.schemas import MeshFormat, ModelInfo, Scope
 from shellpga.service.db import Database, JobRow, utcnow
 from shellpga.service.errors import Conflict, Forbidden, InvalidId, NotAcceptable, NotFound
 from shellpga.service.jobs import JobManager
@@ -243,3 +243,36 @@ def test_one_server_per_data_directory(tmp_path):
     first.unlock()
     second.lock()  # free again once the holder lets go (or ends)
     second.unlock()
+
+
+def test_catalog_reconciles_store_and_rows(tmp_path):
+    from types import SimpleNamespace
+
+    from shellpga.service.catalog import load_models, model_info, register_model
+    from shellpga.service.db import ModelRow
+    from shellpga.service.registry import ModelRegistry
+    from shellpga.service.store import Store
+
+    def services():
+        db = Database(f"sqlite:///{tmp_path / 'db.sqlite'}")
+        db.create_all()
+        return SimpleNamespace(
+            db=db, store=Store(tmp_path / "data"), registry=ModelRegistry(), metrics=Metrics()
+        )
+
+    s = services()
+    s.store.init()
+    kept = register_model(s, _tiny_model("kept"), source="upload")  # file and row
+    orphan, _ = s.store.put_model(_tiny_model("orphan"))  # file only: a crash before the row
+    lost = register_model(s, _tiny_model("lost"), source="upload")
+    s.store.model_path(lost.id).unlink()  # row only: its file vanished
+    s.store.model_path("d" * 64).write_bytes(b"junk")  # a damaged file
+    ModelInfo(**model_info(kept))  # no variance: compactness null, still a valid response
+
+    fresh = services()
+    assert load_models(fresh) == {"loaded": 1, "dropped": 1, "recovered": 1, "damaged": 1}
+    assert set(fresh.registry.ids()) == {kept.id, orphan}
+    with fresh.db.session() as db:
+        assert db.get(ModelRow, orphan).source == "recovered"
+        assert db.get(ModelRow, lost.id) is None
+    assert (fresh.store.models_dir / "damaged" / f"{'d' * 64}.spga").exists()
