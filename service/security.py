@@ -8,8 +8,8 @@
   answers 403 to every client that is not on loopback.
 
 Keys are kept as SHA-256 digests in memory and compared in constant time. Routers declare access
-with `Depends(require(Scope.read))` etc.; a WebSocket route (no `Request`) calls
-`authorize(services, token, client_host, scope)` with the token from its headers or `?token=`.
+with `Depends(require(Scope.read))` etc.; WebSocket routes with
+`Depends(require_websocket(Scope.fit))` (token from the Authorization header or `?token=`).
 """
 
 from __future__ import annotations
@@ -18,7 +18,7 @@ import hashlib
 import hmac
 from dataclasses import dataclass
 
-from fastapi import Depends, Request
+from fastapi import Depends, Request, WebSocket, WebSocketException, status
 from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
 from shellpga.api.schemas import Scope
 
@@ -120,6 +120,25 @@ def require(scope: Scope):
     return dependency
 
 
+def require_websocket(scope: Scope):
+    """`require` for WebSocket routes: the key from the Authorization header or `?token=`
+    (browsers cannot set headers on a WebSocket); refusals close the handshake with 1008 and
+    the reason."""
+
+    def dependency(websocket: WebSocket) -> Principal:
+        token = websocket_token(websocket.headers, websocket.query_params)
+        client = websocket.client.host if websocket.client else None
+        try:
+            return authorize(websocket.app.state.services, token, client, scope)
+        except (Unauthorized, Forbidden) as exc:
+            raise WebSocketException(
+                code=status.WS_1008_POLICY_VIOLATION, reason=exc.detail
+            ) from None
+
+    dependency.__name__ = f"require_websocket_{scope.value}"
+    return dependency
+
+
 def websocket_token(headers, query_params) -> str | None:
     """The bearer token of a WebSocket handshake: the Authorization header, else ?token=."""
     auth = headers.get("authorization", "")
@@ -136,6 +155,7 @@ __all__ = [
     "authorize",
     "check_bind",
     "require",
+    "require_websocket",
     "websocket_token",
     "InsecureConfiguration",
 ]

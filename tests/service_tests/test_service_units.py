@@ -7,6 +7,7 @@ from __future__ import annotations
 import hashlib
 
 import pytest
+from fastapi import WebSocket  # module level: the route's annotation is resolved here
 from pydantic import ValidationError
 from shellpga.api.schemas import MeshFormat, ModelInfo, Scope
 from shellpga.service.db import Database, JobRow, utcnow
@@ -276,3 +277,38 @@ def test_catalog_reconciles_store_and_rows(tmp_path):
         assert db.get(ModelRow, orphan).source == "recovered"
         assert db.get(ModelRow, lost.id) is None
     assert (fresh.store.models_dir / "damaged" / f"{'d' * 64}.spga").exists()
+
+
+def test_websocket_scopes():
+    from types import SimpleNamespace
+
+    from fastapi import Depends, FastAPI
+    from fastapi.testclient import TestClient
+    from shellpga.service.security import require_websocket
+    from starlette.websockets import WebSocketDisconnect
+
+    app = FastAPI()
+    app.state.services = SimpleNamespace(
+        keys=KeyRing({"fitterkey": ["fit"], "readerkey": ["read"]})
+    )
+
+    @app.websocket("/ws")
+    async def ws(websocket: WebSocket, who=Depends(require_websocket(Scope.fit))):
+        await websocket.accept()
+        await websocket.send_json({"key": who.key})
+        await websocket.close()
+
+    client = TestClient(app)
+    with client.websocket_connect("/ws", headers={"Authorization": "Bearer fitterkey"}) as c:
+        assert c.receive_json()["key"]
+    with client.websocket_connect("/ws?token=fitterkey") as c:
+        assert c.receive_json()["key"]
+    for kwargs, word in (
+        ({}, "missing API key"),
+        ({"headers": {"Authorization": "Bearer nope"}}, "invalid API key"),
+        ({"headers": {"Authorization": "Bearer readerkey"}}, "'fit' scope"),
+    ):
+        with pytest.raises(WebSocketDisconnect) as info:
+            with client.websocket_connect("/ws", **kwargs) as c:
+                c.receive_json()
+        assert info.value.code == 1008 and word in info.value.reason
