@@ -133,8 +133,10 @@ def newton_minimize(
                 and abs(slope) <= 1e-10 * max(abs(f), 1e-300)
             ):
                 # Energy differences are at round-off (a sum of many element terms carries a
-                # relative error of ~1e-13): judge the step by the gradient instead.
-                if np.linalg.norm(objective.gradient(x_new)) < gnorm:
+                # relative error of ~1e-13): judge the step by the gradient instead, asking
+                # for a real decrease (a Newton step near a minimum cuts it by far more than
+                # half), so that round-off wiggles do not keep Newton going to max_iter.
+                if np.linalg.norm(objective.gradient(x_new)) < 0.5 * gnorm:
                     accepted = True
                     break
             step *= 0.5
