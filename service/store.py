@@ -6,9 +6,11 @@
     <data_dir>/datasets/<id>.npz       vertices (n, M, 3) float64, faces (F, 3) int64, names (n,)
     <data_dir>/tmp/                    uploads being validated; emptied at start
 
-Every write is atomic: a temporary file in the target directory, fsync, rename, fsync of the
-directory; a crash leaves either the old state or the new, never a partial file. Names are built
-only from validated ids (hex digits), never from client text, so no path can leave the store.
+Every write is atomic (`shellpga.core.safe_files.write_atomically`: a temporary file in the
+target directory, fsync, rename, fsync of the directory); a crash leaves either the old state or
+the new, never a partial file. Datasets are read back entry by entry through `read_npy` (headers
+checked against the bytes, nothing unpickled). Names are built only from validated ids (hex
+digits), never from client text, so no path can leave the store.
 """
 
 from __future__ import annotations
@@ -19,11 +21,12 @@ import re
 import shutil
 import tempfile
 import uuid
-from collections.abc import Callable
+import zipfile
 from pathlib import Path
 
 import numpy as np
 from shellpga.core import ShapeModel, load_model, model_digest, save_model
+from shellpga.core.safe_files import fsync_directory, read_npy, write_atomically
 
 _DIGEST = re.compile(r"[0-9a-f]{64}")
 _ID = re.compile(r"[0-9a-f]{32}")
@@ -36,40 +39,6 @@ class DataDirInUse(RuntimeError):
 def new_id() -> str:
     """A fresh random id: 32 lowercase hex digits."""
     return uuid.uuid4().hex
-
-
-def fsync_directory(directory: Path) -> None:
-    try:
-        fd = os.open(directory, os.O_RDONLY)
-    except OSError:
-        return
-    try:
-        os.fsync(fd)
-    except OSError:
-        pass
-    finally:
-        os.close(fd)
-
-
-def atomic_write(path: Path, write: Callable[[object], None]) -> int:
-    """Write `path` atomically through `write(file)`; returns the size in bytes."""
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "wb") as f:
-            write(f)
-            f.flush()
-            os.fchmod(f.fileno(), 0o644)
-            os.fsync(f.fileno())
-            size = f.tell()
-        os.replace(tmp, path)
-    except BaseException:
-        try:
-            os.unlink(tmp)
-        except FileNotFoundError:
-            pass
-        raise
-    fsync_directory(path.parent)
-    return size
 
 
 class Store:
@@ -179,18 +148,25 @@ class Store:
         h.update(str(vertices.shape).encode())
         h.update(vertices.tobytes())
         h.update(faces.tobytes())
-        size = atomic_write(
-            self.dataset_path(dataset_id),
+        path = self.dataset_path(dataset_id)
+        write_atomically(
+            path,
             lambda f: np.savez(
                 f, vertices=vertices, faces=faces, names=np.asarray(names, dtype=str)
             ),
         )
-        return size, h.hexdigest()
+        return path.stat().st_size, h.hexdigest()
 
     def load_dataset(self, dataset_id: str) -> tuple[np.ndarray, np.ndarray]:
         """(vertices (n, M, 3), faces (F, 3)) of a stored dataset."""
-        with np.load(self.dataset_path(dataset_id), allow_pickle=False) as npz:
-            return npz["vertices"], npz["faces"]
+        path = self.dataset_path(dataset_id)
+        with zipfile.ZipFile(path) as zf:
+            try:
+                vertices = read_npy(zf.read("vertices.npy"), "f")
+                faces = read_npy(zf.read("faces.npy"), "iu")
+            except (KeyError, ValueError) as exc:
+                raise ValueError(f"dataset file {path.name} is damaged ({exc})") from None
+        return vertices, faces
 
     def delete_dataset(self, dataset_id: str) -> None:
         self.dataset_path(dataset_id).unlink(missing_ok=True)
