@@ -247,3 +247,175 @@ class MeshJSON(_Out):
 
     vertices: list[list[float]]
     faces: list[list[int]]
+
+
+# --- projection, reconstruction, editing ---------------------------------------------------------
+
+#: A 4x4 rigid motion (rotation and translation, last row 0 0 0 1), row-major.
+Rigid = list[list[float]]
+
+
+class ProjectRequest(BaseModel):
+    """A shape to project, as arrays: vertices (M, 3) in the vertex order of the model's input
+    meshes (its connectivity is the model's)."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    vertices: list[list[float]] = Field(description="(M, 3), M the model's input vertex count")
+    return_mesh: bool = Field(default=False, description="also send P[s] placed on the input")
+
+
+class ProjectionResult(_Out):
+    """P[s] named by (alpha, rho); `rigid` places the model-frame reconstruction onto the input."""
+
+    alpha: list[float] = Field(description="(2J,) model coordinates")
+    rho: float = Field(description="the scale of the projection, in (0, 1]")
+    residual: float = Field(description="W[s, P[s]] at the input resolution")
+    mean_residual: float = Field(description="W[s, mean]: what the mean alone would leave")
+    fell_back_to_mean: bool = Field(description="the projection returned the mean (see message)")
+    message: str = ""
+    iterations: int = Field(description="Gauss-Newton iterations of the local projection")
+    seconds: float = Field(description="time spent projecting")
+    rigid: Rigid = Field(description="4x4, model frame -> the input's frame")
+    vertices: list[list[float]] | None = Field(
+        default=None, description="with return_mesh: P[s] (M, 3) placed onto the input"
+    )
+
+
+class ReconstructRequest(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+
+    alpha: list[float] = Field(description="(2J,) model coordinates (>= 0, summing to <= 1)")
+    rho: float = Field(gt=0, le=1, allow_inf_nan=False, description="the scale, in (0, 1]")
+    level: Literal["coarse", "full", "fine"] = Field(
+        default="full",
+        description="full: the coarse solution prolonged to the input mesh; coarse: the coarse "
+        "mesh; fine: solved again on the input mesh (slower)",
+    )
+
+
+class EditRequest(BaseModel):
+    """Handles: input-mesh vertex ids and their new positions (model frame or any frame: the
+    result is placed onto the handles)."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    handle_ids: list[int] = Field(description="(H,) vertex ids of the input mesh, H >= 3")
+    handle_positions: list[list[float]] = Field(description="(H, 3) where the handles go")
+    level: Literal["full", "coarse"] = Field(
+        default="full", description="full: solved on the input mesh; coarse: on the coarse mesh"
+    )
+
+
+class EditProjection(_Out):
+    alpha: list[float]
+    rho: float
+    residual: float = Field(description="W[s, P[s]]")
+    rigid: Rigid = Field(description="4x4, model frame -> the edited mesh's frame")
+    vertices: list[list[float]] = Field(description="P[s] placed onto the edited mesh")
+
+
+class EditResult(_Out):
+    vertices: list[list[float]] = Field(description="the edited mesh s (handles met exactly)")
+    faces: list[list[int]] = Field(description="its faces (the input or coarse connectivity)")
+    level: Literal["full", "coarse"]
+    alpha: list[float] = Field(description="(2J,) of its projection")
+    rho: float
+    projection: EditProjection
+    rounds: int
+    converged: bool
+    seconds: float
+
+
+# --- fit sessions --------------------------------------------------------------------------------
+
+
+class MarkerLayoutSpec(BaseModel):
+    """Where the L markers sit on the model's input mesh: `vertex_ids`, or `face_ids` with
+    `barycentric` weights; `names` (optional) match the labels of recorded files."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    vertex_ids: list[int] | None = None
+    face_ids: list[int] | None = None
+    barycentric: list[list[float]] | None = None
+    names: list[str] | None = None
+
+
+class FitSessionCreate(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+
+    model_id: str = Field(description="the model's id or unique name")
+    layout: MarkerLayoutSpec
+    gamma: float = Field(
+        default=1.0, gt=0, allow_inf_nan=False, description="weight of W[s, P[s]] (eq. 22)"
+    )
+    level: Literal["coarse", "full"] = Field(
+        default="coarse", description="the mesh the fit is solved on"
+    )
+    max_rounds: int = Field(default=12, ge=1, le=100, description="alternation rounds per frame")
+
+
+class FitSessionInfo(_Out):
+    id: str = Field(pattern=ID_PATTERN)
+    model_id: str = Field(pattern=MODEL_ID_PATTERN)
+    layout: dict[str, Any] = Field(description="the marker layout as accepted")
+    markers: int = Field(description="L, markers per frame")
+    gamma: float
+    level: Literal["coarse", "full"]
+    max_rounds: int
+    state: str = Field(description="open")
+    frames: int = Field(description="frames fitted so far")
+    stream: str = Field(description="the WebSocket path of the session's stream")
+    created: datetime
+    updated: datetime
+
+
+class FitSessionList(_Out):
+    sessions: list[FitSessionInfo]
+
+
+class FrameResult(_Out):
+    """One fitted frame: P[s*] as (alpha, rho), `rigid` placing it onto the markers."""
+
+    frame: int = Field(description="the frame's index in the session (0, 1, ...)")
+    alpha: list[float]
+    rho: float
+    marker_rms: float = Field(description="RMS distance of the reconstruction's marker points")
+    fit_rms: float | None = None
+    fit_residual: float | None = Field(default=None, description="W[s, P[s]] of the fit")
+    rounds: int | None = None
+    seconds: float
+    rigid: Rigid
+
+
+class FramesRequest(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+
+    frames: list[list[list[float]]] = Field(description="(F, L, 3) marker frames, in order")
+
+
+class FramesResult(_Out):
+    session_id: str = Field(pattern=ID_PATTERN)
+    frames: list[FrameResult]
+
+
+class SequenceFrame(_Out):
+    frame: int
+    alpha: list[float]
+    rho: float
+    marker_rms: float
+    fit_residual: float | None = None
+    rigid: Rigid
+
+
+class SequenceOut(_Out):
+    """A session's compressed sequence (`?format=npz`: the `shellpga.core.save_sequence` file)."""
+
+    session_id: str = Field(pattern=ID_PATTERN)
+    model_id: str = Field(pattern=MODEL_ID_PATTERN)
+    J: int
+    gamma: float
+    level: Literal["coarse", "full"]
+    layout: dict[str, Any]
+    frames: list[SequenceFrame]

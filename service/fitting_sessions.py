@@ -1,0 +1,308 @@
+"""Fit sessions in memory and in the database: one `Fitter` and one lock per session.
+
+A session is a row of `fit_sessions` (model, marker layout, gamma, level, frame count); every
+frame it fits is a row of `fit_frames`, written (and committed) as soon as the frame is computed
+and before its result is sent, so a restart loses no frame a client was told about.
+
+In memory each session has a `Live` entry, made on first use: the `shellpga.core.Fitter` (which
+holds the warm start of the next frame) and a lock. `fit(session_id, frames, transport)` runs in
+a worker thread (the routes call it through `run_in_threadpool`), holds the session's lock for
+the whole call, so the frames of one session are fitted one after another in the order they
+came (the next index is the stored frame count, read under the lock), while other sessions and
+requests go on in other threads. After a restart the entry is rebuilt from the row: the fitter
+starts cold and the frame indices continue after the stored ones.
+"""
+
+from __future__ import annotations
+
+import threading
+from dataclasses import dataclass, field
+
+import numpy as np
+from shellpga.core import FitOptions, Fitter, MarkerLayout
+from shellpga.core.errors import ShellPGAError
+from shellpga.core.fitting import check_markers
+from shellpga.core.sequence import FittedSequence
+from sqlalchemy import delete, select
+
+from .db import FitFrameRow, FitSessionRow, utcnow
+from .deps import Services
+from .errors import InvalidInput, NotFound
+from .ids import check_id
+from .store import new_id
+
+
+def frame_result(row: FitFrameRow) -> dict:
+    """The `api.schemas.FrameResult` fields of a stored frame."""
+    return {
+        "frame": row.frame_index,
+        "alpha": list(row.alpha),
+        "rho": row.rho,
+        "marker_rms": row.marker_rms,
+        "fit_rms": row.fit_rms,
+        "fit_residual": row.fit_residual,
+        "rounds": row.rounds,
+        "seconds": row.seconds,
+        "rigid": row.rigid,
+    }
+
+
+def session_info(row: FitSessionRow) -> dict:
+    """The `api.schemas.FitSessionInfo` fields of a session row."""
+    layout = dict(row.layout)
+    ids = layout.get("vertex_ids") or layout.get("face_ids") or []
+    return {
+        "id": row.id,
+        "model_id": row.model_id,
+        "layout": layout,
+        "markers": len(ids),
+        "gamma": row.gamma,
+        "level": row.level,
+        "max_rounds": int((row.options or {}).get("max_rounds", 12)),
+        "state": row.state,
+        "frames": row.frames,
+        "stream": f"/v1/fits/{row.id}/stream",
+        "created": row.created,
+        "updated": row.updated,
+    }
+
+
+def fit_options(gamma: float, level: str, max_rounds: int) -> FitOptions:
+    return FitOptions(gamma=float(gamma), level=level, max_rounds=int(max_rounds))
+
+
+def make_fitter(services: Services, model_id: str, layout: dict, options: FitOptions) -> Fitter:
+    """A Fitter on the loaded model; the layout validated against its input mesh (MarkerError
+    names an out-of-range id)."""
+    space = services.registry.get(model_id)
+    m = space.model
+    marker_layout = MarkerLayout.from_json(layout).validate(m.vertices, m.faces)
+    return Fitter(space, marker_layout, options)
+
+
+@dataclass
+class Live:
+    fitter: Fitter | None
+    lock: threading.Lock = field(default_factory=threading.Lock)
+    deleted: bool = False
+
+
+class FitSessions:
+    """The sessions of one app (`sessions_of(services)`)."""
+
+    def __init__(self, services: Services):
+        self.services = services
+        self._lock = threading.Lock()
+        self._live: dict[str, Live] = {}
+
+    # --- rows -----------------------------------------------------------------------------------
+
+    def row(self, session_id: str) -> FitSessionRow:
+        check_id(session_id, "fit session")
+        with self.services.db.session() as s:
+            row = s.get(FitSessionRow, session_id)
+        if row is None:
+            raise NotFound(f"no fit session with id {session_id}")
+        return row
+
+    def create(self, model_id: str, layout: dict, gamma: float, level: str, max_rounds: int):
+        """A new session (the model resolved, the layout validated, the Fitter built)."""
+        entry = self.services.registry.entry(model_id)
+        options = fit_options(gamma, level, max_rounds)
+        fitter = make_fitter(self.services, entry.id, layout, options)
+        now = utcnow()
+        row = FitSessionRow(
+            id=new_id(),
+            model_id=entry.id,
+            layout=fitter.layout.to_json(),
+            gamma=float(gamma),
+            level=level,
+            options={"max_rounds": int(max_rounds), "markers": fitter.L},
+            state="open",
+            frames=0,
+            created=now,
+            updated=now,
+        )
+        with self.services.db.session() as s:
+            s.add(row)
+            s.commit()
+        with self._lock:
+            self._live[row.id] = Live(fitter)
+        return row
+
+    def delete(self, session_id: str) -> None:
+        self.row(session_id)
+        live = self._entry(session_id)
+        with live.lock:  # waits for a frame being fitted
+            with self.services.db.session() as s:
+                s.execute(delete(FitFrameRow).where(FitFrameRow.session_id == session_id))
+                s.execute(delete(FitSessionRow).where(FitSessionRow.id == session_id))
+                s.commit()
+            live.deleted = True
+            with self._lock:
+                self._live.pop(session_id, None)
+
+    def frames(self, session_id: str) -> list[FitFrameRow]:
+        with self.services.db.session() as s:
+            return list(
+                s.scalars(
+                    select(FitFrameRow)
+                    .where(FitFrameRow.session_id == session_id)
+                    .order_by(FitFrameRow.frame_index)
+                )
+            )
+
+    def frame(self, session_id: str, k: int) -> FitFrameRow:
+        row = self.row(session_id)
+        with self.services.db.session() as s:
+            frame = s.get(FitFrameRow, (session_id, k))
+        if frame is None:
+            raise NotFound(f"fit session {session_id} has no frame {k} (it has {row.frames})")
+        return frame
+
+    def sequence(self, session_id: str) -> tuple[FitSessionRow, FittedSequence]:
+        """The session's frames as a core `FittedSequence`."""
+        row = self.row(session_id)
+        entry_name = ""
+        try:
+            entry_name = self.services.registry.entry(row.model_id).name
+        except NotFound:
+            pass
+        seq = FittedSequence(
+            model_id=row.model_id,
+            model_name=entry_name,
+            layout=MarkerLayout.from_json(row.layout),
+            gamma=row.gamma,
+            resolution=row.level,
+            options={"max_rounds": int((row.options or {}).get("max_rounds", 12))},
+        )
+        for f in self.frames(session_id):
+            seq.append(f.alpha, f.rho, f.rigid, f.marker_rms, f.fit_residual or 0.0, f.seconds)
+        return row, seq
+
+    # --- fitting --------------------------------------------------------------------------------
+
+    def _entry(self, session_id: str) -> Live:
+        with self._lock:
+            live = self._live.get(session_id)
+            if live is None:
+                live = self._live[session_id] = Live(None)
+            return live
+
+    def markers(self, session_id: str) -> int:
+        """L of the session (from its row)."""
+        return session_info(self.row(session_id))["markers"]
+
+    def fit(
+        self,
+        session_id: str,
+        frames: list[np.ndarray],
+        transport: str,
+        *,
+        allow_missing: bool = False,
+        check_first: bool = True,
+        on_frame=None,
+    ) -> list[dict]:
+        """Fit `frames` (each (L, 3)) in order as the session's next frames; each is stored as
+        it is computed. Blocking: call from a worker thread. `check_first`: every frame is
+        checked (shape, NaN, inf) before any is fitted, so a bad batch fits nothing.
+        `on_frame(k, result)` after each stored frame (e.g. job progress; may raise to stop)."""
+        metrics = self.services.metrics
+        live = self._entry(session_id)
+        with live.lock:
+            if live.deleted:
+                raise NotFound(f"fit session {session_id} was deleted")
+            row = self.row(session_id)
+            if live.fitter is None:  # first use since the start: rebuilt, cold
+                try:
+                    self.services.registry.entry(row.model_id)
+                except NotFound:
+                    raise NotFound(
+                        f"the model {row.model_id} of fit session {session_id} is not loaded "
+                        "(deleted?)"
+                    ) from None
+                options = fit_options(
+                    row.gamma, row.level, (row.options or {}).get("max_rounds", 12)
+                )
+                live.fitter = make_fitter(self.services, row.model_id, row.layout, options)
+            fitter = live.fitter
+            if check_first:
+                for i, x in enumerate(frames):
+                    try:
+                        check_markers(x, fitter.L, allow_missing)
+                    except ShellPGAError as exc:
+                        if len(frames) == 1:
+                            raise
+                        raise type(exc)(f"frame {i}: {exc}") from None
+            next_index = row.frames
+            results = []
+            for i, x in enumerate(frames):
+                try:
+                    f = fitter.fit(x, allow_missing)
+                except ShellPGAError as exc:
+                    fitter.reset()  # a failed frame leaves no warm start behind
+                    if len(frames) == 1:
+                        raise
+                    raise type(exc)(
+                        f"frame {i}: {exc} ({i} frame(s) of the batch fitted and stored)"
+                    ) from None
+                except BaseException:
+                    fitter.reset()
+                    raise
+                k = next_index + i
+                frame_row = FitFrameRow(
+                    session_id=session_id,
+                    frame_index=k,
+                    alpha=np.asarray(f.alpha, dtype=float).tolist(),
+                    rho=float(f.rho),
+                    rigid=np.asarray(f.rigid, dtype=float).tolist(),
+                    marker_rms=float(f.marker_rms),
+                    fit_rms=float(f.fit_rms),
+                    fit_residual=float(f.fit_residual),
+                    rounds=int(f.rounds),
+                    seconds=float(f.seconds),
+                )
+                with self.services.db.session() as s:
+                    s.add(frame_row)
+                    session_row = s.get(FitSessionRow, session_id)
+                    if session_row is None:
+                        raise NotFound(f"fit session {session_id} was deleted")
+                    session_row.frames = k + 1
+                    session_row.updated = utcnow()
+                    s.commit()
+                metrics.frames_fitted.labels(transport).inc()
+                metrics.fit_seconds.labels(transport).observe(f.seconds)
+                result = frame_result(frame_row)
+                results.append(result)
+                if on_frame is not None:
+                    on_frame(i, result)
+            return results
+
+
+_SETUP_LOCK = threading.Lock()
+
+
+def sessions_of(services: Services) -> FitSessions:
+    """The app's `FitSessions` (made by the fits router's setup, or on first use)."""
+    with _SETUP_LOCK:
+        sessions = getattr(services, "fit_sessions", None)
+        if sessions is None:
+            sessions = FitSessions(services)
+            services.fit_sessions = sessions
+        return sessions
+
+
+def rows_array(rows, what: str, *, depth: int = 2) -> np.ndarray:
+    """Nested JSON lists of [x, y, z] rows as a float64 array ((N, 3), or (F, L, 3) with depth 3);
+    a ragged or mis-shaped list is an InvalidInput naming `what`."""
+
+    def ok(v, d):
+        if d == 1:
+            return len(v) == 3
+        return all(isinstance(r, list | tuple) and ok(r, d - 1) for r in v)
+
+    if not ok(rows, depth) or (depth == 3 and len({len(f) for f in rows}) > 1):
+        shape = "(N, 3)" if depth == 2 else "(frames, L, 3)"
+        raise InvalidInput(f"{what} must be a {shape} array of [x, y, z] rows")
+    a = np.asarray(rows, dtype=np.float64)
+    return a.reshape((-1, 3) if depth == 2 else (len(rows), -1, 3))

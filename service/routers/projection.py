@@ -1,0 +1,234 @@
+"""Projection, reconstruction and editing on a loaded model.
+
+- `POST /v1/models/{id}/project`: a mesh at the model's input resolution (multipart `file`, any
+  format the datasets take, or JSON `{"vertices"}`) -> (alpha, rho), the residual W[s, P[s]] and,
+  with `return_mesh`, P[s] placed onto the input.
+- `POST /v1/models/{id}/reconstruct`: (alpha, rho) -> the mesh, in the model's frame (format by
+  `?format=` or Accept, as the mean).
+- `POST /v1/models/{id}/edit`: handle vertex ids and positions -> the edited mesh (handles met
+  exactly), its projection and (alpha, rho).
+
+The solves run in worker threads, never on the event loop.
+"""
+
+from __future__ import annotations
+
+import shutil
+import time
+from typing import Annotated
+
+import numpy as np
+from fastapi import APIRouter, Depends, Header, Query, Request, Response
+from fastapi.exceptions import RequestValidationError
+from pydantic import ValidationError
+from shellpga.api.schemas import (
+    EditProjection,
+    EditRequest,
+    EditResult,
+    MeshFormat,
+    ProjectionResult,
+    ProjectRequest,
+    ReconstructRequest,
+    Scope,
+)
+from shellpga.core import ProjectionOptions, edit, project, reconstruct
+from shellpga.core.errors import TopologyMismatchError
+from starlette.concurrency import run_in_threadpool
+from starlette.datastructures import UploadFile
+
+from ..deps import Services, get_services
+from ..errors import BadRequest, InvalidInput, problem_responses
+from ..fitting_sessions import rows_array
+from ..meshes import MESH_CONTENT, mesh_response, negotiate, read_mesh_uploads
+from ..registry import Entry
+from ..security import require
+
+router = APIRouter(prefix="/v1/models", tags=["projection"])
+
+_PROJECT_BODY = {
+    "requestBody": {
+        "required": True,
+        "content": {
+            "application/json": {"schema": ProjectRequest.model_json_schema()},
+            "multipart/form-data": {
+                "schema": {
+                    "type": "object",
+                    "required": ["file"],
+                    "properties": {
+                        "file": {
+                            "type": "string",
+                            "format": "binary",
+                            "description": "a mesh file (PLY, OBJ, OFF, STL, .gz, or .npz)",
+                        },
+                        "return_mesh": {"type": "boolean"},
+                    },
+                }
+            },
+        },
+    }
+}
+
+
+def _check_connectivity(entry: Entry, vertices: np.ndarray, faces, name: str) -> None:
+    m = entry.model
+    if vertices.shape[0] != m.vertices:
+        raise TopologyMismatchError(
+            f"{name} has {vertices.shape[0]} vertices; the model's input meshes have "
+            f"{m.vertices} (project a mesh at the model's input resolution)"
+        )
+    if faces is not None:
+        f = np.asarray(faces, dtype=np.int64)
+        if f.shape != m.faces.shape or not np.array_equal(f, m.faces):
+            raise TopologyMismatchError(
+                f"{name} has another connectivity than the model's meshes ({f.shape[0]} faces "
+                f"against {m.faces.shape[0]}, or the same count in another order): the faces "
+                "must be those of the model's training meshes"
+            )
+
+
+async def _read_shape(request: Request, services: Services, entry: Entry):
+    """(vertices (M, 3), return_mesh) from a multipart upload or a JSON body."""
+    ctype = request.headers.get("content-type", "").lower()
+    if ctype.startswith("multipart/form-data"):
+        form = await request.form()
+        upload = form.get("file")
+        if not isinstance(upload, UploadFile):
+            raise InvalidInput("no mesh: send it as the multipart field 'file' (or JSON vertices)")
+        flag = str(form.get("return_mesh", "false")).strip().lower()
+        if flag not in ("true", "false", "1", "0", "yes", "no", "on", "off", ""):
+            raise InvalidInput(f"return_mesh must be true or false, got {flag[:20]!r}")
+        tmp = services.store.temp_dir()
+        try:
+            shapes, faces, names = await run_in_threadpool(
+                read_mesh_uploads,
+                [(upload.filename, upload.file)],
+                tmp,
+                max_meshes=1,
+                max_bytes=4 * services.settings.max_upload_bytes,
+            )
+        finally:
+            shutil.rmtree(tmp, ignore_errors=True)
+        if shapes.shape[0] != 1:
+            raise InvalidInput(f"{names[0]}: holds {shapes.shape[0]} shapes; send one mesh")
+        _check_connectivity(entry, shapes[0], faces, names[0])
+        return shapes[0], flag in ("true", "1", "yes", "on")
+    if ctype.startswith("application/json") or not ctype:
+        body = await request.body()
+        try:
+            req = ProjectRequest.model_validate_json(body or b"null")
+        except ValidationError as exc:
+            raise RequestValidationError(
+                [{**e, "loc": ("body", *e.get("loc", ()))} for e in exc.errors()]
+            ) from None
+        x = rows_array(req.vertices, "vertices")
+        _check_connectivity(entry, x, None, "the mesh")
+        return x, req.return_mesh
+    raise BadRequest(
+        f"unsupported content type {ctype[:80]!r}: send multipart/form-data with a 'file', or "
+        "application/json with 'vertices'"
+    )
+
+
+@router.post(
+    "/{model_id}/project",
+    response_model=ProjectionResult,
+    dependencies=[Depends(require(Scope.fit))],
+    responses=problem_responses(400, 401, 403, 404, 409, 413, 422),
+    openapi_extra=_PROJECT_BODY,
+    summary="Project a mesh onto the model: (alpha, rho) and the residual",
+    description="The mesh (at the model's input resolution, its connectivity) as the multipart "
+    "field `file` (PLY, OBJ, OFF, STL, .gz, or an .npz of vertices and faces) or JSON "
+    '`{"vertices": [[x, y, z], ...]}`. `return_mesh` (query, form field or JSON) adds P[s] '
+    "placed onto the input; `rigid` maps the model-frame reconstruction onto the input.",
+)
+async def project_mesh(
+    model_id: str,
+    request: Request,
+    return_mesh: Annotated[bool | None, Query(description="also send the projected mesh")] = None,
+    services: Services = Depends(get_services),
+) -> ProjectionResult:
+    entry = services.registry.entry(model_id)
+    vertices, body_flag = await _read_shape(request, services, entry)
+    start = time.perf_counter()
+    proj = await run_in_threadpool(project, entry.space, vertices, ProjectionOptions())
+    services.metrics.model_op_seconds.labels("project").observe(time.perf_counter() - start)
+    want_mesh = body_flag if return_mesh is None else return_mesh
+    stats = proj.stats
+    return ProjectionResult(
+        alpha=np.asarray(proj.alpha).tolist(),
+        rho=float(proj.rho),
+        residual=float(proj.residual),
+        mean_residual=float(proj.mean_residual),
+        fell_back_to_mean=bool(stats.get("fell_back_to_mean", False)),
+        message=str(stats.get("message", "")),
+        iterations=int(stats.get("iterations", 0)),
+        seconds=float(stats.get("seconds", time.perf_counter() - start)),
+        rigid=np.asarray(proj.rigid).tolist(),
+        vertices=np.asarray(proj.aligned_mesh).tolist() if want_mesh else None,
+    )
+
+
+@router.post(
+    "/{model_id}/reconstruct",
+    response_class=Response,
+    dependencies=[Depends(require(Scope.fit))],
+    responses={200: MESH_CONTENT, **problem_responses(401, 403, 404, 406, 409, 422)},
+    summary="The mesh named by (alpha, rho)",
+    description="In the model's frame; `level` full (default: the input mesh), coarse or fine. "
+    "The format by `?format=` or the Accept header, as for the mean.",
+)
+def reconstruct_mesh(
+    model_id: str,
+    body: ReconstructRequest,
+    format: Annotated[MeshFormat | None, Query(description="default: by Accept, else ply")] = None,
+    accept: Annotated[str | None, Header()] = None,
+    services: Services = Depends(get_services),
+) -> Response:
+    fmt = negotiate(format, accept)
+    entry = services.registry.entry(model_id)
+    start = time.perf_counter()
+    shape = reconstruct(entry.space, np.asarray(body.alpha, dtype=np.float64), body.rho, body.level)
+    services.metrics.model_op_seconds.labels("reconstruct").observe(time.perf_counter() - start)
+    m = entry.model
+    faces = m.coarse_faces if body.level == "coarse" else m.faces
+    return mesh_response(shape, faces, fmt, f"{entry.name}-reconstruction")
+
+
+@router.post(
+    "/{model_id}/edit",
+    response_model=EditResult,
+    dependencies=[Depends(require(Scope.fit))],
+    responses=problem_responses(401, 403, 404, 409, 422),
+    summary="Edit with handles: the shape nearest the model that meets them (eq. 21)",
+    description="`handle_ids` index the model's input vertices (at least 3, not on one line); "
+    "`handle_positions` are where they go. Returns the edited mesh, its projection P[s] placed "
+    "onto it, and (alpha, rho).",
+)
+def edit_mesh(
+    model_id: str, body: EditRequest, services: Services = Depends(get_services)
+) -> EditResult:
+    entry = services.registry.entry(model_id)
+    positions = rows_array(body.handle_positions, "handle_positions")
+    start = time.perf_counter()
+    result = edit(entry.space, body.handle_ids, positions, level=body.level)
+    services.metrics.model_op_seconds.labels("edit").observe(time.perf_counter() - start)
+    m = entry.model
+    proj = result.projection
+    faces = m.coarse_faces if body.level == "coarse" and entry.space.is_multiresolution else m.faces
+    return EditResult(
+        vertices=np.asarray(result.shape).tolist(),
+        faces=np.asarray(faces).tolist(),
+        level=body.level,
+        alpha=np.asarray(proj.alpha).tolist(),
+        rho=float(proj.rho),
+        projection=EditProjection(
+            alpha=np.asarray(proj.alpha).tolist(),
+            rho=float(proj.rho),
+            residual=float(proj.residual),
+            rigid=np.asarray(proj.rigid).tolist(),
+            vertices=np.asarray(proj.aligned_mesh).tolist(),
+        ),
+        rounds=int(result.rounds),
+        converged=bool(result.converged),
+        seconds=float(result.seconds),
+    )
