@@ -20,7 +20,9 @@ H being singular only along the rigid motions of q, which the gauge removes.
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
+from functools import cached_property
 
 import numpy as np
 
@@ -67,7 +69,7 @@ def check_alpha(alpha, J: int) -> np.ndarray:
     return np.clip(a, 0.0, None)
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, eq=False)
 class Polyhedron:
     """The corners of C^J on one mesh: `mean` (m, 3) and `corners` (2J, m, 3) in `corner_order`."""
 
@@ -84,6 +86,11 @@ class Polyhedron:
         """(2J + 1, m, 3): the mean, then the corners (the order of `weights`)."""
         return np.concatenate([self.mean[None], self.corners])
 
+    @cached_property
+    def gradient_scale(self) -> float:
+        """max_k |W_,2[p_k, mean]|: the size of the forces the corners exert on the mean."""
+        return max(float(np.linalg.norm(self.energy.grad2(c, self.mean))) for c in self.corners)
+
     def weights(self, alpha: np.ndarray) -> np.ndarray:
         """(2J + 1,): alpha_0 = 1 - sum alpha, then alpha."""
         alpha = np.asarray(alpha, dtype=np.float64)
@@ -95,8 +102,12 @@ class Polyhedron:
         x0: np.ndarray | None = None,
         options: NewtonOptions = NewtonOptions(),
     ) -> tuple[np.ndarray, NewtonReport]:
-        """q[alpha] (eq. 19) by Newton, started at x0 (a warm start) or at the mean."""
+        """q[alpha] (eq. 19) by Newton, started at x0 (a warm start) or at the mean.
+
+        The stopping rule is options.tol on |gradient|, but no tighter than 1e-7 times
+        `gradient_scale` (a fixed absolute bound stalls on large meshes)."""
         alpha = check_alpha(alpha, self.J)
+        options = dataclasses.replace(options, tol=max(options.tol, 1e-7 * self.gradient_scale))
         w = self.weights(alpha)
         objective = ElasticAverageObjective(
             self.energy, undeformed=list(zip(w, self.shapes, strict=True))

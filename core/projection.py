@@ -122,7 +122,7 @@ def local_projection(
     energy, J = poly.energy, poly.J
     beta = np.zeros(J) if beta0 is None else project_l1_ball(np.asarray(beta0, dtype=np.float64))
     q, _ = poly.point(alpha_from_coordinates(beta), q0, options.newton)
-    f = energy.energy(s_loc, q)
+    f = f0 = energy.energy(s_loc, q)
     damping, converged, it, unconstrained = 1e-6, False, 0, float("nan")
     # A trial point far from q either converges in a few Newton steps from q or is backtracked.
     trial_newton = dataclasses.replace(options.newton, max_iter=min(options.newton.max_iter, 25))
@@ -132,7 +132,11 @@ def local_projection(
         H_s = energy.pattern.to_csr(energy.hessian_blocks(s_loc, q, ("22",))[0])
         grad = T @ g_s
         B = T @ (H_s @ T.T)
-        B = 0.5 * (B + B.T)
+        # W_,22[s_loc, q] is indefinite away from s_loc: keep the model convex (eigenvalues
+        # clipped), so that every step descends and a small predicted decrease means converged.
+        lam, V = np.linalg.eigh(0.5 * (B + B.T))
+        lam = np.maximum(lam, 1e-6 * max(float(lam.max()), 1e-300))
+        B = (V * lam) @ V.T
         scale = max(float(np.max(np.diag(B))), 1e-300)
         try:
             unconstrained = float(np.abs(beta + np.linalg.solve(B, -grad)).sum())
@@ -146,9 +150,13 @@ def local_projection(
                 damping *= 10.0
                 continue
             target = project_l1_ball(beta + d)
+            clipped = not np.allclose(target, beta + d, rtol=0.0, atol=1e-14)
             d = target - beta
             predicted = -(grad @ d + 0.5 * d @ B @ d)
             if predicted <= options.tol * max(f, 1e-300):
+                if clipped:  # the projected step overshot along the boundary: shorten it
+                    damping *= 10.0
+                    continue
                 converged = True
                 break
             step = 1.0
@@ -167,7 +175,8 @@ def local_projection(
                 break
             damping *= 10.0
         if converged or not accepted:
-            converged = converged or abs(f) < 1e-300
+            # no step decreases f any more: converged when what is left is round-off of f0
+            converged = converged or f <= 1e-12 * f0 or predicted <= 1e-10 * f0
             break
         beta, q, f = trial, q_new, f_new
         damping = max(damping / 10.0, 1e-9)
