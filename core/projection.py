@@ -126,7 +126,7 @@ def local_projection(
     damping, converged, it, unconstrained = 1e-6, False, 0, float("nan")
     # A trial point far from q either converges in a few Newton steps from q or is backtracked.
     trial_newton = dataclasses.replace(options.newton, max_iter=min(options.newton.max_iter, 25))
-    for it in range(1, options.max_iter + 1):
+    for it in range(1, options.max_iter + 1):  # noqa: B007 (it is reported)
         T = poly.tangents(beta, q).reshape(J, -1)
         g_s = energy.grad2(s_loc, q).ravel()
         H_s = energy.pattern.to_csr(energy.hessian_blocks(s_loc, q, ("22",))[0])
