@@ -378,6 +378,15 @@ def project(
         mean_fine = space.prolong(mean)
         residual, mean_residual = fine.energy(s_fine, mesh), fine.energy(s_fine, mean_fine)
         target, faces = s_fine, space.model.faces
+        if residual > mean_residual and not stats["fell_back_to_mean"]:
+            # The coarse solve is better than the mean there (checked above); at the input
+            # resolution the prolongation's detail error (the same for both) can dominate W.
+            stats["message"] = (
+                f"at the input resolution W[s, P[s]] = {residual:.4e} exceeds W[s, mean] = "
+                f"{mean_residual:.4e} although the coarse solve improved on the mean "
+                f"({residual_coarse:.4e} < {mean_residual_coarse:.4e}): the prolonged detail "
+                "dominates W there; reconstruct(..., level='fine') solves at the input resolution"
+            )
     stats["seconds"] = time.perf_counter() - start
     return Projection(
         alpha=alpha,
