@@ -15,12 +15,14 @@ starts cold and the frame indices continue after the stored ones.
 
 from __future__ import annotations
 
+import dataclasses
+import logging
 import threading
 from dataclasses import dataclass, field
 
 import numpy as np
 from shellpga.core import FitOptions, Fitter, MarkerLayout
-from shellpga.core.errors import ShellPGAError
+from shellpga.core.errors import ShellPGAError, SolverError
 from shellpga.core.fitting import check_markers
 from shellpga.core.sequence import FittedSequence
 from sqlalchemy import delete, select
@@ -30,6 +32,8 @@ from .deps import Services
 from .errors import InvalidInput, NotFound
 from .ids import check_id
 from .store import new_id
+
+log = logging.getLogger("shellpga.service.fits")
 
 
 def frame_result(row: FitFrameRow) -> dict:
@@ -189,6 +193,37 @@ class FitSessions:
                 live = self._live[session_id] = Live(None)
             return live
 
+    @staticmethod
+    def _fit_one(fitter: Fitter, x: np.ndarray, allow_missing: bool):
+        """One frame. A frame whose solve fails is tried again: cold (when it started warm), then
+        cold with a 10x looser Newton tolerance (Newton was seen to stall at |grad| ~ 1e-8, on
+        round-off, from some starts where another start converges); each retry is logged."""
+        warm = fitter._last is not None
+        try:
+            return fitter.fit(x, allow_missing)
+        except SolverError as exc:
+            first = exc
+        fitter.reset()
+        if warm:
+            log.warning("fit from the warm start failed (%s); retrying the frame cold", first)
+            try:
+                return fitter.fit(x, allow_missing)
+            except SolverError as exc:
+                first = exc
+                fitter.reset()
+        opt = fitter.options
+        loose = dataclasses.replace(
+            opt, newton=dataclasses.replace(opt.newton, tol=10 * opt.newton.tol)
+        )
+        log.warning("fit failed cold (%s); retrying with Newton tol %g", first, loose.newton.tol)
+        retry = Fitter(fitter.space, fitter.layout, loose)
+        try:
+            result = retry.fit(x, allow_missing)
+        except SolverError:
+            raise first from None
+        fitter._last = retry._last  # the next frame starts warm from this one
+        return result
+
     def markers(self, session_id: str) -> int:
         """L of the session (from its row)."""
         return session_info(self.row(session_id))["markers"]
@@ -238,7 +273,7 @@ class FitSessions:
             results = []
             for i, x in enumerate(frames):
                 try:
-                    f = fitter.fit(x, allow_missing)
+                    f = self._fit_one(fitter, x, allow_missing)
                 except ShellPGAError as exc:
                     fitter.reset()  # a failed frame leaves no warm start behind
                     if len(frames) == 1:

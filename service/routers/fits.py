@@ -1,0 +1,491 @@
+"""Fit sessions: a model, a marker layout and gamma; frames of markers in, compressed frames out.
+
+- `POST /v1/fits` creates a session (the layout checked against the model's input mesh);
+- `WS /v1/fits/{id}/stream`: each client message is one frame, JSON `{"markers": [[x, y, z],
+  ...]}` or binary little-endian float64 L x 3 (float32 when the message has L*3*4 bytes); each
+  frame gets one reply, `{"frame", "alpha", "rho", "marker_rms", ...}`, or `{"error", "code"}`
+  for a frame that cannot be fitted (the stream stays open);
+- `POST /v1/fits/{id}/frames`: a batch, fitted in order (checked as a whole before any is fitted);
+- `POST /v1/fits/{id}/recording`: a recorded file (.c3d, .csv, .npy) fitted as a background job
+  (kind "fit_file"; progress on the job; gaps in the recording are left out of their frame);
+- `GET /v1/fits/{id}`, `GET /v1/fits/{id}/sequence` (JSON, or `?format=npz`: core's
+  `save_sequence` file), `GET /v1/fits/{id}/frames/{k}/mesh` (the frame reconstructed and placed
+  on its markers), `DELETE /v1/fits/{id}`.
+
+Every frame is stored as it is computed (`fitting_sessions.py`); fitting runs in worker threads,
+one frame of a session at a time, in order.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import shutil
+import tempfile
+from pathlib import Path
+from typing import Annotated, Literal
+
+import numpy as np
+from fastapi import (
+    APIRouter,
+    Depends,
+    File,
+    Form,
+    Header,
+    Query,
+    Response,
+    UploadFile,
+    WebSocket,
+    WebSocketDisconnect,
+)
+from fastapi.responses import JSONResponse
+from shellpga.api.schemas import (
+    FitSessionCreate,
+    FitSessionInfo,
+    FitSessionList,
+    FramesRequest,
+    FramesResult,
+    JobAccepted,
+    MeshFormat,
+    Scope,
+    SequenceOut,
+)
+from shellpga.core import load_marker_frames, reconstruct, save_sequence
+from shellpga.core.errors import MarkerError, MarkerFileError, ShellPGAError
+from shellpga.core.fitting import check_markers
+from shellpga.core.projection import apply_rigid
+from shellpga.core.safe_files import write_atomically
+from sqlalchemy import select
+from starlette.concurrency import run_in_threadpool
+
+from ..db import FitSessionRow
+from ..deps import Services, get_services
+from ..errors import InvalidInput, NotFound, ServiceError, core_error_status, problem_responses
+from ..fitting_sessions import rows_array, session_info, sessions_of
+from ..ids import check_id
+from ..jobs import JobContext
+from ..meshes import MESH_CONTENT, mesh_response, negotiate, safe_name
+from ..security import require, require_websocket
+from ..store import new_id
+
+log = logging.getLogger("shellpga.service.fits")
+
+router = APIRouter(prefix="/v1/fits", tags=["fits"])
+
+JOB_KIND = "fit_file"
+SEQUENCE_MEDIA_TYPE = "application/vnd.shellpga.sequence+npz"
+RECORDING_SUFFIXES = (".c3d", ".csv", ".npy")
+
+
+def _recordings_dir(services: Services) -> Path:
+    d = Path(services.settings.data_dir) / "recordings"
+    d.mkdir(parents=True, exist_ok=True)
+    return d
+
+
+def _fit_file_runner(services: Services):
+    def run(ctx: JobContext) -> dict:
+        p = ctx.params
+        sid, rid, suffix = p["session_id"], p["recording"], p["suffix"]
+        check_id(sid, "fit session")
+        check_id(rid, "recording")
+        if suffix not in RECORDING_SUFFIXES:
+            raise MarkerFileError(f"unknown recording suffix {suffix!r}")
+        path = _recordings_dir(services) / f"{rid}{suffix}"
+        try:
+            sessions = sessions_of(services)
+            frames = _load_recording(services, sid, path, p.get("units", "m"))
+            total = len(frames)
+            ctx.progress("fitting", 0.0)
+            first = []
+
+            def on_frame(i, result):
+                if not first:
+                    first.append(result["frame"])
+                ctx.progress("fitting", (i + 1) / total)
+
+            sessions.fit(
+                sid, list(frames), "job", allow_missing=True, check_first=False, on_frame=on_frame
+            )
+            start = first[0] if first else None
+            return {
+                "session_id": sid,
+                "frames": total,
+                "first_frame": start,
+                "last_frame": None if start is None else start + total - 1,
+            }
+        finally:
+            path.unlink(missing_ok=True)
+
+    return run
+
+
+def setup(services: Services) -> None:
+    sessions_of(services)
+    # not resumable: frames fitted before a restart are stored; fitting the file again from its
+    # start would append them twice
+    services.jobs.register(JOB_KIND, _fit_file_runner(services), resumable=False)
+
+
+def _info(row: FitSessionRow) -> FitSessionInfo:
+    return FitSessionInfo(**session_info(row))
+
+
+# --- sessions ------------------------------------------------------------------------------------
+
+
+@router.post(
+    "",
+    status_code=201,
+    response_model=FitSessionInfo,
+    dependencies=[Depends(require(Scope.fit))],
+    responses=problem_responses(401, 403, 404, 409, 422),
+    summary="Create a fit session (model, marker layout, gamma)",
+    description="The layout (`vertex_ids`, or `face_ids` with `barycentric`) is checked against "
+    "the model's input mesh: ids in range, no two markers at one point, at least 3 markers not "
+    "on one line. Stream frames to `stream` (WebSocket) or post them to `/frames`.",
+)
+def create_session(body: FitSessionCreate, services: Services = Depends(get_services)):
+    if len(body.model_id) > 128:
+        raise InvalidInput("model_id is too long")
+    layout = body.layout.model_dump(exclude_none=True)
+    ids = layout.get("vertex_ids") or layout.get("face_ids") or []
+    limit = services.settings.max_markers
+    if len(ids) > limit:
+        raise MarkerError(f"the layout has {len(ids)} markers; a session takes at most {limit}")
+    row = sessions_of(services).create(
+        body.model_id, layout, body.gamma, body.level, body.max_rounds
+    )
+    info = _info(row)
+    return JSONResponse(
+        info.model_dump(mode="json"), status_code=201, headers={"Location": f"/v1/fits/{row.id}"}
+    )
+
+
+@router.get(
+    "",
+    response_model=FitSessionList,
+    dependencies=[Depends(require(Scope.read))],
+    responses=problem_responses(401, 403),
+    summary="List fit sessions",
+)
+def list_sessions(services: Services = Depends(get_services)) -> FitSessionList:
+    with services.db.session() as s:
+        rows = s.scalars(select(FitSessionRow).order_by(FitSessionRow.created)).all()
+    return FitSessionList(sessions=[_info(r) for r in rows])
+
+
+@router.get(
+    "/{session_id}",
+    response_model=FitSessionInfo,
+    dependencies=[Depends(require(Scope.read))],
+    responses=problem_responses(401, 403, 404, 422),
+    summary="A fit session: model, layout, gamma, frame count",
+)
+def get_session(session_id: str, services: Services = Depends(get_services)) -> FitSessionInfo:
+    return _info(sessions_of(services).row(session_id))
+
+
+@router.delete(
+    "/{session_id}",
+    status_code=204,
+    response_class=Response,
+    dependencies=[Depends(require(Scope.fit))],
+    responses=problem_responses(401, 403, 404, 422),
+    summary="Delete a fit session and its frames",
+)
+def delete_session(session_id: str, services: Services = Depends(get_services)) -> Response:
+    sessions_of(services).delete(session_id)
+    return Response(status_code=204)
+
+
+# --- frames --------------------------------------------------------------------------------------
+
+
+@router.post(
+    "/{session_id}/frames",
+    response_model=FramesResult,
+    dependencies=[Depends(require(Scope.fit))],
+    responses=problem_responses(401, 403, 404, 413, 422),
+    summary="Fit a batch of frames, in order",
+    description="`frames` (F, L, 3). Every frame is checked (marker count, NaN, inf) before "
+    "any is fitted; then each is fitted, warm-started from the one before, and stored.",
+)
+async def post_frames(
+    session_id: str, body: FramesRequest, services: Services = Depends(get_services)
+) -> FramesResult:
+    sessions = sessions_of(services)
+    limit = services.settings.max_batch_frames
+    if len(body.frames) > limit:
+        raise InvalidInput(f"{len(body.frames)} frames in one batch; the limit is {limit}")
+    if not body.frames:
+        raise InvalidInput("frames is empty: send at least one (L, 3) frame")
+    L = await run_in_threadpool(sessions.markers, session_id)
+    for i, f in enumerate(body.frames):
+        if len(f) != L:
+            raise MarkerError(f"frame {i}: a frame must hold {L} markers, got {len(f)}")
+    frames = rows_array(body.frames, "frames", depth=3)
+    results = await run_in_threadpool(sessions.fit, session_id, list(frames), "rest")
+    return FramesResult(session_id=session_id, frames=results)
+
+
+def _decode(message: dict, L: int, max_bytes: int) -> np.ndarray:
+    """One WebSocket message as an (L, 3) frame; MarkerError / InvalidInput naming the problem."""
+    data, text = message.get("bytes"), message.get("text")
+    if data is not None:
+        if len(data) > max_bytes:
+            raise InvalidInput(f"message of {len(data)} bytes; the limit is {max_bytes}")
+        if len(data) == L * 3 * 8:
+            x = np.frombuffer(data, dtype="<f8").astype(np.float64)
+        elif len(data) == L * 3 * 4:
+            x = np.frombuffer(data, dtype="<f4").astype(np.float64)
+        else:
+            raise MarkerError(
+                f"binary frame of {len(data)} bytes: {L} markers are {L * 3 * 8} bytes as "
+                f"float64 or {L * 3 * 4} as float32 (little-endian, L x 3)"
+            )
+        return x.reshape(L, 3)
+    if text is None:
+        raise InvalidInput("empty message")
+    if len(text) > max_bytes:
+        raise InvalidInput(f"message of {len(text)} characters; the limit is {max_bytes}")
+    try:
+        obj = json.loads(text)
+    except json.JSONDecodeError as exc:
+        raise InvalidInput(f"invalid JSON: {exc.msg}") from None
+    if not isinstance(obj, dict) or "markers" not in obj:
+        raise InvalidInput('a text frame is a JSON object {"markers": [[x, y, z], ...]}')
+    markers = obj["markers"]
+    if not isinstance(markers, list):
+        raise MarkerError("markers must be a list of [x, y, z] rows")
+    if len(markers) != L:
+        raise MarkerError(f"a frame must hold {L} markers, got {len(markers)}")
+    try:
+        x = rows_array(markers, "markers")
+    except (TypeError, ValueError):
+        raise MarkerError("markers must be numbers, [x, y, z] per marker") from None
+    return x
+
+
+def _error_reply(exc: Exception) -> dict:
+    if isinstance(exc, ShellPGAError):
+        _, code, detail = core_error_status(exc)
+        return {"error": detail, "code": code}
+    if isinstance(exc, ServiceError):
+        return {"error": exc.detail, "code": exc.code}
+    log.exception("fit stream: unexpected failure", exc_info=exc)
+    return {"error": "internal server error (the server log has the details)", "code": "internal"}
+
+
+@router.websocket("/{session_id}/stream")
+async def stream(
+    websocket: WebSocket,
+    session_id: str,
+    _principal=Depends(require_websocket(Scope.fit)),
+):
+    """Each message one frame; each reply one fitted frame (see the module docstring)."""
+    services: Services = websocket.app.state.services
+    sessions = sessions_of(services)
+    await websocket.accept()
+    try:
+        L = await run_in_threadpool(sessions.markers, session_id)
+    except (ServiceError, ShellPGAError) as exc:
+        reply = _error_reply(exc)
+        await websocket.send_json(reply)
+        await websocket.close(code=4404 if reply["code"] == "not_found" else 4422)
+        return
+    max_bytes = services.settings.max_frame_bytes
+    metrics = services.metrics
+    metrics.fit_sessions_open.inc()
+    try:
+        while True:
+            message = await websocket.receive()
+            if message["type"] == "websocket.disconnect":
+                break
+            try:
+                x = _decode(message, L, max_bytes)
+                check_markers(x, L)
+                result = await run_in_threadpool(sessions.fit, session_id, [x], "websocket")
+                await websocket.send_json(result[0])
+            except WebSocketDisconnect:
+                break
+            except Exception as exc:  # a bad frame: say so, keep the stream open
+                reply = _error_reply(exc)
+                await websocket.send_json(reply)
+                if reply["code"] == "not_found":  # the session was deleted
+                    await websocket.close(code=4404)
+                    break
+    except WebSocketDisconnect:
+        pass
+    finally:
+        metrics.fit_sessions_open.dec()
+
+
+# --- recordings ----------------------------------------------------------------------------------
+
+
+def _load_recording(services: Services, session_id: str, path: Path, units: str) -> np.ndarray:
+    """The frames of a recording (F, L, 3), matched to the session's layout: by name when the
+    layout has names (and the file labels), else the file's markers in order (L of them)."""
+    row = sessions_of(services).row(session_id)
+    names = (row.layout or {}).get("names")
+    L = session_info(row)["markers"]
+    try:
+        rec = load_marker_frames(path, names=names, units=units)
+    except MarkerFileError as exc:
+        raise MarkerFileError(str(exc).replace(str(path), path.name)) from None
+    frames = np.asarray(rec.positions)
+    if frames.shape[1] != L:
+        raise MarkerFileError(
+            f"the recording has {frames.shape[1]} markers per frame; the session's layout has {L}"
+            + ("" if names else " (give the layout 'names' to pick markers by label)")
+        )
+    return frames
+
+
+@router.post(
+    "/{session_id}/recording",
+    status_code=202,
+    response_model=JobAccepted,
+    dependencies=[Depends(require(Scope.fit))],
+    responses=problem_responses(401, 403, 404, 413, 422),
+    summary="Fit a recorded marker file (.c3d, .csv, .npy) as a background job",
+    description="The file is read and checked at once (422 naming the problem); its frames are "
+    "then fitted by a job (kind fit_file), appended to the session; follow the job's progress. "
+    "Missing samples (gaps) are left out of their frame. `units`: those of the model (m, cm, "
+    "mm); a C3D file declares its own.",
+)
+def post_recording(
+    session_id: str,
+    file: Annotated[UploadFile, File(description="a .c3d, .csv or .npy recording")],
+    units: Annotated[Literal["m", "cm", "mm"], Form()] = "m",
+    services: Services = Depends(get_services),
+) -> JSONResponse:
+    sessions = sessions_of(services)
+    sessions.row(session_id)
+    name = safe_name(file.filename, "recording")
+    suffix = Path(name).suffix.lower()
+    if suffix not in RECORDING_SUFFIXES:
+        raise MarkerFileError(
+            f"{name}: unknown recording format; send a {', '.join(RECORDING_SUFFIXES)} file"
+        )
+    rid = new_id()
+    tmp = Path(tempfile.mkdtemp(dir=services.store.tmp_dir))
+    try:
+        probe = tmp / f"{Path(name).stem[:60] or 'recording'}{suffix}"
+        with open(probe, "wb") as out:
+            while chunk := file.file.read(1 << 20):
+                out.write(chunk)
+        frames = _load_recording(services, session_id, probe, units)
+        limit = services.settings.max_batch_frames
+        if frames.shape[0] > limit:
+            raise InvalidInput(f"{name}: {frames.shape[0]} frames; the limit is {limit}")
+        target = _recordings_dir(services) / f"{rid}{suffix}"
+        write_atomically(target, lambda f: f.write(probe.read_bytes()))
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
+    params = {
+        "session_id": session_id,
+        "recording": rid,
+        "suffix": suffix,
+        "file": name,
+        "units": units,
+        "frames": int(frames.shape[0]),
+    }
+    info = services.jobs.submit(JOB_KIND, params)
+    href = f"/v1/jobs/{info['id']}"
+    body = JobAccepted(job_id=info["id"], state=info["state"], href=href, events=f"{href}/events")
+    return JSONResponse(body.model_dump(mode="json"), status_code=202, headers={"Location": href})
+
+
+# --- the sequence and its frames -----------------------------------------------------------------
+
+
+@router.get(
+    "/{session_id}/sequence",
+    response_model=SequenceOut,
+    dependencies=[Depends(require(Scope.read))],
+    responses={
+        200: {"content": {SEQUENCE_MEDIA_TYPE: {}}, "description": "JSON, or the .npz file"},
+        **problem_responses(401, 403, 404, 422),
+    },
+    summary="The session's compressed sequence (JSON, or ?format=npz)",
+)
+def get_sequence(
+    session_id: str,
+    format: Annotated[Literal["json", "npz"], Query()] = "json",
+    services: Services = Depends(get_services),
+):
+    row, seq = sessions_of(services).sequence(session_id)
+    if format == "npz":
+        with tempfile.TemporaryDirectory(dir=services.store.tmp_dir) as d:
+            path = Path(d) / "sequence.npz"
+            save_sequence(seq, path)
+            data = path.read_bytes()
+        return Response(
+            data,
+            media_type=SEQUENCE_MEDIA_TYPE,
+            headers={"Content-Disposition": f'attachment; filename="fit-{session_id}.npz"'},
+        )
+    frames = [
+        {
+            "frame": k,
+            "alpha": seq.alpha[k].tolist(),
+            "rho": float(seq.rho[k]),
+            "marker_rms": float(seq.marker_rms[k]),
+            "fit_residual": float(seq.fit_residual[k]),
+            "rigid": seq.rigid[k].tolist(),
+        }
+        for k in range(seq.frames)
+    ]
+    info = session_info(row)
+    return SequenceOut(
+        session_id=row.id,
+        model_id=row.model_id,
+        J=seq.J or _model_J(services, row.model_id),
+        gamma=row.gamma,
+        level=row.level,
+        layout=info["layout"],
+        frames=frames,
+    )
+
+
+def _model_J(services: Services, model_id: str) -> int:
+    try:
+        return int(services.registry.entry(model_id).space.J)
+    except NotFound:
+        return 0
+
+
+@router.get(
+    "/{session_id}/frames/{k}/mesh",
+    response_class=Response,
+    dependencies=[Depends(require(Scope.read))],
+    responses={200: MESH_CONTENT, **problem_responses(401, 403, 404, 406, 422)},
+    summary="Frame k as a mesh, placed on its markers",
+    description="The reconstruction of the frame's (alpha, rho) moved by its rigid motion; "
+    "`level` full (default: the input mesh), coarse or fine.",
+)
+def get_frame_mesh(
+    session_id: str,
+    k: int,
+    level: Annotated[Literal["coarse", "full", "fine"], Query()] = "full",
+    format: Annotated[MeshFormat | None, Query(description="default: by Accept, else ply")] = None,
+    accept: Annotated[str | None, Header()] = None,
+    services: Services = Depends(get_services),
+) -> Response:
+    fmt = negotiate(format, accept)
+    sessions = sessions_of(services)
+    row = sessions.row(session_id)
+    if k < 0:
+        raise NotFound(f"fit session {session_id} has no frame {k}")
+    frame = sessions.frame(session_id, k)
+    try:
+        entry = services.registry.entry(row.model_id)
+    except NotFound:
+        raise NotFound(f"the session's model {row.model_id} is not loaded (deleted?)") from None
+    shape = reconstruct(entry.space, np.asarray(frame.alpha), float(frame.rho), level)
+    placed = apply_rigid(np.asarray(frame.rigid), shape)
+    m = entry.model
+    faces = m.coarse_faces if level == "coarse" else m.faces
+    return mesh_response(placed, faces, fmt, f"fit-{session_id[:8]}-frame{k}")
