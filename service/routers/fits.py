@@ -166,12 +166,20 @@ def create_session(body: FitSessionCreate, services: Services = Depends(get_serv
     "",
     response_model=FitSessionList,
     dependencies=[Depends(require(Scope.read))],
-    responses=problem_responses(401, 403),
+    responses=problem_responses(401, 403, 404, 409, 422),
     summary="List fit sessions",
+    description="Oldest first; `model_id` (a model's id or unique name) keeps that model's.",
 )
-def list_sessions(services: Services = Depends(get_services)) -> FitSessionList:
+def list_sessions(
+    model_id: Annotated[str | None, Query(max_length=128)] = None,
+    limit: Annotated[int, Query(ge=1, le=10_000)] = 1000,
+    services: Services = Depends(get_services),
+) -> FitSessionList:
+    query = select(FitSessionRow).order_by(FitSessionRow.created).limit(limit)
+    if model_id is not None:
+        query = query.where(FitSessionRow.model_id == services.registry.resolve(model_id))
     with services.db.session() as s:
-        rows = s.scalars(select(FitSessionRow).order_by(FitSessionRow.created)).all()
+        rows = s.scalars(query).all()
     return FitSessionList(sessions=[_info(r) for r in rows])
 
 
