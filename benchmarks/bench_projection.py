@@ -95,6 +95,7 @@ def main():
                 "mean_error": error(model.mean, s),
                 "rho": proj.rho,
                 "fell_back_to_mean": proj.stats["fell_back_to_mean"],
+                **{k: v for k, v in proj.stats.items() if k.startswith("seconds_")},
             }
         )
         print(json.dumps(out["projection"][-1]), file=sys.stderr, flush=True)
