@@ -15,7 +15,7 @@ import numpy as np
 import scipy.sparse as sp
 
 from .deformation_energy import DeformationEnergy
-from .errors import ParameterError
+from .errors import ConvergenceError, ParameterError
 from .newton import NewtonOptions, NewtonReport, PinnedObjective, newton_minimize
 
 
@@ -82,5 +82,13 @@ def relax_anchored(
         fixed = (3 * v[:, None] + np.arange(3)).ravel()
     elif objective.B is None:
         raise ParameterError("an anchored shape needs handles or markers to fix its placement")
-    x, report = newton_minimize(PinnedObjective(objective, fixed), np.ravel(s0), fixed, options)
+    try:
+        x, report = newton_minimize(PinnedObjective(objective, fixed), np.ravel(s0), fixed, options)
+    except ConvergenceError as exc:
+        # The marker term and W cancel at the minimum; their sum's round-off can keep |gradient|
+        # just above an absolute tol. A stall within 100 x tol is that floor, not a failure.
+        report = exc.report
+        if report is None or report.x is None or not report.gradient_norm <= 100 * options.tol:
+            raise
+        x = report.x
     return x.reshape(objective.shape), report

@@ -51,9 +51,11 @@ class NewtonReport:
     seconds_line_search: float = 0.0
     history: list = field(default_factory=list)
     message: str = ""
+    #: the last iterate, kept when the solve fails (a caller may accept a stall near tol)
+    x: np.ndarray | None = field(default=None, repr=False)
 
     def as_dict(self) -> dict:
-        return {k: v for k, v in self.__dict__.items() if k != "history"}
+        return {k: v for k, v in self.__dict__.items() if k not in ("history", "x")}
 
 
 @dataclass(frozen=True)
@@ -153,6 +155,7 @@ def newton_minimize(
         tau = tau / 10.0 if tau > 0 else 0.0
     rep.seconds = time.perf_counter() - start
     if not rep.converged:
+        rep.x = x
         raise ConvergenceError("Newton solve failed: " + rep.message, rep)
     return x, rep
 
