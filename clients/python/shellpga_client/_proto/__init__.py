@@ -1,0 +1,1 @@
+"""Generated gRPC stubs of api/shellpga.proto (scripts/generate_grpc.py)."""
