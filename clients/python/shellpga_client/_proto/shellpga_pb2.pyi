@@ -67,7 +67,7 @@ class FitRequest(_message.Message):
     def __init__(self, open: _Optional[_Union[OpenFit, _Mapping]] = ..., resume: _Optional[_Union[ResumeFit, _Mapping]] = ..., frame: _Optional[_Union[Frame, _Mapping]] = ...) -> None: ...
 
 class FrameFit(_message.Message):
-    __slots__ = ("frame", "alpha", "rho", "marker_rms", "fit_residual", "rounds", "seconds", "rigid", "vertices")
+    __slots__ = ("frame", "alpha", "rho", "marker_rms", "fit_residual", "rounds", "seconds", "rigid", "vertices", "fit_rms")
     FRAME_FIELD_NUMBER: _ClassVar[int]
     ALPHA_FIELD_NUMBER: _ClassVar[int]
     RHO_FIELD_NUMBER: _ClassVar[int]
@@ -77,6 +77,7 @@ class FrameFit(_message.Message):
     SECONDS_FIELD_NUMBER: _ClassVar[int]
     RIGID_FIELD_NUMBER: _ClassVar[int]
     VERTICES_FIELD_NUMBER: _ClassVar[int]
+    FIT_RMS_FIELD_NUMBER: _ClassVar[int]
     frame: int
     alpha: _containers.RepeatedScalarFieldContainer[float]
     rho: float
@@ -86,7 +87,8 @@ class FrameFit(_message.Message):
     seconds: float
     rigid: _containers.RepeatedScalarFieldContainer[float]
     vertices: _containers.RepeatedScalarFieldContainer[float]
-    def __init__(self, frame: _Optional[int] = ..., alpha: _Optional[_Iterable[float]] = ..., rho: _Optional[float] = ..., marker_rms: _Optional[float] = ..., fit_residual: _Optional[float] = ..., rounds: _Optional[int] = ..., seconds: _Optional[float] = ..., rigid: _Optional[_Iterable[float]] = ..., vertices: _Optional[_Iterable[float]] = ...) -> None: ...
+    fit_rms: float
+    def __init__(self, frame: _Optional[int] = ..., alpha: _Optional[_Iterable[float]] = ..., rho: _Optional[float] = ..., marker_rms: _Optional[float] = ..., fit_residual: _Optional[float] = ..., rounds: _Optional[int] = ..., seconds: _Optional[float] = ..., rigid: _Optional[_Iterable[float]] = ..., vertices: _Optional[_Iterable[float]] = ..., fit_rms: _Optional[float] = ...) -> None: ...
 
 class FitReply(_message.Message):
     __slots__ = ("session_id", "frame")
