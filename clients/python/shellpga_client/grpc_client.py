@@ -1,0 +1,225 @@
+"""The gRPC side (api/shellpga.proto, package shellpga.v1): the bidirectional `FitStream` and the
+unary `Project`, `Reconstruct`, `GetModel`, `ListModels`, with the key in the metadata
+`authorization: Bearer <key>` and every non-OK status raised as the typed exception."""
+
+from __future__ import annotations
+
+from collections.abc import Iterable, Iterator
+from typing import Any
+
+import grpc
+import numpy as np
+
+from ._proto import shellpga_pb2 as pb
+from ._proto import shellpga_pb2_grpc as pb_grpc
+from .errors import InvalidInput, ShellPGAError, from_grpc
+from .frames import FrameStream
+from .meshes import Mesh
+from .results import FrameFit, Model, Projection
+
+#: The server's default gRPC port (service/settings.py, SHELLPGA_GRPC_PORT).
+DEFAULT_GRPC_PORT = 50051
+
+_CHANNEL_OPTIONS = [
+    ("grpc.max_receive_message_length", -1),
+    ("grpc.max_send_message_length", -1),
+]
+
+
+def grpc_error(exc: grpc.RpcError) -> ShellPGAError:
+    """The typed exception of a failed call (its status code and details)."""
+    code = exc.code() if hasattr(exc, "code") else None
+    name = code.name if code is not None else "UNKNOWN"
+    details = exc.details() if hasattr(exc, "details") else str(exc)
+    return from_grpc(name, details or "")
+
+
+def frame_fit(m: pb.FrameFit) -> FrameFit:
+    """A `FrameFit` message as the dataclass (vertices (M, 3) only when sent)."""
+    vertices = np.asarray(m.vertices, dtype=np.float64).reshape(-1, 3) if len(m.vertices) else None
+    return FrameFit(
+        frame=int(m.frame),
+        alpha=np.asarray(m.alpha, dtype=np.float64),
+        rho=float(m.rho),
+        marker_rms=float(m.marker_rms),
+        fit_residual=float(m.fit_residual),
+        rounds=int(m.rounds),
+        seconds=float(m.seconds),
+        rigid=np.asarray(m.rigid, dtype=np.float64).reshape(4, 4),
+        vertices=vertices,
+    )
+
+
+def model_info(m: pb.ModelInfo) -> Model:
+    return Model(
+        id=m.id,
+        name=m.name,
+        n=int(m.n),
+        vertices=int(m.vertices),
+        coarse_vertices=int(m.coarse_vertices),
+        K=int(m.K),
+        J=int(m.J),
+        source=m.source,
+        created=m.created,
+        faces=int(m.faces),
+        eigenvalues=np.asarray(m.eigenvalues, dtype=np.float64),
+    )
+
+
+def marker_layout(layout: dict[str, Any]) -> pb.MarkerLayout:
+    """The REST layout dict (`vertex_ids`, or `face_ids` and `barycentric`; `names`) as proto."""
+    bary = layout.get("barycentric")
+    return pb.MarkerLayout(
+        vertex_ids=[int(i) for i in layout.get("vertex_ids") or []],
+        face_ids=[int(i) for i in layout.get("face_ids") or []],
+        barycentric=[] if bary is None else np.asarray(bary, dtype=np.float64).ravel().tolist(),
+        names=[str(n) for n in layout.get("names") or []],
+    )
+
+
+def _flat(x: Any, what: str) -> list[float]:
+    a = np.asarray(x, dtype=np.float64)
+    if a.ndim != 2 or a.shape[-1] != 3:
+        raise InvalidInput(f"{what} must be (N, 3), got shape {a.shape}", code="client_check")
+    return a.ravel().tolist()
+
+
+class GrpcClient:
+    """A channel to the gRPC server at `target` ("host:port"); `credentials` for TLS."""
+
+    def __init__(
+        self,
+        target: str,
+        api_key: str | None = None,
+        timeout: float | None = 120.0,
+        credentials: grpc.ChannelCredentials | None = None,
+    ):
+        self.target = target
+        self.timeout = timeout
+        if credentials is None:
+            self._channel = grpc.insecure_channel(target, options=_CHANNEL_OPTIONS)
+        else:
+            self._channel = grpc.secure_channel(target, credentials, options=_CHANNEL_OPTIONS)
+        self._stub = pb_grpc.ShellPGAStub(self._channel)
+        self._metadata = (("authorization", f"Bearer {api_key}"),) if api_key else ()
+
+    def _unary(self, method, request):
+        try:
+            return method(request, metadata=self._metadata, timeout=self.timeout)
+        except grpc.RpcError as exc:
+            raise grpc_error(exc) from None
+
+    def list_models(self) -> list[Model]:
+        reply = self._unary(self._stub.ListModels, pb.ListModelsRequest())
+        return [model_info(m) for m in reply.models]
+
+    def get_model(self, model) -> Model:
+        mid = getattr(model, "id", model)
+        return model_info(self._unary(self._stub.GetModel, pb.GetModelRequest(model_id=mid)))
+
+    def project(self, model, vertices, return_mesh: bool = False) -> Projection:
+        """P[s] of vertices (M, 3) in the model's input vertex order."""
+        request = pb.ProjectRequest(
+            model_id=getattr(model, "id", model),
+            vertices=_flat(vertices, "vertices"),
+            return_mesh=return_mesh,
+        )
+        r = self._unary(self._stub.Project, request)
+        return Projection(
+            alpha=np.asarray(r.alpha, dtype=np.float64),
+            rho=float(r.rho),
+            residual=float(r.residual),
+            mean_residual=float(r.mean_residual),
+            fell_back_to_mean=bool(r.fell_back_to_mean),
+            message=r.message,
+            iterations=int(r.iterations),
+            seconds=float(r.seconds),
+            rigid=np.asarray(r.rigid, dtype=np.float64).reshape(4, 4),
+            vertices=np.asarray(r.vertices, dtype=np.float64).reshape(-1, 3)
+            if len(r.vertices)
+            else None,
+        )
+
+    def reconstruct(self, model, alpha, rho: float = 1.0, level: str = "full") -> Mesh:
+        request = pb.ReconstructRequest(
+            model_id=getattr(model, "id", model),
+            alpha=np.asarray(alpha, dtype=np.float64).ravel().tolist(),
+            rho=float(rho),
+            level=level,
+        )
+        m = self._unary(self._stub.Reconstruct, request)
+        return Mesh(
+            np.asarray(m.vertices, dtype=np.float64).reshape(-1, 3),
+            np.asarray(m.faces, dtype=np.int64).reshape(-1, 3),
+        )
+
+    def fit_stream(
+        self,
+        frames: Iterable[Any],
+        session=None,
+        model=None,
+        layout: dict[str, Any] | None = None,
+        gamma: float | None = None,
+        level: str = "coarse",
+        max_rounds: int | None = None,
+        return_vertices: bool = False,
+        allow_missing: bool = False,
+    ) -> FrameStream:
+        """Fit `frames` ((L, 3) each) in an existing `session`, or in a new one on `model` with
+        `layout`; returns once the server has named the session (`.session_id`)."""
+        if (session is None) == (model is None):
+            raise ValueError("give either session (to resume) or model and layout (to open)")
+        if session is not None:
+            first = pb.FitRequest(resume=pb.ResumeFit(session_id=getattr(session, "id", session)))
+        else:
+            if layout is None:
+                raise ValueError("a new session needs its marker layout")
+            spec = pb.OpenFit(
+                model_id=getattr(model, "id", model), layout=marker_layout(layout), level=level
+            )
+            if gamma is not None:
+                spec.gamma = float(gamma)
+            if max_rounds is not None:
+                spec.max_rounds = int(max_rounds)
+            first = pb.FitRequest(open=spec)
+
+        def requests() -> Iterator[pb.FitRequest]:
+            yield first
+            for x in frames:
+                markers = np.asarray(x, dtype=np.float64).ravel().tolist()
+                frame = pb.Frame(
+                    markers=markers, return_vertices=return_vertices, allow_missing=allow_missing
+                )
+                yield pb.FitRequest(frame=frame)
+
+        call = self._stub.FitStream(requests(), metadata=self._metadata)
+        try:
+            opened = next(call)
+        except grpc.RpcError as exc:
+            raise grpc_error(exc) from None
+        except StopIteration:
+            raise ShellPGAError(
+                "the server ended the fit stream before naming its session"
+            ) from None
+        session_id = opened.session_id if opened.WhichOneof("reply") == "session_id" else None
+
+        def results() -> Iterator[FrameFit]:
+            try:
+                if session_id is None and opened.WhichOneof("reply") == "frame":
+                    yield frame_fit(opened.frame)
+                for reply in call:
+                    if reply.WhichOneof("reply") == "frame":
+                        yield frame_fit(reply.frame)
+            except grpc.RpcError as exc:
+                raise grpc_error(exc) from None
+
+        return FrameStream(session_id, results(), close=call.cancel)
+
+    def close(self) -> None:
+        self._channel.close()
+
+    def __enter__(self) -> GrpcClient:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
