@@ -1,4 +1,5 @@
-"""`shellpga serve`: the HTTP service (FastAPI on uvicorn) on embedded defaults or SHELLPGA_*.
+"""`shellpga serve`: the HTTP service (FastAPI on uvicorn) and, beside it, the gRPC service
+(api/shellpga.proto, port 50051 by default), on embedded defaults or SHELLPGA_*.
 
 Flags override the environment, which overrides the defaults (`shellpga.service.settings`): a
 per-user data directory with SQLite, loopback only, and a demo model built at first start.
@@ -37,6 +38,13 @@ def _add_arguments(p: argparse.ArgumentParser) -> None:
         "--no-demo", action="store_true", help="do not build the demo model at first start"
     )
     p.add_argument("--log-level", default=None, help="debug, info (default), warning, error")
+    p.add_argument(
+        "--grpc-port",
+        type=int,
+        default=None,
+        help="gRPC port, on the same host (default 50051; 0 picks a free port and logs it)",
+    )
+    p.add_argument("--no-grpc", action="store_true", help="serve HTTP only, no gRPC")
 
 
 def settings_from_args(args):
@@ -49,10 +57,13 @@ def settings_from_args(args):
         "data_dir": args.data_dir,
         "database_url": args.database_url,
         "log_level": args.log_level,
+        "grpc_port": getattr(args, "grpc_port", None),
     }
     overrides = {k: v for k, v in overrides.items() if v is not None}
     if getattr(args, "no_demo", False):
         overrides["demo"] = False
+    if getattr(args, "no_grpc", False):
+        overrides["grpc_enabled"] = False
     return Settings(**overrides)
 
 

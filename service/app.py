@@ -9,6 +9,8 @@ so the server answers at once):
      the job workers;
   4. the demo build queued if due (`builds.ensure_demo`).
 Shutdown stops the workers (running jobs are re-queued for the next start).
+gRPC (`service/grpc_api/`, on `grpc_port` unless `grpc_enabled` is off) is bound before step 1
+(health NOT_SERVING), SERVING after step 4, and stopped before the workers.
 
 Routers: `service/routers/<name>.py`, each exposing `router`; health, datasets, jobs and models
 always, projection and fits when their modules exist. Run it with `shellpga serve`, or
@@ -99,6 +101,18 @@ def _startup(services: Services, modules) -> None:
     )
 
 
+def _start_grpc(services: Services):
+    """The gRPC server (service/grpc_api), bound and serving NOT_SERVING until start-up is
+    done; None when turned off (`grpc_enabled`). A port in use fails the start."""
+    if not services.settings.grpc_enabled:
+        return None
+    from .grpc_api import GrpcServer
+
+    server = GrpcServer(services)
+    services.grpc_port = server.start()
+    return server
+
+
 def _shutdown(services: Services) -> None:
     services.ready = False
     services.jobs.shutdown(services.settings.shutdown_grace_seconds)
@@ -133,10 +147,21 @@ def create_app(settings: Settings | None = None) -> FastAPI:
 
     @asynccontextmanager
     async def lifespan(app: FastAPI):
-        await run_in_threadpool(_startup, services, modules)
+        grpc_server = await run_in_threadpool(_start_grpc, services)
+        try:
+            await run_in_threadpool(_startup, services, modules)
+        except BaseException:
+            if grpc_server is not None:
+                await run_in_threadpool(grpc_server.stop, 0)
+            raise
+        if grpc_server is not None:
+            grpc_server.set_serving()
         try:
             yield
         finally:
+            if grpc_server is not None:
+                grace = settings.shutdown_grace_seconds
+                await run_in_threadpool(grpc_server.stop, grace)
             await run_in_threadpool(_shutdown, services)
 
     from .routers.health import VERSION

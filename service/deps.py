@@ -39,6 +39,7 @@ class Services:
     metrics: Metrics
     keys: KeyRing
     ready: bool = False
+    grpc_port: int | None = None  # the port gRPC listens on (None: off or not started)
 
 
 def get_services(conn: HTTPConnection) -> Services:

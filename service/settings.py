@@ -2,7 +2,9 @@
 
 Every field can be set by the environment (`SHELLPGA_DATA_DIR=/srv/shellpga`, `SHELLPGA_PORT=9000`,
 ...) or passed to `Settings(...)` (what `shellpga serve` does with its flags: they win over the
-environment). With nothing set the server runs embedded: a per-user data directory holding the
+environment). gRPC (`service/grpc_api/`) listens beside HTTP on the same host, port
+SHELLPGA_GRPC_PORT (default 50051; 0 = a free port, logged), unless SHELLPGA_GRPC_ENABLED=false.
+With nothing set the server runs embedded: a per-user data directory holding the
 model store, the datasets and an SQLite database, bound to loopback only, with a demo model.
 
 API keys (`SHELLPGA_API_KEYS`): a JSON object `{"<key>": ["read", "fit"], ...}`, or the short form
@@ -80,6 +82,13 @@ class Settings(BaseSettings):
     )
     host: str = "127.0.0.1"
     port: int = Field(default=8000, ge=0, le=65535)
+    grpc_enabled: bool = Field(default=True, description="serve gRPC beside HTTP (same host)")
+    grpc_port: int = Field(
+        default=50051, ge=0, le=65535, description="the gRPC port; 0 picks a free one (logged)"
+    )
+    grpc_workers: int = Field(
+        default=16, ge=1, description="gRPC calls at once (streams included); more are refused"
+    )
     log_level: str = "info"
 
     max_upload_bytes: int = Field(

@@ -50,10 +50,9 @@ from shellpga.api.schemas import (
     Scope,
     SequenceOut,
 )
-from shellpga.core import load_marker_frames, reconstruct, save_sequence
+from shellpga.core import load_marker_frames, save_sequence
 from shellpga.core.errors import MarkerError, MarkerFileError, ShellPGAError
 from shellpga.core.fitting import check_markers
-from shellpga.core.projection import apply_rigid
 from shellpga.core.safe_files import write_atomically
 from sqlalchemy import select
 from starlette.concurrency import run_in_threadpool
@@ -65,6 +64,7 @@ from ..fitting_sessions import rows_array, session_info, sessions_of
 from ..ids import check_id
 from ..jobs import JobContext
 from ..meshes import MESH_CONTENT, mesh_response, negotiate, safe_name
+from ..operations import frame_vertices, open_session
 from ..security import require, require_websocket
 from ..store import new_id
 
@@ -146,16 +146,7 @@ def _info(row: FitSessionRow) -> FitSessionInfo:
     "on one line. Stream frames to `stream` (WebSocket) or post them to `/frames`.",
 )
 def create_session(body: FitSessionCreate, services: Services = Depends(get_services)):
-    if len(body.model_id) > 128:
-        raise InvalidInput("model_id is too long")
-    layout = body.layout.model_dump(exclude_none=True)
-    ids = layout.get("vertex_ids") or layout.get("face_ids") or []
-    limit = services.settings.max_markers
-    if len(ids) > limit:
-        raise MarkerError(f"the layout has {len(ids)} markers; a session takes at most {limit}")
-    row = sessions_of(services).create(
-        body.model_id, layout, body.gamma, body.level, body.max_rounds
-    )
+    row = open_session(services, body)
     info = _info(row)
     return JSONResponse(
         info.model_dump(mode="json"), status_code=201, headers={"Location": f"/v1/fits/{row.id}"}
@@ -492,8 +483,7 @@ def get_frame_mesh(
         entry = services.registry.entry(row.model_id)
     except NotFound:
         raise NotFound(f"the session's model {row.model_id} is not loaded (deleted?)") from None
-    shape = reconstruct(entry.space, np.asarray(frame.alpha), float(frame.rho), level)
-    placed = apply_rigid(np.asarray(frame.rigid), shape)
+    placed = frame_vertices(entry, frame.alpha, frame.rho, frame.rigid, level)
     m = entry.model
     faces = m.coarse_faces if level == "coarse" else m.faces
     return mesh_response(placed, faces, fmt, f"fit-{session_id[:8]}-frame{k}")

@@ -27,11 +27,13 @@ from sqlalchemy import func, select
 
 from .. import builds
 from ..catalog import delete_model, model_info, model_summary, record_model
-from ..db import FitSessionRow, ModelRow
+from ..db import FitSessionRow
 from ..deps import Services, get_services
 from ..errors import Conflict, NotFound, problem_responses
 from ..meshes import MESH_CONTENT, mesh_response, negotiate, safe_name
-from ..registry import Entry
+from ..operations import model_entry as _entry
+from ..operations import model_row as _row
+from ..operations import model_rows
 from ..security import require
 from .datasets import get_dataset_row
 
@@ -42,30 +44,6 @@ MODEL_MEDIA_TYPE = "application/vnd.shellpga.model+zip"
 
 def setup(services: Services) -> None:
     services.jobs.register(builds.KIND, builds.make_runner(services), resumable=True)
-
-
-def _entry(services: Services, model_id: str) -> Entry:
-    """The registry entry of an id or unique name; a 404 that says so while the demo is built."""
-    try:
-        return services.registry.entry(model_id)
-    except NotFound:
-        if model_id == builds.DEMO_NAME:
-            demo = builds.demo_status(services)
-            if demo["state"] == "building":
-                raise NotFound(
-                    f"the demo model {model_id!r} is still being built: follow "
-                    f"/v1/jobs/{demo['job_id']}"
-                ) from None
-        raise
-
-
-def _row(services: Services, model_id: str) -> ModelRow:
-    digest = _entry(services, model_id).id
-    with services.db.session() as s:
-        row = s.get(ModelRow, digest)
-    if row is None:
-        raise NotFound(f"no model with id {digest}")
-    return row
 
 
 @router.post(
@@ -95,9 +73,7 @@ def build(request: BuildRequest, services: Services = Depends(get_services)) -> 
     summary="List models",
 )
 def list_models(services: Services = Depends(get_services)) -> ModelList:
-    with services.db.session() as s:
-        rows = s.scalars(select(ModelRow).order_by(ModelRow.created)).all()
-    return ModelList(models=[ModelSummary(**model_summary(r)) for r in rows])
+    return ModelList(models=[ModelSummary(**model_summary(r)) for r in model_rows(services)])
 
 
 @router.post(

@@ -31,8 +31,7 @@ from shellpga.api.schemas import (
     ReconstructRequest,
     Scope,
 )
-from shellpga.core import ProjectionOptions, edit, project, reconstruct
-from shellpga.core.errors import TopologyMismatchError
+from shellpga.core import edit
 from starlette.concurrency import run_in_threadpool
 from starlette.datastructures import UploadFile
 
@@ -40,6 +39,7 @@ from ..deps import Services, get_services
 from ..errors import BadRequest, InvalidInput, problem_responses
 from ..fitting_sessions import rows_array
 from ..meshes import MESH_CONTENT, mesh_response, negotiate, read_mesh_uploads
+from ..operations import check_connectivity, project_vertices, reconstruct_shape
 from ..registry import Entry
 from ..security import require
 
@@ -69,23 +69,6 @@ _PROJECT_BODY = {
 }
 
 
-def _check_connectivity(entry: Entry, vertices: np.ndarray, faces, name: str) -> None:
-    m = entry.model
-    if vertices.shape[0] != m.vertices:
-        raise TopologyMismatchError(
-            f"{name} has {vertices.shape[0]} vertices; the model's input meshes have "
-            f"{m.vertices} (project a mesh at the model's input resolution)"
-        )
-    if faces is not None:
-        f = np.asarray(faces, dtype=np.int64)
-        if f.shape != m.faces.shape or not np.array_equal(f, m.faces):
-            raise TopologyMismatchError(
-                f"{name} has another connectivity than the model's meshes ({f.shape[0]} faces "
-                f"against {m.faces.shape[0]}, or the same count in another order): the faces "
-                "must be those of the model's training meshes"
-            )
-
-
 async def _read_shape(request: Request, services: Services, entry: Entry):
     """(vertices (M, 3), return_mesh) from a multipart upload or a JSON body."""
     ctype = request.headers.get("content-type", "").lower()
@@ -110,7 +93,7 @@ async def _read_shape(request: Request, services: Services, entry: Entry):
             shutil.rmtree(tmp, ignore_errors=True)
         if shapes.shape[0] != 1:
             raise InvalidInput(f"{names[0]}: holds {shapes.shape[0]} shapes; send one mesh")
-        _check_connectivity(entry, shapes[0], faces, names[0])
+        check_connectivity(entry, shapes[0], faces, names[0])
         return shapes[0], flag in ("true", "1", "yes", "on")
     if ctype.startswith("application/json") or not ctype:
         body = await request.body()
@@ -121,7 +104,7 @@ async def _read_shape(request: Request, services: Services, entry: Entry):
                 [{**e, "loc": ("body", *e.get("loc", ()))} for e in exc.errors()]
             ) from None
         x = rows_array(req.vertices, "vertices")
-        _check_connectivity(entry, x, None, "the mesh")
+        check_connectivity(entry, x, None, "the mesh")
         return x, req.return_mesh
     raise BadRequest(
         f"unsupported content type {ctype[:80]!r}: send multipart/form-data with a 'file', or "
@@ -149,23 +132,8 @@ async def project_mesh(
 ) -> ProjectionResult:
     entry = services.registry.entry(model_id)
     vertices, body_flag = await _read_shape(request, services, entry)
-    start = time.perf_counter()
-    proj = await run_in_threadpool(project, entry.space, vertices, ProjectionOptions())
-    services.metrics.model_op_seconds.labels("project").observe(time.perf_counter() - start)
     want_mesh = body_flag if return_mesh is None else return_mesh
-    stats = proj.stats
-    return ProjectionResult(
-        alpha=np.asarray(proj.alpha).tolist(),
-        rho=float(proj.rho),
-        residual=float(proj.residual),
-        mean_residual=float(proj.mean_residual),
-        fell_back_to_mean=bool(stats.get("fell_back_to_mean", False)),
-        message=str(stats.get("message", "")),
-        iterations=int(stats.get("iterations", 0)),
-        seconds=float(stats.get("seconds", time.perf_counter() - start)),
-        rigid=np.asarray(proj.rigid).tolist(),
-        vertices=np.asarray(proj.aligned_mesh).tolist() if want_mesh else None,
-    )
+    return await run_in_threadpool(project_vertices, services, entry, vertices, want_mesh)
 
 
 @router.post(
@@ -186,11 +154,7 @@ def reconstruct_mesh(
 ) -> Response:
     fmt = negotiate(format, accept)
     entry = services.registry.entry(model_id)
-    start = time.perf_counter()
-    shape = reconstruct(entry.space, np.asarray(body.alpha, dtype=np.float64), body.rho, body.level)
-    services.metrics.model_op_seconds.labels("reconstruct").observe(time.perf_counter() - start)
-    m = entry.model
-    faces = m.coarse_faces if body.level == "coarse" else m.faces
+    shape, faces = reconstruct_shape(services, entry, body.alpha, body.rho, body.level)
     return mesh_response(shape, faces, fmt, f"{entry.name}-reconstruction")
 
 

@@ -14,6 +14,7 @@ from __future__ import annotations
 import io
 import json
 import os
+import re
 import signal
 import socket
 import subprocess
@@ -84,6 +85,8 @@ def server_env(data_dir: Path, extra: dict | None = None) -> dict:
         SHELLPGA_HOST="127.0.0.1",
         SHELLPGA_DEMO="0",
         SHELLPGA_SHUTDOWN_GRACE_SECONDS="2",
+        # gRPC on a free port (servers run side by side); `Server.grpc_target` reads it back
+        SHELLPGA_GRPC_PORT="0",
     )
     env.update(extra or {})
     return env
@@ -151,6 +154,16 @@ class Server:
 
     def log(self) -> str:
         return self.log_path.read_text(errors="replace") if self.log_path else ""
+
+    @property
+    def grpc_target(self) -> str:
+        """host:port of this start's gRPC server (from its "gRPC listening on" log line)."""
+        found = re.findall(r"gRPC listening on (\S+)", self.log())
+        if not found:
+            raise RuntimeError(
+                f"{self.name} logged no gRPC address; its log:\n{self.log()[-2000:]}"
+            )
+        return found[-1]
 
     def _close_client(self):
         if self.client is not None:

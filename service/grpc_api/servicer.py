@@ -1,0 +1,132 @@
+"""The RPCs of `shellpga.v1.ShellPGA`, on the REST app's services (the same registry, sessions,
+database and metrics; the logic lives in `service/operations.py` and `fitting_sessions.py`).
+
+Scopes as REST: Project, Reconstruct and FitStream need `fit`; GetModel and ListModels `read`.
+
+FitStream: the first request opens a session (`open`, as POST /v1/fits) or resumes one
+(`resume`); the first reply is the session id. Then each request is one frame, fitted and stored
+(`FitSessions.fit`, transport "grpc") before its reply is sent, so the session reads the same
+over REST (GET /v1/fits/{id}/sequence). Back-pressure: the handler pulls the next request only
+after the previous frame's reply was handed to gRPC, and gRPC requests one message at a time
+from the transport, so a fast sender is held by HTTP/2 flow control, never by a growing queue.
+A frame that cannot be fitted ends the stream with its status (the frames before it stay
+stored; resume the session to go on). A client that goes away leaves every frame fitted so far
+stored (each is committed as it is computed).
+"""
+
+from __future__ import annotations
+
+import logging
+from collections.abc import Iterator
+
+from shellpga.api.grpc_stubs import shellpga_pb2 as pb
+from shellpga.api.grpc_stubs import shellpga_pb2_grpc as pb_grpc
+from shellpga.api.schemas import Scope
+
+from ..deps import Services
+from ..errors import InvalidInput
+from ..fitting_sessions import session_info, sessions_of
+from ..operations import (
+    check_connectivity,
+    frame_vertices,
+    model_row,
+    model_rows,
+    open_session,
+    project_vertices,
+    reconstruct_shape,
+)
+from . import convert
+from .status import rpc
+
+log = logging.getLogger("shellpga.service.grpc")
+
+TRANSPORT = "grpc"
+
+
+class ShellPGAServicer(pb_grpc.ShellPGAServicer):
+    """`shellpga.v1.ShellPGA` on one app's `Services`."""
+
+    def __init__(self, services: Services):
+        self.services = services
+
+    # --- models ---------------------------------------------------------------------------------
+
+    @rpc(Scope.read)
+    def GetModel(self, request: pb.GetModelRequest, context) -> pb.ModelInfo:
+        from ..catalog import model_info
+
+        return convert.model_info(model_info(model_row(self.services, request.model_id)))
+
+    @rpc(Scope.read)
+    def ListModels(self, request: pb.ListModelsRequest, context) -> pb.ListModelsReply:
+        from ..catalog import model_info
+
+        rows = model_rows(self.services)
+        return pb.ListModelsReply(models=[convert.model_info(model_info(r)) for r in rows])
+
+    # --- projection -----------------------------------------------------------------------------
+
+    @rpc(Scope.fit)
+    def Project(self, request: pb.ProjectRequest, context) -> pb.ProjectReply:
+        entry = self.services.registry.entry(request.model_id)
+        x = convert.rows(request.vertices, "vertices")
+        check_connectivity(entry, x, None, "the mesh")
+        result = project_vertices(self.services, entry, x, request.return_mesh)
+        return convert.project_reply(result)
+
+    @rpc(Scope.fit)
+    def Reconstruct(self, request: pb.ReconstructRequest, context) -> pb.Mesh:
+        body = convert.reconstruct_request(request)
+        entry = self.services.registry.entry(request.model_id)
+        shape, faces = reconstruct_shape(self.services, entry, body.alpha, body.rho, body.level)
+        return convert.mesh(shape, faces)
+
+    # --- fitting --------------------------------------------------------------------------------
+
+    def _session(self, first: pb.FitRequest):
+        """The session row the stream's first request opens or resumes."""
+        kind = first.WhichOneof("request")
+        sessions = sessions_of(self.services)
+        if kind == "open":
+            return open_session(self.services, convert.open_request(first.open))
+        if kind == "resume":
+            return sessions.row(first.resume.session_id)
+        raise InvalidInput(
+            "the first request of a FitStream must be `open` (model, layout, gamma) or `resume` "
+            f"(a session id), got {kind or 'an empty request'}"
+        )
+
+    @rpc(Scope.fit)
+    def FitStream(
+        self, request_iterator: Iterator[pb.FitRequest], context
+    ) -> Iterator[pb.FitReply]:
+        first = next(request_iterator, None)
+        if first is None:
+            return
+        row = self._session(first)
+        session_id = row.id
+        L = session_info(row)["markers"]
+        sessions = sessions_of(self.services)
+        metrics = self.services.metrics
+        metrics.fit_sessions_open.inc()
+        try:
+            yield pb.FitReply(session_id=session_id)
+            for request in request_iterator:  # one at a time: the back-pressure
+                if request.WhichOneof("request") != "frame":
+                    raise InvalidInput(
+                        "after the first request every FitStream request is one `frame`"
+                    )
+                frame = request.frame
+                x = convert.markers(frame, L)
+                result = sessions.fit(
+                    session_id, [x], TRANSPORT, allow_missing=frame.allow_missing
+                )[0]
+                vertices = None
+                if frame.return_vertices:
+                    entry = self.services.registry.entry(row.model_id)
+                    vertices = frame_vertices(
+                        entry, result["alpha"], result["rho"], result["rigid"], "full"
+                    )
+                yield convert.frame_reply(result, vertices)
+        finally:
+            metrics.fit_sessions_open.dec()
