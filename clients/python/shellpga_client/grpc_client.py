@@ -46,6 +46,7 @@ def frame_fit(m: pb.FrameFit) -> FrameFit:
         rounds=int(m.rounds),
         seconds=float(m.seconds),
         rigid=np.asarray(m.rigid, dtype=np.float64).reshape(4, 4),
+        fit_rms=float(m.fit_rms),
         vertices=vertices,
     )
 
