@@ -100,6 +100,7 @@ def test_bad_frames_grpc(client, model, frames):
     with pytest.raises(InvalidInput) as e:
         client.stream_grpc([x[0][:5]], model=model.id, vertex_ids=ids).collect()
     assert e.value.grpc_status == "INVALID_ARGUMENT" and "12" in str(e.value)
+    assert e.value.code == "marker_error"  # the REST code, from the trailing metadata
     bad = x[0].copy()
     bad[0, 0] = np.nan
     with pytest.raises(InvalidInput) as e:

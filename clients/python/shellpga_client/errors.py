@@ -151,10 +151,12 @@ def from_frame_error(reply: dict[str, Any]) -> ShellPGAError:
     return cls(str(reply.get("error")), code=code)
 
 
-def from_grpc(status_name: str, message: str) -> ShellPGAError:
-    """The exception of a gRPC status (its name, e.g. "NOT_FOUND") and details."""
+def from_grpc(status_name: str, message: str, code: str | None = None) -> ShellPGAError:
+    """The exception of a gRPC status (its name, e.g. "NOT_FOUND"), details and, when the server
+    sent one, the REST error code (else the status name in lower case)."""
     cls = _BY_GRPC.get(status_name, ServerError)
-    return cls(message or status_name, code=status_name.lower(), grpc_status=status_name)
+    code = code or status_name.lower()
+    return cls(message or status_name, code=code, grpc_status=status_name)
 
 
 __all__ = [

@@ -31,7 +31,12 @@ def grpc_error(exc: grpc.RpcError) -> ShellPGAError:
     code = exc.code() if hasattr(exc, "code") else None
     name = code.name if code is not None else "UNKNOWN"
     details = exc.details() if hasattr(exc, "details") else str(exc)
-    return from_grpc(name, details or "")
+    code = None  # the server's REST error code rides along as trailing metadata
+    trailing = exc.trailing_metadata() if hasattr(exc, "trailing_metadata") else None
+    for key, value in trailing or ():
+        if key == "shellpga-code":
+            code = value if isinstance(value, str) else value.decode("utf-8", "replace")
+    return from_grpc(name, details or "", code)
 
 
 def frame_fit(m: pb.FrameFit) -> FrameFit:
