@@ -91,7 +91,7 @@ def test_installs_without_jax(venv):
 def test_script_against_the_server(venv, server, client, built, tmp_path):
     model = built["model"]
     ids = layout_ids()
-    frames = motion(3, ids)
+    frames = motion(50, ids)[:3]  # consecutive frames of a smooth motion, as recorded
     np.save(tmp_path / "frames.npy", frames)
     (tmp_path / "script.py").write_text(SCRIPT)
     r = subprocess.run(
