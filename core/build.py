@@ -18,6 +18,7 @@ import resource
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
+from functools import partial
 
 import numpy as np
 
@@ -318,7 +319,7 @@ def _relax_fine(shapes, topology, options, decimation, weights, mean, variations
         fine, list(zip(weights, shapes, strict=True)), mean, decimation.kept, options.newton
     )
     relaxed = ex.map(
-        lambda x: relax_fine(fine, mean, x, decimation.kept, options.newton),
+        partial(relax_fine, fine, mean, kept=decimation.kept, options=options.newton),
         list(variations) + list(reflections),
     )
     J = variations.shape[0]

@@ -64,6 +64,10 @@ class FactorizationError(SolverError):
     """A sparse factorisation failed (matrix not positive definite or singular)."""
 
 
+class ExecutorError(ShellPGAError, RuntimeError):
+    """The executor could not run a round's tasks: cluster unreachable, tasks lost or stalled."""
+
+
 class ModelFileError(ShellPGAError, ValueError):
     """A model file cannot be read: not a model file, truncated, or its checksum does not match."""
 

@@ -2,8 +2,10 @@
 
 Relaxing the n arms of a spider, the reflections and the weighted averages of one round are
 independent; they go through `Executor.map`. The embedded default runs them in this process (a
-thread pool when given more than one worker: JAX and CHOLMOD release the GIL). A Dask cluster can
-stand behind the same interface later.
+thread pool when given more than one worker: JAX and CHOLMOD release the GIL); `DaskExecutor`
+(`dask_executor.py`) runs them on a Dask cluster. For that, `fn` is a picklable
+`functools.partial` of a module-level task function: its bound arguments are the round's shared
+part (energy, mean, options), travelling once per round; each item is one task's own part.
 """
 
 from __future__ import annotations

@@ -18,6 +18,7 @@ as its fallback; method "direct" is `coupled_newton` (the whole system factorise
 from __future__ import annotations
 
 import dataclasses
+from functools import partial
 
 import numpy as np
 
@@ -48,6 +49,11 @@ def _medoid(energy, shapes, weights) -> int:
         for j in range(n)
     ]
     return int(np.argmin(cost))
+
+
+def _arm_of_length(energy, K, options, arm) -> np.ndarray:
+    """The K-geodesic between the ends of `arm`, from its default start (an executor task)."""
+    return geodesic(energy, arm[0], arm[-1], K, options=options).nodes
 
 
 def frechet_mean(
@@ -115,12 +121,9 @@ def frechet_mean(
     for level in levels:
         current = spider.K
         if level == 2 * current:
-            arms = executor.map(lambda arm: refine_arm(energy, arm, loose), list(spider.arms))
+            arms = executor.map(partial(refine_arm, energy, options=loose), list(spider.arms))
         else:  # K not a power of two: new arms of that length, from their default starts
-            arms = executor.map(
-                lambda a, level=level: geodesic(energy, a[0], a[-1], level, options=options).nodes,
-                list(spider.arms),
-            )
+            arms = executor.map(partial(_arm_of_length, energy, level, options), list(spider.arms))
         spider.arms = np.stack(arms)
         final = level == K
         converged = False

@@ -15,11 +15,18 @@ import jax
 jax.config.update("jax_enable_x64", True)
 
 
-def enable_compilation_cache() -> str | None:
-    """Point JAX's persistent compilation cache at shellpga's directory; returns it (or None)."""
-    if jax.config.jax_compilation_cache_dir:
+def enable_compilation_cache(path: str | None = None) -> str | None:
+    """Point JAX's persistent compilation cache at shellpga's directory; returns it (or None).
+
+    An explicit `path` wins over a directory already configured: a Dask worker is handed its
+    client's directory this way, so every process on a machine shares one cache.
+    """
+    if path is None and jax.config.jax_compilation_cache_dir:
         return jax.config.jax_compilation_cache_dir
-    path = os.environ.get("SHELLPGA_JAX_CACHE", str(Path.home() / ".cache" / "shellpga" / "jax"))
+    if path is None:
+        path = os.environ.get(
+            "SHELLPGA_JAX_CACHE", str(Path.home() / ".cache" / "shellpga" / "jax")
+        )
     if path.lower() == "off":
         return None
     try:

@@ -11,6 +11,7 @@ and p_-j = the reflection of p_j at m, so that (p_-j, m, p_j) is a discrete 3-ge
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import partial
 
 import numpy as np
 
@@ -76,6 +77,17 @@ class PrincipalVariations:
     spectrum: Spectrum
 
 
+def _variation(energy, mean, near, reflected, options, w) -> np.ndarray:
+    """p_j of eq. 14 for the eigenvector w (an executor task: module-level, picklable).
+
+    near (n, M, 3) are the arm nodes next to the mean, reflected {i: a_i reflected at the mean}
+    for the i with a negative weight somewhere."""
+    weights = np.abs(w) / np.abs(w).sum()
+    anchors = [near[i] if w[i] >= 0 else reflected[i] for i in range(len(w))]
+    objective = ElasticAverageObjective(energy, undeformed=list(zip(weights, anchors, strict=True)))
+    return minimize_single_shape(energy, objective, mean, options)[0]
+
+
 def principal_variations(
     energy: DeformationEnergy,
     spider: Spider,
@@ -112,20 +124,15 @@ def principal_variations(
     reflected = dict(
         zip(
             needs_reflection,
-            executor.map(lambda i: reflect(energy, mean, near[i]), needs_reflection),
+            executor.map(partial(reflect, energy, mean), [near[i] for i in needs_reflection]),
             strict=True,
         )
     )
-
-    def variation(j):
-        w = spec.eigenvectors[:, j]
-        weights = np.abs(w) / np.abs(w).sum()
-        anchors = [near[i] if w[i] >= 0 else reflected[i] for i in range(n)]
-        objective = ElasticAverageObjective(
-            energy, undeformed=list(zip(weights, anchors, strict=True))
+    variations = np.stack(
+        executor.map(
+            partial(_variation, energy, mean, near, reflected, options),
+            [spec.eigenvectors[:, j] for j in range(J)],
         )
-        return minimize_single_shape(energy, objective, mean, options)[0]
-
-    variations = np.stack(executor.map(variation, range(J)))
-    reflections = np.stack(executor.map(lambda p: reflect(energy, mean, p), list(variations)))
+    )
+    reflections = np.stack(executor.map(partial(reflect, energy, mean), list(variations)))
     return PrincipalVariations(variations, reflections, spec)

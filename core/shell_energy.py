@@ -16,6 +16,8 @@ block pattern computed once per topology.
 
 from __future__ import annotations
 
+import hashlib
+import threading
 from functools import cached_property, partial
 
 import jax
@@ -147,6 +149,12 @@ class ShellEnergy:
     @property
     def params(self) -> dict:
         return {"mu": self.mu, "lam": self.lam, "eta": self.eta}
+
+    def __reduce__(self):
+        """Pickled as faces, vertex count and parameters (what an executor task carries to a
+        worker); unpickled through `shell_energy_for`, one instance per process and topology."""
+        t = self.topology
+        return shell_energy_for, (t.faces, t.n_vertices, self.mu, self.lam, self.eta)
 
     # --- sparsity, computed once per topology ---
 
@@ -291,3 +299,37 @@ class ShellEnergy:
     def hess21(self, s, t) -> sp.csr_matrix:
         """W_,21[s, t] = W_,12[s, t]^T: rows = dofs of t, columns = dofs of s."""
         return self._csr(s, t, "12", "csr_t")
+
+
+# --- one instance per process and topology (executor workers) ------------------------------------
+
+#: ShellEnergy instances of this process by (faces digest, vertex count, mu, lam, eta).
+_INSTANCES: dict[tuple, ShellEnergy] = {}
+_INSTANCES_LOCK = threading.Lock()
+_MAX_INSTANCES = 8
+
+
+def shell_energy_for(
+    faces,
+    n_vertices: int,
+    mu: float = DEFAULT_MU,
+    lam: float = DEFAULT_LAM,
+    eta: float = DEFAULT_ETA,
+) -> ShellEnergy:
+    """The process's `ShellEnergy` on (faces, n_vertices) with these parameters.
+
+    Built once (topology checked, sparsity plans made on first use) and reused, so a worker that
+    receives the energy with every round's tasks does the per-topology work once; the jitted
+    kernels are module-level and compile once per array shape in a process anyway.
+    """
+    faces = np.ascontiguousarray(faces, dtype=np.int64)
+    digest = hashlib.sha256(faces.tobytes()).hexdigest()
+    key = (digest, faces.shape, int(n_vertices), float(mu), float(lam), float(eta))
+    with _INSTANCES_LOCK:
+        energy = _INSTANCES.get(key)
+        if energy is None:
+            energy = ShellEnergy(Topology.from_faces(faces, n_vertices), mu=mu, lam=lam, eta=eta)
+            if len(_INSTANCES) >= _MAX_INSTANCES:
+                _INSTANCES.pop(next(iter(_INSTANCES)))
+            _INSTANCES[key] = energy
+        return energy

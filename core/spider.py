@@ -9,6 +9,7 @@ run through an `Executor`), updating the mean with the arms fixed, refining K ->
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from functools import partial
 
 import numpy as np
 
@@ -118,11 +119,18 @@ def relax_arm(energy, arm, mean, options, fallback=None):
     return None, message
 
 
+def relax_arm_task(energy, mean, options, item):
+    """`relax_arm` of item = (arm, fallback): the executor task of `relax_arms`. Module-level and
+    picklable; energy, mean and options are the round's shared part, the item the per-task one."""
+    arm, fallback = item
+    return relax_arm(energy, arm, mean, options, fallback)
+
+
 def relax_arms(energy, arms, mean, options, executor, fallback=None):
     """All arms relaxed towards `mean` through the executor: (arms, iterations) or None."""
     fallback = [None] * len(arms) if fallback is None else list(fallback)
     results = executor.map(
-        lambda item: relax_arm(energy, item[0], mean, options, item[1]),
+        partial(relax_arm_task, energy, mean, options),
         list(zip(arms, fallback, strict=True)),
     )
     if any(nodes is None for nodes, _ in results):

@@ -14,6 +14,7 @@ from __future__ import annotations
 import dataclasses
 import time
 from dataclasses import dataclass, field
+from functools import partial
 
 import numpy as np
 import scipy.sparse as sp
@@ -117,6 +118,11 @@ def _arm_linearisation(energy, arm, weight):
     layout = tridiagonal_layout(pattern, K - 1)
     H = layout.assemble(np.stack(diag), np.stack(upper) if upper else np.zeros((0,)))
     return weight * H.tocsr(), pattern.to_csr(weight * coupling)
+
+
+def _arm_linearisation_task(energy, item):
+    """`_arm_linearisation` of item = (arm, weight): the executor task (module-level, picklable)."""
+    return _arm_linearisation(energy, item[0], item[1])
 
 
 class _Regularised:
@@ -278,8 +284,7 @@ def schur_newton(
 
         t0 = time.perf_counter()
         lin = executor.map(
-            lambda item: _arm_linearisation(energy, item[0], item[1]),
-            list(zip(arms, weights, strict=True)),
+            partial(_arm_linearisation_task, energy), list(zip(arms, weights, strict=True))
         )
         H_mean = pattern.to_csr(hessian22_sum_blocks(energy, arms[:, -2], arms[0, -1], K * weights))
         rep.seconds_linearisation += time.perf_counter() - t0
@@ -477,8 +482,7 @@ def mean_newton(
 
         t0 = time.perf_counter()
         lin = executor.map(
-            lambda item: _arm_linearisation(energy, item[0], item[1]),
-            list(zip(arms, weights, strict=True)),
+            partial(_arm_linearisation_task, energy), list(zip(arms, weights, strict=True))
         )
         H_mean = pattern.to_csr(hessian22_sum_blocks(energy, arms[:, -2], arms[0, -1], K * weights))
         for blk, (H, _) in zip(arm_blocks, lin, strict=True):
