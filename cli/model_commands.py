@@ -5,6 +5,7 @@ from __future__ import annotations
 import re
 import sys
 import time
+from contextlib import contextmanager
 from pathlib import Path
 
 MESH_SUFFIXES = (".ply", ".obj", ".off", ".stl")
@@ -79,10 +80,22 @@ def _build_options(args, **extra):
     )
 
 
+@contextmanager
 def _executor(args):
+    """The build's executor: threads in this process, or the Dask cluster of `--dask` (a
+    LocalCluster of `local:N` is started here and closed after the build)."""
     from shellpga.core import LocalExecutor
+    from shellpga.core.errors import ParameterError
 
-    return LocalExecutor(args.workers)
+    if not args.dask:
+        yield LocalExecutor(args.workers)
+        return
+    if args.workers != 1:
+        raise ParameterError("--workers sets threads of the local executor; with --dask, omit it")
+    from shellpga.core.dask_executor import DaskExecutor
+
+    with DaskExecutor.connect(args.dask) as executor:
+        yield executor
 
 
 def cmd_build(args) -> dict:
@@ -101,7 +114,8 @@ def cmd_build(args) -> dict:
     )
     progress, close = _stage_bar(args.quiet or args.json)
     try:
-        model = build_model(shapes, topology.faces, options, _executor(args), progress)
+        with _executor(args) as executor:
+            model = build_model(shapes, topology.faces, options, executor, progress)
     finally:
         close()
     digest = save_model(model, args.output)
@@ -174,9 +188,10 @@ def cmd_mean(args) -> dict:
     progress, close = _stage_bar(args.quiet or args.json)
     start = time.perf_counter()
     try:
-        result = multiresolution_mean(
-            shapes, topology.faces, _build_options(args), _executor(args), progress
-        )
+        with _executor(args) as executor:
+            result = multiresolution_mean(
+                shapes, topology.faces, _build_options(args), executor, progress
+            )
     finally:
         close()
     spider = result.spider
@@ -213,6 +228,13 @@ def add_commands(sub, add_energy_params, add_newton_params) -> None:
         )
         p.add_argument(
             "--workers", type=int, default=1, help="threads for the independent tasks (default 1)"
+        )
+        p.add_argument(
+            "--dask",
+            default=None,
+            metavar="CLUSTER",
+            help="run the independent tasks on a Dask cluster: a scheduler address "
+            "(tcp://host:8786) or local:N (a LocalCluster of N worker processes)",
         )
         add_energy_params(p)
         add_newton_params(p)

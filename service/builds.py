@@ -6,6 +6,13 @@ failed job. The runner loads the dataset from the store, runs `shellpga.core.bui
 the job's progress callback (cancel = the callback raising), stores the model under its digest
 and loads it into the registry.
 
+Cluster. With `Settings.dask_address` (SHELLPGA_DASK_ADDRESS) set, a build's independent tasks
+run on that Dask cluster (`core.dask_executor`): one connection, made at the first build and
+shared by every build after it (the workers keep their compiled kernels), remade when it has
+dropped. The job's cancel check goes with each build's executor, so a cancel cancels the round's
+futures at once instead of at the next progress report; an unreachable or stalled cluster fails
+the job with an `ExecutorError` saying so.
+
 Demo. With `Settings.demo` on, the first start stores a dataset of five generated tubes
 (`shellpga.core.demo_shapes`, no third-party meshes) and queues a build of it (K = 2, J = 2, 120
 coarse vertices; ~20-30 s on two cores), named "demo-tubes": the server answers at once and
@@ -16,6 +23,7 @@ model exists and no demo job is queued, running or succeeded (so a deleted demo 
 from __future__ import annotations
 
 import logging
+import threading
 import time
 
 import numpy as np
@@ -75,8 +83,37 @@ def validate_build(request: BuildRequest, dataset: DatasetRow) -> dict:
     return params
 
 
-def make_runner(services):
-    """The runner of build jobs, bound to the app's services."""
+class ClusterLink:
+    """The service's connection to the Dask cluster at `address` (None: builds run in-process)."""
+
+    def __init__(self, address: str | None):
+        self.address = address
+        self._executor = None
+        self._lock = threading.Lock()
+
+    def executor(self, check):
+        """A `DaskExecutor` on the shared connection with the job's cancel `check`, or None."""
+        if not self.address:
+            return None
+        with self._lock:
+            if self._executor is None or not self._executor.running:
+                from shellpga.core.dask_executor import DaskExecutor
+
+                self._executor = DaskExecutor.connect(self.address)
+                log.info("build jobs run on the Dask cluster %s", self.address)
+            return self._executor.with_check(check)
+
+    def close(self) -> None:
+        with self._lock:
+            if self._executor is not None:
+                self._executor.close()
+                self._executor = None
+
+
+def make_runner(services, cluster: ClusterLink | None = None):
+    """The runner of build jobs, bound to the app's services (and to `cluster`, by default the
+    one of `services.settings.dask_address`)."""
+    cluster = cluster or ClusterLink(services.settings.dask_address)
 
     def run(ctx: JobContext) -> dict:
         params = ctx.params
@@ -87,7 +124,8 @@ def make_runner(services):
         except (FileNotFoundError, ValueError, TypeError):
             raise MeshError(f"dataset {ctx.dataset_id} is no longer stored") from None
         start = time.perf_counter()
-        model = build_model(shapes, faces, options, progress=ctx.progress)
+        executor = cluster.executor(ctx.check)
+        model = build_model(shapes, faces, options, executor=executor, progress=ctx.progress)
         seconds = time.perf_counter() - start
         ctx.check()  # a cancel during the last stage still counts
         source = "demo" if ctx.source == "demo" else "build"

@@ -111,7 +111,11 @@ class Settings(BaseSettings):
     )
 
     api_keys: Annotated[dict[str, list[Scope]], NoDecode] = Field(default_factory=dict, repr=False)
-    dask_address: str | None = Field(default=None, description="Dask scheduler (scale-out issue)")
+    dask_address: str | None = Field(
+        default=None,
+        description="build jobs run their tasks on this Dask cluster: a scheduler address "
+        "(tcp://host:8786), or local:N for a LocalCluster of N worker processes; unset: in-process",
+    )
     demo: bool = Field(default=True, description="build a small demo model on first start")
 
     @field_validator("api_keys", mode="before")
@@ -126,6 +130,16 @@ class Settings(BaseSettings):
             if not scopes:
                 raise ValueError("every API key needs at least one scope (read, fit, admin)")
         return keys
+
+    @field_validator("dask_address", mode="before")
+    @classmethod
+    def _dask(cls, value):
+        if value is None or not str(value).strip():
+            return None
+        from shellpga.core.dask_executor import parse_spec
+
+        parse_spec(str(value))  # ParameterError (a ValueError) names what is wrong
+        return str(value).strip()
 
     @property
     def db_url(self) -> str:
