@@ -83,7 +83,7 @@ class GrpcServer:
             port = self._server.add_insecure_port(address)
         except RuntimeError as exc:
             raise RuntimeError(
-                f"gRPC cannot listen on {address} ({exc}; address already in use?): set another "
+                f"gRPC cannot listen on {address} ({exc}; is the port in use?): set another "
                 "port (--grpc-port / SHELLPGA_GRPC_PORT, 0 for a free one) or turn gRPC off "
                 "(--no-grpc / SHELLPGA_GRPC_ENABLED=false)"
             ) from None
