@@ -21,6 +21,25 @@ or, in ANY shape, a changed face turns by more than `acos(min_normal_cos)` (agai
 the collapse and against the input vertex normals at its corners), loses (almost) all its
 area, or gets a quality 4 sqrt(3) A / sum l^2 below `min_quality` and below that of the worst face
 it replaces.
+
+Crease guard (`max_dihedral_degrees`, default 150). The bending term of the shell energy is a
+function of the signed dihedral angle (atan2), with its branch cut at +-pi: a hinge folded to
+near pi in some shape, or folded opposite ways in two shapes, puts Newton next to a jump of the
+energy. A hinge is a crease when, in some shape, the angle between its two face normals exceeds
+the limit, or when its signed angle spreads over more than a half-turn across the shapes. A
+collapse is refused when a hinge of the faces it rewrites is a crease made by it, or worse than
+every crease among the hinges of the faces it replaces (compared shape by shape): the decimation
+makes no crease and sharpens none; one the input has may stay (but see crease removal).
+
+Crease removal (`remove_creases`, default on). The creases the input has are removed first:
+collapses of a vertex at a crease go before all others, checked by the topology and area guards
+and by the crease guard against the input's own bounds only (in every shape no hinge sharper than
+the input's sharpest there, no spread wider than the input's widest): undoing a fold turns and
+reshapes faces, which the flip, surface and quality guards would refuse, and may pass through a
+sharper state in a shape that was smooth there. The horse gallop's frames (8,431 vertices) have
+58 hinges beyond 150 degrees and 42 spreading over more than a half-turn (skin folded through
+itself at the legs and the neck, faces inverted in some frames); the cactus has none, so its
+decimation is the guarded quadric order alone.
 """
 
 from __future__ import annotations
@@ -150,6 +169,12 @@ def _quality(p: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     return n, area, 4.0 * np.sqrt(3.0) * area / np.maximum(lsq, 1e-300)
 
 
+def _directed(row: list[int]) -> tuple[tuple[int, int], ...]:
+    """The directed edges (a, b), (b, c), (c, a) of the face row (a, b, c)."""
+    a, b, c = row
+    return (a, b), (b, c), (c, a)
+
+
 def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     """a x b over the last axis (np.cross costs more in axis bookkeeping on these small arrays)."""
     out = np.empty(np.broadcast_shapes(a.shape, b.shape))
@@ -220,6 +245,8 @@ def decimate_groupwise(
     *,
     min_normal_cos: float = 0.2,
     min_quality: float = 0.3,
+    max_dihedral_degrees: float | None = 150.0,
+    remove_creases: bool = True,
 ) -> Decimation:
     """Decimate n corresponding meshes (n, M, 3) on one face array (F, 3) to `target_vertices`.
 
@@ -228,6 +255,14 @@ def decimate_groupwise(
     collapses for every shape. target >= M returns the identity; a target that no admissible
     collapse sequence reaches stops at the smallest count reached, with a warning, and
     `result.reached` False. `progress(done, total)` is called as collapses proceed.
+
+    min_normal_cos, min_quality: the flip/surface and quality guards (module docstring).
+    max_dihedral_degrees: the crease guard's limit in (0, 180), in degrees between the face
+        normals (180 minus the interior angle); None turns the guard and the crease removal off.
+        By induction, every shape's sharpest coarse hinge stays below max(limit, that shape's
+        sharpest input hinge).
+    remove_creases: collapse the vertices at input creases first (module docstring); rejection
+        counts go to `result.rejections["crease"]`.
     """
     X = np.asarray(shapes, dtype=np.float64)
     if X.ndim == 2:
@@ -247,6 +282,12 @@ def decimate_groupwise(
         raise ParameterError(f"min_normal_cos must lie in (-1, 1), got {min_normal_cos}")
     if not (0.0 <= min_quality < 1.0):
         raise ParameterError(f"min_quality must lie in [0, 1), got {min_quality}")
+    if max_dihedral_degrees is not None and not (0.0 < max_dihedral_degrees < 180.0):
+        raise ParameterError(
+            f"max_dihedral_degrees must lie in (0, 180) or be None, got {max_dihedral_degrees}"
+        )
+    # cos of the largest angle between the normals of two faces at a hinge (None: no guard)
+    crease_cos = None if max_dihedral_degrees is None else np.cos(np.radians(max_dihedral_degrees))
     if target >= M:
         return _identity(topology.faces, M, target)
 
@@ -263,6 +304,9 @@ def decimate_groupwise(
         vfaces[a].add(f)
         vfaces[b].add(f)
         vfaces[c].add(f)
+    # Directed edge (a, b) -> the face holding it (a manifold oriented mesh has at most one):
+    # the crease guard finds the face across an edge here.
+    half = {(a, b): f for f, row in enumerate(F.tolist()) for a, b in _directed(row)}
     alive = np.ones(M, dtype=bool)
     on_boundary = np.zeros(M, dtype=bool)
     bnb: dict[int, set[int]] = {}  # boundary neighbours of each boundary vertex
@@ -279,6 +323,7 @@ def decimate_groupwise(
         "surface": 0,
         "area": 0,
         "quality": 0,
+        "crease": 0,
     }
 
     def neighbours(a: int) -> set[int]:
@@ -298,9 +343,11 @@ def decimate_groupwise(
         U = np.fromiter((p[0] for p in pairs), dtype=np.int64, count=len(pairs))
         V = np.fromiter((p[1] for p in pairs), dtype=np.int64, count=len(pairs))
         c = costs(U, V)
-        su, sv = stamp[U], stamp[V]
+        su, sv, tier = stamp[U], stamp[V], np.where(at_crease[U], 0, 1)
         for k in range(len(pairs)):
-            heapq.heappush(heap, (float(c[k]), int(U[k]), int(V[k]), int(su[k]), int(sv[k])))
+            heapq.heappush(
+                heap, (int(tier[k]), float(c[k]), int(U[k]), int(V[k]), int(su[k]), int(sv[k]))
+            )
 
     def admissible(u: int, v: int) -> tuple[bool, list[int], list[int]]:
         """Whether u -> v may collapse; returns the faces it removes and those it rewrites."""
@@ -346,6 +393,18 @@ def decimate_groupwise(
         if np.any(a_new <= area_eps):
             rejections["area"] += 1
             return False, shared, moved
+        # u at a crease (see `creases`), with `remove_creases`: undoing a fold turns and
+        # reshapes faces, so the flip, surface and quality guards are waived; the area guard
+        # holds, and the crease guard against the input's own bounds: in every shape no hinge
+        # sharper than the input's sharpest there, no spread wider than the input's widest.
+        if remove_creases and at_crease[u]:
+            if is_crease(region(shared + moved)):
+                refuse, sharp = creases(shared, moved, new, n_new, a_new, input_bound)
+                if refuse:
+                    rejections["crease"] += 1
+                    return False, shared, moved
+                made_sharp.update(sharp)
+                return True, shared, moved
         cosines = np.sum(n_old * n_new, axis=-1) / (4.0 * a_old * a_new)
         if np.any(cosines < min_normal_cos):
             rejections["flip"] += 1
@@ -361,14 +420,142 @@ def decimate_groupwise(
         if np.any(q_new < np.minimum(min_quality, worst_old)):
             rejections["quality"] += 1
             return False, shared, moved
+        if crease_cos is not None:
+            refuse, sharp = creases(shared, moved, new, n_new, a_new)
+            if refuse:
+                rejections["crease"] += 1
+                return False, shared, moved
+            made_sharp.update(sharp)
         return True, shared, moved
 
+    def star_hinges(star: list[int]) -> tuple[np.ndarray, np.ndarray]:
+        """The hinges on the edges of the faces `star` (current mesh): face pairs (h, 2), the
+        first face holding the edge as a -> b, and those edges (h, 2)."""
+        in_star = set(star)
+        pairs, edges = [], []
+        for f in star:
+            row = F[f].tolist()
+            for a, b in _directed(row):
+                g = half.get((b, a))
+                if g is not None and (g not in in_star or g > f):
+                    pairs.append((f, g))
+                    edges.append((a, b))
+        return (
+            np.array(pairs, dtype=np.int64).reshape(-1, 2),
+            np.array(edges, dtype=np.int64).reshape(-1, 2),
+        )
+
+    def unit_normals(rows: np.ndarray) -> np.ndarray:
+        """(n, k, 3) unit normals of the faces `rows` (k, 3) in every shape."""
+        nrm, area, _ = _quality(Xt[rows].transpose(2, 0, 1, 3))
+        return nrm / np.maximum(2.0 * area, 1e-300)[..., None]
+
+    def hinge_state(nf, ng, edges) -> tuple[np.ndarray, float]:
+        """Summary of hinges with unit face normals nf, ng (n, h, 3), nf's face holding the edge
+        `edges` (h, 2) as a -> b: (per shape the least cosine of the angle between the normals
+        (n,), the largest spread over the shapes of a hinge's signed dihedral angle)."""
+        cos = np.sum(nf * ng, axis=-1)
+        e = (Xt[edges[:, 1]] - Xt[edges[:, 0]]).transpose(1, 0, 2)  # (n, h, 3)
+        sin = np.sum(_cross(nf, ng) * e, axis=-1) / np.maximum(np.linalg.norm(e, axis=-1), 1e-300)
+        theta = np.arctan2(sin, cos)
+        return np.min(cos, axis=1), float(np.max(np.ptp(theta, axis=0)))
+
+    def region(star: list[int]) -> tuple[np.ndarray, float]:
+        """`hinge_state` of the hinges on the edges of the faces `star`; no hinge: no crease."""
+        pairs, edges = star_hinges(star)
+        if not pairs.size:
+            return np.ones(X.shape[0]), 0.0
+        ids, inv = np.unique(pairs, return_inverse=True)
+        un = unit_normals(F[ids])
+        inv = inv.reshape(pairs.shape)
+        return hinge_state(un[:, inv[:, 0]], un[:, inv[:, 1]], edges)
+
+    def is_crease(state) -> bool:
+        return bool(np.any(state[0] < crease_cos)) or state[1] > np.pi
+
+    def creases(shared, moved, new, n_new, a_new, before=None) -> tuple[bool, set[int]]:
+        """The crease guard for the collapse u -> v that removes the faces `shared` and rewrites
+        `moved` (rows `new`, normals*2A `n_new`, areas `a_new` in every shape). Returns (refuse,
+        the vertices of the hinges that are creases after it). `before`: the `hinge_state` to
+        compare with (default: that of the faces at u, as below).
+
+        A hinge is a crease when, in some shape, the angle between the normals of its two faces
+        exceeds `max_dihedral_degrees`, or when its signed dihedral angle spreads over more
+        than a half-turn across the shapes (two shapes fold it opposite ways by more than 180
+        degrees together: the bending term, a function of the signed angle, then has its
+        branch cut between them). After: the hinges on the edges of the rewritten faces;
+        before: those on the edges of all faces at u. Refused when, in some shape s, the least
+        cosine after is below the limit's and below the least cosine before, or when the
+        largest spread after exceeds a half-turn and the largest before: a new crease, or a
+        crease made worse. A crease the input already has may stay, move or be smoothed away.
+        """
+        new_rows = new.tolist()
+        local = {}
+        for k, row in enumerate(new_rows):
+            for a, b in _directed(row):
+                local[(a, b)] = k
+        gone = set(shared) | set(moved)
+        ia, ib_local, ib_face, edges = [], [], [], []
+        for k, row in enumerate(new_rows):
+            for a, b in _directed(row):
+                j = local.get((b, a))
+                if j is not None:
+                    if j > k:
+                        ia.append(k), ib_local.append(j), ib_face.append(-1), edges.append((a, b))
+                    continue
+                g = half.get((b, a))
+                if g is None or g in gone:
+                    continue  # a boundary edge
+                ia.append(k), ib_local.append(-1), ib_face.append(g), edges.append((a, b))
+        if not ia:
+            return False, set()
+        ia, ib_local, ib_face = np.array(ia), np.array(ib_local), np.array(ib_face)
+        nn = n_new / (2.0 * a_new[..., None])  # (n, k, 3) unit normals of the rewritten faces
+        other = np.empty((nn.shape[0], ia.size, 3))
+        is_local = ib_local >= 0
+        other[:, is_local] = nn[:, ib_local[is_local]]
+        if not np.all(is_local):
+            other[:, ~is_local] = unit_normals(F[ib_face[~is_local]])
+        after = hinge_state(nn[:, ia], other, np.array(edges, dtype=np.int64))
+        if not is_crease(after):
+            return False, set()
+        if before is None:
+            before = region(list(gone))
+        c_new, r_new = after
+        c_old, r_old = before
+        if np.any((c_new < crease_cos) & (c_new < c_old)) or (r_new > np.pi and r_new > r_old):
+            return True, set()
+        # Accepted with a crease among its hinges: their vertices are at a crease now.
+        sharp = set()
+        for k in set(ia.tolist()) | {int(j) for j in ib_local[is_local]}:
+            sharp.update(new_rows[k])
+        for g in ib_face[~is_local].tolist():
+            sharp.update(F[g].tolist())
+        return False, sharp
+
+    # Vertices at an input crease (a hinge beyond the limit in some shape): with `remove_creases`
+    # their collapses come before all others (tier 0), so the creases the input has are
+    # smoothed away where the guards allow it.
+    at_crease = np.zeros(M, dtype=bool)
+    made_sharp: set[int] = set()
+    input_bound = None  # the input's hinge_state: the bound of the removal collapses
+    if crease_cos is not None and remove_creases and topology.hinges.size:
+        nrm = unit_normals(F)  # (n, F, 3)
+        hf, hinges = topology.hinge_faces, topology.hinges
+        nf, ng = nrm[:, hf[:, 0]], nrm[:, hf[:, 1]]  # face 0 holds the edge i -> j
+        cos = np.sum(nf * ng, axis=-1)
+        e = (Xt[hinges[:, 1]] - Xt[hinges[:, 0]]).transpose(1, 0, 2)
+        theta = np.arctan2(np.sum(_cross(nf, ng) * e, axis=-1) / np.linalg.norm(e, axis=-1), cos)
+        crease = np.any(cos < crease_cos, axis=0) | (np.ptp(theta, axis=0) > np.pi)
+        input_bound = (np.min(cos, axis=1), float(np.max(np.ptp(theta, axis=0))))
+        at_crease[hinges[crease].ravel()] = True
     edges = topology.edges
     heap: list = []
     c0 = costs(np.r_[edges[:, 0], edges[:, 1]], np.r_[edges[:, 1], edges[:, 0]])
     E = edges.shape[0]
+    tier0 = np.where(at_crease[np.r_[edges[:, 0], edges[:, 1]]], 0, 1).tolist()
     heap = [
-        (float(c0[k]), int(a), int(b), 0, 0)
+        (tier0[k], float(c0[k]), int(a), int(b), 0, 0)
         for k, (a, b) in enumerate(
             zip(
                 np.r_[edges[:, 0], edges[:, 1]].tolist(),
@@ -383,9 +570,14 @@ def decimate_groupwise(
     rejected_at: dict[int, set[tuple[int, int]]] = {}  # refused pairs, by both endpoints
     n_alive, done, total, max_cost = M, 0, M - target, 0.0
     while n_alive > target and heap:
-        cost, u, v, su, sv = heapq.heappop(heap)
+        tier, cost, u, v, su, sv = heapq.heappop(heap)
         if not (alive[u] and alive[v]) or stamp[u] != su or stamp[v] != sv:
             continue
+        if tier == 0 and not (at_crease[u] and is_crease(region(list(vfaces[u])))):
+            at_crease[u] = False  # its crease is gone: back to the quadric order
+            heapq.heappush(heap, (1, cost, u, v, su, sv))
+            continue
+        made_sharp.clear()
         ok, shared, moved = admissible(u, v)
         if not ok:
             rejected_at.setdefault(u, set()).add((u, v))
@@ -394,11 +586,21 @@ def decimate_groupwise(
         # Collapse u -> v: drop the faces on the edge, rewrite u's other faces to v.
         for f in shared:
             face_alive[f] = False
-            for w in F[f].tolist():
+            row = F[f].tolist()
+            for w in row:
                 vfaces[w].discard(f)
+            for a, b in _directed(row):
+                del half[(a, b)]
         for f in moved:
             row = F[f]
+            before = row.tolist()
+            for a, b in _directed(before):
+                if half.get((a, b)) == f:
+                    del half[(a, b)]
             row[row == u] = v
+            after = row.tolist()
+            for a, b in _directed(after):
+                half[(a, b)] = f
             vfaces[v].add(f)
         vfaces[u].clear()
         alive[u] = False
@@ -418,6 +620,11 @@ def decimate_groupwise(
         ring = neighbours(v)
         stamp[v] += 1
         pairs = {(v, w) for w in ring} | {(w, v) for w in ring}
+        if remove_creases:
+            for w in made_sharp:  # a crease moved here: these vertices go first now
+                if alive[w] and not at_crease[w]:
+                    at_crease[w] = True
+                    pairs.update((w, x) for x in neighbours(w))
         for a in ring | {v, u}:
             for pair in rejected_at.pop(a, ()):
                 if alive[pair[0]] and alive[pair[1]]:

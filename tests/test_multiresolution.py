@@ -121,6 +121,77 @@ def test_rigid_motions_of_single_shapes_do_not_change_the_decimation():
     np.testing.assert_array_equal(again.faces, dec.faces)
 
 
+def dihedral_degrees(shapes, topology):
+    """(n, H) angle between the normals of the two faces at every hinge, in degrees."""
+    p = shapes[:, topology.faces]
+    normal = unit(np.cross(p[:, :, 1] - p[:, :, 0], p[:, :, 2] - p[:, :, 0]))
+    hf = topology.hinge_faces
+    cos = np.sum(normal[:, hf[:, 0]] * normal[:, hf[:, 1]], axis=-1)
+    return np.degrees(np.arccos(np.clip(cos, -1.0, 1.0)))
+
+
+def kinked_tube_family():
+    """Three smooth tubes (fine dihedral angles <= 32 degrees) and a fourth, the straight tube
+    folded by 100 degrees at its 8th ring: a crease of 178 degrees in the input itself."""
+    energy, shapes = tube_family((0.0, 0.0), (1.0, 0.5), (1.5, -0.5))
+    x = shapes[0].copy()
+    n_around = 12
+    ring = 7
+    pivot = x[ring * n_around : (ring + 1) * n_around].mean(axis=0)
+    c, s = np.cos(np.radians(100.0)), np.sin(np.radians(100.0))
+    rotation = np.array([[c, 0.0, -s], [0.0, 1.0, 0.0], [s, 0.0, c]])
+    tail = slice((ring + 1) * n_around, None)
+    x[tail] = (x[tail] - pivot) @ rotation.T + pivot
+    return energy, np.concatenate([shapes, x[None]])
+
+
+@pytest.mark.parametrize("remove", [True, False])
+def test_crease_guard_bounds_every_dihedral_angle_in_every_shape(remove):
+    """No collapse makes a hinge sharper than the limit in a shape unless the faces it replaces
+    were already that sharp there (and a crease removal stays within the input's own bounds):
+    by induction, the coarse maximum in every shape stays below max(limit, the input's maximum
+    in that shape). The input crease of the folded tube (178 degrees) does not stop the
+    decimation; with the removal it is mostly undone (measured: 143.7 degrees). Without the
+    guard the limit is broken (measured: 61-77 degrees in the smooth tubes, 178.6 in the folded
+    one, at 50 vertices)."""
+    energy, shapes = kinked_tube_family()
+    topology, limit, target = energy.topology, 60.0, 50
+    fine = dihedral_degrees(shapes, topology).max(axis=1)
+    assert np.all(fine[:3] < 33.0) and fine[3] > 170.0
+    bound = np.maximum(limit, fine) + 1e-9
+    dec = decimate_groupwise(
+        shapes, topology.faces, target, max_dihedral_degrees=limit, remove_creases=remove
+    )
+    assert dec.reached and dec.n_vertices == target and dec.rejections["crease"] > 0
+    coarse = dec.restrict(shapes)
+    np.testing.assert_array_equal(coarse, shapes[:, dec.kept])  # one kept set: correspondence
+    sharpest = dihedral_degrees(coarse, dec.topology()).max(axis=1)
+    assert np.all(sharpest <= bound)
+    if remove:
+        assert sharpest[3] < 170.0
+    for s in range(shapes.shape[0]):
+        assert _quality(coarse[s][dec.faces])[1].min() > 1e-6
+    free = decimate_groupwise(shapes, topology.faces, target, max_dihedral_degrees=None)
+    assert free.rejections["crease"] == 0
+    assert np.any(dihedral_degrees(free.restrict(shapes), free.topology()).max(axis=1) > bound)
+
+
+def test_crease_guard_on_the_cactus(cactus):
+    """The cactus input's sharpest hinge is 146 degrees (pose 8): the coarse meshes stay below
+    the default limit of 150 in every pose (without the guard two coarse hinges of pose 8 reach
+    168 degrees)."""
+    shapes, topology, dec = cactus
+    assert dihedral_degrees(shapes, topology).max() < 150.0
+    assert dihedral_degrees(dec.restrict(shapes), dec.topology()).max() < 150.0
+
+
+@pytest.mark.parametrize("limit", [0.0, 180.0, -10.0, 200.0])
+def test_crease_limits_outside_the_open_interval_are_refused(limit):
+    energy, shapes = tube_family((0.0, 0.0))
+    with pytest.raises(ParameterError):
+        decimate_groupwise(shapes, energy.topology.faces, 50, max_dihedral_degrees=limit)
+
+
 def test_open_tube_keeps_its_boundary():
     energy, shapes = tube_family((0.0, 0.0), (1.2, 0.6), (2.0, -0.4))
     topology = energy.topology
