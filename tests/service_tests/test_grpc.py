@@ -237,8 +237,8 @@ def test_resume_continues_the_session(fitted, stub, rest):
 
 
 def test_disconnect_mid_stream_keeps_the_fitted_frames(stub, rest):
-    ids = layout_ids(5)
-    frames = motion(4, ids, seed=5)
+    ids = layout_ids(3)
+    frames = motion(N_FRAMES, ids, seed=3)  # the `fitted` motion: quick solves
     outbox: queue.Queue = queue.Queue()
     outbox.put(open_request(ids=ids))
 
@@ -263,7 +263,7 @@ def test_disconnect_mid_stream_keeps_the_fitted_frames(stub, rest):
     # the session is free again once the frame in flight (if the server had read it) is
     # finished: a resumed stream waits for it and goes on after every stored frame
     resume = pb.FitRequest(resume=pb.ResumeFit(session_id=session_id))
-    replies = stream_all(stub, [resume, frame_request(frames[2])])
+    replies = stream_all(stub, [resume, frame_request(frames[4])])
     k = replies[1].frame.frame
     assert k in (3, 4), k
     seq = rest.get(f"/v1/fits/{session_id}/sequence").json()
