@@ -302,7 +302,8 @@ def project(
     warm: Projection | None = None,
 ) -> Projection:
     """P[s] for a shape s at the model's input (or coarse) resolution; `warm`, a previous
-    projection of a similar shape, starts the scale and the local projection."""
+    projection of a similar shape, starts the scale and the local projection: its scale is kept
+    (reduced if needed) unless the result would use less than 0.4 of C^J, then chosen afresh."""
     space = as_model_space(model)
     start = time.perf_counter()
     s_coarse, s_fine = _as_levels(space, shape)
@@ -314,12 +315,16 @@ def project(
         beta, q, rho = np.zeros(space.J), mean, 1.0
         local = None
     else:
-        rho = min(1.0, options.kappa * float(space.corner_distances.max()) / distance)
-        beta0 = q0 = s_loc_start = None
+        rule = min(1.0, options.kappa * float(space.corner_distances.max()) / distance)
+        rho, beta0, q0, s_loc_start = rule, None, None, None
         if warm is not None:
-            s_loc_start = warm.scaled
-            beta0 = warm.beta * min(rho / warm.rho, 1.0)
+            # A similar shape's scale: its reductions need not be searched again (a stream of
+            # frames would pay a second local projection per call).
+            rho_warm = min(rho, warm.rho)
+            s_loc_start = warm.scaled if rho_warm == warm.rho else None
+            beta0 = warm.beta * min(rho_warm / warm.rho, 1.0)
             q0 = warm.local
+            rho = rho_warm
         t0 = time.perf_counter()
         for reduction in range(options.scale_reductions + 1):
             s_loc = (
@@ -345,6 +350,9 @@ def project(
             rho *= factor
             beta0, q0 = factor * local.beta, local.q
         beta, q = local.beta, local.q
+        if warm is not None and rho < rule and np.abs(beta).sum() < 0.4:
+            # the warm scale is much smaller than this shape needs: choose it afresh
+            return project(space, shape, options)
         if local.on_boundary:
             stats["message"] = (
                 "local projection on the boundary of the polyhedron at the smallest scale"
