@@ -198,13 +198,15 @@ def rescale(
     t: float,
     step_length: float,
     options: ProjectionOptions = ProjectionOptions(),
+    warm: np.ndarray | None = None,
 ) -> np.ndarray:
     """I(mean, q, t), t >= 1, by geodesic shooting from the mean in N equal steps of length at
     most `step_length` (in sqrt(W) units), N = ceil(t dist(mean, q) / step_length): the first
     node y_1 = I(mean, q, h), h = t / N (an eq. 24 point if h < 1, a fractional shooting step
     from q if h > 1), then N - 1 shooting steps from (mean, y_1). The steps are halved (twice) if
     one folds a triangle or fails to converge. The result is rigidly placed onto the mean (the
-    model frame)."""
+    model frame). `warm`: the result for a nearby q and the same t, the start of a single
+    fractional step (the first try only)."""
     if t < 1.0:
         raise ParameterError(f"rescaling factor 1/rho must be >= 1, got {t}")
     faces = energy.topology.faces
@@ -222,7 +224,13 @@ def rescale(
             elif h < 1.0:
                 first = weighted_midpoint(energy, mean, q, h, options.newton)
             else:
-                first = shoot_fraction(energy, mean, q, h - 1.0)[0]
+                start = warm if steps == 1 and refine == 1 else None
+                try:
+                    first = shoot_fraction(energy, mean, q, h - 1.0, x0=start)[0]
+                except SolverError:
+                    if start is None:
+                        raise
+                    first = shoot_fraction(energy, mean, q, h - 1.0)[0]
             nodes = [mean, first]
             for _ in range(steps - 1):
                 nodes.append(shoot_forward(energy, nodes[-2], nodes[-1])[0])
@@ -359,7 +367,8 @@ def project(
             )
     t0 = time.perf_counter()
     try:
-        P = rescale(energy, mean, q, 1.0 / rho, space.rescale_step(options), options)
+        warm_P = warm.coarse if warm is not None and warm.rho == rho else None
+        P = rescale(energy, mean, q, 1.0 / rho, space.rescale_step(options), options, warm_P)
         failure = None
     except SolverError as exc:
         P, failure = None, exc

@@ -171,16 +171,22 @@ def shoot_fraction(
     s_cur: np.ndarray,
     factor: float,
     options: NewtonOptions = NewtonOptions(tol=1e-10),
+    x0: np.ndarray | None = None,
 ) -> tuple[np.ndarray, NewtonReport]:
     """s_next with factor W_,2[s_prev, s_cur] + W_,1[s_cur, s_next] = 0, factor > 0: the point
     at t = 1 + factor on the geodesic through s_prev (t = 0) and s_cur (t = 1), i.e. s_cur is
     the eq. 24 point at tau = 1 / (1 + factor) between s_prev and s_next. factor = 1 is
-    `shoot_forward`. Start: s_cur + factor (s_cur - s_prev), s_prev rigidly aligned first."""
+    `shoot_forward`. Start: x0 (a warm start: the solution for a nearby s_cur, rigidly aligned to
+    s_cur here), else s_cur + factor (s_cur - s_prev), s_prev rigidly aligned first."""
     if not (np.isfinite(factor) and factor > 0):
         raise SolverError(f"shooting factor must be a positive number, got {factor}")
     rhs = factor * energy.grad2(s_prev, s_cur)
-    prev = align_rigidly(s_prev, s_cur, energy.topology.faces)
-    x0 = s_cur + factor * (s_cur - prev)
+    faces = energy.topology.faces
+    if x0 is not None:
+        x0 = align_rigidly(np.asarray(x0, dtype=np.float64), s_cur, faces)
+    else:
+        prev = align_rigidly(s_prev, s_cur, faces)
+        x0 = s_cur + factor * (s_cur - prev)
     return _shoot(energy, s_cur, s_prev, rhs, x0, options, forward=True)
 
 
