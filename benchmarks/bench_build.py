@@ -1,26 +1,49 @@
 """Time a whole model build: decimation, Fréchet mean, variations, prolongation.
 
     .venv/bin/python benchmarks/bench_build.py [--data cactus|horse] [--n 15] [--K 4] [--J 10]
-        [--coarse 1000] [--repeat 2] [--json]
+        [--coarse 1000] [--repeat 2] [--json] [--progress] [--executor local|dask-local:N|dask:ADDR]
+        [--profile-tasks]
 
 cactus: ../shared/data/goast/cactus (15 poses, 5261 vertices); horse: the 48 gallop frames of
 ../shared/data/sumner-horse. The build runs `--repeat` times in one process: the first includes
 JAX compilation for the coarse mesh size (the persistent cache removes part of it on later runs),
 the others are the steady-state cost. Peak memory is the process's maximum resident set.
+--progress prints the build's progress reports (stage, overall fraction, seconds) to stderr.
+--max-dihedral sets the decimation's crease guard (`decimate_groupwise(max_dihedral_degrees=)`;
+"none" turns it and the crease removal off: the decimation before the guard), for comparisons.
+--executor runs the independent tasks in this process (local, the default), on a LocalCluster of N
+worker processes with one thread each (dask-local:N; started before the first run, so its start is
+not timed, but its workers' first compilation is), or on the scheduler at ADDR (dask:tcp://...).
+Every row reports the 1-minute load average before and after the run (other processes share the
+cores). --profile-tasks (local executor) times every task and pickles its parts: per task kind the
+count, seconds per task, bytes of the round's shared part, of an item and of a result, and the
+seconds spent outside tasks (the client's serial work), the inputs of the scaling estimate.
 """
 
 from __future__ import annotations
 
 import argparse
+import functools
 import json
+import os
+import pickle
 import sys
 import time
+from collections import defaultdict
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
+import shellpga.core.build as build_module  # noqa: E402
 from _data import data_file  # noqa: E402
-from shellpga.core import BuildOptions, NewtonOptions, build_model, load_mesh_set  # noqa: E402
+from shellpga.core import (  # noqa: E402
+    BuildOptions,
+    LocalExecutor,
+    NewtonOptions,
+    build_model,
+    load_mesh_set,
+)
+from shellpga.core.decimation import decimate_groupwise  # noqa: E402
 
 
 def dataset(name: str, n: int | None):
@@ -34,6 +57,57 @@ def dataset(name: str, n: int | None):
     return load_mesh_set(paths)
 
 
+class ProfilingExecutor:
+    """LocalExecutor(1) that times every task and measures the pickled size of its parts."""
+
+    def __init__(self):
+        self.kinds = defaultdict(
+            lambda: {"rounds": 0, "tasks": 0, "seconds": 0.0, "shared": 0, "item": 0, "result": 0}
+        )
+        self.seconds = 0.0
+
+    def map(self, fn, items):
+        from shellpga.core.dask_executor import task_name
+
+        items = list(items)
+        k = self.kinds[task_name(fn)]
+        k["rounds"] += 1
+        k["shared"] = max(k["shared"], len(pickle.dumps(fn)))
+        out = []
+        for item in items:
+            t0 = time.perf_counter()
+            out.append(fn(item))
+            dt = time.perf_counter() - t0
+            k["tasks"] += 1
+            k["seconds"] += dt
+            self.seconds += dt
+            k["item"] = max(k["item"], len(pickle.dumps(item)))
+            k["result"] = max(k["result"], len(pickle.dumps(out[-1])))
+        return out
+
+    def summary(self, total: float) -> dict:
+        kinds = {
+            name: {**k, "s_per_task": k["seconds"] / max(k["tasks"], 1)}
+            for name, k in self.kinds.items()
+        }
+        return {"tasks": kinds, "s_in_tasks": self.seconds, "s_outside_tasks": total - self.seconds}
+
+
+def make_executor(spec: str):
+    """(executor, close) for --executor."""
+    if spec == "local":
+        return LocalExecutor(), lambda: None
+    from shellpga.core.dask_executor import DaskExecutor
+
+    if spec.startswith("dask-local:"):
+        ex = DaskExecutor.connect("local:" + spec.split(":", 1)[1])
+    elif spec.startswith("dask:"):
+        ex = DaskExecutor.connect(spec.split(":", 1)[1])
+    else:
+        raise SystemExit(f"--executor: local, dask-local:N or dask:ADDRESS, got {spec!r}")
+    return ex, ex.close
+
+
 def main():
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
     p.add_argument("--data", default="cactus", choices=["cactus", "horse"])
@@ -45,7 +119,18 @@ def main():
     p.add_argument("--max-iter", type=int, default=200)
     p.add_argument("--repeat", type=int, default=2)
     p.add_argument("--json", action="store_true")
+    p.add_argument("--progress", action="store_true", help="print progress reports to stderr")
+    p.add_argument("--max-dihedral", default=None, help="crease guard in degrees, or 'none'")
+    p.add_argument("--executor", default="local", help="local, dask-local:N or dask:ADDRESS")
+    p.add_argument("--profile-tasks", action="store_true", help="per-task times and sizes")
     args = p.parse_args()
+    if args.profile_tasks and args.executor != "local":
+        raise SystemExit("--profile-tasks times tasks in this process: use --executor local")
+    if args.max_dihedral is not None:
+        limit = None if args.max_dihedral.lower() == "none" else float(args.max_dihedral)
+        build_module.decimate_groupwise = functools.partial(
+            decimate_groupwise, max_dihedral_degrees=limit
+        )
     shapes, topology = dataset(args.data, args.n)
     options = BuildOptions(
         K=args.K,
@@ -53,21 +138,40 @@ def main():
         coarse_vertices=args.coarse,
         newton=NewtonOptions(tol=args.tol, max_iter=args.max_iter),
     )
+    executor, close = make_executor(args.executor)
     rows = []
     for run in range(args.repeat):
+        profiler = ProfilingExecutor() if args.profile_tasks else None
+        load_before = os.getloadavg()[0]
         t0 = time.perf_counter()
-        model = build_model(shapes, topology.faces, options)
+        last = [None]
+
+        def progress(stage, fraction, t0=t0, last=last):
+            if (stage, round(fraction, 3)) != last[0]:
+                last[0] = (stage, round(fraction, 3))
+                elapsed = time.perf_counter() - t0
+                print(f"  [{elapsed:7.1f} s] {stage} {fraction:.3f}", file=sys.stderr, flush=True)
+
+        model = build_model(
+            shapes,
+            topology.faces,
+            options,
+            executor=profiler or executor,
+            progress=progress if args.progress else None,
+        )
+        seconds = time.perf_counter() - t0
         s = model.stats
         rows.append(
             {
                 "run": run + 1,
                 "data": args.data,
+                "executor": args.executor,
                 "n": model.n,
                 "vertices": model.vertices,
                 "coarse_vertices": model.coarse_vertices,
                 "K": model.K,
                 "J": model.J,
-                "seconds": time.perf_counter() - t0,
+                "seconds": seconds,
                 **{f"s_{k}": v for k, v in s["seconds"].items() if k != "total"},
                 "arm_residual": s["arm_residual"],
                 "mean_residual": s["mean_residual"],
@@ -75,6 +179,8 @@ def main():
                 "energy": s["energy"],
                 "compactness_J": s["compactness"][-1],
                 "peak_memory_mb": s["peak_memory_mb"],
+                "load_before": load_before,
+                "load_after": os.getloadavg()[0],
             }
         )
         row = rows[-1]
@@ -86,6 +192,9 @@ def main():
             ),
             flush=True,
         )
+        if profiler is not None:
+            print(json.dumps(profiler.summary(seconds)), flush=True)
+    close()
 
 
 if __name__ == "__main__":
