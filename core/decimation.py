@@ -22,7 +22,7 @@ the collapse and against the input vertex normals at its corners), loses (almost
 area, or gets a quality 4 sqrt(3) A / sum l^2 below `min_quality` and below that of the worst face
 it replaces.
 
-Crease guard (`max_dihedral_degrees`, default 150). The bending term of the shell energy is a
+Crease guard (`max_dihedral_degrees`, off by default; 150 is the value tried). The bending term of the shell energy is a
 function of the signed dihedral angle (atan2), with its branch cut at +-pi: a hinge folded to
 near pi in some shape, or folded opposite ways in two shapes, puts Newton next to a jump of the
 energy. A hinge is a crease when, in some shape, the angle between its two face normals exceeds
@@ -40,6 +40,12 @@ sharper state in a shape that was smooth there. The horse gallop's frames (8,431
 58 hinges beyond 150 degrees and 42 spreading over more than a half-turn (skin folded through
 itself at the legs and the neck, faces inverted in some frames); the cactus has none, so its
 decimation is the guarded quadric order alone.
+
+Why off by default (measured 2026-12-14, load ~5): with the guard at 150 the horse's Fréchet mean
+converges (217 s; without it, it does not), but its build still fails later (an arm node next to
+the mean cannot be reflected: both the shooting and the linear reflection fold faces at a
+145-degree hinge of the mean), while on the cactus the guarded coarse mesh made the coupled mean
+Newton stage run for more than 5 minutes instead of about 30 s.
 """
 
 from __future__ import annotations
@@ -245,7 +251,7 @@ def decimate_groupwise(
     *,
     min_normal_cos: float = 0.2,
     min_quality: float = 0.3,
-    max_dihedral_degrees: float | None = 150.0,
+    max_dihedral_degrees: float | None = None,
     remove_creases: bool = True,
 ) -> Decimation:
     """Decimate n corresponding meshes (n, M, 3) on one face array (F, 3) to `target_vertices`.
@@ -258,7 +264,8 @@ def decimate_groupwise(
 
     min_normal_cos, min_quality: the flip/surface and quality guards (module docstring).
     max_dihedral_degrees: the crease guard's limit in (0, 180), in degrees between the face
-        normals (180 minus the interior angle); None turns the guard and the crease removal off.
+        normals (180 minus the interior angle); None (the default) turns the guard and the
+        crease removal off.
         By induction, every shape's sharpest coarse hinge stays below max(limit, that shape's
         sharpest input hinge).
     remove_creases: collapse the vertices at input creases first (module docstring); rejection

@@ -177,11 +177,13 @@ def test_crease_guard_bounds_every_dihedral_angle_in_every_shape(remove):
 
 
 def test_crease_guard_on_the_cactus(cactus):
-    """The cactus input's sharpest hinge is 146 degrees (pose 8): the coarse meshes stay below
-    the default limit of 150 in every pose (without the guard two coarse hinges of pose 8 reach
-    168 degrees)."""
-    shapes, topology, dec = cactus
+    """The cactus input's sharpest hinge is 146 degrees (pose 8): with the guard at 150 the
+    coarse meshes stay below it in every pose; without it (the default) two coarse hinges of
+    pose 8 reach 168 degrees."""
+    shapes, topology, free = cactus
     assert dihedral_degrees(shapes, topology).max() < 150.0
+    assert dihedral_degrees(free.restrict(shapes), free.topology()).max() > 150.0
+    dec = decimate_groupwise(shapes, topology.faces, 1000, max_dihedral_degrees=150.0)
     assert dihedral_degrees(dec.restrict(shapes), dec.topology()).max() < 150.0
 
 
