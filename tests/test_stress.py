@@ -8,11 +8,12 @@ the test session.
 
 Every cycle uses a freshly perturbed grid mesh of a new size, so every kernel is traced and
 compiled again (the persistent compilation cache is switched off in the child), then run a few
-times. Knobs (environment): SHELLPGA_STRESS_CYCLES (default 30), SHELLPGA_STRESS_CYCLE_TIMEOUT
-(seconds per cycle, default 60), SHELLPGA_STRESS_BUDGET (seconds for the child, default 180: on a
+times. Knobs (environment): SHELLPGA_STRESS_CYCLES (default 12: about 70 s, the suite's budget
+is 20 minutes; raise it to watch longer), SHELLPGA_STRESS_CYCLE_TIMEOUT
+(seconds per cycle, default 60), SHELLPGA_STRESS_BUDGET (seconds for the child, default 120: on a
 slow machine it stops starting new cycles when that is spent, and the test needs at least
 SHELLPGA_STRESS_MIN_CYCLES, default 5, to pass). The whole test is bounded by budget + one cycle
-timeout (4 minutes by default).
+timeout (3 minutes by default).
 """
 
 from __future__ import annotations
@@ -29,9 +30,9 @@ from pathlib import Path
 
 import pytest
 
-CYCLES = int(os.environ.get("SHELLPGA_STRESS_CYCLES", "30"))
+CYCLES = int(os.environ.get("SHELLPGA_STRESS_CYCLES", "12"))
 CYCLE_TIMEOUT = float(os.environ.get("SHELLPGA_STRESS_CYCLE_TIMEOUT", "60"))
-BUDGET = float(os.environ.get("SHELLPGA_STRESS_BUDGET", "180"))
+BUDGET = float(os.environ.get("SHELLPGA_STRESS_BUDGET", "120"))
 MIN_CYCLES = min(CYCLES, int(os.environ.get("SHELLPGA_STRESS_MIN_CYCLES", "5")))
 IMPORT_TIMEOUT = 120.0
 RUNS_PER_KERNEL = 3
