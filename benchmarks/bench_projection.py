@@ -1,7 +1,7 @@
 """Projection time per shape and marker-fitting time per frame on the cactus model.
 
     .venv/bin/python benchmarks/bench_projection.py [--model cactus.spga] [--markers 40]
-        [--frames 8] [--levels coarse,full] [--json]
+        [--frames 8] [--levels coarse,full] [--no-cold] [--json]
 
 The model: K = 4, J = 10, 1000 coarse vertices on the 15 cactus poses (read from --model when
 the file exists, else built and written there). Projection: every pose, twice (the first call of
@@ -10,6 +10,8 @@ a process compiles the kernels; the second is reported). Fitting: `--markers` ve
 blends of rigidly aligned poses 0 -> 3 -> 8), each frame fitted cold (a fresh start) and in a
 warm-started stream; per frame the time, the rounds of the alternation, the RMS marker error of
 the reconstruction and its mean vertex error to the true frame (% of the bounding-box diagonal).
+More frames make a smoother motion (closer frames: what a capture stream gives); --no-cold skips
+the cold fits (the stream alone).
 """
 
 from __future__ import annotations
@@ -60,6 +62,7 @@ def main():
     p.add_argument("--markers", type=int, default=40)
     p.add_argument("--frames", type=int, default=8)
     p.add_argument("--levels", default="coarse,full")
+    p.add_argument("--no-cold", action="store_true", help="fit the warm stream only")
     p.add_argument("--json", action="store_true")
     args = p.parse_args()
     shapes, topology = load_mesh_set([data_file(f"goast/cactus/cactus{i}.ply") for i in range(15)])
@@ -110,10 +113,12 @@ def main():
         stream.reset()
         rows = []
         for k, x in enumerate(frames):
-            cold.reset()
-            t0 = time.perf_counter()
-            fc = cold.fit(x)
-            tc = time.perf_counter() - t0
+            fc, tc = None, float("nan")
+            if not args.no_cold:
+                cold.reset()
+                t0 = time.perf_counter()
+                fc = cold.fit(x)
+                tc = time.perf_counter() - t0
             t0 = time.perf_counter()
             fw = stream.fit(x)
             tw = time.perf_counter() - t0
@@ -122,9 +127,9 @@ def main():
                     "frame": k,
                     "cold_seconds": tc,
                     "warm_seconds": tw,
-                    "cold_rounds": fc.rounds,
+                    "cold_rounds": fc.rounds if fc else None,
                     "warm_rounds": fw.rounds,
-                    "cold_marker_rms": fc.marker_rms,
+                    "cold_marker_rms": fc.marker_rms if fc else None,
                     "warm_marker_rms": fw.marker_rms,
                     "warm_error": error(fw.mesh, truth[k]),
                     "mean_error": error(model.mean, truth[k]),
@@ -147,8 +152,9 @@ def main():
         cold = [r["cold_seconds"] for r in rows]
         print(
             f"fitting ({level}, {args.markers} markers): cold {np.median(cold):.2f} s/frame, "
-            f"warm {np.median(warm):.2f} s/frame (median, frames 2..); rounds cold "
-            f"{np.mean([r['cold_rounds'] for r in rows]):.1f}, warm "
+            f"warm {np.median(warm):.2f} s/frame (median, frames 2..; p90 "
+            f"{np.percentile(warm, 90):.2f}); rounds cold "
+            f"{np.mean([r['cold_rounds'] or np.nan for r in rows]):.1f}, warm "
             f"{np.mean([r['warm_rounds'] for r in rows[1:]]):.1f}; error "
             f"{np.mean([r['warm_error'] for r in rows]):.3f} % (mean {np.mean([r['mean_error'] for r in rows]):.3f} %), "
             f"marker rms {np.mean([r['warm_marker_rms'] for r in rows]):.2e}"
