@@ -116,6 +116,8 @@ def _start_grpc(services: Services):
 def _shutdown(services: Services) -> None:
     services.ready = False
     services.jobs.shutdown(services.settings.shutdown_grace_seconds)
+    if services.cluster is not None:  # the Dask client (and a local:N cluster's processes)
+        services.cluster.close()
     services.db.dispose()
     services.store.unlock()
 

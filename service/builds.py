@@ -99,15 +99,24 @@ class ClusterLink:
             if self._executor is None or not self._executor.running:
                 from shellpga.core.dask_executor import DaskExecutor
 
+                if self._executor is not None:  # dropped: free its client (and local cluster)
+                    self._close_quietly()
                 self._executor = DaskExecutor.connect(self.address)
                 log.info("build jobs run on the Dask cluster %s", self.address)
             return self._executor.with_check(check)
 
+    def _close_quietly(self) -> None:
+        try:
+            self._executor.close()
+        except Exception:  # a connection already gone may fail to close: nothing to keep
+            log.warning("closing the Dask connection to %s failed", self.address, exc_info=True)
+        self._executor = None
+
     def close(self) -> None:
+        """Close the shared connection (the service's shutdown); a later build reconnects."""
         with self._lock:
             if self._executor is not None:
-                self._executor.close()
-                self._executor = None
+                self._close_quietly()
 
 
 def make_runner(services, cluster: ClusterLink | None = None):

@@ -15,6 +15,7 @@ from __future__ import annotations
 
 from collections.abc import Iterator
 from dataclasses import dataclass
+from typing import Any
 
 from fastapi import Depends
 from sqlalchemy.orm import Session
@@ -40,6 +41,7 @@ class Services:
     keys: KeyRing
     ready: bool = False
     grpc_port: int | None = None  # the port gRPC listens on (None: off or not started)
+    cluster: Any = None  # builds.ClusterLink of the build jobs (closed at shutdown)
 
 
 def get_services(conn: HTTPConnection) -> Services:

@@ -200,3 +200,20 @@ def test_cli_build_on_the_cluster(cluster, tubes, tube_model, tmp_path):
     # Through PLY files (float32 or text round-trip) the inputs differ slightly: compare loosely.
     assert model.n == tube_model.n and model.J == tube_model.J
     assert main([*args[:-3], "--workers", "2", "-o", str(out)]) == 2  # --workers with --dask
+
+
+def test_the_service_closes_its_cluster_connection_at_shutdown(tmp_path):
+    """The build jobs' ClusterLink lives on the services and is closed by the app's shutdown
+    (a local:N cluster's worker processes end with the server)."""
+    from fastapi.testclient import TestClient
+    from shellpga.service import builds
+    from shellpga.service.app import create_app
+    from shellpga.service.settings import Settings
+
+    app = create_app(Settings(data_dir=tmp_path, demo=False, grpc_enabled=False))
+    closed = []
+    with TestClient(app):
+        link = app.state.services.cluster
+        assert isinstance(link, builds.ClusterLink) and link.address is None
+        link.close = lambda: closed.append(True)
+    assert closed == [True]

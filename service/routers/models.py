@@ -43,7 +43,9 @@ MODEL_MEDIA_TYPE = "application/vnd.shellpga.model+zip"
 
 
 def setup(services: Services) -> None:
-    services.jobs.register(builds.KIND, builds.make_runner(services), resumable=True)
+    services.cluster = builds.ClusterLink(services.settings.dask_address)
+    runner = builds.make_runner(services, services.cluster)
+    services.jobs.register(builds.KIND, runner, resumable=True)
 
 
 @router.post(
