@@ -187,26 +187,13 @@ class EditResult:
 
     @classmethod
     def from_json(cls, b: dict) -> EditResult:
-        p = b["projection"]
-        proj = Projection(
-            _f64(p["alpha"]),
-            float(p["rho"]),
-            float(p["residual"]),
-            None,
-            False,
-            "",
-            0,
-            0.0,
-            _f64(p["rigid"], (4, 4)),
-            _f64(p["vertices"]).reshape(-1, 3),
-            p,
-        )
         return cls(
             Mesh.from_json(b),
             b["level"],
             _f64(b["alpha"]),
             float(b["rho"]),
-            proj,
+            # EditProjection: alpha, rho, residual, rigid, vertices (the rest left at defaults)
+            Projection.from_json(b["projection"]),
             int(b.get("rounds", 0)),
             bool(b.get("converged", False)),
             float(b.get("seconds", 0)),
