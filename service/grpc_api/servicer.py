@@ -23,6 +23,7 @@ from shellpga.api.grpc_stubs import shellpga_pb2 as pb
 from shellpga.api.grpc_stubs import shellpga_pb2_grpc as pb_grpc
 from shellpga.api.schemas import Scope
 
+from ..catalog import model_info
 from ..deps import Services
 from ..errors import InvalidInput
 from ..fitting_sessions import session_info, sessions_of
@@ -53,14 +54,10 @@ class ShellPGAServicer(pb_grpc.ShellPGAServicer):
 
     @rpc(Scope.read)
     def GetModel(self, request: pb.GetModelRequest, context) -> pb.ModelInfo:
-        from ..catalog import model_info
-
         return convert.model_info(model_info(model_row(self.services, request.model_id)))
 
     @rpc(Scope.read)
     def ListModels(self, request: pb.ListModelsRequest, context) -> pb.ListModelsReply:
-        from ..catalog import model_info
-
         rows = model_rows(self.services)
         return pb.ListModelsReply(models=[convert.model_info(model_info(r)) for r in rows])
 
