@@ -8,7 +8,8 @@ protobuf) stays with the transport. Errors are the service's and core's exceptio
 - `model_entry` / `model_row`: a model by id or unique name (a NotFound that says so while the
   demo model is being built); `model_rows`: every model's row, oldest first;
 - `check_connectivity`, `project_vertices`: projection of an (M, 3) array;
-- `reconstruct_shape`, `frame_vertices`: (alpha, rho) -> vertices (and the level's faces);
+- `reconstruct_shape`, `frame_vertices`: (alpha, rho) -> vertices (and the level's faces,
+  `level_faces`);
 - `open_session`: a new fit session from a `FitSessionCreate` (the limits checked).
 Blocking (solves): call them from worker threads.
 """
@@ -114,9 +115,14 @@ def reconstruct_shape(
     start = time.perf_counter()
     shape = reconstruct(entry.space, np.asarray(alpha, dtype=np.float64), rho, level)
     services.metrics.model_op_seconds.labels("reconstruct").observe(time.perf_counter() - start)
+    return np.asarray(shape), level_faces(entry, level)
+
+
+def level_faces(entry: Entry, level: str) -> np.ndarray:
+    """The faces of a reconstruction at `level`: the coarse mesh's for "coarse", else the
+    model's input connectivity ("full", "fine")."""
     m = entry.model
-    faces = m.coarse_faces if level == "coarse" else m.faces
-    return np.asarray(shape), np.asarray(faces)
+    return np.asarray(m.coarse_faces if level == "coarse" else m.faces)
 
 
 def frame_vertices(entry: Entry, alpha, rho: float, rigid, level: str = "full") -> np.ndarray:

@@ -64,7 +64,7 @@ from ..fitting_sessions import rows_array, session_info, sessions_of
 from ..ids import check_id
 from ..jobs import JobContext
 from ..meshes import MESH_CONTENT, mesh_response, negotiate, safe_name
-from ..operations import frame_vertices, open_session
+from ..operations import frame_vertices, level_faces, open_session
 from ..security import require, require_websocket
 from ..store import new_id
 
@@ -484,6 +484,4 @@ def get_frame_mesh(
     except NotFound:
         raise NotFound(f"the session's model {row.model_id} is not loaded (deleted?)") from None
     placed = frame_vertices(entry, frame.alpha, frame.rho, frame.rigid, level)
-    m = entry.model
-    faces = m.coarse_faces if level == "coarse" else m.faces
-    return mesh_response(placed, faces, fmt, f"fit-{session_id[:8]}-frame{k}")
+    return mesh_response(placed, level_faces(entry, level), fmt, f"fit-{session_id[:8]}-frame{k}")
