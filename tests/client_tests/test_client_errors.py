@@ -53,9 +53,10 @@ def test_not_found_rest_and_grpc(client, model):
     assert e.value.grpc_status == "NOT_FOUND" and e.value.detail
     with pytest.raises(NotFound):
         client.stream_grpc([np.zeros((12, 3))], model=UNKNOWN_MODEL, vertex_ids=layout_ids())
-    with pytest.raises(NotFound):
+    with pytest.raises(NotFound) as last:
         client.stream_grpc([np.zeros((12, 3))], session=UNKNOWN_ID).collect()
-    assert isinstance(e.value, ShellPGAError)
+    # every typed error is a ShellPGAError carrying the server's message
+    assert isinstance(last.value, ShellPGAError) and last.value.detail
 
 
 def test_invalid_input_rest(client, model, built):
