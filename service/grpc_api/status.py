@@ -7,7 +7,8 @@ loopback peers) and turns what the method raises into a status with a message:
     ServiceError -> by its HTTP status (401 UNAUTHENTICATED, 403 PERMISSION_DENIED, 404 NOT_FOUND,
                     400/406/422 INVALID_ARGUMENT, 409 FAILED_PRECONDITION, 413
                     RESOURCE_EXHAUSTED, 503 UNAVAILABLE);
-    core errors  -> INVALID_ARGUMENT (the input), SolverError -> INTERNAL ("solver error: ...");
+    core errors  -> by the HTTP status REST gives them (`errors.core_error_status`): the input's
+                    problems and failed solves (REST's 422 "solver error: ...") INVALID_ARGUMENT;
     pydantic ValidationError -> INVALID_ARGUMENT naming the fields;
     anything else -> INTERNAL with a fixed message (the traceback goes to the server log).
 
@@ -26,7 +27,7 @@ from urllib.parse import unquote
 import grpc
 from pydantic import ValidationError
 from shellpga.api.schemas import Scope
-from shellpga.core.errors import ShellPGAError, SolverError
+from shellpga.core.errors import ShellPGAError
 
 from ..errors import NotReady, ServiceError, core_error_status
 from ..security import Principal, authorize, websocket_token
@@ -63,10 +64,9 @@ def validation_detail(exc: ValidationError) -> str:
 def status_of(exc: BaseException) -> tuple[grpc.StatusCode, str, str]:
     """(status code, message, REST error code) of an exception raised by an RPC."""
     if isinstance(exc, ShellPGAError):
-        _, code, detail = core_error_status(exc)
-        if isinstance(exc, SolverError):
-            return grpc.StatusCode.INTERNAL, detail, code
-        return grpc.StatusCode.INVALID_ARGUMENT, detail, code
+        # as REST answers it (a solve that fails on this input is a 422 there, not a 500)
+        status, code, detail = core_error_status(exc)
+        return _BY_HTTP.get(status, grpc.StatusCode.INVALID_ARGUMENT), detail, code
     if isinstance(exc, ServiceError):
         return _BY_HTTP.get(exc.status, grpc.StatusCode.INTERNAL), exc.detail, exc.code
     if isinstance(exc, ValidationError):

@@ -436,3 +436,17 @@ def test_no_traceback_in_the_server_log(server):
     """The server's log holds no traceback of the gRPC calls above (errors are statuses)."""
     log = server.log()
     assert "Traceback" not in log, log[-3000:]
+
+
+def test_status_codes_follow_the_rest_mapping():
+    """A solve that fails on the input is REST's 422 solver_error, so INVALID_ARGUMENT here (the
+    client raises InvalidInput on both transports); a server fault is INTERNAL without details."""
+    from shellpga.core.errors import MarkerError, SolverError
+    from shellpga.service.grpc_api.status import status_of
+
+    code, message, rest_code = status_of(SolverError("rescaling failed"))
+    assert code == grpc.StatusCode.INVALID_ARGUMENT and rest_code == "solver_error"
+    assert "rescaling failed" in message
+    assert status_of(MarkerError("marker 3 is NaN"))[0] == grpc.StatusCode.INVALID_ARGUMENT
+    code, message, rest_code = status_of(RuntimeError("secret path /etc"))
+    assert code == grpc.StatusCode.INTERNAL and "/etc" not in message
