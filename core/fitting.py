@@ -187,11 +187,13 @@ class Fitter:
             s, objective = relax(p, p)  # the first round, P[s] = the mean
             proj = None
         else:
-            s, proj = self._last
-        mixer, s_plain = Anderson(opt.acceleration), s
+            s, proj = self._last  # proj is P[s] already: the first round skips projecting s
+        mixer, s_plain, projected = Anderson(opt.acceleration), s, proj
         for rounds in range(1, opt.max_rounds + 1):  # noqa: B007 (rounds is reported)
             try:
-                proj = project(self.space, s, opt.projection, warm=proj)
+                if projected is None:
+                    proj = project(self.space, s, opt.projection, warm=proj)
+                projected = None
             except MeshError:
                 if rounds == 1 or mixer.depth == 0:
                     raise
