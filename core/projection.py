@@ -191,6 +191,54 @@ def local_projection(
     return LocalProjection(beta, q, float(f), on_boundary, it, converged, unconstrained)
 
 
+def rescale_path(
+    energy,
+    mean: np.ndarray,
+    q: np.ndarray,
+    t: float,
+    step_length: float,
+    options: ProjectionOptions = ProjectionOptions(),
+    warm: list[np.ndarray] | None = None,
+) -> list[np.ndarray]:
+    """The nodes [mean, y_1, ..., y_N] of I(mean, q, t), t >= 1, by geodesic shooting from the
+    mean in N equal steps of length at most `step_length` (in sqrt(W) units),
+    N = ceil(t dist(mean, q) / step_length): y_1 = I(mean, q, h), h = t / N (an eq. 24 point if
+    h < 1, a fractional shooting step from q if h > 1), then N - 1 shooting steps from
+    (mean, y_1). The steps are halved (twice) if one folds a triangle or fails to converge. y_N
+    is rigidly placed onto the mean (the model frame). `warm`: the nodes for a nearby q and the
+    same t; with the same N each node's Newton solve starts from its counterpart (a stream of
+    projections moves little between calls), and a failure retries cold."""
+    if t < 1.0:
+        raise ParameterError(f"rescaling factor 1/rho must be >= 1, got {t}")
+    faces = energy.topology.faces
+    q = align_rigidly(q, mean, faces)  # the model frame: every result placed onto the mean
+    if t - 1.0 < 1e-12:
+        return [mean, q]
+    length = t * math.sqrt(max(energy.energy(mean, q), 0.0))
+    failure = None
+    steps = max(1, math.ceil(length / step_length - 1e-6))
+    tries = [(1, warm)] if warm is not None and len(warm) == steps + 1 else []
+    for refine, start in tries + [(1, None), (2, None), (4, None)]:
+        steps = max(1, math.ceil(length / step_length * refine - 1e-6))
+        h = t / steps
+        guess = [None] * (steps + 1) if start is None else start
+        try:
+            if abs(h - 1.0) < 1e-12:
+                first = q
+            elif h < 1.0:
+                first = weighted_midpoint(energy, mean, q, h, options.newton, guess[1])
+            else:
+                first = shoot_fraction(energy, mean, q, h - 1.0, x0=guess[1])[0]
+            nodes = [mean, first]
+            for k in range(2, steps + 1):
+                nodes.append(shoot_forward(energy, nodes[-2], nodes[-1], x0=guess[k])[0])
+            nodes[-1] = align_rigidly(nodes[-1], mean, faces)
+            return nodes
+        except SolverError as exc:
+            failure = exc
+    raise SolverError(f"rescaling by 1/rho = {t:.4g} failed even in small steps: {failure}")
+
+
 def rescale(
     energy,
     mean: np.ndarray,
@@ -198,46 +246,9 @@ def rescale(
     t: float,
     step_length: float,
     options: ProjectionOptions = ProjectionOptions(),
-    warm: np.ndarray | None = None,
 ) -> np.ndarray:
-    """I(mean, q, t), t >= 1, by geodesic shooting from the mean in N equal steps of length at
-    most `step_length` (in sqrt(W) units), N = ceil(t dist(mean, q) / step_length): the first
-    node y_1 = I(mean, q, h), h = t / N (an eq. 24 point if h < 1, a fractional shooting step
-    from q if h > 1), then N - 1 shooting steps from (mean, y_1). The steps are halved (twice) if
-    one folds a triangle or fails to converge. The result is rigidly placed onto the mean (the
-    model frame). `warm`: the result for a nearby q and the same t, the start of a single
-    fractional step (the first try only)."""
-    if t < 1.0:
-        raise ParameterError(f"rescaling factor 1/rho must be >= 1, got {t}")
-    faces = energy.topology.faces
-    q = align_rigidly(q, mean, faces)  # the model frame: every result placed onto the mean
-    if t - 1.0 < 1e-12:
-        return q
-    length = t * math.sqrt(max(energy.energy(mean, q), 0.0))
-    failure = None
-    for refine in (1, 2, 4):
-        steps = max(1, math.ceil(length / step_length * refine - 1e-6))
-        h = t / steps
-        try:
-            if abs(h - 1.0) < 1e-12:
-                first = q
-            elif h < 1.0:
-                first = weighted_midpoint(energy, mean, q, h, options.newton)
-            else:
-                start = warm if steps == 1 and refine == 1 else None
-                try:
-                    first = shoot_fraction(energy, mean, q, h - 1.0, x0=start)[0]
-                except SolverError:
-                    if start is None:
-                        raise
-                    first = shoot_fraction(energy, mean, q, h - 1.0)[0]
-            nodes = [mean, first]
-            for _ in range(steps - 1):
-                nodes.append(shoot_forward(energy, nodes[-2], nodes[-1])[0])
-            return align_rigidly(nodes[-1], mean, faces)
-        except SolverError as exc:
-            failure = exc
-    raise SolverError(f"rescaling by 1/rho = {t:.4g} failed even in small steps: {failure}")
+    """I(mean, q, t), t >= 1: the last node of `rescale_path`, in the model frame."""
+    return rescale_path(energy, mean, q, t, step_length, options)[-1]
 
 
 def rigid_transform(source: np.ndarray, target: np.ndarray, faces: np.ndarray) -> np.ndarray:
@@ -260,6 +271,7 @@ class Projection:
     shape was given); rigid: the 4x4 motion placing it onto the input (`aligned_mesh`);
     residual: W[s, P[s]] at that resolution; mean_residual: W[s, mean] there; coarse: P[s] on the
     coarse mesh; local: q = P_loc[s_loc] on the coarse mesh; scaled: s_loc (None when rho = 1);
+    path: the rescaling's nodes from the mean to P[s] (coarse; warm starts the next rescaling);
     stats: iterations, timings, scale
     halvings and a note when the projection fell back to the mean.
     """
@@ -274,6 +286,7 @@ class Projection:
     local: np.ndarray
     stats: dict = field(default_factory=dict)
     scaled: np.ndarray | None = None
+    path: list[np.ndarray] | None = field(default=None, repr=False)
 
     @property
     def beta(self) -> np.ndarray:
@@ -367,11 +380,13 @@ def project(
             )
     t0 = time.perf_counter()
     try:
-        warm_P = warm.coarse if warm is not None and warm.rho == rho else None
-        P = rescale(energy, mean, q, 1.0 / rho, space.rescale_step(options), options, warm_P)
-        failure = None
+        warm_path = warm.path if warm is not None and warm.rho == rho else None
+        path = rescale_path(
+            energy, mean, q, 1.0 / rho, space.rescale_step(options), options, warm_path
+        )
+        P, failure = path[-1], None
     except SolverError as exc:
-        P, failure = None, exc
+        P, path, failure = None, None, exc
     stats["seconds_rescaling"] = time.perf_counter() - t0
     mean_residual_coarse = energy.energy(s_coarse, mean)
     residual_coarse = energy.energy(s_coarse, P) if P is not None else np.inf
@@ -416,6 +431,7 @@ def project(
         local=q,
         stats=stats,
         scaled=None if local is None or rho == 1.0 else s_loc,
+        path=None if stats["fell_back_to_mean"] else path,
     )
 
 

@@ -7,7 +7,8 @@ invariant under rigid motions of t, W_,2[s, t] under those of s) and 6 equations
 candidate (the residual is orthogonal to the rigid fields at s_k, so 6 of its components follow
 from the others). Newton drops those 6 equations (at the gauge dofs of s_k) and the 6 gauge dofs of
 the unknown (`gauge.py`), and solves the square reduced system with the unsymmetric Jacobian
-W_,12 or W_,21 by sparse LU; steps are damped on |F| and non-finite energies are rejected. The
+W_,12 or W_,21 by sparse LU; steps are damped on |F| and non-finite energies are rejected; the
+factor is kept for the next step while full steps contract |F| at least 4-fold (chord steps). The
 result is checked for folded triangles and rigidly aligned to the starting guess.
 """
 
@@ -50,6 +51,7 @@ def _solve_shooting(energy, residual, jacobian, admissible, x0, anchor, options)
         raise SolverError("shooting: the initial guess is degenerate (non-finite energy)")
     fnorm = float(np.linalg.norm(F))
     rep.initial_gradient_norm = fnorm
+    lu, fresh = None, False
     while True:
         rep.gradient_norm = fnorm
         rep.history.append((float("nan"), fnorm))
@@ -59,22 +61,25 @@ def _solve_shooting(energy, residual, jacobian, admissible, x0, anchor, options)
         if rep.iterations >= options.max_iter:
             rep.message = f"no convergence in {options.max_iter} iterations (|F| = {fnorm:.3e})"
             break
-        t0 = time.perf_counter()
-        J = jacobian(x)
-        rep.seconds_assembly += time.perf_counter() - t0
-        t0 = time.perf_counter()
-        try:
-            # The pattern is structurally symmetric: a symmetric ordering with diagonal pivots
-            # preferred factorises 2.5x faster than the default (16 vs 41 ms, 1000 vertices).
-            lu = spla.splu(
-                J[keep_rows][:, keep_cols].tocsc(),
-                permc_spec="MMD_AT_PLUS_A",
-                diag_pivot_thresh=0.1,
-                options={"SymmetricMode": True},
-            )
-        except RuntimeError as exc:
-            raise SolverError(f"shooting: singular Jacobian ({exc})") from exc
-        rep.seconds_factorisation += time.perf_counter() - t0
+        if lu is None:
+            t0 = time.perf_counter()
+            J = jacobian(x)
+            rep.seconds_assembly += time.perf_counter() - t0
+            t0 = time.perf_counter()
+            try:
+                # The pattern is structurally symmetric: a symmetric ordering with diagonal
+                # pivots preferred factorises 2.5x faster than the default (16 vs 41 ms, 1000
+                # vertices).
+                lu = spla.splu(
+                    J[keep_rows][:, keep_cols].tocsc(),
+                    permc_spec="MMD_AT_PLUS_A",
+                    diag_pivot_thresh=0.1,
+                    options={"SymmetricMode": True},
+                )
+            except RuntimeError as exc:
+                raise SolverError(f"shooting: singular Jacobian ({exc})") from exc
+            rep.seconds_factorisation += time.perf_counter() - t0
+            fresh = True
         t0 = time.perf_counter()
         dx = np.zeros(n)
         dx[keep_cols] = lu.solve(-F[keep_rows])
@@ -91,11 +96,19 @@ def _solve_shooting(energy, residual, jacobian, admissible, x0, anchor, options)
             step *= 0.5
         rep.seconds_line_search += time.perf_counter() - t0
         if step < options.min_step:
+            if not fresh:  # the kept Jacobian is stale: factorise at x and try again
+                lu = None
+                continue
             # Within 100 x the tolerance a stall is the round-off floor of the residual (a
             # difference of two gradients), not a failure.
             rep.converged = fnorm <= 100.0 * options.tol
             rep.message = f"shooting line search stalled (|F| = {fnorm:.3e})"
             break
+        # Chord steps: keep the factor while a full step contracts |F| at least 4-fold (near
+        # the solution the Jacobian barely changes; a factorisation costs 10x a solve).
+        if not (step == 1.0 and new_norm <= 0.25 * fnorm):
+            lu = None
+        fresh = False
         x, F, fnorm = x_new, F_new, new_norm
         rep.iterations += 1
     rep.seconds = time.perf_counter() - start
