@@ -114,6 +114,12 @@ def newton_minimize(
         if rep.iterations >= options.max_iter:
             rep.message = f"no convergence in {options.max_iter} iterations (|grad| = {gnorm:.3e})"
             break
+        if _stalled_at_floor(rep.history, options.tol):
+            rep.message = (
+                f"stalled within 100 x tol: |grad| = {gnorm:.3e} did not halve in "
+                f"{_STALL_WINDOW} iterations (round-off floor)"
+            )
+            break
         t0 = time.perf_counter()
         H = objective.hessian(x).tocsr()
         rep.seconds_assembly += time.perf_counter() - t0
@@ -158,6 +164,20 @@ def newton_minimize(
         rep.x = x
         raise ConvergenceError("Newton solve failed: " + rep.message, rep)
     return x, rep
+
+
+#: Newton iterations without the gradient halving, within 100 x tol, that count as a stall.
+_STALL_WINDOW = 10
+
+
+def _stalled_at_floor(history: list, tol: float) -> bool:
+    """Whether |grad| has sat within 100 x tol for `_STALL_WINDOW` iterations without halving:
+    Newton near a minimum cuts it far more per step, so this is the round-off floor of a sum
+    of many element gradients (a caller may accept it), and more steps only wander there."""
+    if len(history) <= _STALL_WINDOW:
+        return False
+    window = [g for _, g in history[-_STALL_WINDOW - 1 :]]
+    return max(window) <= 100.0 * tol and min(window[1:]) > 0.5 * window[0]
 
 
 class PinnedObjective:
