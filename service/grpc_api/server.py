@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import logging
 import threading
+import time
 from concurrent.futures import ThreadPoolExecutor
 
 import grpc
@@ -97,8 +98,9 @@ class GrpcServer:
         self._set(health_pb2.HealthCheckResponse.SERVING)
 
     def stop(self, grace: float) -> None:
-        """Stop serving (see the module docstring); returns when the handlers have ended or
-        `grace` + 30 s have passed."""
+        """Stop serving (see the module docstring); returns when the handlers have ended, at most
+        `grace` + 30 s after the call (a frame being fitted is finished and stored)."""
+        deadline = time.monotonic() + grace + 30.0
         self.health.enter_graceful_shutdown()
         self._server.stop(grace).wait(grace + 5)
         joiner = threading.Thread(
@@ -107,7 +109,7 @@ class GrpcServer:
             daemon=True,
         )
         joiner.start()
-        joiner.join(grace + 30)
+        joiner.join(max(deadline - time.monotonic(), 0.0))
         if joiner.is_alive():
             log.warning("gRPC: handler threads still running after shutdown")
         log.info("gRPC stopped")
