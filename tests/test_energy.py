@@ -12,10 +12,12 @@ from __future__ import annotations
 import numpy as np
 import pytest
 import scipy.sparse as sp
+from conftest import grid_faces
 from scipy.sparse.linalg import norm as spnorm
 from shellpga.core.errors import ParameterError
 from shellpga.core.mesh_io import load_mesh_set
 from shellpga.core.shell_energy import ShellEnergy
+from shellpga.core.topology import Topology
 
 # Test vectors (DESIGN.md; mu = lam = 1, eta = 1e-3; GOAST's value and an independent numpy one).
 W_01 = 3.3472197219e-2
@@ -148,7 +150,22 @@ def _bend_grid(x):
     return d
 
 
-CASE_NAMES = ["closed", "open", "plate", "square"]
+def folded_grid(angle_degrees, n=7, noise=0.0, seed=0):
+    """n x n grid on the unit square (n odd), its half x > 0.5 turned about the line x = 0.5 by
+    `angle_degrees`: the hinges on that line get a dihedral angle of about +-angle (near +-180,
+    the sheet folds flat onto itself, and past 180 through itself)."""
+    rng = np.random.default_rng(seed)
+    x, y = np.meshgrid(np.linspace(0.0, 1.0, n), np.linspace(0.0, 1.0, n), indexing="ij")
+    v = np.stack([x.ravel(), y.ravel(), np.zeros(n * n)], axis=1)
+    a = np.radians(angle_degrees)
+    right = v[:, 0] > 0.5 + 1e-9
+    u = v[right, 0] - 0.5
+    v[right, 0] = 0.5 + u * np.cos(a)
+    v[right, 2] = u * np.sin(a)
+    return v + rng.normal(scale=noise, size=v.shape), Topology.from_faces(grid_faces(n), n * n)
+
+
+CASE_NAMES = ["closed", "open", "plate", "square", "folded"]
 
 
 @pytest.fixture(scope="module", params=CASE_NAMES)
@@ -160,6 +177,11 @@ def case(request):
     elif name == "open":
         s, topology = request.getfixturevalue("open_mesh")
         t = _deformed(s, np.random.default_rng(11), noise=0.02, bend=_bend_grid)
+    elif name == "folded":
+        # The fold hinges' signed angles cross the atan2 branch cut between s and t (about 170
+        # and -170 degrees): the derivatives of the wrapped bending term are checked there.
+        s, topology = folded_grid(170.0, noise=0.01, seed=3)
+        t = folded_grid(190.0, noise=0.01, seed=4)[0]
     else:
         data_path = request.getfixturevalue("data_path")
         files = {
@@ -540,6 +562,19 @@ def test_collapsed_triangle_is_infinite(open_mesh):
     near[c] += [0.0, 1e-9, 0.0]
     last = W.energy(s, near)
     assert not np.isfinite(last) or last > values[-1]
+
+
+def test_bending_is_continuous_across_the_branch_cut():
+    """Folding 20 degrees further than 170 (through 180, where the signed angle jumps from pi to
+    -pi) costs what unfolding 20 degrees costs: the angle difference is taken modulo 2 pi."""
+    s, topology = folded_grid(170.0)
+    W = ShellEnergy(topology, mu=1.0, lam=1.0, eta=1.0)
+    e150, e190 = W.energy(s, folded_grid(150.0)[0]), W.energy(s, folded_grid(190.0)[0])
+    assert e150 > 0
+    assert e190 == pytest.approx(e150, rel=1e-10)
+    # and continuous through the fold (without the wrap, 0.002 degrees apart differ about 300-fold)
+    e_below, e_above = (W.energy(s, folded_grid(a)[0]) for a in (179.999, 180.001))
+    assert abs(e_above - e_below) < 1e-3 * e150
 
 
 def test_collapsed_edge_is_nan(open_mesh):
