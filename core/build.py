@@ -157,6 +157,33 @@ def _reporter(progress):
     return report
 
 
+class _ReportingExecutor:
+    """`executor` whose every finished task calls `on_task(done, total)`: the build's progress
+    moves (and a cancel raised from it takes effect) within a round, not only between rounds -- a
+    round of 48 horse arms takes minutes."""
+
+    def __init__(self, executor: Executor):
+        self.executor = executor
+        self.on_task: Callable[[int, int], None] | None = None
+        self.maps = 0  # how many maps have started
+
+    def map(self, fn, items, progress=None):
+        self.maps += 1
+
+        def each(done, total):
+            if self.on_task is not None:
+                self.on_task(done, total)
+            if progress is not None:
+                progress(done, total)
+
+        return self.executor.map(fn, items, progress=each)
+
+
+def _reporting(executor: Executor | None) -> _ReportingExecutor:
+    executor = executor or LocalExecutor()
+    return executor if isinstance(executor, _ReportingExecutor) else _ReportingExecutor(executor)
+
+
 def multiresolution_mean(
     shapes,
     faces,
@@ -193,11 +220,19 @@ def _multiresolution_mean(shapes, topology, options, executor, progress) -> Mult
     t0 = time.perf_counter()
     report("mean")
     total_rounds = _mean_rounds(options.K, options.alternating_rounds, options.coupled)
-    done = [0]
+    done, reported = [0], [0.0]
+
+    def report_mean(fraction):
+        reported[0] = max(reported[0], min(fraction, 1.0))  # never backwards
+        report("mean", reported[0])
 
     def on_round(stage, spider):
         done[0] += 1
-        report("mean", done[0] / total_rounds)
+        report_mean(done[0] / total_rounds)
+
+    executor = _reporting(executor)
+    # within a round: the fraction of its tasks done (up to the next round's start)
+    executor.on_task = lambda d, t: report_mean((done[0] + 0.99 * d / max(t, 1)) / total_rounds)
 
     spider = frechet_mean(
         energy,
@@ -206,7 +241,7 @@ def _multiresolution_mean(shapes, topology, options, executor, progress) -> Mult
         options=options.newton,
         alternating_rounds=options.alternating_rounds,
         coupled=options.coupled,
-        executor=executor or LocalExecutor(),
+        executor=executor,
         callback=on_round,
     )
     seconds["mean"] = time.perf_counter() - t0
@@ -227,7 +262,7 @@ def build_model(
     t_start = time.perf_counter()
     shapes, topology = _check_shapes(shapes, faces)
     n = shapes.shape[0]
-    executor = executor or LocalExecutor()
+    executor = _reporting(executor)
     report = _reporter(progress)
     base = _multiresolution_mean(shapes, topology, options, executor, progress)
     decimation, energy, spider, prolong = (
@@ -244,12 +279,18 @@ def build_model(
     G = gram_matrix(energy, spider)
     spec = spectrum(G)
     J = _choose_J(options, spec.eigenvalues, n)
+    # three maps (reflections of arm nodes, variations, their reflections): a third each
+    first_map = executor.maps + 1
+    executor.on_task = lambda d, t: report(
+        "variations", (min(executor.maps - first_map, 2) + 0.99 * d / max(t, 1)) / 3
+    )
     pv = principal_variations(energy, spider, J, options=options.newton, executor=executor)
     seconds["variations"] = time.perf_counter() - t0
 
     # 4. prolongation
     t0 = time.perf_counter()
     report("prolongation")
+    executor.on_task = lambda d, t: report("prolongation", 0.99 * d / max(t, 1))
     mean = base.mean
     variations, reflections = prolong(pv.variations), prolong(pv.reflections)
     if options.fine_relaxation and decimation.removed.size:

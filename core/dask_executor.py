@@ -192,8 +192,9 @@ class DaskExecutor:
 
     # --- one round ---------------------------------------------------------------------------
 
-    def map(self, fn: Callable, items: Iterable) -> list:
-        """[fn(item) for item in items] on the cluster, in order; a task's exception propagates."""
+    def map(self, fn: Callable, items: Iterable, progress=None) -> list:
+        """[fn(item) for item in items] on the cluster, in order; a task's exception propagates.
+        progress(done, total) after each finished task (an exception from it cancels the rest)."""
         items = list(items)
         if not items:
             return []
@@ -213,7 +214,7 @@ class DaskExecutor:
             retries=self.retries,
         )
         try:
-            self._wait(futures, name)
+            self._wait(futures, name, progress)
             return client.gather(futures)
         except BaseException:
             client.cancel(futures)
@@ -223,7 +224,7 @@ class DaskExecutor:
                 f.release()
             shared.release()
 
-    def _wait(self, futures: list, name: str) -> None:
+    def _wait(self, futures: list, name: str, progress=None) -> None:
         """Return when every future is done; raise on a task error, a stall or a cancel."""
         from distributed import KilledWorker, wait
 
@@ -263,3 +264,5 @@ class DaskExecutor:
                     "workers or a task hangs"
                 )
             pending = list(not_done)
+            if done and progress is not None:
+                progress(len(futures) - len(pending), len(futures))

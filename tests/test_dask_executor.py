@@ -76,6 +76,12 @@ def test_local_cluster_builds_the_local_model(cluster, tubes, tube_model):
 def test_task_errors_propagate_and_a_stall_fails_within_its_bound(cluster):
     with pytest.raises(ValueError, match="math domain"):
         DaskExecutor(cluster.client, retries=0).map(partial(math.sqrt), [4.0, -1.0])
+    seen = []
+    roots = DaskExecutor(cluster.client).map(
+        math.sqrt, [1.0, 4.0, 9.0], progress=lambda d, t: seen.append((d, t))
+    )
+    assert roots == [1.0, 2.0, 3.0] and seen[-1] == (3, 3)
+    assert [d for d, _ in seen] == sorted(d for d, _ in seen)
     stalled = DaskExecutor(cluster.client, stall_timeout=0.5)
     start = time.monotonic()
     with pytest.raises(ExecutorError, match=r"no sleep task finished in 0.5 s \(2 of 2 pending"):
