@@ -66,7 +66,7 @@ class ProfilingExecutor:
         )
         self.seconds = 0.0
 
-    def map(self, fn, items):
+    def map(self, fn, items, progress=None):
         from shellpga.core.dask_executor import task_name
 
         items = list(items)
@@ -83,6 +83,8 @@ class ProfilingExecutor:
             self.seconds += dt
             k["item"] = max(k["item"], len(pickle.dumps(item)))
             k["result"] = max(k["result"], len(pickle.dumps(out[-1])))
+            if progress is not None:
+                progress(len(out), len(items))
         return out
 
     def summary(self, total: float) -> dict:

@@ -136,6 +136,10 @@ def _summary(model) -> dict:
         "energy": s.get("energy"),
         "arm_residual": s.get("arm_residual"),
         "mean_residual": s.get("mean_residual"),
+        # arm nodes / variations whose reflection at the mean is the variational approximation
+        "approximate_reflections": {
+            k: v for k, v in (s.get("approximate_reflections") or {}).items() if k != "reasons"
+        },
         **model.energy_params,
         "seconds": s.get("seconds", {}).get("total"),
         "stage_seconds": {k: v for k, v in s.get("seconds", {}).items() if k != "total"},

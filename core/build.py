@@ -320,6 +320,7 @@ def build_model(
         "history": [[int(k), float(v), float(r)] for k, v, r in spider.history],
         "tolerance": options.newton.tol,
         "compactness": [float(c) for c in spec.compactness[:J]],
+        "approximate_reflections": pv.approximate,
         "decimation": {
             "target": None if target is None else int(target),
             "reached": bool(decimation.reached),

@@ -26,15 +26,22 @@ from .rigid import align_rigidly
 
 
 class ElasticAverageObjective:
-    """sum_i a_i W[s_i, q] + sum_j b_j W[q, t_j] as a function of flat q."""
+    """sum_i a_i W[s_i, q] + sum_j b_j W[q, t_j] as a function of flat q.
 
-    def __init__(self, energy: DeformationEnergy, undeformed=(), deformed=()):
+    signed: allow negative weights (their sum still positive), as in the variational reflection;
+    the objective may then be non-convex, and Newton finds a local minimiser."""
+
+    def __init__(self, energy: DeformationEnergy, undeformed=(), deformed=(), signed=False):
         self.energy = energy
         self.undeformed = [(float(a), np.asarray(s, dtype=np.float64)) for a, s in undeformed]
         self.deformed = [(float(b), np.asarray(t, dtype=np.float64)) for b, t in deformed]
         weights = [a for a, _ in self.undeformed] + [b for b, _ in self.deformed]
-        if not weights or min(weights) < 0 or not np.all(np.isfinite(weights)) or sum(weights) <= 0:
-            raise ParameterError(f"weights must be finite, >= 0 and not all zero, got {weights}")
+        negative = bool(weights) and min(weights) < 0 and not signed
+        if not weights or negative or not np.all(np.isfinite(weights)) or sum(weights) <= 0:
+            sign = "" if signed else ", >= 0"
+            raise ParameterError(
+                f"weights must be finite{sign} and sum to a positive number, got {weights}"
+            )
         self.shape = (self.undeformed or self.deformed)[0][1].shape
         self._S = np.stack([s for _, s in self.undeformed]) if self.undeformed else None
         self._a = np.array([a for a, _ in self.undeformed])

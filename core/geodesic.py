@@ -11,7 +11,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from .deformation_energy import DeformationEnergy
-from .elastic_average import weighted_midpoint
+from .elastic_average import ElasticAverageObjective, minimize_single_shape, weighted_midpoint
 from .errors import ParameterError, SolverError
 from .gauge import align_to_references, stacked_gauge_dofs
 from .initial_paths import INITIAL_PATHS
@@ -167,6 +167,24 @@ def discrete_exp(energy: DeformationEnergy, a, v, K: int = 4) -> np.ndarray:
     for _ in range(K - 1):
         nodes.append(shoot_forward(energy, nodes[-2], nodes[-1])[0])
     return nodes[K]
+
+
+def variational_reflection(
+    energy: DeformationEnergy, mean, p, options: NewtonOptions = NewtonOptions()
+) -> np.ndarray:
+    """argmin_q 2 W[mean, q] - W[p, q], from the mean: an approximate reflection of p at mean.
+
+    For W[x, q] = |x - q|^2 the objective is |q - (2 mean - p)|^2 + const, so this is exact in the
+    Euclidean limit and second-order accurate for p near the mean; it needs no 3-geodesic
+    through the mean to exist, which is where it serves (`principal_variations` falls back to it
+    where shooting fails and reports it). Raises SolverError when Newton does not converge."""
+    mean = np.asarray(mean, dtype=np.float64)
+    p = np.asarray(p, dtype=np.float64)
+    objective = ElasticAverageObjective(energy, undeformed=[(2.0, mean), (-1.0, p)], signed=True)
+    try:
+        return minimize_single_shape(energy, objective, mean, options)[0]
+    except SolverError as exc:
+        raise SolverError(f"variational reflection at the mean did not converge: {exc}") from exc
 
 
 def reflect(

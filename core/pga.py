@@ -6,20 +6,25 @@ With a_i = the node of arm i one step from the mean m (sigma = 1/K),
 is symmetric by construction. For an eigenvector w_j (scaled so that sum_i |w_ji| = 1)
     p_j = argmin_p sum_i |w_ji| W[b_i, p],   b_i = a_i if w_ji >= 0, else a_i reflected at m  (eq. 14)
 and p_-j = the reflection of p_j at m, so that (p_-j, m, p_j) is a discrete 3-geodesic.
+
+Where no 3-geodesic continues a point through the mean (shooting stalls: between distant poses
+with near-folded hinges, as in the horse gallop), the reflection falls back to the variational one,
+argmin_q 2 W[m, q] - W[a, q] (exact in the Euclidean limit, `geodesic.variational_reflection`);
+`PrincipalVariations.approximate` lists where, and the model's stats carry it.
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from functools import partial
 
 import numpy as np
 
 from .deformation_energy import DeformationEnergy
 from .elastic_average import ElasticAverageObjective, minimize_single_shape
-from .errors import ParameterError
+from .errors import ParameterError, SolverError
 from .executor import Executor, LocalExecutor
-from .geodesic import reflect
+from .geodesic import reflect, variational_reflection
 from .newton import NewtonOptions
 from .spider import Spider
 
@@ -75,6 +80,18 @@ class PrincipalVariations:
     variations: np.ndarray
     reflections: np.ndarray
     spectrum: Spectrum
+    #: where the variational reflection stood in for a failed shooting: {"arms": [i, ...],
+    #: "variations": [j, ...] (1-based), "reasons": [message, ...]}
+    approximate: dict = field(default_factory=lambda: {"arms": [], "variations": [], "reasons": []})
+
+
+def _reflection(energy, mean, options, p):
+    """(reflection of p at mean, None), or (its variational reflection, why the shooting failed)
+    where no 3-geodesic continues p through the mean (an executor task)."""
+    try:
+        return reflect(energy, mean, p), None
+    except SolverError as exc:
+        return variational_reflection(energy, mean, p, options), str(exc)
 
 
 def _variation(energy, mean, near, reflected, options, w) -> np.ndarray:
@@ -121,18 +138,20 @@ def principal_variations(
     needs_reflection = sorted(
         {i for j in range(J) for i in np.flatnonzero(spec.eigenvectors[:, j] < 0)}
     )
-    reflected = dict(
-        zip(
-            needs_reflection,
-            executor.map(partial(reflect, energy, mean), [near[i] for i in needs_reflection]),
-            strict=True,
-        )
-    )
+    task = partial(_reflection, energy, mean, options)
+    arm_results = executor.map(task, [near[i] for i in needs_reflection])
+    reflected = {i: x for i, (x, _) in zip(needs_reflection, arm_results, strict=True)}
     variations = np.stack(
         executor.map(
             partial(_variation, energy, mean, near, reflected, options),
             [spec.eigenvectors[:, j] for j in range(J)],
         )
     )
-    reflections = np.stack(executor.map(partial(reflect, energy, mean), list(variations)))
-    return PrincipalVariations(variations, reflections, spec)
+    results = executor.map(task, list(variations))
+    reflections = np.stack([x for x, _ in results])
+    approximate = {
+        "arms": [int(i) for i, (_, why) in zip(needs_reflection, arm_results, strict=True) if why],
+        "variations": [j + 1 for j, (_, why) in enumerate(results) if why],
+        "reasons": [why for _, why in arm_results + results if why],
+    }
+    return PrincipalVariations(variations, reflections, spec, approximate)

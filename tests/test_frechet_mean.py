@@ -84,6 +84,32 @@ def test_executor_with_threads_gives_the_same_mean(tubes, spider4):
     assert np.abs(spider.mean - spider4.mean).max() < 1e-9
 
 
+def test_failed_reflections_fall_back_to_the_variational_one(tubes, spider4, monkeypatch):
+    """Where shooting cannot reflect a point at the mean, principal_variations uses the
+    variational reflection and says where; otherwise the variations are those of eq. 14."""
+    import shellpga.core.pga as pga
+    from shellpga.core.errors import SolverError
+
+    energy, _ = tubes
+    exact = principal_variations(energy, spider4, 2)
+    assert exact.approximate == {"arms": [], "variations": [], "reasons": []}
+
+    def fails(*args, **kwargs):
+        raise SolverError("shooting line search stalled (simulated)")
+
+    monkeypatch.setattr(pga, "reflect", fails)
+    approx = principal_variations(energy, spider4, 2)
+    negative = sorted(
+        {int(i) for j in range(2) for i in np.flatnonzero(exact.spectrum.eigenvectors[:, j] < 0)}
+    )
+    assert approx.approximate["arms"] == negative and approx.approximate["variations"] == [1, 2]
+    assert all("simulated" in r for r in approx.approximate["reasons"])
+    size = np.abs(spider4.arms[:, 0] - spider4.mean).max()
+    for name in ("variations", "reflections"):
+        a, b = getattr(approx, name), getattr(exact, name)
+        assert np.all(np.isfinite(a)) and np.abs(a - b).max() < 0.1 * size
+
+
 def test_k_not_a_power_of_two(tubes):
     energy, shapes = tubes
     spider = frechet_mean(energy, shapes[:2], K=3)

@@ -191,6 +191,23 @@ def test_reflection_falls_back_to_short_steps(tubes, monkeypatch):
         reflect(energy, mean, b)
 
 
+def test_variational_reflection_is_second_order_close_to_the_reflection():
+    """argmin_q 2 W[m, q] - W[p, q] against the shooting reflection of p at m: the difference is
+    small against |p - m| and shrinks about fourfold when p is twice as close (second order)."""
+    from shellpga.core.geodesic import variational_reflection
+
+    energy, shapes = tube_family((0.0, 0.0), (0.4, 0.1), (0.2, 0.05))
+    m = shapes[0]
+    errors, distances = [], []
+    for p in shapes[1:]:
+        exact = reflect(energy, m, p)
+        approx = variational_reflection(energy, m, p)
+        errors.append(np.abs(_aligned(approx, exact) - exact).max())
+        distances.append(np.abs(p - m).max())
+    assert errors[0] < 0.1 * distances[0]
+    assert errors[1] / errors[0] < 0.4, errors
+
+
 def test_exp_inverts_log(tubes):
     energy, a, b = tubes
     v = discrete_log(energy, a, b, K=4, options=NewtonOptions(tol=1e-11))
