@@ -10,7 +10,10 @@ and p_-j = the reflection of p_j at m, so that (p_-j, m, p_j) is a discrete 3-ge
 Where no 3-geodesic continues a point through the mean (shooting stalls: between distant poses
 with near-folded hinges, as in the horse gallop), the reflection falls back to the variational one,
 argmin_q 2 W[m, q] - W[a, q] (exact in the Euclidean limit, `geodesic.variational_reflection`);
-`PrincipalVariations.approximate` lists where, and the model's stats carry it.
+where that has no minimiser either (it is unbounded below for distant a), the arm node drops out
+of eq. 14 for the modes that weigh it negatively (the other weights renormalised).
+`PrincipalVariations.approximate` lists both and the largest weight fraction dropped from a mode;
+the model's stats carry it. A variation p_j that cannot be reflected is an error.
 """
 
 from __future__ import annotations
@@ -80,18 +83,34 @@ class PrincipalVariations:
     variations: np.ndarray
     reflections: np.ndarray
     spectrum: Spectrum
-    #: where the variational reflection stood in for a failed shooting: {"arms": [i, ...],
-    #: "variations": [j, ...] (1-based), "reasons": [message, ...]}
-    approximate: dict = field(default_factory=lambda: {"arms": [], "variations": [], "reasons": []})
+    #: where eq. 14 is approximated: arm nodes reflected variationally ("variational") or
+    #: dropped ("dropped"), variations j (1-based) reflected variationally ("variations"), the
+    #: largest fraction of a mode's weight dropped ("dropped_weight") and the solvers' messages
+    approximate: dict = field(default_factory=lambda: _approximate([], [], [], 0.0, []))
+
+
+def _approximate(variational, dropped, variations, dropped_weight, reasons) -> dict:
+    return {
+        "variational": variational,
+        "dropped": dropped,
+        "variations": variations,
+        "dropped_weight": dropped_weight,
+        "reasons": reasons,
+    }
 
 
 def _reflection(energy, mean, options, p):
-    """(reflection of p at mean, None), or (its variational reflection, why the shooting failed)
-    where no 3-geodesic continues p through the mean (an executor task)."""
+    """(reflection of p at mean, None); where no 3-geodesic continues p through the mean,
+    (its variational reflection, why the shooting failed), or (None, why both failed) (an
+    executor task)."""
     try:
         return reflect(energy, mean, p), None
     except SolverError as exc:
-        return variational_reflection(energy, mean, p, options), str(exc)
+        why = str(exc)
+    try:
+        return variational_reflection(energy, mean, p, options), why
+    except SolverError as exc:
+        return None, f"{why}; {exc}"
 
 
 def _variation(energy, mean, near, reflected, options, w) -> np.ndarray:
@@ -99,9 +118,12 @@ def _variation(energy, mean, near, reflected, options, w) -> np.ndarray:
 
     near (n, M, 3) are the arm nodes next to the mean, reflected {i: a_i reflected at the mean}
     for the i with a negative weight somewhere."""
-    weights = np.abs(w) / np.abs(w).sum()
     anchors = [near[i] if w[i] >= 0 else reflected[i] for i in range(len(w))]
-    objective = ElasticAverageObjective(energy, undeformed=list(zip(weights, anchors, strict=True)))
+    # an arm node that cannot be reflected at all drops out (the rest renormalised)
+    weights = np.array([abs(x) if a is not None else 0.0 for x, a in zip(w, anchors, strict=True)])
+    weights = weights / weights.sum()
+    terms = [(c, a) for c, a in zip(weights, anchors, strict=True) if a is not None]
+    objective = ElasticAverageObjective(energy, undeformed=terms)
     return minimize_single_shape(energy, objective, mean, options)[0]
 
 
@@ -148,10 +170,21 @@ def principal_variations(
         )
     )
     results = executor.map(task, list(variations))
+    failed = [j + 1 for j, (x, _) in enumerate(results) if x is None]
+    if failed:
+        why = next(why for x, why in results if x is None)
+        raise SolverError(f"principal variation(s) {failed} cannot be reflected at the mean: {why}")
     reflections = np.stack([x for x, _ in results])
-    approximate = {
-        "arms": [int(i) for i, (_, why) in zip(needs_reflection, arm_results, strict=True) if why],
-        "variations": [j + 1 for j, (_, why) in enumerate(results) if why],
-        "reasons": [why for _, why in arm_results + results if why],
-    }
+    arms = list(zip(needs_reflection, arm_results, strict=True))
+    dropped = [int(i) for i, (x, _) in arms if x is None]
+    W = np.abs(spec.eigenvectors[:, :J]) * (spec.eigenvectors[:, :J] < 0)
+    approximate = _approximate(
+        [int(i) for i, (x, why) in arms if why and x is not None],
+        dropped,
+        [j + 1 for j, (_, why) in enumerate(results) if why],
+        float((W[dropped].sum(axis=0) / np.abs(spec.eigenvectors[:, :J]).sum(axis=0)).max())
+        if dropped
+        else 0.0,
+        [why for _, why in arm_results + results if why],
+    )
     return PrincipalVariations(variations, reflections, spec, approximate)

@@ -86,28 +86,53 @@ def test_executor_with_threads_gives_the_same_mean(tubes, spider4):
 
 def test_failed_reflections_fall_back_to_the_variational_one(tubes, spider4, monkeypatch):
     """Where shooting cannot reflect a point at the mean, principal_variations uses the
-    variational reflection and says where; otherwise the variations are those of eq. 14."""
+    variational reflection and says where; where that fails too, an arm node drops out of the
+    modes that weigh it negatively, and a variation that cannot be reflected is an error."""
     import shellpga.core.pga as pga
     from shellpga.core.errors import SolverError
 
     energy, _ = tubes
     exact = principal_variations(energy, spider4, 2)
-    assert exact.approximate == {"arms": [], "variations": [], "reasons": []}
+    assert exact.approximate["variational"] == exact.approximate["dropped"] == []
+    assert exact.approximate["variations"] == [] and exact.approximate["dropped_weight"] == 0.0
+    vectors = exact.spectrum.eigenvectors[:, :2]
+    negative = sorted({int(i) for i in np.flatnonzero((vectors < 0).any(axis=1))})
+    size = np.abs(spider4.arms[:, 0] - spider4.mean).max()
 
     def fails(*args, **kwargs):
         raise SolverError("shooting line search stalled (simulated)")
 
     monkeypatch.setattr(pga, "reflect", fails)
     approx = principal_variations(energy, spider4, 2)
-    negative = sorted(
-        {int(i) for j in range(2) for i in np.flatnonzero(exact.spectrum.eigenvectors[:, j] < 0)}
-    )
-    assert approx.approximate["arms"] == negative and approx.approximate["variations"] == [1, 2]
+    assert approx.approximate["variational"] == negative and approx.approximate["dropped"] == []
+    assert approx.approximate["variations"] == [1, 2]
     assert all("simulated" in r for r in approx.approximate["reasons"])
-    size = np.abs(spider4.arms[:, 0] - spider4.mean).max()
     for name in ("variations", "reflections"):
         a, b = getattr(approx, name), getattr(exact, name)
         assert np.all(np.isfinite(a)) and np.abs(a - b).max() < 0.1 * size
+
+    # neither reflection exists for the arm nodes: they drop out, the variations still reflect
+    near = [spider4.arms[i, -2] for i in range(spider4.arms.shape[0])]
+    real_variational = pga.variational_reflection
+
+    def fails_on_arm_nodes(energy, mean, p, options=None):
+        if any(np.array_equal(p, a) for a in near):
+            raise SolverError("unbounded (simulated)")
+        return real_variational(energy, mean, p, options)
+
+    monkeypatch.setattr(pga, "variational_reflection", fails_on_arm_nodes)
+    dropped = principal_variations(energy, spider4, 2)
+    assert dropped.approximate["dropped"] == negative and dropped.approximate["variational"] == []
+    expected = max(
+        vectors[negative, j].clip(max=0).__abs__().sum() / np.abs(vectors[:, j]).sum()
+        for j in range(2)
+    )
+    assert dropped.approximate["dropped_weight"] == pytest.approx(expected)
+    assert np.all(np.isfinite(dropped.variations)) and np.all(np.isfinite(dropped.reflections))
+
+    monkeypatch.setattr(pga, "variational_reflection", fails)
+    with pytest.raises(SolverError, match=r"variation\(s\) \[1, 2\] cannot be reflected"):
+        principal_variations(energy, spider4, 2)
 
 
 def test_k_not_a_power_of_two(tubes):
