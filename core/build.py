@@ -222,17 +222,21 @@ def _multiresolution_mean(shapes, topology, options, executor, progress) -> Mult
     total_rounds = _mean_rounds(options.K, options.alternating_rounds, options.coupled)
     done, reported = [0], [0.0]
 
-    def report_mean(fraction):
-        reported[0] = max(reported[0], min(fraction, 1.0))  # never backwards
+    def report_mean(rounds):
+        # `rounds` (callbacks done) against the estimate; past it (a Newton fallback) the bar
+        # keeps creeping towards the stage's end instead of sitting on it
+        r = rounds / total_rounds
+        fraction = 0.9 * r if r <= 1.0 else 1.0 - 0.1 / r
+        reported[0] = max(reported[0], fraction)  # never backwards
         report("mean", reported[0])
 
     def on_round(stage, spider):
         done[0] += 1
-        report_mean(done[0] / total_rounds)
+        report_mean(done[0])
 
     executor = _reporting(executor)
     # within a round: the fraction of its tasks done (up to the next round's start)
-    executor.on_task = lambda d, t: report_mean((done[0] + 0.99 * d / max(t, 1)) / total_rounds)
+    executor.on_task = lambda d, t: report_mean(done[0] + 0.99 * d / max(t, 1))
 
     spider = frechet_mean(
         energy,

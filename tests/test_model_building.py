@@ -60,6 +60,9 @@ def test_build_solves_every_stage(model, tubes):
     assert np.all(np.diff(model.compactness) >= 0) and model.compactness[-1] == pytest.approx(1)
     seconds = model.stats["seconds"]
     assert set(seconds) == {"decimation", "mean", "variations", "prolongation", "total"}
+    # every reflection is a 3-geodesic one here: nothing approximated or dropped
+    approximate = model.stats["approximate_reflections"]
+    assert approximate["variational"] == approximate["dropped"] == approximate["variations"] == []
 
 
 def test_build_reports_monotone_progress(model):
