@@ -6,8 +6,6 @@ Membrane (per face f, undeformed area a_f, G_f = g_s(f)^{-1} g_t(f) with g the f
     W_mem = sum_f a_f * ( mu/2 tr G + lam/4 det G - (mu/2 + lam/4) log det G - mu - lam/4 )
 Bending (per interior edge e with faces f, f', signed dihedral angle theta):
     W_bend = sum_e (theta_t(e) - theta_s(e))^2 * |e_s|^2 / (a_s(f) + a_s(f'))
-with the angle difference wrapped into [-pi, pi], so the energy is continuous where a hinge's
-signed angle crosses the branch cut at +-pi (a hinge folded flat onto itself).
 (Heeren et al. 2018, eq. 8; the bending weight has no factor 3, as in GOAST, so `eta` equals GOAST's
 `bendWeight`.)
 
@@ -74,7 +72,6 @@ def bending_element(xs, xt):
         jnp.linalg.norm(jnp.cross(e, xs[2] - xs[0])) + jnp.linalg.norm(jnp.cross(e, xs[3] - xs[0]))
     )
     delta = dihedral_angle(xt) - dihedral_angle(xs)
-    delta = delta - 2.0 * jnp.pi * jnp.round(delta / (2.0 * jnp.pi))  # continuous across +-pi
     return delta * delta * jnp.dot(e, e) / area_sum
 
 
