@@ -253,8 +253,10 @@ def _print_human(result: dict):
     for key, value in result.items():
         if isinstance(value, float):
             value = f"{value:.10e}"
+        elif isinstance(value, dict) and all(isinstance(v, float) for v in value.values()):
+            value = ", ".join(f"{k} {v:.3f}s" for k, v in value.items())  # stage seconds
         elif isinstance(value, dict):
-            value = ", ".join(f"{k} {v:.3f}s" for k, v in value.items())
+            value = ", ".join(f"{k} {v}" for k, v in value.items())
         elif isinstance(value, list) and value and isinstance(value[0], float):
             value = " ".join(f"{v:.4e}" for v in value)
         print(f"{key:>28}: {value}")
