@@ -58,7 +58,14 @@ from .model_file import load_model, model_digest, read_model_metadata, save_mode
 from .model_space import ModelSpace
 from .newton import NewtonOptions, NewtonReport, newton_minimize
 from .path_energy import PathObjective, euler_lagrange_residual, path_energy
-from .pga import PrincipalVariations, Spectrum, gram_matrix, principal_variations, spectrum
+from .pga import (
+    ApproximateReflections,
+    PrincipalVariations,
+    Spectrum,
+    gram_matrix,
+    principal_variations,
+    spectrum,
+)
 from .polyhedron import Polyhedron
 from .projection import Projection, ProjectionOptions, apply_rigid, project, reconstruct
 from .prolongation import Prolongation, relax_fine
@@ -113,6 +120,7 @@ __all__ = [
     "newton_minimize",
     "nric_blend",
     "path_energy",
+    "ApproximateReflections",
     "PrincipalVariations",
     "Spectrum",
     "gram_matrix",

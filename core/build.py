@@ -165,11 +165,8 @@ class _ReportingExecutor:
     def __init__(self, executor: Executor):
         self.executor = executor
         self.on_task: Callable[[int, int], None] | None = None
-        self.maps = 0  # how many maps have started
 
     def map(self, fn, items, progress=None):
-        self.maps += 1
-
         def each(done, total):
             if self.on_task is not None:
                 self.on_task(done, total)
@@ -283,12 +280,15 @@ def build_model(
     G = gram_matrix(energy, spider)
     spec = spectrum(G)
     J = _choose_J(options, spec.eigenvalues, n)
-    # three maps (reflections of arm nodes, variations, their reflections): a third each
-    first_map = executor.maps + 1
-    executor.on_task = lambda d, t: report(
-        "variations", (min(executor.maps - first_map, 2) + 0.99 * d / max(t, 1)) / 3
+    executor.on_task = None
+    pv = principal_variations(
+        energy,
+        spider,
+        J,
+        options=options.newton,
+        executor=executor,
+        progress=lambda f: report("variations", 0.99 * f),
     )
-    pv = principal_variations(energy, spider, J, options=options.newton, executor=executor)
     seconds["variations"] = time.perf_counter() - t0
 
     # 4. prolongation
@@ -324,7 +324,7 @@ def build_model(
         "history": [[int(k), float(v), float(r)] for k, v, r in spider.history],
         "tolerance": options.newton.tol,
         "compactness": [float(c) for c in spec.compactness[:J]],
-        "approximate_reflections": pv.approximate,
+        "approximate_reflections": pv.approximate.as_dict(),
         "decimation": {
             "target": None if target is None else int(target),
             "reached": bool(decimation.reached),

@@ -170,19 +170,34 @@ def discrete_exp(energy: DeformationEnergy, a, v, K: int = 4) -> np.ndarray:
 
 
 def variational_reflection(
-    energy: DeformationEnergy, mean, p, options: NewtonOptions = NewtonOptions()
+    energy: DeformationEnergy,
+    mean,
+    p,
+    options: NewtonOptions = NewtonOptions(),
+    unbounded_below: float = 10.0,
 ) -> np.ndarray:
     """argmin_q 2 W[mean, q] - W[p, q], from the mean: an approximate reflection of p at mean.
 
     For W[x, q] = |x - q|^2 the objective is |q - (2 mean - p)|^2 + const, so this is exact in the
     Euclidean limit and second-order accurate for p near the mean; it needs no 3-geodesic
     through the mean to exist, which is where it serves (`principal_variations` falls back to it
-    where shooting fails and reports it). Raises SolverError when Newton does not converge."""
+    where shooting fails and reports it). Raises SolverError when Newton does not converge, or as
+    soon as the objective falls below `unbounded_below` times its Euclidean minimum -2 W[p, mean]
+    (far from p the objective is unbounded below; the guard spares Newton's whole cap there)."""
     mean = np.asarray(mean, dtype=np.float64)
     p = np.asarray(p, dtype=np.float64)
     objective = ElasticAverageObjective(energy, undeformed=[(2.0, mean), (-1.0, p)], signed=True)
+    floor = -2.0 * unbounded_below * energy.energy(p, mean)
+
+    def running_off(report):
+        if report.energy < floor:
+            raise SolverError(
+                f"objective {report.energy:.3e} fell below {floor:.3e} after {report.iterations} "
+                "Newton steps (unbounded below)"
+            )
+
     try:
-        return minimize_single_shape(energy, objective, mean, options)[0]
+        return minimize_single_shape(energy, objective, mean, options, callback=running_off)[0]
     except SolverError as exc:
         raise SolverError(f"variational reflection at the mean did not converge: {exc}") from exc
 

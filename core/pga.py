@@ -18,6 +18,7 @@ the model's stats carry it. A variation p_j that cannot be reflected is an error
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from functools import partial
 
@@ -76,6 +77,24 @@ def spectrum(G: np.ndarray) -> Spectrum:
     return Spectrum(np.clip(values, 0.0, None), vectors * np.where(signs == 0, 1.0, signs))
 
 
+@dataclass(frozen=True)
+class ApproximateReflections:
+    """Where eq. 14 was approximated (`principal_variations`); all empty when nothing was."""
+
+    #: arm nodes (0-based) reflected variationally, and arm nodes dropped from the modes
+    variational: tuple[int, ...] = ()
+    dropped: tuple[int, ...] = ()
+    #: principal variations j (1-based) whose reflection p_-j is the variational one
+    variations: tuple[int, ...] = ()
+    #: the largest fraction of a mode's weight |w_j| that the dropped arm nodes carried
+    dropped_weight: float = 0.0
+    #: the solvers' messages
+    reasons: tuple[str, ...] = ()
+
+    def as_dict(self) -> dict:
+        return {k: list(v) if isinstance(v, tuple) else v for k, v in self.__dict__.items()}
+
+
 @dataclass
 class PrincipalVariations:
     """p_j (J, M, 3) and their reflections p_-j (J, M, 3) at the mean, for the first J modes."""
@@ -83,20 +102,7 @@ class PrincipalVariations:
     variations: np.ndarray
     reflections: np.ndarray
     spectrum: Spectrum
-    #: where eq. 14 is approximated: arm nodes reflected variationally ("variational") or
-    #: dropped ("dropped"), variations j (1-based) reflected variationally ("variations"), the
-    #: largest fraction of a mode's weight dropped ("dropped_weight") and the solvers' messages
-    approximate: dict = field(default_factory=lambda: _approximate([], [], [], 0.0, []))
-
-
-def _approximate(variational, dropped, variations, dropped_weight, reasons) -> dict:
-    return {
-        "variational": variational,
-        "dropped": dropped,
-        "variations": variations,
-        "dropped_weight": dropped_weight,
-        "reasons": reasons,
-    }
+    approximate: ApproximateReflections = field(default_factory=ApproximateReflections)
 
 
 def _reflection(energy, mean, options, p):
@@ -134,8 +140,12 @@ def principal_variations(
     options: NewtonOptions = NewtonOptions(),
     executor: Executor | None = None,
     relative_floor: float = 1e-10,
+    progress: Callable[[float], None] | None = None,
 ) -> PrincipalVariations:
     """The first J principal variations (eq. 14) and their reflections; 1 <= J <= n - 1.
+
+    `progress(fraction)` is called as the executor's tasks finish (an exception from it stops
+    the work).
 
     Raises ParameterError when J is out of range or the data has no variation there: the J-th
     eigenvalue below `relative_floor` times the largest, or below 1e-12 times the energy of a unit
@@ -156,35 +166,42 @@ def principal_variations(
             "motions?)"
         )
     executor = executor or LocalExecutor()
+
+    # three maps (reflections of arm nodes, variations, their reflections): a third each
+    def stage(k):
+        return None if progress is None else lambda d, t: progress((k + d / max(t, 1)) / 3)
+
     mean, near = spider.mean, spider.arms[:, -2]
     needs_reflection = sorted(
         {i for j in range(J) for i in np.flatnonzero(spec.eigenvectors[:, j] < 0)}
     )
     task = partial(_reflection, energy, mean, options)
-    arm_results = executor.map(task, [near[i] for i in needs_reflection])
+    arm_results = executor.map(task, [near[i] for i in needs_reflection], progress=stage(0))
     reflected = {i: x for i, (x, _) in zip(needs_reflection, arm_results, strict=True)}
     variations = np.stack(
         executor.map(
             partial(_variation, energy, mean, near, reflected, options),
             [spec.eigenvectors[:, j] for j in range(J)],
+            progress=stage(1),
         )
     )
-    results = executor.map(task, list(variations))
+    results = executor.map(task, list(variations), progress=stage(2))
     failed = [j + 1 for j, (x, _) in enumerate(results) if x is None]
     if failed:
         why = next(why for x, why in results if x is None)
         raise SolverError(f"principal variation(s) {failed} cannot be reflected at the mean: {why}")
     reflections = np.stack([x for x, _ in results])
     arms = list(zip(needs_reflection, arm_results, strict=True))
-    dropped = [int(i) for i, (x, _) in arms if x is None]
-    W = np.abs(spec.eigenvectors[:, :J]) * (spec.eigenvectors[:, :J] < 0)
-    approximate = _approximate(
-        [int(i) for i, (x, why) in arms if why and x is not None],
-        dropped,
-        [j + 1 for j, (_, why) in enumerate(results) if why],
-        float((W[dropped].sum(axis=0) / np.abs(spec.eigenvectors[:, :J]).sum(axis=0)).max())
+    dropped = tuple(int(i) for i, (x, _) in arms if x is None)
+    weights = np.abs(spec.eigenvectors[:, :J])
+    negative = weights * (spec.eigenvectors[:, :J] < 0)
+    approximate = ApproximateReflections(
+        variational=tuple(int(i) for i, (x, why) in arms if why and x is not None),
+        dropped=dropped,
+        variations=tuple(j + 1 for j, (_, why) in enumerate(results) if why),
+        dropped_weight=float((negative[list(dropped)].sum(axis=0) / weights.sum(axis=0)).max())
         if dropped
         else 0.0,
-        [why for _, why in arm_results + results if why],
+        reasons=tuple(why for _, why in arm_results + results if why),
     )
     return PrincipalVariations(variations, reflections, spec, approximate)

@@ -92,11 +92,12 @@ def test_failed_reflections_fall_back_to_the_variational_one(tubes, spider4, mon
     from shellpga.core.errors import SolverError
 
     energy, _ = tubes
-    exact = principal_variations(energy, spider4, 2)
-    assert exact.approximate["variational"] == exact.approximate["dropped"] == []
-    assert exact.approximate["variations"] == [] and exact.approximate["dropped_weight"] == 0.0
+    fractions = []
+    exact = principal_variations(energy, spider4, 2, progress=fractions.append)
+    assert exact.approximate == pga.ApproximateReflections()
+    assert fractions == sorted(fractions) and fractions[-1] == pytest.approx(1.0)
     vectors = exact.spectrum.eigenvectors[:, :2]
-    negative = sorted({int(i) for i in np.flatnonzero((vectors < 0).any(axis=1))})
+    negative = tuple(int(i) for i in np.flatnonzero((vectors < 0).any(axis=1)))
     size = np.abs(spider4.arms[:, 0] - spider4.mean).max()
 
     def fails(*args, **kwargs):
@@ -104,9 +105,9 @@ def test_failed_reflections_fall_back_to_the_variational_one(tubes, spider4, mon
 
     monkeypatch.setattr(pga, "reflect", fails)
     approx = principal_variations(energy, spider4, 2)
-    assert approx.approximate["variational"] == negative and approx.approximate["dropped"] == []
-    assert approx.approximate["variations"] == [1, 2]
-    assert all("simulated" in r for r in approx.approximate["reasons"])
+    assert approx.approximate.variational == negative and approx.approximate.dropped == ()
+    assert approx.approximate.variations == (1, 2)
+    assert all("simulated" in r for r in approx.approximate.reasons)
     for name in ("variations", "reflections"):
         a, b = getattr(approx, name), getattr(exact, name)
         assert np.all(np.isfinite(a)) and np.abs(a - b).max() < 0.1 * size
@@ -115,19 +116,17 @@ def test_failed_reflections_fall_back_to_the_variational_one(tubes, spider4, mon
     near = [spider4.arms[i, -2] for i in range(spider4.arms.shape[0])]
     real_variational = pga.variational_reflection
 
-    def fails_on_arm_nodes(energy, mean, p, options=None):
+    def fails_on_arm_nodes(energy, mean, p, options=None, **kwargs):
         if any(np.array_equal(p, a) for a in near):
             raise SolverError("unbounded (simulated)")
-        return real_variational(energy, mean, p, options)
+        return real_variational(energy, mean, p, options, **kwargs)
 
     monkeypatch.setattr(pga, "variational_reflection", fails_on_arm_nodes)
     dropped = principal_variations(energy, spider4, 2)
-    assert dropped.approximate["dropped"] == negative and dropped.approximate["variational"] == []
-    expected = max(
-        vectors[negative, j].clip(max=0).__abs__().sum() / np.abs(vectors[:, j]).sum()
-        for j in range(2)
-    )
-    assert dropped.approximate["dropped_weight"] == pytest.approx(expected)
+    assert dropped.approximate.dropped == negative and dropped.approximate.variational == ()
+    negative_weight = np.abs(np.minimum(vectors[list(negative)], 0.0)).sum(axis=0)
+    expected = (negative_weight / np.abs(vectors).sum(axis=0)).max()
+    assert dropped.approximate.dropped_weight == pytest.approx(expected)
     assert np.all(np.isfinite(dropped.variations)) and np.all(np.isfinite(dropped.reflections))
 
     monkeypatch.setattr(pga, "variational_reflection", fails)

@@ -208,6 +208,16 @@ def test_variational_reflection_is_second_order_close_to_the_reflection():
     assert errors[1] / errors[0] < 0.4, errors
 
 
+def test_variational_reflection_stops_when_running_off_below():
+    """The objective 2 W[m, q] - W[p, q] starts at -W[p, m] (q = m); a floor above its first
+    Newton iterate's value stops the solve at once with a clear error, not after Newton's cap."""
+    from shellpga.core.geodesic import variational_reflection
+
+    energy, shapes = tube_family((0.0, 0.0), (0.4, 0.1))
+    with pytest.raises(SolverError, match=r"after [12] Newton steps \(unbounded below\)"):
+        variational_reflection(energy, shapes[0], shapes[1], unbounded_below=0.5)
+
+
 def test_exp_inverts_log(tubes):
     energy, a, b = tubes
     v = discrete_log(energy, a, b, K=4, options=NewtonOptions(tol=1e-11))
