@@ -181,6 +181,9 @@ def main():
                 "energy": s["energy"],
                 "compactness_J": s["compactness"][-1],
                 "peak_memory_mb": s["peak_memory_mb"],
+                "approximate_reflections": {
+                    k: v for k, v in s["approximate_reflections"].items() if k != "reasons"
+                },
                 "load_before": load_before,
                 "load_after": os.getloadavg()[0],
             }
@@ -190,7 +193,8 @@ def main():
             json.dumps(row)
             if args.json
             else " ".join(
-                f"{k}={v:.4g}" if isinstance(v, float) else f"{k}={v}" for k, v in row.items()
+                f"{k}={v:.4g}" if isinstance(v, float) else f"{k}={v}".replace(" ", "")
+                for k, v in row.items()
             ),
             flush=True,
         )

@@ -150,17 +150,18 @@ def _bend_grid(x):
     return d
 
 
-def folded_grid(angle_degrees, n=7, noise=0.0, seed=0):
-    """n x n grid on the unit square (n odd), its half x > 0.5 turned about the line x = 0.5 by
+def folded_grid(angle_degrees, n=6, noise=0.0, seed=0):
+    """n x n grid on the unit square, its part x > 0.4 turned about the grid line x = 0.4 by
     `angle_degrees`: the hinges on that line get a dihedral angle of about +-angle (near +-180,
-    the sheet folds flat onto itself, and past 180 through itself)."""
+    the sheet folds flat onto itself, and past 180 through itself). n = 6: the sizes of
+    `open_mesh`, so the two cases share compiled kernels."""
     rng = np.random.default_rng(seed)
     x, y = np.meshgrid(np.linspace(0.0, 1.0, n), np.linspace(0.0, 1.0, n), indexing="ij")
     v = np.stack([x.ravel(), y.ravel(), np.zeros(n * n)], axis=1)
     a = np.radians(angle_degrees)
-    right = v[:, 0] > 0.5 + 1e-9
-    u = v[right, 0] - 0.5
-    v[right, 0] = 0.5 + u * np.cos(a)
+    right = v[:, 0] > 0.4 + 1e-9
+    u = v[right, 0] - 0.4
+    v[right, 0] = 0.4 + u * np.cos(a)
     v[right, 2] = u * np.sin(a)
     return v + rng.normal(scale=noise, size=v.shape), Topology.from_faces(grid_faces(n), n * n)
 
