@@ -187,10 +187,10 @@ def variational_reflection(
     mean = np.asarray(mean, dtype=np.float64)
     p = np.asarray(p, dtype=np.float64)
     objective = ElasticAverageObjective(energy, undeformed=[(2.0, mean), (-1.0, p)], signed=True)
-    floor = -2.0 * unbounded_below * energy.energy(p, mean)
+    floor = -2.0 * unbounded_below * max(energy.energy(p, mean), 0.0)
 
     def running_off(report):
-        if report.energy < floor:
+        if floor < 0.0 and report.energy < floor:  # p == mean: W is round-off, no guard
             raise SolverError(
                 f"objective {report.energy:.3e} fell below {floor:.3e} after {report.iterations} "
                 "Newton steps (unbounded below)"
