@@ -149,3 +149,69 @@ def tube_space(tube_model):
     from shellpga.core import ModelSpace
 
     return ModelSpace(tube_model)
+
+
+# --- parallel runs --------------------------------------------------------------------------------
+
+#: Service test files sharing the session server and its model (service_tests/conftest.py): they
+#: run together on one worker; the other service files start servers of their own.
+_SESSION_SERVER_FILES = frozenset(
+    {
+        "test_service_datasets.py",
+        "test_service_fits.py",
+        "test_service_health.py",
+        "test_service_jobs.py",
+        "test_service_models.py",
+        "test_service_projection.py",
+        "test_service_restart.py",
+    }
+)
+#: Cheap shared fixtures a slow case may use and still run as a unit of its own.
+_CHEAP_SHARED_FIXTURES = frozenset({"shared_data", "data_path", "closed_mesh", "open_mesh"})
+
+
+def _shares_costly_fixtures(item) -> bool:
+    defs = getattr(getattr(item, "_fixtureinfo", None), "name2fixturedefs", None)
+    if defs is None:
+        return True
+    return any(
+        fixtures[-1].scope != "function" and name not in _CHEAP_SHARED_FIXTURES
+        for name, fixtures in defs.items()
+    )
+
+
+def _work_unit(item) -> tuple[str, bool]:
+    """(xdist group, whether it is a slow case of its own)."""
+    path = Path(str(item.fspath))
+    package = path.parent.name
+    if package == "client_tests":
+        return package, False
+    if package == "service_tests":
+        return ("service_session" if path.name in _SESSION_SERVER_FILES else path.stem), False
+    if item.get_closest_marker("slow") is not None and not _shares_costly_fixtures(item):
+        return item.nodeid, True
+    return path.stem, False
+
+
+def pytest_collection_modifyitems(config, items):
+    """Work units of pytest-xdist's `--dist loadgroup` (scripts/test.sh): a test file is one unit,
+    so its module fixtures (and the JAX kernels they compile) are built once; the client tests
+    and the service tests on the session server are one unit each; a slow case that shares no
+    costly fixture is a unit of its own and is moved forward, so that long units start first
+    and the two workers finish together. Without xdist the marks are inert and the order is
+    kept."""
+    parallel = getattr(config.option, "numprocesses", None) not in (None, 0)
+    slow_units = []
+    for item in items:
+        group, alone = _work_unit(item)
+        item.add_marker(pytest.mark.xdist_group(group))
+        if alone:
+            slow_units.append(item)
+    if parallel and slow_units:
+        in_package = [Path(str(it.fspath)).parent.name != "tests" for it in items]
+        moved = {id(it) for it in slow_units}
+        packaged = [it for it, p in zip(items, in_package, strict=True) if p]
+        rest = [
+            it for it, p in zip(items, in_package, strict=True) if not p and id(it) not in moved
+        ]
+        items[:] = packaged + slow_units + rest

@@ -10,7 +10,7 @@ import sys
 
 import numpy as np
 import pytest
-from conftest import require_data, tube_family
+from conftest import MODEL_TUBES, require_data, tube_family
 from shellpga.core import load_mesh, save_mesh
 from shellpga.core.demo_shapes import tube_faces, tube_vertices
 
@@ -107,10 +107,12 @@ def test_demo_runs(tmp_path):
 
 @pytest.fixture(scope="module")
 def tube_folder(tmp_path_factory):
-    """Four tubes of `TUBE_SIZE` as files in one folder (names sort naturally: tube2 < tube10)."""
+    """The five `MODEL_TUBES` as files in one folder (names sort naturally: tube3 < tube10); the
+    tube model's sizes, so the CLI finds its kernels in the compilation cache."""
     d = tmp_path_factory.mktemp("tube_set")
-    energy, shapes = tube_family((0.0, 0.0), (1.0, 0.4), (0.5, -0.3), (1.4, -0.2))
-    for i, name in enumerate(("tube1.ply", "tube2.obj", "tube10.ply", "tube11.off")):
+    energy, shapes = tube_family(*MODEL_TUBES)
+    names = ("tube1.ply", "tube2.obj", "tube3.ply", "tube10.ply", "tube11.off")
+    for i, name in enumerate(names):
         save_mesh(d / name, shapes[i], energy.topology.faces)
     return d, energy, shapes
 
@@ -130,7 +132,7 @@ def test_build_json_summary(built_model, tube_folder):
     for key in ("n", "vertices", "coarse_vertices", "K", "J", "eigenvalues", "seconds", "energy"):
         assert key in out, key
     assert (out["n"], out["vertices"], out["coarse_vertices"], out["K"], out["J"]) == (
-        4,
+        5,
         192,
         120,
         2,
@@ -197,7 +199,7 @@ def test_mean_energy_is_the_spider_functional(tube_folder, tmp_path):
     d, energy, shapes = tube_folder
     out = json.loads(run_cli("mean", d, "--K", 1, "-o", tmp_path / "m.ply", "--json").stdout)
     mean = load_mesh(tmp_path / "m.ply").vertices
-    assert (out["n"], out["vertices"], out["coarse_vertices"], out["K"]) == (4, 192, 192, 1)
+    assert (out["n"], out["vertices"], out["coarse_vertices"], out["K"]) == (5, 192, 192, 1)
     # K = 1: sum_i W[s_i, mean], unit weights
     assert out["energy"] == pytest.approx(sum(energy.energy(s, mean) for s in shapes), rel=1e-10)
     proc = run_cli("mean", d / "tube1.ply", check=False)

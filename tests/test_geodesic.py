@@ -256,6 +256,7 @@ def _cactus(*ids):
     return ShellEnergy(topology), shapes
 
 
+@pytest.mark.slow
 def test_defsphere_geodesic():
     root = require_data("goast/sphere")
     shapes, topology = load_mesh_set([root / "defSphere0.ply", root / "defSphere3.ply"])

@@ -18,7 +18,16 @@ import pytest
 from websockets.exceptions import ConnectionClosed, InvalidStatus
 from websockets.sync.client import connect
 
-from .helpers import GRID, TUBES, assert_problem, mesh_bytes, tube_files, tube_shapes, wait_job
+from .helpers import (
+    BUILD,
+    GRID,
+    TUBES,
+    assert_problem,
+    mesh_bytes,
+    tube_files,
+    tube_shapes,
+    wait_job,
+)
 
 #: A pose the model has not seen (tests/conftest.py's HELD_OUT_TUBE).
 HELD_OUT_TUBE = (0.8, 0.1)
@@ -253,10 +262,10 @@ def test_concurrent_streams_and_projections_during_a_build(server, client, built
     from shellpga.core import FitOptions, Fitter, MarkerLayout, project
 
     mid = built["model_id"]
-    ds = client.post("/v1/datasets", files=tube_files(TUBES[:3]), data={"name": "busy"}).json()
-    job = client.post(
-        "/v1/models", json={"dataset_id": ds["id"], "K": 2, "J": 1, "coarse_vertices": 120}
-    ).json()["job_id"]
+    # the session model's tubes and sizes: the build compiles nothing new, the test's time is
+    # the concurrency it checks
+    ds = client.post("/v1/datasets", files=tube_files(), data={"name": "busy"}).json()
+    job = client.post("/v1/models", json={"dataset_id": ds["id"], **BUILD}).json()["job_id"]
     wait_job(client, job, states={"running"}, timeout=60)
 
     plans = [
