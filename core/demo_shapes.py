@@ -7,6 +7,10 @@ from __future__ import annotations
 
 import numpy as np
 
+#: (n_around, n_along) of every demo tube (192 vertices): the CLI demo and the server's demo model
+#: share one mesh size, so a machine compiles its kernels once.
+DEMO_GRID = (12, 16)
+
 
 def tube_faces(n_around: int, n_along: int) -> np.ndarray:
     """Faces of an open tube grid, (2 n_around (n_along - 1), 3), consistently oriented outwards."""
@@ -46,7 +50,9 @@ def tube_vertices(
     return (centre[:, None, :] + radius * ring).reshape(-1, 3)
 
 
-def demo_tubes(n: int = 8, n_around: int = 16, n_along: int = 24, seed: int = 0):
+def demo_tubes(
+    n: int = 8, n_around: int = DEMO_GRID[0], n_along: int = DEMO_GRID[1], seed: int = 0
+):
     """n tubes with bends in [0, pi/2] and twists in [-pi/4, pi/4]: ((n, M, 3), faces)."""
     rng = np.random.default_rng(seed)
     bends = np.linspace(0.0, np.pi / 2, n)

@@ -193,25 +193,22 @@ def _work_unit(item) -> tuple[str, bool]:
     return path.stem, False
 
 
+#: Work units that start first (the longest; the slow cases of their own come next).
+_FIRST_UNITS = ("service_session", "client_tests")
+
+
 def pytest_collection_modifyitems(config, items):
     """Work units of pytest-xdist's `--dist loadgroup` (scripts/test.sh): a test file is one unit,
     so its module fixtures (and the JAX kernels they compile) are built once; the client tests
     and the service tests on the session server are one unit each; a slow case that shares no
-    costly fixture is a unit of its own and is moved forward, so that long units start first
-    and the two workers finish together. Without xdist the marks are inert and the order is
-    kept."""
-    parallel = getattr(config.option, "numprocesses", None) not in (None, 0)
-    slow_units = []
+    costly fixture is a unit of its own. Under xdist the long units are put first (with
+    `--no-loadscope-reorder` the workers take units in this order), so that the two workers
+    finish together; without xdist the marks are inert and the order is kept."""
+    rank = {}
     for item in items:
         group, alone = _work_unit(item)
         item.add_marker(pytest.mark.xdist_group(group))
-        if alone:
-            slow_units.append(item)
-    if parallel and slow_units:
-        in_package = [Path(str(it.fspath)).parent.name != "tests" for it in items]
-        moved = {id(it) for it in slow_units}
-        packaged = [it for it, p in zip(items, in_package, strict=True) if p]
-        rest = [
-            it for it, p in zip(items, in_package, strict=True) if not p and id(it) not in moved
-        ]
-        items[:] = packaged + slow_units + rest
+        first = _FIRST_UNITS.index(group) if group in _FIRST_UNITS else len(_FIRST_UNITS)
+        rank[id(item)] = first + (1 if alone else 2) * (first == len(_FIRST_UNITS))
+    if getattr(config.option, "numprocesses", None) not in (None, 0):
+        items.sort(key=lambda it: rank[id(it)])  # stable: file order within a rank
