@@ -193,22 +193,29 @@ def _work_unit(item) -> tuple[str, bool]:
     return path.stem, False
 
 
-#: Work units that start first (the longest; the slow cases of their own come next).
-_FIRST_UNITS = ("service_session", "client_tests")
+def _rank(group: str, alone: bool) -> int:
+    """Where a work unit goes in the queue: the session-server service tests (the longest unit),
+    the slow cases of their own, the client tests (their server then finds the tube model's
+    kernels compiled by the session server), then files in their order."""
+    if group == "service_session":
+        return 0
+    if alone:
+        return 1
+    return 2 if group == "client_tests" else 3
 
 
 def pytest_collection_modifyitems(config, items):
     """Work units of pytest-xdist's `--dist loadgroup` (scripts/test.sh): a test file is one unit,
     so its module fixtures (and the JAX kernels they compile) are built once; the client tests
     and the service tests on the session server are one unit each; a slow case that shares no
-    costly fixture is a unit of its own. Under xdist the long units are put first (with
-    `--no-loadscope-reorder` the workers take units in this order), so that the two workers
-    finish together; without xdist the marks are inert and the order is kept."""
+    costly fixture is a unit of its own. In an xdist worker the units are ordered by `_rank`
+    (with `--no-loadscope-reorder` the controller hands them out in that order), so that the
+    long ones start first and the two workers finish together; without xdist the marks are
+    inert and the order is kept."""
     rank = {}
     for item in items:
         group, alone = _work_unit(item)
         item.add_marker(pytest.mark.xdist_group(group))
-        first = _FIRST_UNITS.index(group) if group in _FIRST_UNITS else len(_FIRST_UNITS)
-        rank[id(item)] = first + (1 if alone else 2) * (first == len(_FIRST_UNITS))
-    if getattr(config.option, "numprocesses", None) not in (None, 0):
+        rank[id(item)] = _rank(group, alone)
+    if hasattr(config, "workerinput"):
         items.sort(key=lambda it: rank[id(it)])  # stable: file order within a rank

@@ -10,10 +10,11 @@ Every cycle uses a freshly perturbed grid mesh of a new size, so every kernel is
 compiled again (the persistent compilation cache is switched off in the child), then run a few
 times. Knobs (environment): SHELLPGA_STRESS_CYCLES (default 12: about 70 s, the suite's budget
 is 20 minutes; raise it to watch longer), SHELLPGA_STRESS_CYCLE_TIMEOUT
-(seconds per cycle, default 60), SHELLPGA_STRESS_BUDGET (seconds for the child, default 120: on a
+(seconds per cycle, default 60), SHELLPGA_STRESS_BUDGET (seconds for the child, default 150: on a
 slow machine it stops starting new cycles when that is spent, and the test needs at least
-SHELLPGA_STRESS_MIN_CYCLES, default 5, to pass). The whole test is bounded by budget + one cycle
-timeout (3 minutes by default).
+SHELLPGA_STRESS_MIN_CYCLES, default 3, to pass; beside the other test worker on two cores a
+cycle took 20-35 s). The whole test is bounded by budget + one cycle timeout (3.5 minutes by
+default).
 """
 
 from __future__ import annotations
@@ -32,8 +33,8 @@ import pytest
 
 CYCLES = int(os.environ.get("SHELLPGA_STRESS_CYCLES", "12"))
 CYCLE_TIMEOUT = float(os.environ.get("SHELLPGA_STRESS_CYCLE_TIMEOUT", "60"))
-BUDGET = float(os.environ.get("SHELLPGA_STRESS_BUDGET", "120"))
-MIN_CYCLES = min(CYCLES, int(os.environ.get("SHELLPGA_STRESS_MIN_CYCLES", "5")))
+BUDGET = float(os.environ.get("SHELLPGA_STRESS_BUDGET", "150"))
+MIN_CYCLES = min(CYCLES, int(os.environ.get("SHELLPGA_STRESS_MIN_CYCLES", "3")))
 IMPORT_TIMEOUT = 120.0
 RUNS_PER_KERNEL = 3
 
