@@ -10,6 +10,8 @@ import numpy as np
 #: (n_around, n_along) of every demo tube (192 vertices): the CLI demo and the server's demo model
 #: share one mesh size, so a machine compiles its kernels once.
 DEMO_GRID = (12, 16)
+#: (bend, twist) of the server's demo model's five tubes (and of the tests' tube model).
+DEMO_TUBES = ((0.0, 0.0), (1.0, 0.4), (0.5, -0.3), (1.4, -0.2), (0.3, 0.6))
 
 
 def tube_faces(n_around: int, n_along: int) -> np.ndarray:

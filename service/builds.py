@@ -29,7 +29,7 @@ import time
 import numpy as np
 from shellpga.api.schemas import BuildRequest, JobState
 from shellpga.core import BuildOptions, NewtonOptions, build_model
-from shellpga.core.demo_shapes import DEMO_GRID, tube_faces, tube_vertices
+from shellpga.core.demo_shapes import DEMO_GRID, DEMO_TUBES, tube_faces, tube_vertices
 from shellpga.core.errors import MeshError, ParameterError
 from sqlalchemy import select
 
@@ -43,8 +43,6 @@ log = logging.getLogger("shellpga.service")
 KIND = "build"
 
 DEMO_NAME = "demo-tubes"
-#: (bend, twist) of the demo tubes, on the demo tube grid (`DEMO_GRID`, 192 vertices).
-DEMO_TUBES = ((0.0, 0.0), (1.0, 0.4), (0.5, -0.3), (1.4, -0.2), (0.3, 0.6))
 DEMO_BUILD = {"K": 2, "J": 2, "coarse_vertices": 120}
 
 

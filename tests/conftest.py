@@ -16,6 +16,7 @@ from pathlib import Path  # noqa: E402
 import numpy as np  # noqa: E402
 import pytest  # noqa: E402
 import trimesh  # noqa: E402
+from shellpga.core.demo_shapes import DEMO_GRID, DEMO_TUBES  # noqa: E402
 from shellpga.core.topology import Topology  # noqa: E402
 
 #: ../shared/data, relative to the repository root (tests/ -> repository -> its parent).
@@ -103,8 +104,9 @@ def open_mesh():
 
 # --- generated tubes ------------------------------------------------------------------------------
 
-#: One tube resolution for every test that uses tubes: they then share compiled JAX kernels.
-TUBE_SIZE = (12, 16)
+#: One tube resolution for every test that uses tubes, the demo's: they share compiled JAX kernels
+#: (with the servers and CLI runs of the tests too).
+TUBE_SIZE = DEMO_GRID
 
 
 def tube_family(*bends_twists):
@@ -119,8 +121,9 @@ def tube_family(*bends_twists):
 
 # --- one small built model, shared by the tests of everything that uses a model -----------------
 
-#: The training tubes (bend, twist) of `tube_model`; `HELD_OUT_TUBE` is a pose it has not seen.
-MODEL_TUBES = ((0.0, 0.0), (1.0, 0.4), (0.5, -0.3), (1.4, -0.2), (0.3, 0.6))
+#: The training tubes (bend, twist) of `tube_model` (the demo model's); `HELD_OUT_TUBE` is a pose
+#: it has not seen.
+MODEL_TUBES = DEMO_TUBES
 HELD_OUT_TUBE = (0.8, 0.1)
 MODEL_COARSE = 120
 
@@ -153,19 +156,6 @@ def tube_space(tube_model):
 
 # --- parallel runs --------------------------------------------------------------------------------
 
-#: Service test files sharing the session server and its model (service_tests/conftest.py): they
-#: run together on one worker; the other service files start servers of their own.
-_SESSION_SERVER_FILES = frozenset(
-    {
-        "test_service_datasets.py",
-        "test_service_fits.py",
-        "test_service_health.py",
-        "test_service_jobs.py",
-        "test_service_models.py",
-        "test_service_projection.py",
-        "test_service_restart.py",
-    }
-)
 #: Cheap shared fixtures a slow case may use and still run as a unit of its own.
 _CHEAP_SHARED_FIXTURES = frozenset({"shared_data", "data_path", "closed_mesh", "open_mesh"})
 
@@ -180,14 +170,27 @@ def _shares_costly_fixtures(item) -> bool:
     )
 
 
-def _work_unit(item) -> tuple[str, bool]:
-    """(xdist group, whether it is a slow case of its own)."""
+def _uses_session_server(item) -> bool:
+    """Whether the test uses a session fixture of service_tests/conftest.py other than the server
+    factory: the session server, its dataset or its model (those tests run on one worker)."""
+    defs = getattr(getattr(item, "_fixtureinfo", None), "name2fixturedefs", {})
+    return any(
+        fixtures[-1].scope == "session"
+        and fixtures[-1].baseid.endswith("service_tests")
+        and name != "make_server"
+        for name, fixtures in defs.items()
+    )
+
+
+def _work_unit(item, session_files: set[Path]) -> tuple[str, bool]:
+    """(xdist group, whether it is a slow case of its own); `session_files`: the service test
+    files with a test on the session server."""
     path = Path(str(item.fspath))
     package = path.parent.name
     if package == "client_tests":
         return package, False
     if package == "service_tests":
-        return ("service_session" if path.name in _SESSION_SERVER_FILES else path.stem), False
+        return ("service_session" if path in session_files else path.stem), False
     if item.get_closest_marker("slow") is not None and not _shares_costly_fixtures(item):
         return item.nodeid, True
     return path.stem, False
@@ -212,9 +215,10 @@ def pytest_collection_modifyitems(config, items):
     (with `--no-loadscope-reorder` the controller hands them out in that order), so that the
     long ones start first and the two workers finish together; without xdist the marks are
     inert and the order is kept."""
+    session_files = {Path(str(it.fspath)) for it in items if _uses_session_server(it)}
     rank = {}
     for item in items:
-        group, alone = _work_unit(item)
+        group, alone = _work_unit(item, session_files)
         item.add_marker(pytest.mark.xdist_group(group))
         rank[id(item)] = _rank(group, alone)
     if hasattr(config, "workerinput"):

@@ -24,16 +24,17 @@ from pathlib import Path
 
 import httpx
 import numpy as np
+from shellpga.core.demo_shapes import DEMO_GRID, DEMO_TUBES
+from shellpga.service.builds import DEMO_BUILD
 
 REPO = Path(__file__).resolve().parents[2]
 
 #: The body limit of the session server (small, so an oversized upload is cheap to send).
 UPLOAD_LIMIT = 2_000_000
 
-#: The five training tubes of the session model (the `MODEL_TUBES` of tests/conftest.py).
-TUBES = ((0.0, 0.0), (1.0, 0.4), (0.5, -0.3), (1.4, -0.2), (0.3, 0.6))
-GRID = (12, 16)
-BUILD = {"K": 2, "J": 2, "coarse_vertices": 120}
+#: The session model: the demo model's tubes, grid and build parameters (tests/conftest.py's
+#: `tube_model` too), so every server of the tests compiles the same kernels.
+TUBES, GRID, BUILD = DEMO_TUBES, DEMO_GRID, dict(DEMO_BUILD)
 
 
 def tube_shapes(tubes=TUBES, grid=GRID):
