@@ -34,10 +34,12 @@ from shellpga.core import (  # noqa: E402
     MarkerLayout,
     ModelSpace,
     align_rigidly,
+    apply_rigid,
     build_model,
     load_mesh_set,
     load_model,
     project,
+    reconstruct,
     save_model,
 )
 
@@ -63,6 +65,23 @@ def main():
     p.add_argument("--frames", type=int, default=8)
     p.add_argument("--levels", default="coarse,full")
     p.add_argument("--no-cold", action="store_true", help="fit the warm stream only")
+    p.add_argument(
+        "--tracking",
+        type=float,
+        default=None,
+        metavar="RADIUS",
+        help="the warm stream tracks frames on the last exact frame's linearisation "
+        "(FitOptions.tracking, tracking_radius RADIUS)",
+    )
+    p.add_argument(
+        "--check-every",
+        type=int,
+        default=0,
+        metavar="N",
+        help="every N-th tracked frame: reconstruct its (alpha, rho) and report the distance "
+        "to the streamed (linearised) mesh",
+    )
+    p.add_argument("--no-projection", action="store_true", help="skip the projection timings")
     p.add_argument("--json", action="store_true")
     args = p.parse_args()
     shapes, topology = load_mesh_set([data_file(f"goast/cactus/cactus{i}.ply") for i in range(15)])
@@ -84,7 +103,7 @@ def main():
         )
 
     out = {"projection": [], "fitting": {}}
-    for i, s in enumerate(shapes):
+    for i, s in enumerate([] if args.no_projection else shapes):
         project(space, s)
         t0 = time.perf_counter()
         proj = project(space, s)
@@ -108,7 +127,10 @@ def main():
     frames = layout.positions(truth)
     for level in args.levels.split(","):
         opts = FitOptions(level=level)
-        stream, cold = Fitter(space, layout, opts), Fitter(space, layout, opts)
+        stream_opts = opts
+        if args.tracking is not None:
+            stream_opts = FitOptions(level=level, tracking=True, tracking_radius=args.tracking)
+        stream, cold = Fitter(space, layout, stream_opts), Fitter(space, layout, opts)
         stream.fit(frames[0])  # compile
         stream.reset()
         rows = []
@@ -122,6 +144,16 @@ def main():
             t0 = time.perf_counter()
             fw = stream.fit(x)
             tw = time.perf_counter() - t0
+            check = {}
+            tracked_so_far = sum(r.get("tracked", False) for r in rows) + fw.tracked
+            if fw.tracked and args.check_every and tracked_so_far % args.check_every == 0:
+                exact = apply_rigid(fw.rigid, reconstruct(space, fw.alpha, fw.rho, level="full"))
+                check = {
+                    "reconstruction_vs_stream": 100
+                    * float(np.mean(np.linalg.norm(exact - fw.mesh, axis=1)))
+                    / diagonal,
+                    "reconstruction_error": error(exact, truth[k]),
+                }
             rows.append(
                 {
                     "frame": k,
@@ -129,6 +161,8 @@ def main():
                     "warm_seconds": tw,
                     "cold_rounds": fc.rounds if fc else None,
                     "warm_rounds": fw.rounds,
+                    "tracked": fw.tracked,
+                    **check,
                     "cold_marker_rms": fc.marker_rms if fc else None,
                     "warm_marker_rms": fw.marker_rms,
                     "warm_error": error(fw.mesh, truth[k]),
@@ -141,7 +175,7 @@ def main():
         print(json.dumps(out))
         return
     proj = out["projection"]
-    secs = [r["seconds"] for r in proj]
+    secs = [r["seconds"] for r in proj] or [np.nan]
     print(
         f"projection: {np.median(secs):.2f} s median, {max(secs):.2f} s max over {len(proj)} poses; "
         f"error {np.mean([r['error'] for r in proj]):.3f} % (mean {np.mean([r['mean_error'] for r in proj]):.3f} %); "
@@ -159,6 +193,26 @@ def main():
             f"{np.mean([r['warm_error'] for r in rows]):.3f} % (mean {np.mean([r['mean_error'] for r in rows]):.3f} %), "
             f"marker rms {np.mean([r['warm_marker_rms'] for r in rows]):.2e}"
         )
+        tracked = [r for r in rows[1:] if r["tracked"]]
+        if args.tracking is not None:
+            exact = [r["warm_seconds"] for r in rows[1:] if not r["tracked"]]
+            checked = [r for r in tracked if "reconstruction_vs_stream" in r]
+            print(
+                f"tracking (radius {args.tracking}): {len(tracked)} of {len(rows) - 1} warm frames "
+                f"tracked, {1000 * np.median([r['warm_seconds'] for r in tracked] or [np.nan]):.1f} ms "
+                f"median (p90 {1000 * np.percentile([r['warm_seconds'] for r in tracked] or [np.nan], 90):.1f} ms); "
+                f"exact frames {np.median(exact or [np.nan]):.2f} s median; "
+                f"all warm frames {np.mean(warm):.3f} s mean"
+            )
+            if checked:
+                print(
+                    f"  reconstruct(alpha, rho) of {len(checked)} tracked frames: "
+                    f"{np.mean([r['reconstruction_vs_stream'] for r in checked]):.4f} % mean "
+                    f"(max {max(r['reconstruction_vs_stream'] for r in checked):.4f} %) from the "
+                    f"streamed mesh; error to the true frame "
+                    f"{np.mean([r['reconstruction_error'] for r in checked]):.3f} % "
+                    f"(streamed {np.mean([r['warm_error'] for r in checked]):.3f} %)"
+                )
 
 
 if __name__ == "__main__":

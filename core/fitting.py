@@ -16,7 +16,11 @@ local-frame detail, re-evaluated at the current s before every round:
 X_l(s) ~= (B P_lin s)_l + o_l. 'full': s lives on the input mesh (slower).
 
 A `Fitter` streams frames: each starts from the last frame's s and projection (warm start), which
-converges to the same fixed point as a cold start in fewer rounds.
+converges to the same fixed point as a cold start in fewer rounds. With `tracking`, a frame close
+to the last exactly fitted one is solved on that frame's linearised fixed point instead
+(`tracking.py`: a few small products, no energy Hessian); a frame whose coordinates would move by
+more than `tracking_radius` (l1, in units of the polyhedron's radius 1) from the reference, leave
+the polyhedron, or miss markers is fitted exactly and becomes the new reference.
 """
 
 from __future__ import annotations
@@ -29,12 +33,14 @@ import scipy.sparse as sp
 
 from .anchored_shape import AnchoredObjective, relax_anchored
 from .anderson import Anderson
-from .errors import MarkerError, MeshError, ParameterError, SequenceError
+from .errors import MarkerError, MeshError, ParameterError, SequenceError, SolverError
 from .model_space import ModelSpace, as_model_space
 from .newton import NewtonOptions
+from .polyhedron import alpha_from_coordinates
 from .projection import Projection, ProjectionOptions, apply_rigid, project, reconstruct
 from .rigid import rigid_alignment
 from .sequence import FittedSequence
+from .tracking import FrameLinearisation
 
 
 @dataclass(frozen=True)
@@ -43,6 +49,8 @@ class FitOptions:
     'coarse' or 'full'; max_rounds, tol: the alternation's cap and its stopping rule (a round
     moves s by less than tol times the mesh's bounding-box diagonal, RMS over vertices);
     acceleration: depth of the Anderson acceleration of the alternation (0: plain);
+    tracking, tracking_radius: solve warm frames on the last exact frame's linearisation while
+    their coordinates stay within tracking_radius (l1) of it (module docstring; coarse level);
     projection, newton: the inner solvers."""
 
     gamma: float = 1.0
@@ -50,6 +58,8 @@ class FitOptions:
     max_rounds: int = 12
     tol: float = 1e-4
     acceleration: int = 3
+    tracking: bool = False
+    tracking_radius: float = 0.05
     projection: ProjectionOptions = ProjectionOptions()
     newton: NewtonOptions = NewtonOptions(max_iter=200)
 
@@ -62,6 +72,10 @@ class FitOptions:
             raise ParameterError(f"max_rounds must be a positive integer, got {self.max_rounds}")
         if not (np.isfinite(self.tol) and self.tol > 0):
             raise ParameterError(f"tol must be a positive number, got {self.tol}")
+        if not (np.isfinite(self.tracking_radius) and self.tracking_radius > 0):
+            raise ParameterError(
+                f"tracking_radius must be a positive number, got {self.tracking_radius}"
+            )
         if int(self.acceleration) != self.acceleration or self.acceleration < 0:
             raise ParameterError(
                 f"acceleration must be a non-negative integer, got {self.acceleration}"
@@ -73,7 +87,8 @@ class FrameFit:
     """One fitted frame: alpha (2J), rho and rigid (4x4, model frame -> marker frame) name the
     reconstruction P[s]; mesh is that reconstruction at the input resolution, placed on the
     markers; marker_rms the RMS distance of its marker points to the markers; fit_rms the same
-    for the fitted s (at the level solved); fit_residual W[s, P[s]] there."""
+    for the fitted s (at the level solved); fit_residual W[s, P[s]] there. A tracked frame
+    (`tracked`, rounds 0) has no projection: its mesh is the linearised P (`tracking.py`)."""
 
     alpha: np.ndarray
     rho: float
@@ -85,7 +100,8 @@ class FrameFit:
     seconds: float
     shape: np.ndarray = field(repr=False)
     mesh: np.ndarray = field(repr=False)
-    projection: Projection = field(repr=False)
+    projection: Projection | None = field(repr=False)
+    tracked: bool = False
 
     def as_dict(self) -> dict:
         return {
@@ -96,6 +112,7 @@ class FrameFit:
             "fit_residual": self.fit_residual,
             "rounds": self.rounds,
             "seconds": self.seconds,
+            "tracked": self.tracked,
         }
 
 
@@ -140,6 +157,8 @@ class Fitter:
         space, m = self.space, self.space.model
         self.B_fine = marker_matrix(layout, space)
         self.L = self.B_fine.shape[0]
+        if options.tracking and options.level != "coarse":
+            raise ParameterError("tracking fits the coarse level; use level='coarse'")
         if options.level == "coarse" and space.is_multiresolution:
             self.B = (self.B_fine @ space.linear_prolongation).tocsr()
             self.energy, self.faces = space.coarse_energy, m.coarse_faces
@@ -158,7 +177,18 @@ class Fitter:
 
     def reset(self) -> None:
         """Forget the last frame: the next one starts cold."""
-        self._last: tuple[np.ndarray, Projection] | None = None
+        # (s, projection, whether the projection is P[s] or an earlier frame's)
+        self._last: tuple[np.ndarray, Projection, bool] | None = None
+        self._linear: FrameLinearisation | None = None
+
+    @property
+    def is_warm(self) -> bool:
+        """Whether the next frame starts from the last one."""
+        return self._last is not None
+
+    def continue_from(self, other: Fitter) -> None:
+        """Start the next frame from `other`'s last frame (same model and layout)."""
+        self._last, self._linear = other._last, other._linear
 
     def _fine(self, level_shape: np.ndarray) -> np.ndarray:
         return self.space.prolong(level_shape) if self._coarse else level_shape
@@ -177,6 +207,11 @@ class Fitter:
         def offsets(s):
             return B_fine @ self.space.prolong(s) - B @ s if self._coarse else 0.0
 
+        if opt.tracking and self._linear is not None and present.all():
+            frame = self._tracked(x, offsets, start)
+            if frame is not None:
+                return frame
+
         def relax(p, s):
             objective = AnchoredObjective(self.energy, p, opt.gamma, B, offsets(s), x)
             return relax_anchored(objective, s, options=opt.newton)[0], objective
@@ -187,8 +222,10 @@ class Fitter:
             s, objective = relax(p, p)  # the first round, P[s] = the mean
             proj = None
         else:
-            s, proj = self._last  # proj is P[s] already: the first round skips projecting s
-        mixer, s_plain, projected = Anderson(opt.acceleration), s, proj
+            # when proj is P[s] already, the first round skips projecting s
+            s, proj, current = self._last
+        mixer, s_plain = Anderson(opt.acceleration), s
+        projected = proj if self._last is not None and current else None
         for rounds in range(1, opt.max_rounds + 1):  # noqa: B007 (rounds is reported)
             try:
                 if projected is None:
@@ -208,7 +245,10 @@ class Fitter:
             s = mixer.step(s, s_plain)
         # report the shape that was projected, with its own data term
         objective = AnchoredObjective(self.energy, proj.aligned_mesh, opt.gamma, B, offsets(s), x)
-        self._last = (s, proj)
+        self._last = (s, proj, True)
+        self._linear = None
+        if opt.tracking and present.all():
+            self._linear = self._linearise(x, s, proj, offsets)
         fit_rms = float(np.sqrt(np.mean(np.sum(objective.misfit(s) ** 2, axis=1))))
         mesh = apply_rigid(proj.rigid, self._fine(proj.mesh))
         marker_rms = float(np.sqrt(np.mean(np.sum((B_fine @ mesh - x) ** 2, axis=1))))
@@ -224,6 +264,50 @@ class Fitter:
             shape=s,
             mesh=mesh,
             projection=proj,
+        )
+
+    def _linearise(self, x, s, proj, offsets) -> FrameLinearisation | None:
+        """The linearisation at an exact frame, or None where it does not apply (the projection
+        fell back to the mean, or ended on the boundary of C^J) or its solves fail."""
+        if proj.stats.get("fell_back_to_mean") or proj.path is None:
+            return None
+        if float(np.abs(proj.beta).sum()) >= 1.0 - 1e-9:
+            return None
+        try:
+            return FrameLinearisation(
+                self.space, self.energy, self.B, offsets, self.options.gamma, x, s, proj
+            )
+        except SolverError:
+            return None
+
+    def _tracked(self, x, offsets, start) -> FrameFit | None:
+        """The frame on the last exact frame's linearisation, or None if it leaves the trust
+        region (then the caller fits it exactly, from the tracked s)."""
+        linear = self._linear
+        t = linear.solve(x)
+        s_prev, proj_prev, _ = self._last
+        self._last = (t.shape, proj_prev, False)  # an exact fit of this frame starts here
+        if not (
+            float(np.abs(t.step).sum()) <= self.options.tracking_radius
+            and float(np.abs(t.beta).sum()) < 1.0
+            and np.all(np.isfinite(t.shape))
+        ):
+            return None
+        mesh = apply_rigid(t.rigid, self._fine(t.model_shape))
+        misfit = self.B @ t.shape + offsets(t.shape) - x
+        return FrameFit(
+            alpha=alpha_from_coordinates(t.beta),
+            rho=linear.rho,
+            rigid=t.rigid,
+            marker_rms=float(np.sqrt(np.mean(np.sum((self.B_fine @ mesh - x) ** 2, axis=1)))),
+            fit_rms=float(np.sqrt(np.mean(np.sum(misfit**2, axis=1)))),
+            fit_residual=float(self.energy.energy(t.shape, t.model_shape)),
+            rounds=0,
+            seconds=time.perf_counter() - start,
+            shape=t.shape,
+            mesh=mesh,
+            projection=None,
+            tracked=True,
         )
 
     def new_sequence(self) -> FittedSequence:

@@ -198,7 +198,7 @@ class FitSessions:
         """One frame. A frame whose solve fails is tried again: cold (when it started warm), then
         cold with a 10x looser Newton tolerance (Newton was seen to stall at |grad| ~ 1e-8, on
         round-off, from some starts where another start converges); each retry is logged."""
-        warm = fitter._last is not None
+        warm = fitter.is_warm
         try:
             return fitter.fit(x, allow_missing)
         except SolverError as exc:
@@ -221,7 +221,7 @@ class FitSessions:
             result = retry.fit(x, allow_missing)
         except SolverError:
             raise first from None
-        fitter._last = retry._last  # the next frame starts warm from this one
+        fitter.continue_from(retry)  # the next frame starts warm from this one
         return result
 
     def markers(self, session_id: str) -> int:

@@ -1,0 +1,111 @@
+r"""Tracked frames: the marker fit's fixed point, linearised at the last exactly fitted frame.
+
+The alternation of `fitting.py` ends at a fixed point (s, beta) of
+    s    = argmin_s |B s + o - x|^2 + gamma W[s, p],   p = P[s] rigidly placed onto s
+    beta = the coordinates of P[s] (at the frame's scale rho, which a warm stream keeps).
+Around an exact frame (s_r, beta_r, markers x_r) the new markers x, first moved rigidly onto x_r
+(y = the rigidly aligned x, dy = y - x_r), change it to first order by
+    ds    = K^{-1} (2 B^T dy' - gamma W_,12[s_r, p_r] T dbeta),   K = 2 B^T B + gamma W_,11[s_r, p_r]
+    dbeta = Pi ds
+with T = dP/dbeta (`rescaling_tangents` after the polyhedron's tangents) and Pi = d beta / d s of
+the projection at fixed rho (`projection_jacobian`). Eliminating ds:
+    dbeta = (I + gamma Pi K^{-1} W_,12 T)^{-1} 2 Pi K^{-1} B^T dy' = C dy'
+a (J, 3L) matrix formed once per exact frame. dy' = dy - (o(s) - o(s_r)) takes the change of the
+coarse level's marker offsets into account (two passes). A tracked frame then costs one sparse
+solve and a few small products: it names P as beta_r + dbeta at rho_r, and its mesh is the
+linearised P_r + T dbeta (what `reconstruct` gives back for that (alpha, rho) differs from it at
+second order in dbeta; the fitter bounds |dbeta|_1 and fits exactly beyond).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+import scipy.sparse as sp
+
+from .anchored_shape import AnchoredObjective
+from .errors import FactorizationError, SolverError
+from .linear_solvers import SPDSolver
+from .projection import Projection, apply_rigid, rigid_transform
+from .projection_derivatives import projection_jacobian, rescaling_tangents
+from .rigid import rigid_alignment
+
+
+@dataclass
+class TrackedFrame:
+    """A linearised frame: beta (J,), the fitted s and the model shape P (model frame, the
+    linearised P_r + T dbeta), the 4x4 motion placing P onto s, and dbeta = beta - beta_r."""
+
+    beta: np.ndarray
+    shape: np.ndarray
+    model_shape: np.ndarray
+    rigid: np.ndarray
+    step: np.ndarray = field(repr=False)
+
+
+class FrameLinearisation:
+    """The linearised fixed point at an exact frame (see the module docstring).
+
+    space: the model space; energy, B, offsets: the fit's energy, marker matrix and offset
+    function at the level solved (coarse); gamma; x_ref, s_ref, proj: the exact frame's markers,
+    fitted s and P[s_ref]."""
+
+    def __init__(self, space, energy, B, offsets, gamma, x_ref, s_ref, proj: Projection):
+        poly = space.coarse_polyhedron
+        self.energy, self.B, self.offsets, self.gamma = energy, sp.csr_matrix(B), offsets, gamma
+        self.x_ref, self.s_ref, self.rho = x_ref, s_ref, proj.rho
+        self.beta_ref = proj.beta
+        self.P_ref, self.rigid_ref = proj.coarse, proj.rigid
+        self.o_ref = offsets(s_ref)
+        faces = energy.topology.faces
+        self.faces = faces
+        J = poly.J
+        Tq = poly.tangents(self.beta_ref, proj.local)
+        T = rescaling_tangents(energy, poly.mean, proj.local, 1.0 / self.rho, proj.path, Tq)
+        self.T = T  # (J, M, 3) model frame
+        Tw = (T @ self.rigid_ref[:3, :3].T).reshape(J, -1)  # world (s_ref's) frame
+        p_ref = proj.aligned_mesh
+        objective = AnchoredObjective(energy, p_ref, gamma, self.B, self.o_ref, x_ref)
+        K = sp.csr_matrix(objective.hessian(s_ref.ravel()))
+        K.sum_duplicates()
+        K.sort_indices()
+        try:
+            self._K = SPDSolver(K, None, check_symmetric=False).factorize(K)
+        except FactorizationError as exc:
+            raise SolverError(
+                f"the fit's Hessian at the exact frame is not definite ({exc})"
+            ) from exc
+        H12 = energy.pattern.to_csr(energy.hessian_blocks(s_ref, p_ref, ("11", "12", "22"))[1])
+        self.Z = self._K.solve(H12 @ Tw.T)  # (3M, J)
+        Pi = projection_jacobian(
+            energy, poly.mean, s_ref, proj.scaled, self.rho, proj.local, Tq
+        )  # (J, 3M)
+        self.Pi = Pi
+        Q = self._K.solve(Pi.T)  # K^{-1} Pi^T, (3M, J)
+        M, L = s_ref.shape[0], self.B.shape[0]
+        BQ = (self.B @ Q.reshape(M, 3 * J)).reshape(3 * L, J)
+        A = np.eye(J) + gamma * (Pi @ self.Z)
+        self.C = np.linalg.solve(A, 2.0 * BQ.T)  # (J, 3L)
+
+    def solve(self, x: np.ndarray, passes: int = 2) -> TrackedFrame:
+        """The linearised fixed point for markers x (L, 3) (all present)."""
+        R, b = rigid_alignment(x, self.x_ref)
+        y = x @ R.T + b
+        dy = y - self.x_ref
+        shift = np.zeros_like(dy)
+        s = self.s_ref
+        for _ in range(passes):
+            d = (dy - shift).ravel()
+            step = self.C @ d
+            rhs = 2.0 * (self.B.T @ (dy - shift)).ravel()
+            ds = self._K.solve(rhs) - self.gamma * (self.Z @ step)
+            s = self.s_ref + ds.reshape(self.s_ref.shape)
+            shift = self.offsets(s) - self.o_ref
+        P = self.P_ref + np.tensordot(step, self.T, axes=1)
+        # s lives in the reference frame's placement; move it and P's placement back onto x
+        back = np.eye(4)
+        back[:3, :3], back[:3, 3] = R.T, -R.T @ b
+        s_world = apply_rigid(back, s)
+        rigid = back @ rigid_transform(P, s, self.faces)
+        return TrackedFrame(self.beta_ref + step, s_world, P, rigid, step)
