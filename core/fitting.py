@@ -18,13 +18,16 @@ X_l(s) ~= (B P_lin s)_l + o_l. 'full': s lives on the input mesh (slower).
 A `Fitter` streams frames: each starts from the last frame's s and projection (warm start), which
 converges to the same fixed point as a cold start in fewer rounds. With `tracking`, a frame close
 to the last exactly fitted one is solved on that frame's linearised fixed point instead
-(`tracking.py`: a few small products, no energy Hessian); a frame whose coordinates would move by
-more than `tracking_radius` (l1, in units of the polyhedron's radius 1) from the reference, leave
-the polyhedron, or miss markers is fitted exactly and becomes the new reference.
+(`tracking.py`: a few small products and one sparse solve, no energy Hessian); a frame whose
+linearised model shape moves by more than `tracking_radius` (RMS, relative to the bounding-box
+diagonal) from the reference's, leaves the polyhedron, or misses markers is fitted exactly and
+becomes the new reference. A reference keeps |beta|_1 <= 0.9 (`TRACKING_HEADROOM`): where the
+alternation ends closer to the edge of C^J, it is continued at the scale that puts beta at 0.8.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import time
 from dataclasses import dataclass, field
 
@@ -42,6 +45,9 @@ from .rigid import rigid_alignment
 from .sequence import FittedSequence
 from .tracking import FrameLinearisation
 
+#: A tracking fit's reference frame keeps |beta|_1 at most this (room for steps outwards).
+TRACKING_HEADROOM = 0.9
+
 
 @dataclass(frozen=True)
 class FitOptions:
@@ -50,7 +56,8 @@ class FitOptions:
     moves s by less than tol times the mesh's bounding-box diagonal, RMS over vertices);
     acceleration: depth of the Anderson acceleration of the alternation (0: plain);
     tracking, tracking_radius: solve warm frames on the last exact frame's linearisation while
-    their coordinates stay within tracking_radius (l1) of it (module docstring; coarse level);
+    it moves the model shape by at most tracking_radius times the mean's bounding-box diagonal
+    (RMS over vertices; module docstring; coarse level);
     projection, newton: the inner solvers."""
 
     gamma: float = 1.0
@@ -219,30 +226,22 @@ class Fitter:
         if self._last is None:
             R, b = rigid_alignment(B @ self.mean + offsets(self.mean), x)
             p = self.mean @ R.T + b
-            s, objective = relax(p, p)  # the first round, P[s] = the mean
-            proj = None
+            s, _ = relax(p, p)  # the first round, P[s] = the mean
+            proj, current = None, False
         else:
             # when proj is P[s] already, the first round skips projecting s
             s, proj, current = self._last
-        mixer, s_plain = Anderson(opt.acceleration), s
-        projected = proj if self._last is not None and current else None
-        for rounds in range(1, opt.max_rounds + 1):  # noqa: B007 (rounds is reported)
-            try:
-                if projected is None:
-                    proj = project(self.space, s, opt.projection, warm=proj)
-                projected = None
-            except MeshError:
-                if rounds == 1 or mixer.depth == 0:
-                    raise
-                # an accelerated iterate that tangled a triangle: continue unaccelerated
-                mixer = Anderson(0)
-                s = s_plain
-                proj = project(self.space, s, opt.projection, warm=proj)
-            s_plain, objective = relax(proj.aligned_mesh, s)
-            moved = float(np.sqrt(np.mean(np.sum((s_plain - s) ** 2, axis=1)))) / self._size
-            if moved <= opt.tol:
-                break
-            s = mixer.step(s, s_plain)
+        s, proj, rounds = self._alternate(s, proj, current, relax)
+        if opt.tracking and present.all() and float(np.abs(proj.beta).sum()) > TRACKING_HEADROOM:
+            # A reference on the edge of C^J: a tracked step outwards would leave it. The same
+            # fit at the scale that puts it at |beta|_1 = 0.8 (where the projection's own scale
+            # reductions aim), warm-started from this one.
+            f = 0.8 / float(np.abs(proj.beta).sum())
+            smaller = dataclasses.replace(
+                proj, rho=proj.rho * f, alpha=proj.alpha * f, scaled=None, path=None
+            )
+            s, proj, more = self._alternate(s, smaller, False, relax)
+            rounds += more
         # report the shape that was projected, with its own data term
         objective = AnchoredObjective(self.energy, proj.aligned_mesh, opt.gamma, B, offsets(s), x)
         self._last = (s, proj, True)
@@ -266,6 +265,31 @@ class Fitter:
             projection=proj,
         )
 
+    def _alternate(self, s, proj, current: bool, relax):
+        """The alternation from s (proj: P[s] when `current`, else a warm start for projecting
+        s): (s, P[s], rounds) at its end."""
+        opt = self.options
+        mixer, s_plain = Anderson(opt.acceleration), s
+        projected = proj if current else None
+        for rounds in range(1, opt.max_rounds + 1):  # noqa: B007 (rounds is reported)
+            try:
+                if projected is None:
+                    proj = project(self.space, s, opt.projection, warm=proj)
+                projected = None
+            except MeshError:
+                if rounds == 1 or mixer.depth == 0:
+                    raise
+                # an accelerated iterate that tangled a triangle: continue unaccelerated
+                mixer = Anderson(0)
+                s = s_plain
+                proj = project(self.space, s, opt.projection, warm=proj)
+            s_plain, _ = relax(proj.aligned_mesh, s)
+            moved = float(np.sqrt(np.mean(np.sum((s_plain - s) ** 2, axis=1)))) / self._size
+            if moved <= opt.tol:
+                break
+            s = mixer.step(s, s_plain)
+        return s, proj, rounds
+
     def _linearise(self, x, s, proj, offsets) -> FrameLinearisation | None:
         """The linearisation at an exact frame, or None where it does not apply (the projection
         fell back to the mean, or ended on the boundary of C^J) or its solves fail."""
@@ -288,7 +312,7 @@ class Fitter:
         s_prev, proj_prev, _ = self._last
         self._last = (t.shape, proj_prev, False)  # an exact fit of this frame starts here
         if not (
-            float(np.abs(t.step).sum()) <= self.options.tracking_radius
+            t.move <= self.options.tracking_radius * self._size
             and float(np.abs(t.beta).sum()) < 1.0
             and np.all(np.isfinite(t.shape))
         ):
@@ -319,7 +343,12 @@ class Fitter:
             layout=self.layout,
             gamma=opt.gamma,
             resolution=opt.level,
-            options={"max_rounds": opt.max_rounds, "tol": opt.tol, "kappa": opt.projection.kappa},
+            options={
+                "max_rounds": opt.max_rounds,
+                "tol": opt.tol,
+                "kappa": opt.projection.kappa,
+                **({"tracking_radius": opt.tracking_radius} if opt.tracking else {}),
+            },
         )
 
     def fit_frames(

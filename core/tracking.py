@@ -14,7 +14,8 @@ a (J, 3L) matrix formed once per exact frame. dy' = dy - (o(s) - o(s_r)) takes t
 coarse level's marker offsets into account (two passes). A tracked frame then costs one sparse
 solve and a few small products: it names P as beta_r + dbeta at rho_r, and its mesh is the
 linearised P_r + T dbeta (what `reconstruct` gives back for that (alpha, rho) differs from it at
-second order in dbeta; the fitter bounds |dbeta|_1 and fits exactly beyond).
+second order in dbeta; the fitter bounds the RMS of T dbeta, `TrackedFrame.move`, and fits
+exactly beyond).
 """
 
 from __future__ import annotations
@@ -35,12 +36,14 @@ from .rigid import rigid_alignment
 @dataclass
 class TrackedFrame:
     """A linearised frame: beta (J,), the fitted s and the model shape P (model frame, the
-    linearised P_r + T dbeta), the 4x4 motion placing P onto s, and dbeta = beta - beta_r."""
+    linearised P_r + T dbeta), the 4x4 motion placing P onto s, dbeta = beta - beta_r and
+    move = RMS over vertices of T dbeta (how far the linearisation was followed)."""
 
     beta: np.ndarray
     shape: np.ndarray
     model_shape: np.ndarray
     rigid: np.ndarray
+    move: float
     step: np.ndarray = field(repr=False)
 
 
@@ -64,6 +67,8 @@ class FrameLinearisation:
         Tq = poly.tangents(self.beta_ref, proj.local)
         T = rescaling_tangents(energy, poly.mean, proj.local, 1.0 / self.rho, proj.path, Tq)
         self.T = T  # (J, M, 3) model frame
+        flat = T.reshape(J, -1)
+        self._gram = flat @ flat.T / T.shape[1]  # move^2 = dbeta^T gram dbeta
         Tw = (T @ self.rigid_ref[:3, :3].T).reshape(J, -1)  # world (s_ref's) frame
         p_ref = proj.aligned_mesh
         objective = AnchoredObjective(energy, p_ref, gamma, self.B, self.o_ref, x_ref)
@@ -108,4 +113,5 @@ class FrameLinearisation:
         back[:3, :3], back[:3, 3] = R.T, -R.T @ b
         s_world = apply_rigid(back, s)
         rigid = back @ rigid_transform(P, s, self.faces)
-        return TrackedFrame(self.beta_ref + step, s_world, P, rigid, step)
+        move = float(np.sqrt(max(step @ self._gram @ step, 0.0)))
+        return TrackedFrame(self.beta_ref + step, s_world, P, rigid, move, step)

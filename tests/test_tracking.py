@@ -16,6 +16,7 @@ from shellpga.core import (
     project,
 )
 from shellpga.core.elastic_average import weighted_midpoint
+from shellpga.core.fitting import TRACKING_HEADROOM
 from shellpga.core.newton import NewtonOptions
 from shellpga.core.polyhedron import alpha_from_coordinates, coordinates_from_alpha
 from shellpga.core.projection import local_projection, rescale_path
@@ -85,7 +86,9 @@ def layout_of(space, L, seed=0):
     return MarkerLayout.from_vertex_ids(rng.choice(space.model.vertices, L, replace=False))
 
 
-TRACK = FitOptions(gamma=1.0, tol=1e-9, max_rounds=60, tracking=True, tracking_radius=0.2)
+#: The motion's frames 1-3 move the model shape by 0.10-0.31 % of its diagonal from frame 0,
+#: frame 4 by 0.41 %: beyond this radius.
+TRACK = FitOptions(gamma=1.0, tol=1e-9, max_rounds=60, tracking=True, tracking_radius=0.0035)
 
 
 @pytest.fixture(scope="module")
@@ -140,6 +143,8 @@ def test_a_tracked_stream_matches_the_exact_stream(tube_space, motion):
     for markers in frames:
         a, b = exact.fit(markers), tracker.fit(markers)
         kinds.append(b.tracked)
+        if not b.tracked:  # a reference keeps room for tracked steps outwards
+            assert np.abs(coordinates_from_alpha(b.alpha)).sum() <= TRACKING_HEADROOM + 1e-6
         size = float(np.linalg.norm(np.ptp(a.mesh, axis=0)))
         # the same shape (names may differ: a stream's scale rho depends on its history)
         assert rms_to(b.mesh, a.mesh, faces) < 1e-4 * size
@@ -149,8 +154,8 @@ def test_a_tracked_stream_matches_the_exact_stream(tube_space, motion):
             b.marker_rms,
             rtol=1e-12,
         )
-    assert not kinds[0] and sum(kinds) >= 3
-    assert not all(kinds[1:])  # the radius was exceeded: a frame fitted exactly, a new reference
+    assert not kinds[0] and all(kinds[1:4]) and not kinds[4]  # beyond the radius: exact
+    assert sum(kinds) >= 4
 
 
 def test_tracking_leaves_frames_with_gaps_to_the_exact_fit(tube_space, motion):
