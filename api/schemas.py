@@ -354,6 +354,16 @@ class FitSessionCreate(BaseModel):
         default="coarse", description="the mesh the fit is solved on"
     )
     max_rounds: int = Field(default=12, ge=1, le=100, description="alternation rounds per frame")
+    tracking_radius: float | None = Field(
+        default=None,
+        gt=0,
+        le=1,
+        allow_inf_nan=False,
+        description="solve a warm frame on the last exactly fitted frame's linearisation while "
+        "that moves the model shape by at most this times the mean's bounding-box diagonal (RMS "
+        "over vertices), a few ms instead of seconds per frame; unset: every frame fitted "
+        "exactly. Coarse level only",
+    )
 
 
 class FitSessionInfo(_Out):
@@ -364,6 +374,7 @@ class FitSessionInfo(_Out):
     gamma: float
     level: Literal["coarse", "full"]
     max_rounds: int
+    tracking_radius: float | None = None
     state: str = Field(description="open")
     frames: int = Field(description="frames fitted so far")
     stream: str = Field(description="the WebSocket path of the session's stream")
@@ -385,6 +396,9 @@ class FrameResult(_Out):
     fit_rms: float | None = None
     fit_residual: float | None = Field(default=None, description="W[s, P[s]] of the fit")
     rounds: int | None = None
+    tracked: bool = Field(
+        default=False, description="solved on the linearisation (tracking_radius), rounds 0"
+    )
     seconds: float
     rigid: Rigid
 

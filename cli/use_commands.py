@@ -186,7 +186,9 @@ def cmd_fit(args) -> dict:
     )
     from shellpga.core.errors import ConvergenceError, MarkerFileError, ShellPGAError
 
-    options = FitOptions(gamma=args.gamma, level=args.level)  # bad gamma or level: fail first
+    tracking = {} if args.tracking is None else {"tracking": True, "tracking_radius": args.tracking}
+    # bad gamma, level or radius: fail first
+    options = FitOptions(gamma=args.gamma, level=args.level, **tracking)
     space = _load_space(args.model)
     layout = MarkerLayout.from_json(args.layout)
     fitter = Fitter(space, layout, options)  # checks the layout against the model's mesh
@@ -255,6 +257,7 @@ def cmd_fit(args) -> dict:
         "fit_residual": float(np.mean(sequence.fit_residual)),
         "gamma": options.gamma,
         "level": options.level,
+        "tracking_radius": args.tracking,
         "units": recording.units if (args.units or kind == "c3d") else None,
         "source_units": recording.source_units if (args.source_units or kind == "c3d") else None,
         "rate": recording.rate,
@@ -396,6 +399,15 @@ def add_commands(sub) -> None:
         choices=["coarse", "full"],
         default="coarse",
         help="mesh the fit runs on: the model's coarse mesh (default, fast) or its input mesh",
+    )
+    p.add_argument(
+        "--tracking",
+        type=float,
+        default=None,
+        metavar="RADIUS",
+        help="solve a frame on the last exactly fitted frame's linearisation (a few ms instead "
+        "of seconds) while that moves the model shape by at most RADIUS times its bounding-box "
+        "diagonal, RMS (e.g. 0.01; coarse level only; default: every frame fitted exactly)",
     )
     p.add_argument(
         "--units",

@@ -66,7 +66,7 @@ class FitOptions:
     tol: float = 1e-4
     acceleration: int = 3
     tracking: bool = False
-    tracking_radius: float = 0.05
+    tracking_radius: float = 0.01
     projection: ProjectionOptions = ProjectionOptions()
     newton: NewtonOptions = NewtonOptions(max_iter=200)
 

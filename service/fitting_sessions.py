@@ -46,6 +46,7 @@ def frame_result(row: FitFrameRow) -> dict:
         "fit_rms": row.fit_rms,
         "fit_residual": row.fit_residual,
         "rounds": row.rounds,
+        "tracked": row.rounds == 0,  # only a tracked frame runs no alternation round
         "seconds": row.seconds,
         "rigid": row.rigid,
     }
@@ -63,6 +64,7 @@ def session_info(row: FitSessionRow) -> dict:
         "gamma": row.gamma,
         "level": row.level,
         "max_rounds": int((row.options or {}).get("max_rounds", 12)),
+        "tracking_radius": (row.options or {}).get("tracking_radius"),
         "state": row.state,
         "frames": row.frames,
         "stream": f"/v1/fits/{row.id}/stream",
@@ -71,8 +73,17 @@ def session_info(row: FitSessionRow) -> dict:
     }
 
 
-def fit_options(gamma: float, level: str, max_rounds: int) -> FitOptions:
-    return FitOptions(gamma=float(gamma), level=level, max_rounds=int(max_rounds))
+def fit_options(gamma: float, level: str, options: dict) -> FitOptions:
+    """The FitOptions of a session, from its row's gamma, level and options (`max_rounds`,
+    `tracking_radius`: None or absent for exact frames)."""
+    radius = options.get("tracking_radius")
+    return FitOptions(
+        gamma=float(gamma),
+        level=level,
+        max_rounds=int(options.get("max_rounds", 12)),
+        tracking=radius is not None,
+        tracking_radius=float(radius) if radius is not None else FitOptions.tracking_radius,
+    )
 
 
 def make_fitter(services: Services, model_id: str, layout: dict, options: FitOptions) -> Fitter:
@@ -109,10 +120,21 @@ class FitSessions:
             raise NotFound(f"no fit session with id {session_id}")
         return row
 
-    def create(self, model_id: str, layout: dict, gamma: float, level: str, max_rounds: int):
+    def create(
+        self,
+        model_id: str,
+        layout: dict,
+        gamma: float,
+        level: str,
+        max_rounds: int,
+        tracking_radius: float | None = None,
+    ):
         """A new session (the model resolved, the layout validated, the Fitter built)."""
         entry = self.services.registry.entry(model_id)
-        options = fit_options(gamma, level, max_rounds)
+        stored = {"max_rounds": int(max_rounds)}
+        if tracking_radius is not None:
+            stored["tracking_radius"] = float(tracking_radius)
+        options = fit_options(gamma, level, stored)
         fitter = make_fitter(self.services, entry.id, layout, options)
         now = utcnow()
         row = FitSessionRow(
@@ -121,7 +143,7 @@ class FitSessions:
             layout=fitter.layout.to_json(),
             gamma=float(gamma),
             level=level,
-            options={"max_rounds": int(max_rounds), "markers": fitter.L},
+            options={**stored, "markers": fitter.L},
             state="open",
             frames=0,
             created=now,
@@ -178,7 +200,11 @@ class FitSessions:
             layout=MarkerLayout.from_json(row.layout),
             gamma=row.gamma,
             resolution=row.level,
-            options={"max_rounds": int((row.options or {}).get("max_rounds", 12))},
+            options={
+                k: v
+                for k, v in (row.options or {}).items()
+                if k in ("max_rounds", "tracking_radius")
+            },
         )
         for f in self.frames(session_id):
             seq.append(f.alpha, f.rho, f.rigid, f.marker_rms, f.fit_residual or 0.0, f.seconds)
@@ -256,9 +282,7 @@ class FitSessions:
                         f"the model {row.model_id} of fit session {session_id} is not loaded "
                         "(deleted?)"
                     ) from None
-                options = fit_options(
-                    row.gamma, row.level, (row.options or {}).get("max_rounds", 12)
-                )
+                options = fit_options(row.gamma, row.level, row.options or {})
                 live.fitter = make_fitter(self.services, row.model_id, row.layout, options)
             fitter = live.fitter
             if check_first:

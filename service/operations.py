@@ -143,5 +143,5 @@ def open_session(services: Services, body: FitSessionCreate) -> FitSessionRow:
     if len(ids) > limit:
         raise MarkerError(f"the layout has {len(ids)} markers; a session takes at most {limit}")
     return sessions_of(services).create(
-        body.model_id, layout, body.gamma, body.level, body.max_rounds
+        body.model_id, layout, body.gamma, body.level, body.max_rounds, body.tracking_radius
     )

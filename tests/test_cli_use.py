@@ -165,6 +165,22 @@ def test_fit_json_statistics(files, tmp_path, capsys):
     assert out["seconds_per_frame"] == pytest.approx(float(np.mean(seq.seconds)), rel=1e-12)
 
 
+def test_fit_with_tracking(files, tmp_path, capsys):
+    """--tracking: a smooth recording's frames after the first on the linearisation; the
+    sequence names the radius and fits its markers as well as the exact fit does."""
+    bend, twist = HELD_OUT_TUBE
+    shapes = tube_family(*[(bend + 0.02 * k, twist - 0.01 * k) for k in range(4)])[1]
+    smooth = tmp_path / "smooth.npy"
+    np.save(smooth, MarkerLayout.from_vertex_ids(MARKER_IDS).positions(shapes))
+    common = ("fit", files["model"], smooth, "--markers", files["layout"])
+    exact = run_json(capsys, *common, "-o", tmp_path / "exact.npz")
+    tracked = run_json(capsys, *common, "-o", tmp_path / "tracked.npz", "--tracking", "0.01")
+    assert exact["tracking_radius"] is None and tracked["tracking_radius"] == 0.01
+    seq = load_sequence(tmp_path / "tracked.npz")
+    assert seq.options["tracking_radius"] == 0.01 and seq.frames == 4
+    assert tracked["marker_rms"] == pytest.approx(exact["marker_rms"], rel=0.02)
+
+
 def test_fit_csv_with_labels_and_a_gap(files, tmp_path, capsys):
     """A two-frame .csv with a header row, the layout naming (and reordering) its columns, and an
     empty cell: a gap, left out of its frame."""
@@ -253,6 +269,11 @@ def test_bad_input_of_fit(files, tmp_path, capsys):
     for gamma in ("0", "-1"):
         err = fails(capsys, "fit", model, npy, "--markers", layout, "-o", out, "--gamma", gamma)
         assert "gamma must be a positive number" in err
+    err = fails(capsys, "fit", model, npy, "--markers", layout, "-o", out, "--tracking", "0")
+    assert "tracking_radius must be a positive number" in err
+    args = ("--tracking", "0.01", "--level", "full")
+    err = fails(capsys, "fit", model, npy, "--markers", layout, "-o", out, *args)
+    assert "coarse" in err
     err = fails(capsys, "fit", model, tmp_path / "none.npy", "--markers", layout, "-o", out)
     assert "none.npy" in err
     err = fails(capsys, "fit", model, npy, "--markers", tmp_path / "none.json", "-o", out)

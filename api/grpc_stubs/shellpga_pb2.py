@@ -24,7 +24,7 @@ _sym_db = _symbol_database.Default()
 
 
 
-DESCRIPTOR = _descriptor_pool.Default().AddSerializedFile(b'\n\x0eshellpga.proto\x12\x0bshellpga.v1\"\'\n\x04Mesh\x12\x10\n\x08vertices\x18\x01 \x03(\x01\x12\r\n\x05\x66\x61\x63\x65s\x18\x02 \x03(\x03\"X\n\x0cMarkerLayout\x12\x12\n\nvertex_ids\x18\x01 \x03(\x03\x12\x10\n\x08\x66\x61\x63\x65_ids\x18\x02 \x03(\x03\x12\x13\n\x0b\x62\x61rycentric\x18\x03 \x03(\x01\x12\r\n\x05names\x18\x04 \x03(\t\"\x9b\x01\n\x07OpenFit\x12\x10\n\x08model_id\x18\x01 \x01(\t\x12)\n\x06layout\x18\x02 \x01(\x0b\x32\x19.shellpga.v1.MarkerLayout\x12\x12\n\x05gamma\x18\x03 \x01(\x01H\x00\x88\x01\x01\x12\r\n\x05level\x18\x04 \x01(\t\x12\x17\n\nmax_rounds\x18\x05 \x01(\x05H\x01\x88\x01\x01\x42\x08\n\x06_gammaB\r\n\x0b_max_rounds\"\x1f\n\tResumeFit\x12\x12\n\nsession_id\x18\x01 \x01(\t\"H\n\x05\x46rame\x12\x0f\n\x07markers\x18\x01 \x03(\x01\x12\x17\n\x0freturn_vertices\x18\x02 \x01(\x08\x12\x15\n\rallow_missing\x18\x03 \x01(\x08\"\x8c\x01\n\nFitRequest\x12$\n\x04open\x18\x01 \x01(\x0b\x32\x14.shellpga.v1.OpenFitH\x00\x12(\n\x06resume\x18\x02 \x01(\x0b\x32\x16.shellpga.v1.ResumeFitH\x00\x12#\n\x05\x66rame\x18\x03 \x01(\x0b\x32\x12.shellpga.v1.FrameH\x00\x42\t\n\x07request\"\xb2\x01\n\x08\x46rameFit\x12\r\n\x05\x66rame\x18\x01 \x01(\x03\x12\r\n\x05\x61lpha\x18\x02 \x03(\x01\x12\x0b\n\x03rho\x18\x03 \x01(\x01\x12\x12\n\nmarker_rms\x18\x04 \x01(\x01\x12\x14\n\x0c\x66it_residual\x18\x05 \x01(\x01\x12\x0e\n\x06rounds\x18\x06 \x01(\x05\x12\x0f\n\x07seconds\x18\x07 \x01(\x01\x12\r\n\x05rigid\x18\x08 \x03(\x01\x12\x10\n\x08vertices\x18\t \x03(\x01\x12\x0f\n\x07\x66it_rms\x18\n \x01(\x01\"Q\n\x08\x46itReply\x12\x14\n\nsession_id\x18\x01 \x01(\tH\x00\x12&\n\x05\x66rame\x18\x02 \x01(\x0b\x32\x15.shellpga.v1.FrameFitH\x00\x42\x07\n\x05reply\"I\n\x0eProjectRequest\x12\x10\n\x08model_id\x18\x01 \x01(\t\x12\x10\n\x08vertices\x18\x02 \x03(\x01\x12\x13\n\x0breturn_mesh\x18\x03 \x01(\x08\"\xc5\x01\n\x0cProjectReply\x12\r\n\x05\x61lpha\x18\x01 \x03(\x01\x12\x0b\n\x03rho\x18\x02 \x01(\x01\x12\x10\n\x08residual\x18\x03 \x01(\x01\x12\x15\n\rmean_residual\x18\x04 \x01(\x01\x12\x19\n\x11\x66\x65ll_back_to_mean\x18\x05 \x01(\x08\x12\x0f\n\x07message\x18\x06 \x01(\t\x12\x12\n\niterations\x18\x07 \x01(\x05\x12\x0f\n\x07seconds\x18\x08 \x01(\x01\x12\r\n\x05rigid\x18\t \x03(\x01\x12\x10\n\x08vertices\x18\n \x03(\x01\"Q\n\x12ReconstructRequest\x12\x10\n\x08model_id\x18\x01 \x01(\t\x12\r\n\x05\x61lpha\x18\x02 \x03(\x01\x12\x0b\n\x03rho\x18\x03 \x01(\x01\x12\r\n\x05level\x18\x04 \x01(\t\"#\n\x0fGetModelRequest\x12\x10\n\x08model_id\x18\x01 \x01(\t\"\xb6\x01\n\tModelInfo\x12\n\n\x02id\x18\x01 \x01(\t\x12\x0c\n\x04name\x18\x02 \x01(\t\x12\t\n\x01n\x18\x03 \x01(\x03\x12\x10\n\x08vertices\x18\x04 \x01(\x03\x12\x17\n\x0f\x63oarse_vertices\x18\x05 \x01(\x03\x12\r\n\x05\x66\x61\x63\x65s\x18\x06 \x01(\x03\x12\t\n\x01K\x18\x07 \x01(\x05\x12\t\n\x01J\x18\x08 \x01(\x05\x12\x13\n\x0b\x65igenvalues\x18\t \x03(\x01\x12\x0e\n\x06source\x18\n \x01(\t\x12\x0f\n\x07\x63reated\x18\x0b \x01(\t\"\x13\n\x11ListModelsRequest\"9\n\x0fListModelsReply\x12&\n\x06models\x18\x01 \x03(\x0b\x32\x16.shellpga.v1.ModelInfo2\xdf\x02\n\x08ShellPGA\x12?\n\tFitStream\x12\x17.shellpga.v1.FitRequest\x1a\x15.shellpga.v1.FitReply(\x01\x30\x01\x12\x41\n\x07Project\x12\x1b.shellpga.v1.ProjectRequest\x1a\x19.shellpga.v1.ProjectReply\x12\x41\n\x0bReconstruct\x12\x1f.shellpga.v1.ReconstructRequest\x1a\x11.shellpga.v1.Mesh\x12@\n\x08GetModel\x12\x1c.shellpga.v1.GetModelRequest\x1a\x16.shellpga.v1.ModelInfo\x12J\n\nListModels\x12\x1e.shellpga.v1.ListModelsRequest\x1a\x1c.shellpga.v1.ListModelsReplyb\x06proto3')
+DESCRIPTOR = _descriptor_pool.Default().AddSerializedFile(b'\n\x0eshellpga.proto\x12\x0bshellpga.v1\"\'\n\x04Mesh\x12\x10\n\x08vertices\x18\x01 \x03(\x01\x12\r\n\x05\x66\x61\x63\x65s\x18\x02 \x03(\x03\"X\n\x0cMarkerLayout\x12\x12\n\nvertex_ids\x18\x01 \x03(\x03\x12\x10\n\x08\x66\x61\x63\x65_ids\x18\x02 \x03(\x03\x12\x13\n\x0b\x62\x61rycentric\x18\x03 \x03(\x01\x12\r\n\x05names\x18\x04 \x03(\t\"\xcd\x01\n\x07OpenFit\x12\x10\n\x08model_id\x18\x01 \x01(\t\x12)\n\x06layout\x18\x02 \x01(\x0b\x32\x19.shellpga.v1.MarkerLayout\x12\x12\n\x05gamma\x18\x03 \x01(\x01H\x00\x88\x01\x01\x12\r\n\x05level\x18\x04 \x01(\t\x12\x17\n\nmax_rounds\x18\x05 \x01(\x05H\x01\x88\x01\x01\x12\x1c\n\x0ftracking_radius\x18\x06 \x01(\x01H\x02\x88\x01\x01\x42\x08\n\x06_gammaB\r\n\x0b_max_roundsB\x12\n\x10_tracking_radius\"\x1f\n\tResumeFit\x12\x12\n\nsession_id\x18\x01 \x01(\t\"H\n\x05\x46rame\x12\x0f\n\x07markers\x18\x01 \x03(\x01\x12\x17\n\x0freturn_vertices\x18\x02 \x01(\x08\x12\x15\n\rallow_missing\x18\x03 \x01(\x08\"\x8c\x01\n\nFitRequest\x12$\n\x04open\x18\x01 \x01(\x0b\x32\x14.shellpga.v1.OpenFitH\x00\x12(\n\x06resume\x18\x02 \x01(\x0b\x32\x16.shellpga.v1.ResumeFitH\x00\x12#\n\x05\x66rame\x18\x03 \x01(\x0b\x32\x12.shellpga.v1.FrameH\x00\x42\t\n\x07request\"\xc3\x01\n\x08\x46rameFit\x12\r\n\x05\x66rame\x18\x01 \x01(\x03\x12\r\n\x05\x61lpha\x18\x02 \x03(\x01\x12\x0b\n\x03rho\x18\x03 \x01(\x01\x12\x12\n\nmarker_rms\x18\x04 \x01(\x01\x12\x14\n\x0c\x66it_residual\x18\x05 \x01(\x01\x12\x0e\n\x06rounds\x18\x06 \x01(\x05\x12\x0f\n\x07seconds\x18\x07 \x01(\x01\x12\r\n\x05rigid\x18\x08 \x03(\x01\x12\x10\n\x08vertices\x18\t \x03(\x01\x12\x0f\n\x07\x66it_rms\x18\n \x01(\x01\x12\x0f\n\x07tracked\x18\x0b \x01(\x08\"Q\n\x08\x46itReply\x12\x14\n\nsession_id\x18\x01 \x01(\tH\x00\x12&\n\x05\x66rame\x18\x02 \x01(\x0b\x32\x15.shellpga.v1.FrameFitH\x00\x42\x07\n\x05reply\"I\n\x0eProjectRequest\x12\x10\n\x08model_id\x18\x01 \x01(\t\x12\x10\n\x08vertices\x18\x02 \x03(\x01\x12\x13\n\x0breturn_mesh\x18\x03 \x01(\x08\"\xc5\x01\n\x0cProjectReply\x12\r\n\x05\x61lpha\x18\x01 \x03(\x01\x12\x0b\n\x03rho\x18\x02 \x01(\x01\x12\x10\n\x08residual\x18\x03 \x01(\x01\x12\x15\n\rmean_residual\x18\x04 \x01(\x01\x12\x19\n\x11\x66\x65ll_back_to_mean\x18\x05 \x01(\x08\x12\x0f\n\x07message\x18\x06 \x01(\t\x12\x12\n\niterations\x18\x07 \x01(\x05\x12\x0f\n\x07seconds\x18\x08 \x01(\x01\x12\r\n\x05rigid\x18\t \x03(\x01\x12\x10\n\x08vertices\x18\n \x03(\x01\"Q\n\x12ReconstructRequest\x12\x10\n\x08model_id\x18\x01 \x01(\t\x12\r\n\x05\x61lpha\x18\x02 \x03(\x01\x12\x0b\n\x03rho\x18\x03 \x01(\x01\x12\r\n\x05level\x18\x04 \x01(\t\"#\n\x0fGetModelRequest\x12\x10\n\x08model_id\x18\x01 \x01(\t\"\xb6\x01\n\tModelInfo\x12\n\n\x02id\x18\x01 \x01(\t\x12\x0c\n\x04name\x18\x02 \x01(\t\x12\t\n\x01n\x18\x03 \x01(\x03\x12\x10\n\x08vertices\x18\x04 \x01(\x03\x12\x17\n\x0f\x63oarse_vertices\x18\x05 \x01(\x03\x12\r\n\x05\x66\x61\x63\x65s\x18\x06 \x01(\x03\x12\t\n\x01K\x18\x07 \x01(\x05\x12\t\n\x01J\x18\x08 \x01(\x05\x12\x13\n\x0b\x65igenvalues\x18\t \x03(\x01\x12\x0e\n\x06source\x18\n \x01(\t\x12\x0f\n\x07\x63reated\x18\x0b \x01(\t\"\x13\n\x11ListModelsRequest\"9\n\x0fListModelsReply\x12&\n\x06models\x18\x01 \x03(\x0b\x32\x16.shellpga.v1.ModelInfo2\xdf\x02\n\x08ShellPGA\x12?\n\tFitStream\x12\x17.shellpga.v1.FitRequest\x1a\x15.shellpga.v1.FitReply(\x01\x30\x01\x12\x41\n\x07Project\x12\x1b.shellpga.v1.ProjectRequest\x1a\x19.shellpga.v1.ProjectReply\x12\x41\n\x0bReconstruct\x12\x1f.shellpga.v1.ReconstructRequest\x1a\x11.shellpga.v1.Mesh\x12@\n\x08GetModel\x12\x1c.shellpga.v1.GetModelRequest\x1a\x16.shellpga.v1.ModelInfo\x12J\n\nListModels\x12\x1e.shellpga.v1.ListModelsRequest\x1a\x1c.shellpga.v1.ListModelsReplyb\x06proto3')
 
 _globals = globals()
 _builder.BuildMessageAndEnumDescriptors(DESCRIPTOR, _globals)
@@ -36,31 +36,31 @@ if not _descriptor._USE_C_DESCRIPTORS:
   _globals['_MARKERLAYOUT']._serialized_start=72
   _globals['_MARKERLAYOUT']._serialized_end=160
   _globals['_OPENFIT']._serialized_start=163
-  _globals['_OPENFIT']._serialized_end=318
-  _globals['_RESUMEFIT']._serialized_start=320
-  _globals['_RESUMEFIT']._serialized_end=351
-  _globals['_FRAME']._serialized_start=353
-  _globals['_FRAME']._serialized_end=425
-  _globals['_FITREQUEST']._serialized_start=428
-  _globals['_FITREQUEST']._serialized_end=568
-  _globals['_FRAMEFIT']._serialized_start=571
-  _globals['_FRAMEFIT']._serialized_end=749
-  _globals['_FITREPLY']._serialized_start=751
-  _globals['_FITREPLY']._serialized_end=832
-  _globals['_PROJECTREQUEST']._serialized_start=834
-  _globals['_PROJECTREQUEST']._serialized_end=907
-  _globals['_PROJECTREPLY']._serialized_start=910
-  _globals['_PROJECTREPLY']._serialized_end=1107
-  _globals['_RECONSTRUCTREQUEST']._serialized_start=1109
-  _globals['_RECONSTRUCTREQUEST']._serialized_end=1190
-  _globals['_GETMODELREQUEST']._serialized_start=1192
-  _globals['_GETMODELREQUEST']._serialized_end=1227
-  _globals['_MODELINFO']._serialized_start=1230
-  _globals['_MODELINFO']._serialized_end=1412
-  _globals['_LISTMODELSREQUEST']._serialized_start=1414
-  _globals['_LISTMODELSREQUEST']._serialized_end=1433
-  _globals['_LISTMODELSREPLY']._serialized_start=1435
-  _globals['_LISTMODELSREPLY']._serialized_end=1492
-  _globals['_SHELLPGA']._serialized_start=1495
-  _globals['_SHELLPGA']._serialized_end=1846
+  _globals['_OPENFIT']._serialized_end=368
+  _globals['_RESUMEFIT']._serialized_start=370
+  _globals['_RESUMEFIT']._serialized_end=401
+  _globals['_FRAME']._serialized_start=403
+  _globals['_FRAME']._serialized_end=475
+  _globals['_FITREQUEST']._serialized_start=478
+  _globals['_FITREQUEST']._serialized_end=618
+  _globals['_FRAMEFIT']._serialized_start=621
+  _globals['_FRAMEFIT']._serialized_end=816
+  _globals['_FITREPLY']._serialized_start=818
+  _globals['_FITREPLY']._serialized_end=899
+  _globals['_PROJECTREQUEST']._serialized_start=901
+  _globals['_PROJECTREQUEST']._serialized_end=974
+  _globals['_PROJECTREPLY']._serialized_start=977
+  _globals['_PROJECTREPLY']._serialized_end=1174
+  _globals['_RECONSTRUCTREQUEST']._serialized_start=1176
+  _globals['_RECONSTRUCTREQUEST']._serialized_end=1257
+  _globals['_GETMODELREQUEST']._serialized_start=1259
+  _globals['_GETMODELREQUEST']._serialized_end=1294
+  _globals['_MODELINFO']._serialized_start=1297
+  _globals['_MODELINFO']._serialized_end=1479
+  _globals['_LISTMODELSREQUEST']._serialized_start=1481
+  _globals['_LISTMODELSREQUEST']._serialized_end=1500
+  _globals['_LISTMODELSREPLY']._serialized_start=1502
+  _globals['_LISTMODELSREPLY']._serialized_end=1559
+  _globals['_SHELLPGA']._serialized_start=1562
+  _globals['_SHELLPGA']._serialized_end=1913
 # @@protoc_insertion_point(module_scope)

@@ -27,18 +27,20 @@ class MarkerLayout(_message.Message):
     def __init__(self, vertex_ids: _Optional[_Iterable[int]] = ..., face_ids: _Optional[_Iterable[int]] = ..., barycentric: _Optional[_Iterable[float]] = ..., names: _Optional[_Iterable[str]] = ...) -> None: ...
 
 class OpenFit(_message.Message):
-    __slots__ = ("model_id", "layout", "gamma", "level", "max_rounds")
+    __slots__ = ("model_id", "layout", "gamma", "level", "max_rounds", "tracking_radius")
     MODEL_ID_FIELD_NUMBER: _ClassVar[int]
     LAYOUT_FIELD_NUMBER: _ClassVar[int]
     GAMMA_FIELD_NUMBER: _ClassVar[int]
     LEVEL_FIELD_NUMBER: _ClassVar[int]
     MAX_ROUNDS_FIELD_NUMBER: _ClassVar[int]
+    TRACKING_RADIUS_FIELD_NUMBER: _ClassVar[int]
     model_id: str
     layout: MarkerLayout
     gamma: float
     level: str
     max_rounds: int
-    def __init__(self, model_id: _Optional[str] = ..., layout: _Optional[_Union[MarkerLayout, _Mapping]] = ..., gamma: _Optional[float] = ..., level: _Optional[str] = ..., max_rounds: _Optional[int] = ...) -> None: ...
+    tracking_radius: float
+    def __init__(self, model_id: _Optional[str] = ..., layout: _Optional[_Union[MarkerLayout, _Mapping]] = ..., gamma: _Optional[float] = ..., level: _Optional[str] = ..., max_rounds: _Optional[int] = ..., tracking_radius: _Optional[float] = ...) -> None: ...
 
 class ResumeFit(_message.Message):
     __slots__ = ("session_id",)
@@ -67,7 +69,7 @@ class FitRequest(_message.Message):
     def __init__(self, open: _Optional[_Union[OpenFit, _Mapping]] = ..., resume: _Optional[_Union[ResumeFit, _Mapping]] = ..., frame: _Optional[_Union[Frame, _Mapping]] = ...) -> None: ...
 
 class FrameFit(_message.Message):
-    __slots__ = ("frame", "alpha", "rho", "marker_rms", "fit_residual", "rounds", "seconds", "rigid", "vertices", "fit_rms")
+    __slots__ = ("frame", "alpha", "rho", "marker_rms", "fit_residual", "rounds", "seconds", "rigid", "vertices", "fit_rms", "tracked")
     FRAME_FIELD_NUMBER: _ClassVar[int]
     ALPHA_FIELD_NUMBER: _ClassVar[int]
     RHO_FIELD_NUMBER: _ClassVar[int]
@@ -78,6 +80,7 @@ class FrameFit(_message.Message):
     RIGID_FIELD_NUMBER: _ClassVar[int]
     VERTICES_FIELD_NUMBER: _ClassVar[int]
     FIT_RMS_FIELD_NUMBER: _ClassVar[int]
+    TRACKED_FIELD_NUMBER: _ClassVar[int]
     frame: int
     alpha: _containers.RepeatedScalarFieldContainer[float]
     rho: float
@@ -88,7 +91,8 @@ class FrameFit(_message.Message):
     rigid: _containers.RepeatedScalarFieldContainer[float]
     vertices: _containers.RepeatedScalarFieldContainer[float]
     fit_rms: float
-    def __init__(self, frame: _Optional[int] = ..., alpha: _Optional[_Iterable[float]] = ..., rho: _Optional[float] = ..., marker_rms: _Optional[float] = ..., fit_residual: _Optional[float] = ..., rounds: _Optional[int] = ..., seconds: _Optional[float] = ..., rigid: _Optional[_Iterable[float]] = ..., vertices: _Optional[_Iterable[float]] = ..., fit_rms: _Optional[float] = ...) -> None: ...
+    tracked: bool
+    def __init__(self, frame: _Optional[int] = ..., alpha: _Optional[_Iterable[float]] = ..., rho: _Optional[float] = ..., marker_rms: _Optional[float] = ..., fit_residual: _Optional[float] = ..., rounds: _Optional[int] = ..., seconds: _Optional[float] = ..., rigid: _Optional[_Iterable[float]] = ..., vertices: _Optional[_Iterable[float]] = ..., fit_rms: _Optional[float] = ..., tracked: _Optional[bool] = ...) -> None: ...
 
 class FitReply(_message.Message):
     __slots__ = ("session_id", "frame")

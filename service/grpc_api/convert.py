@@ -55,6 +55,8 @@ def open_request(msg: pb.OpenFit) -> schemas.FitSessionCreate:
         body["level"] = msg.level
     if msg.HasField("max_rounds"):
         body["max_rounds"] = msg.max_rounds
+    if msg.HasField("tracking_radius"):
+        body["tracking_radius"] = msg.tracking_radius
     return schemas.FitSessionCreate.model_validate(body)
 
 
@@ -79,6 +81,7 @@ def frame_reply(result: dict, vertices: np.ndarray | None = None) -> pb.FitReply
         marker_rms=float(result["marker_rms"]),
         fit_residual=float(result["fit_residual"] or 0.0),
         rounds=int(result["rounds"]),
+        tracked=bool(result.get("tracked", False)),
         seconds=float(result["seconds"]),
         rigid=_flat(result["rigid"]),
         fit_rms=float(result.get("fit_rms") or 0.0),

@@ -236,6 +236,19 @@ def test_resume_continues_the_session(fitted, stub, rest):
     np.testing.assert_allclose(replies[2].frame.alpha, fits[-2].alpha, atol=0.05)
 
 
+def test_tracking_radius_reaches_the_session(stub, rest):
+    ids = layout_ids(4)
+    frames = motion(40, ids, seed=4)[:4]  # small steps: frames within the radius
+    replies = stream_all(
+        stub, [open_request(ids=ids, tracking_radius=0.01)] + [frame_request(x) for x in frames]
+    )
+    info = rest.get(f"/v1/fits/{replies[0].session_id}").json()
+    assert info["tracking_radius"] == 0.01
+    fits = [r.frame for r in replies[1:]]
+    assert not fits[0].tracked and any(f.tracked for f in fits[1:])
+    assert all((f.rounds == 0) == f.tracked for f in fits)
+
+
 def test_disconnect_mid_stream_keeps_the_fitted_frames(stub, rest):
     ids = layout_ids(3)
     frames = motion(N_FRAMES, ids, seed=3)  # the `fitted` motion: quick solves

@@ -226,6 +226,34 @@ def test_in_process_matches_and_ws_overhead(server, client, built, model):
     client.delete(f"/v1/fits/{session['id']}")
 
 
+def test_a_tracking_session_is_cores_tracking_fitter(server, client, built, model):
+    """tracking_radius: the session's frames are those of core's tracking Fitter (the same
+    frames tracked, the same alpha), its info and sequence name the radius."""
+    from shellpga.core import FitOptions, Fitter, MarkerLayout
+
+    ids = layout_ids(seed=7)
+    frames = motion(40, ids, seed=7)[:6]  # small steps: most frames within the radius
+    options = FitOptions(gamma=1.0, tracking=True, tracking_radius=0.01)
+    fitter = Fitter(model, MarkerLayout.from_vertex_ids(ids), options)
+    local = [fit_local(fitter, x) for x in frames]
+    session = new_session(client, built["model_id"], ids, tracking_radius=0.01)
+    assert session["tracking_radius"] == 0.01
+    replies = stream(server, session["id"], frames, binary={1, 2})
+    assert [r["tracked"] for r in replies] == [f.tracked for f in local]
+    assert not local[0].tracked and sum(f.tracked for f in local) >= 2
+    for f, r in zip(local, replies, strict=True):
+        assert (r["rounds"] == 0) == r["tracked"]
+        np.testing.assert_allclose(r["alpha"], f.alpha, atol=1e-6)
+        assert abs(r["marker_rms"] - f.marker_rms) < 1e-6 * f.marker_rms + 1e-9
+    from shellpga.core import load_sequence
+
+    r = client.get(f"/v1/fits/{session['id']}/sequence?format=npz")
+    with tempfile.TemporaryDirectory() as d:
+        (Path(d) / "s.npz").write_bytes(r.content)
+        assert load_sequence(Path(d) / "s.npz").options["tracking_radius"] == 0.01
+    client.delete(f"/v1/fits/{session['id']}")
+
+
 def test_restart_mid_stream(make_server, model_file):
     srv = make_server("fitrestart")
     up = srv.client.post("/v1/models/upload", files={"file": ("tubes.spga", model_file)})
@@ -370,6 +398,10 @@ def test_bad_input(server, client, built):
     assert_problem(client.post("/v1/fits", json={**base, "gamma": -1}), 422, "gamma")
     r = client.post("/v1/fits", json={**base, "level": "fine"})
     assert_problem(r, 422, "level")
+    r = client.post("/v1/fits", json={**base, "tracking_radius": 0})
+    assert_problem(r, 422, "tracking_radius")
+    r = client.post("/v1/fits", json={**base, "tracking_radius": 0.01, "level": "full"})
+    assert_problem(r, 422, "tracking", "coarse")
     r = client.post("/v1/fits", json={**base, "layout": {"vertex_ids": [0, 1, M]}})
     assert_problem(r, 422, f"vertex id {M}", "out of range", code="marker_error")
     r = client.post("/v1/fits", json={**base, "layout": {"vertex_ids": [0, 1, 1]}})

@@ -215,9 +215,12 @@ class AsyncClient:
         gamma: float = 1.0,
         level: str = "coarse",
         max_rounds: int = 12,
+        tracking_radius: float | None = None,
     ) -> FitSession:
         layout = calls.layout_spec(vertex_ids, face_ids, barycentric, names)
-        return await self._send(calls.create_fit(model, layout, gamma, level, max_rounds))
+        return await self._send(
+            calls.create_fit(model, layout, gamma, level, max_rounds, tracking_radius)
+        )
 
     async def get_fit(self, session) -> FitSession:
         return await self._send(calls.get_fit(session))

@@ -272,7 +272,12 @@ def layout_spec(vertex_ids=None, face_ids=None, barycentric=None, names=None) ->
 
 
 def create_fit(
-    model, layout: dict, gamma: float = 1.0, level: str = "coarse", max_rounds: int = 12
+    model,
+    layout: dict,
+    gamma: float = 1.0,
+    level: str = "coarse",
+    max_rounds: int = 12,
+    tracking_radius: float | None = None,
 ) -> Call:
     body = {
         "model_id": getattr(model, "id", model),
@@ -281,6 +286,8 @@ def create_fit(
         "level": level,
         "max_rounds": int(max_rounds),
     }
+    if tracking_radius is not None:
+        body["tracking_radius"] = float(tracking_radius)
     return Call("POST", "/v1/fits", lambda r: FitSession.from_json(r.json()), json=body)
 
 

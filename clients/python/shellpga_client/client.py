@@ -312,10 +312,16 @@ class Client:
         gamma: float = 1.0,
         level: str = "coarse",
         max_rounds: int = 12,
+        tracking_radius: float | None = None,
     ) -> FitSession:
-        """A fit session: markers at `vertex_ids`, or on `face_ids` at `barycentric` weights."""
+        """A fit session: markers at `vertex_ids`, or on `face_ids` at `barycentric` weights;
+        `tracking_radius` (coarse level): warm frames near the last exact one are solved on its
+        linearisation (milliseconds) while the model shape moves less than this times its
+        bounding-box diagonal."""
         layout = calls.layout_spec(vertex_ids, face_ids, barycentric, names)
-        return self._send(calls.create_fit(model, layout, gamma, level, max_rounds))
+        return self._send(
+            calls.create_fit(model, layout, gamma, level, max_rounds, tracking_radius)
+        )
 
     def get_fit(self, session) -> FitSession:
         return self._send(calls.get_fit(session))
@@ -389,6 +395,7 @@ class Client:
         gamma: float | None = None,
         level: str = "coarse",
         max_rounds: int | None = None,
+        tracking_radius: float | None = None,
         return_vertices: bool = False,
         allow_missing: bool = False,
     ) -> FrameStream:
@@ -405,6 +412,7 @@ class Client:
             gamma=gamma,
             level=level,
             max_rounds=max_rounds,
+            tracking_radius=tracking_radius,
             return_vertices=return_vertices,
             allow_missing=allow_missing,
         )

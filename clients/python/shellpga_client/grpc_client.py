@@ -49,6 +49,7 @@ def frame_fit(m: pb.FrameFit) -> FrameFit:
         marker_rms=float(m.marker_rms),
         fit_residual=float(m.fit_residual),
         rounds=int(m.rounds),
+        tracked=bool(m.tracked),
         seconds=float(m.seconds),
         rigid=np.asarray(m.rigid, dtype=np.float64).reshape(4, 4),
         fit_rms=float(m.fit_rms),
@@ -168,6 +169,7 @@ class GrpcClient:
         gamma: float | None = None,
         level: str = "coarse",
         max_rounds: int | None = None,
+        tracking_radius: float | None = None,
         return_vertices: bool = False,
         allow_missing: bool = False,
     ) -> FrameStream:
@@ -187,6 +189,8 @@ class GrpcClient:
                 spec.gamma = float(gamma)
             if max_rounds is not None:
                 spec.max_rounds = int(max_rounds)
+            if tracking_radius is not None:
+                spec.tracking_radius = float(tracking_radius)
             first = pb.FitRequest(open=spec)
 
         def requests() -> Iterator[pb.FitRequest]:

@@ -216,6 +216,7 @@ class FitSession:
     frames: int
     stream: str
     raw: dict = field(repr=False, compare=False, default_factory=dict)
+    tracking_radius: float | None = None
 
     @classmethod
     def from_json(cls, b: dict) -> FitSession:
@@ -231,6 +232,7 @@ class FitSession:
             int(b.get("frames", 0)),
             b.get("stream", f"/v1/fits/{b['id']}/stream"),
             b,
+            _opt_float(b.get("tracking_radius")),
         )
 
 
@@ -249,6 +251,7 @@ class FrameFit:
     rigid: np.ndarray
     fit_rms: float | None = None
     vertices: np.ndarray | None = None
+    tracked: bool = False
 
     @classmethod
     def from_json(cls, b: dict) -> FrameFit:
@@ -263,6 +266,7 @@ class FrameFit:
             float(b.get("seconds", 0.0)),
             _f64(b["rigid"], (4, 4)),
             _opt_float(b.get("fit_rms")),
+            tracked=bool(b.get("tracked", False)),
         )
 
 
