@@ -186,6 +186,23 @@ def test_batch_and_grpc_resume_continue_a_session(client, built, streams):
     client.delete_fit(session)
 
 
+def test_tracking_sessions_over_rest_and_grpc(client, built, streams):
+    """tracking_radius reaches the session from both transports: the same frames tracked."""
+    model, frames, ids = built["model"], streams["frames"][:4], streams["ids"]
+    session = client.create_fit(model, vertex_ids=ids, tracking_radius=0.01)
+    assert session.tracking_radius == 0.01
+    rest = client.fit_frames(session, frames)
+    grpc = client.stream_grpc(
+        iter(frames), model=model.id, vertex_ids=ids, tracking_radius=0.01
+    ).collect()
+    assert [f.tracked for f in rest] == [f.tracked for f in grpc]
+    assert not rest[0].tracked and any(f.tracked for f in rest)
+    for a, b in zip(rest, grpc, strict=True):
+        assert (a.rounds == 0) == a.tracked
+        np.testing.assert_allclose(a.alpha, b.alpha, rtol=0, atol=ALPHA_TOL)
+    client.delete_fit(session)
+
+
 def test_async_client(server, built, streams):
     from shellpga_client import AsyncClient
 
