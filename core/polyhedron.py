@@ -133,9 +133,9 @@ class Polyhedron:
             ) from exc
         g_mean = energy.grad2(self.mean, q)
         R = np.empty((J, q.size))
-        for j in range(J):
-            plus = energy.grad2(self.corners[J + j], q) - g_mean
-            minus = -(energy.grad2(self.corners[J - 1 - j], q) - g_mean)
+        for j in range(J):  # only the side beta_j is on (each side costs a gradient)
+            plus = energy.grad2(self.corners[J + j], q) - g_mean if beta[j] >= 0 else 0.0
+            minus = g_mean - energy.grad2(self.corners[J - 1 - j], q) if beta[j] <= 0 else 0.0
             R[j] = (plus if beta[j] > 0 else minus if beta[j] < 0 else 0.5 * (plus + minus)).ravel()
         R[:, fixed] = 0.0
         T = -factor.solve(R.T).T

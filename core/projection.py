@@ -365,9 +365,13 @@ def project(
                 break
             stats["scale_reductions"] += 1
             # beta grows about linearly with rho: aim at |beta|_1 = 0.8 (at least halve when
-            # the estimate is unusable, at most shrink by 0.9 so the loop makes progress).
+            # the estimate is unusable, at most shrink by 0.9 so the loop makes progress). A
+            # cold start's first estimate comes from one iterate far from the result and falls
+            # short (measured on the cactus: the next projection's ends at 1.0-1.6): aim at 0.6
+            # there, which saves a third local projection on most poses.
             b = local.unconstrained_l1
-            factor = float(np.clip(0.8 / b, 0.05, 0.9)) if np.isfinite(b) and b > 0 else 0.5
+            aim = 0.6 if warm is None and stats["scale_reductions"] == 1 else 0.8
+            factor = float(np.clip(aim / b, 0.05, 0.9)) if np.isfinite(b) and b > 0 else 0.5
             rho *= factor
             beta0, q0 = factor * local.beta, local.q
         beta, q = local.beta, local.q
