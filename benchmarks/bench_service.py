@@ -16,19 +16,19 @@ the in-process fits.
    level after one warm-up request per shape. Per level: requests per second (requests / wall
    time of the level), latency p50 / p90 / p99, and the server's own projection time (the
    reply's "seconds", median).
-2. Fit streams: `--markers` vertex markers (random, seed 0) on a smooth motion of `--frames`
-   frames (vertex blends of the rigidly aligned training shapes `--poses`, as in
-   bench_projection.py), fitted at the coarse level with gamma 1 and max_rounds 12 (the service's
-   defaults) three ways: in-process (`shellpga.core.Fitter` on the same model file), over the
-   WebSocket /v1/fits/{id}/stream (binary float64 frames) and over gRPC FitStream; one frame in
-   flight at a time (each frame sent after the previous reply), a fresh session / Fitter per
-   pass, so frame 0 starts cold and frames 1.. warm from the frame before. Before timing, each
-   way fits the first `--warmup` frames once (kernel compilation, connections). `--repeat`
-   passes of each, the order rotated between passes. Per way: frames per second (frames / time
-   of the pass), per-frame latency median / p90 over frames 1.. (warm), and for the two
-   protocols the server's own fit time per frame (the reply's "seconds") and the overhead:
-   median pass time over the in-process median pass time, minus 1. The alphas of the three ways
-   are compared (max |difference|).
+2. Fit streams: `--markers` vertex markers (random, seed 0) on a smooth motion of `--frames` frames
+   (vertex blends of the rigidly aligned training shapes `--poses`, as in bench_projection.py),
+   fitted at the coarse level with gamma 1 and max_rounds 12 (the service's defaults; `--tracking
+   RADIUS`: sessions with tracked frames) three ways: in-process (`shellpga.core.Fitter` on the
+   same model file), over the WebSocket /v1/fits/{id}/stream (binary float64 frames) and over gRPC
+   FitStream; one frame in flight at a time (each frame sent after the previous reply), a fresh
+   session / Fitter per pass, so frame 0 starts cold and frames 1.. warm from the frame before.
+   Before timing, each way fits the first `--warmup` frames once (kernel compilation, connections).
+   `--repeat` passes of each, the order rotated between passes. Per way: frames per second (frames
+   / time of the pass), per-frame latency median / p90 over frames 1.. (warm), and for the two
+   protocols the server's own fit time per frame (the reply's "seconds") and the overhead: median
+   pass time over the in-process median pass time, minus 1. The alphas of the three ways are
+   compared (max |difference|).
 
 The machine's load average is printed before and after (`uptime`): on a shared machine every
 figure is an upper bound. The server's log is kept when --keep-log is given (else removed with
@@ -234,8 +234,16 @@ def bench_projection(url: str, model_id: str, shapes: np.ndarray, clients: list[
 # --- 2. fit streams ------------------------------------------------------------------------------
 
 
+def fit_options() -> FitOptions:
+    """FIT as core options (`tracking_radius` in FIT: tracked frames)."""
+    opts = {k: v for k, v in FIT.items() if k != "tracking_radius"}
+    if "tracking_radius" in FIT:
+        opts.update(tracking=True, tracking_radius=FIT["tracking_radius"])
+    return FitOptions(**opts)
+
+
 def fit_inprocess(space, layout, frames):
-    fitter = Fitter(space, layout, FitOptions(**FIT))
+    fitter = Fitter(space, layout, fit_options())
     out = []
     for x in frames:
         t0 = time.perf_counter()
@@ -281,15 +289,16 @@ def fit_grpc(target: str, model_id: str, ids, frames):
 
     def requests():
         layout = pb.MarkerLayout(vertex_ids=[int(i) for i in ids])
-        yield pb.FitRequest(
-            open=pb.OpenFit(
-                model_id=model_id,
-                layout=layout,
-                gamma=FIT["gamma"],
-                level=FIT["level"],
-                max_rounds=FIT["max_rounds"],
-            )
+        spec = pb.OpenFit(
+            model_id=model_id,
+            layout=layout,
+            gamma=FIT["gamma"],
+            level=FIT["level"],
+            max_rounds=FIT["max_rounds"],
         )
+        if "tracking_radius" in FIT:
+            spec.tracking_radius = FIT["tracking_radius"]
+        yield pb.FitRequest(open=spec)
         while (x := outbox.get()) is not None:
             yield pb.FitRequest(frame=pb.Frame(markers=x))
 
@@ -394,6 +403,13 @@ def main():
     p.add_argument("--skip", default="", help="projection and/or streams, comma-separated")
     p.add_argument("--demo-timeout", type=float, default=900.0)
     p.add_argument("--keep-log", default=None, help="copy the server's log here")
+    p.add_argument(
+        "--tracking",
+        type=float,
+        default=None,
+        metavar="RADIUS",
+        help="streams with tracked frames (the sessions' tracking_radius)",
+    )
     p.add_argument("--json", action="store_true")
     p.add_argument("--report", default=None, help="print the summary of an earlier --json output")
     args = p.parse_args()
@@ -401,6 +417,8 @@ def main():
         report(json.loads(Path(args.report).read_text()))
         return
     skip = set(filter(None, args.skip.split(",")))
+    if args.tracking is not None:
+        FIT["tracking_radius"] = args.tracking
 
     out = {
         "command": " ".join([Path(sys.argv[0]).as_posix(), *sys.argv[1:]]),

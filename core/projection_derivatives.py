@@ -22,12 +22,12 @@ the second derivative of q, small where the local projection fits well).
 from __future__ import annotations
 
 import numpy as np
-import scipy.sparse.linalg as spla
 
 from .errors import FactorizationError, SolverError
 from .gauge import gauge_dofs, rigid_fields
 from .newton import ReducedSystem
 from .rigid import rigid_alignment, rigid_constraint_matrix
+from .shooting import factorize_reduced_jacobian
 from .topology import lumped_masses
 
 _ALL = ("11", "12", "22")
@@ -59,15 +59,7 @@ def _solve_gauged_unsymmetric(J, R: np.ndarray, rows_at: np.ndarray, cols_at: np
     n = J.shape[0]
     keep_rows = np.setdiff1d(np.arange(n), gauge_dofs(rows_at))
     keep_cols = np.setdiff1d(np.arange(n), gauge_dofs(cols_at))
-    try:
-        lu = spla.splu(
-            J[keep_rows][:, keep_cols].tocsc(),
-            permc_spec="MMD_AT_PLUS_A",
-            diag_pivot_thresh=0.1,
-            options={"SymmetricMode": True},
-        )
-    except RuntimeError as exc:
-        raise SolverError(f"{what}: singular shooting Jacobian ({exc})") from exc
+    lu = factorize_reduced_jacobian(J, keep_rows, keep_cols, what)
     X = np.zeros((n, R.shape[1]))
     X[keep_cols] = lu.solve(np.ascontiguousarray(R[keep_rows]))
     return X

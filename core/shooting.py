@@ -38,6 +38,22 @@ def _folded_faces(x: np.ndarray, ref: np.ndarray, faces: np.ndarray) -> int:
     return int(np.sum(~(cos > np.cos(np.deg2rad(150.0)))))
 
 
+def factorize_reduced_jacobian(J, keep_rows: np.ndarray, keep_cols: np.ndarray, what: str):
+    """Sparse LU of the square reduced shooting Jacobian J[keep_rows][:, keep_cols]; SolverError
+    naming `what` when it is singular."""
+    try:
+        # The pattern is structurally symmetric: a symmetric ordering with diagonal pivots
+        # preferred factorises 2.5x faster than the default (16 vs 41 ms, 1000 vertices).
+        return spla.splu(
+            J[keep_rows][:, keep_cols].tocsc(),
+            permc_spec="MMD_AT_PLUS_A",
+            diag_pivot_thresh=0.1,
+            options={"SymmetricMode": True},
+        )
+    except RuntimeError as exc:
+        raise SolverError(f"{what}: singular Jacobian ({exc})") from exc
+
+
 def _solve_shooting(energy, residual, jacobian, admissible, x0, anchor, options):
     faces = energy.topology.faces
     start = time.perf_counter()
@@ -66,18 +82,7 @@ def _solve_shooting(energy, residual, jacobian, admissible, x0, anchor, options)
             J = jacobian(x)
             rep.seconds_assembly += time.perf_counter() - t0
             t0 = time.perf_counter()
-            try:
-                # The pattern is structurally symmetric: a symmetric ordering with diagonal
-                # pivots preferred factorises 2.5x faster than the default (16 vs 41 ms, 1000
-                # vertices).
-                lu = spla.splu(
-                    J[keep_rows][:, keep_cols].tocsc(),
-                    permc_spec="MMD_AT_PLUS_A",
-                    diag_pivot_thresh=0.1,
-                    options={"SymmetricMode": True},
-                )
-            except RuntimeError as exc:
-                raise SolverError(f"shooting: singular Jacobian ({exc})") from exc
+            lu = factorize_reduced_jacobian(J, keep_rows, keep_cols, "shooting")
             rep.seconds_factorisation += time.perf_counter() - t0
             fresh = True
         t0 = time.perf_counter()
