@@ -187,6 +187,7 @@ class Fitter:
         # (s, projection, whether the projection is P[s] or an earlier frame's)
         self._last: tuple[np.ndarray, Projection, bool] | None = None
         self._linear: FrameLinearisation | None = None
+        self._reference: tuple[np.ndarray, Projection] | None = None  # the linearisation's
 
     @property
     def is_warm(self) -> bool:
@@ -195,7 +196,7 @@ class Fitter:
 
     def continue_from(self, other: Fitter) -> None:
         """Start the next frame from `other`'s last frame (same model and layout)."""
-        self._last, self._linear = other._last, other._linear
+        self._last, self._linear, self._reference = other._last, other._linear, other._reference
 
     def _fine(self, level_shape: np.ndarray) -> np.ndarray:
         return self.space.prolong(level_shape) if self._coarse else level_shape
@@ -214,10 +215,12 @@ class Fitter:
         def offsets(s):
             return B_fine @ self.space.prolong(s) - B @ s if self._coarse else 0.0
 
+        from_tracked = False
         if opt.tracking and self._linear is not None and present.all():
             frame = self._tracked(x, offsets, start)
             if frame is not None:
                 return frame
+            from_tracked = True
 
         def relax(p, s):
             objective = AnchoredObjective(self.energy, p, opt.gamma, B, offsets(s), x)
@@ -231,7 +234,15 @@ class Fitter:
         else:
             # when proj is P[s] already, the first round skips projecting s
             s, proj, current = self._last
-        s, proj, rounds = self._alternate(s, proj, current, relax)
+        try:
+            s, proj, rounds = self._alternate(s, proj, current, relax)
+        except SolverError:
+            if not from_tracked:
+                raise
+            # a linear step beyond its trust region can be a poor start (seen: a local
+            # projection that stalled): from the reference frame's fit instead
+            s, proj = self._reference
+            s, proj, rounds = self._alternate(s, proj, True, relax)
         if opt.tracking and present.all() and float(np.abs(proj.beta).sum()) > TRACKING_HEADROOM:
             # A reference on the edge of C^J: a tracked step outwards would leave it. The same
             # fit at the scale that puts it at |beta|_1 = 0.8 (where the projection's own scale
@@ -245,9 +256,10 @@ class Fitter:
         # report the shape that was projected, with its own data term
         objective = AnchoredObjective(self.energy, proj.aligned_mesh, opt.gamma, B, offsets(s), x)
         self._last = (s, proj, True)
-        self._linear = None
+        self._linear, self._reference = None, None
         if opt.tracking and present.all():
             self._linear = self._linearise(x, s, proj, offsets)
+            self._reference = (s, proj)
         fit_rms = float(np.sqrt(np.mean(np.sum(objective.misfit(s) ** 2, axis=1))))
         mesh = apply_rigid(proj.rigid, self._fine(proj.mesh))
         marker_rms = float(np.sqrt(np.mean(np.sum((B_fine @ mesh - x) ** 2, axis=1))))

@@ -16,6 +16,7 @@ from shellpga.core import (
     project,
 )
 from shellpga.core.elastic_average import weighted_midpoint
+from shellpga.core.errors import ConvergenceError
 from shellpga.core.fitting import TRACKING_HEADROOM
 from shellpga.core.newton import NewtonOptions
 from shellpga.core.polyhedron import alpha_from_coordinates, coordinates_from_alpha
@@ -156,6 +157,35 @@ def test_a_tracked_stream_matches_the_exact_stream(tube_space, motion):
         )
     assert not kinds[0] and all(kinds[1:4]) and not kinds[4]  # beyond the radius: exact
     assert sum(kinds) >= 4
+
+
+def test_a_fit_failing_from_the_tracked_start_restarts_from_the_reference(
+    tube_space, motion, monkeypatch
+):
+    """Frame 4 is beyond the radius: its exact fit starts at the rejected linear step. When that
+    fit fails (injected here; seen on the cactus: a stalled local projection), the frame is fitted
+    from the reference frame's fit instead; a failure from any other start is raised."""
+    layout, frames = motion
+    fitter = Fitter(tube_space, layout, TRACK)
+    for x in frames[:4]:
+        fitter.fit(x)
+    real, starts = Fitter._alternate, []
+
+    def fails_first(self, s, proj, current, relax):
+        starts.append(current)
+        if len(starts) == 1:
+            raise ConvergenceError("local projection stalled (injected)")
+        return real(self, s, proj, current, relax)
+
+    monkeypatch.setattr(Fitter, "_alternate", fails_first)
+    f = fitter.fit(frames[4])
+    assert not f.tracked and starts[:2] == [False, True]
+    cold = Fitter(tube_space, layout, FitOptions(gamma=1.0, tol=1e-9, max_rounds=60)).fit(frames[4])
+    size = float(np.linalg.norm(np.ptp(cold.mesh, axis=0)))
+    assert rms_to(f.mesh, cold.mesh, tube_space.model.faces) < 1e-4 * size
+    starts.clear()
+    with pytest.raises(ConvergenceError, match="injected"):
+        Fitter(tube_space, layout, TRACK).fit(frames[0])  # a cold start: nothing to fall back to
 
 
 def test_tracking_leaves_frames_with_gaps_to_the_exact_fit(tube_space, motion):
