@@ -232,6 +232,10 @@ def cmd_fit(args) -> dict:
             allow_missing=not args.no_gaps,
             progress=lambda done, total: bar(done, total, float(sequence.marker_rms[-1])),
             sequence=sequence,
+            on_retry=lambda message: print(
+                f"shellpga: warning: {path.name}: frame {sequence.frames}: {message}",
+                file=sys.stderr,
+            ),
         )
     except ShellPGAError as exc:  # name the frame: the core's message speaks of "the frame"
         message = f"{path.name}: frame {sequence.frames}: {exc}"

@@ -277,6 +277,40 @@ class Fitter:
             projection=proj,
         )
 
+    def fit_with_retries(self, markers, allow_missing: bool = False, on_retry=None) -> FrameFit:
+        """`fit`, and a frame whose solve fails tried again: cold (when it started warm), then
+        cold with a 10x looser Newton tolerance (Newton was seen to stall at |grad| ~ 1e-8, on
+        round-off, from some starts where another start converges). on_retry(message) is told
+        of each retry; when every try fails, the cold try's error is raised (a warm start's failure
+        depends on the frames before) and the next frame starts cold."""
+        warm = self.is_warm
+        try:
+            return self.fit(markers, allow_missing)
+        except SolverError as exc:
+            first = exc
+        self.reset()
+        if warm:
+            if on_retry is not None:
+                on_retry(f"fit from the warm start failed ({first}); retrying the frame cold")
+            try:
+                return self.fit(markers, allow_missing)
+            except SolverError as exc:
+                first = exc
+                self.reset()
+        opt = self.options
+        loose = dataclasses.replace(
+            opt, newton=dataclasses.replace(opt.newton, tol=10 * opt.newton.tol)
+        )
+        if on_retry is not None:
+            on_retry(f"fit failed cold ({first}); retrying with Newton tol {loose.newton.tol:g}")
+        retry = Fitter(self.space, self.layout, loose)
+        try:
+            result = retry.fit(markers, allow_missing)
+        except SolverError:
+            raise first from None
+        self.continue_from(retry)  # the next frame starts warm from this one
+        return result
+
     def _alternate(self, s, proj, current: bool, relax):
         """The alternation from s (proj: P[s] when `current`, else a warm start for projecting
         s): (s, P[s], rounds) at its end."""
@@ -364,16 +398,17 @@ class Fitter:
         )
 
     def fit_frames(
-        self, frames, allow_missing: bool = False, progress=None, sequence=None
+        self, frames, allow_missing: bool = False, progress=None, sequence=None, on_retry=None
     ) -> FittedSequence:
-        """Fit every frame of (F, L, 3) in order, warm-started, into a `FittedSequence`
-        (appended to `sequence` when given); progress(done, total) after each frame."""
+        """Fit every frame of (F, L, 3) in order, warm-started (`fit_with_retries`), into a
+        `FittedSequence` (appended to `sequence` when given); progress(done, total) after each
+        frame."""
         frames = np.asarray(frames, dtype=np.float64)
         if frames.ndim != 3:
             raise MarkerError(f"marker frames must be (frames, L, 3), got shape {frames.shape}")
         seq = self.new_sequence() if sequence is None else sequence
         for k, markers in enumerate(frames):
-            f = self.fit(markers, allow_missing)
+            f = self.fit_with_retries(markers, allow_missing, on_retry)
             seq.append(f.alpha, f.rho, f.rigid, f.marker_rms, f.fit_residual, f.seconds)
             if progress is not None:
                 progress(k + 1, frames.shape[0])

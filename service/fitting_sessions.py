@@ -15,14 +15,13 @@ starts cold and the frame indices continue after the stored ones.
 
 from __future__ import annotations
 
-import dataclasses
 import logging
 import threading
 from dataclasses import dataclass, field
 
 import numpy as np
 from shellpga.core import FitOptions, Fitter, MarkerLayout
-from shellpga.core.errors import ShellPGAError, SolverError
+from shellpga.core.errors import ShellPGAError
 from shellpga.core.fitting import check_markers
 from shellpga.core.sequence import FittedSequence
 from sqlalchemy import delete, select
@@ -221,34 +220,8 @@ class FitSessions:
 
     @staticmethod
     def _fit_one(fitter: Fitter, x: np.ndarray, allow_missing: bool):
-        """One frame. A frame whose solve fails is tried again: cold (when it started warm), then
-        cold with a 10x looser Newton tolerance (Newton was seen to stall at |grad| ~ 1e-8, on
-        round-off, from some starts where another start converges); each retry is logged."""
-        warm = fitter.is_warm
-        try:
-            return fitter.fit(x, allow_missing)
-        except SolverError as exc:
-            first = exc
-        fitter.reset()
-        if warm:
-            log.warning("fit from the warm start failed (%s); retrying the frame cold", first)
-            try:
-                return fitter.fit(x, allow_missing)
-            except SolverError as exc:
-                first = exc
-                fitter.reset()
-        opt = fitter.options
-        loose = dataclasses.replace(
-            opt, newton=dataclasses.replace(opt.newton, tol=10 * opt.newton.tol)
-        )
-        log.warning("fit failed cold (%s); retrying with Newton tol %g", first, loose.newton.tol)
-        retry = Fitter(fitter.space, fitter.layout, loose)
-        try:
-            result = retry.fit(x, allow_missing)
-        except SolverError:
-            raise first from None
-        fitter.continue_from(retry)  # the next frame starts warm from this one
-        return result
+        """One frame, with core's retries (`Fitter.fit_with_retries`), each logged."""
+        return fitter.fit_with_retries(x, allow_missing, on_retry=log.warning)
 
     def markers(self, session_id: str) -> int:
         """L of the session (from its row)."""

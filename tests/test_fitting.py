@@ -102,6 +102,41 @@ def test_stream_matches_cold_fits(tube_space):
         assert abs(warm.marker_rms - cold.marker_rms) < 0.1 * cold.marker_rms + 1e-3 * size
 
 
+@pytest.mark.parametrize("failures", [1, 2, 3], ids=["warm", "warm and cold", "every try"])
+def test_a_failed_frame_is_retried_cold_then_looser(tube_space, unseen, monkeypatch, failures):
+    """fit_with_retries: a warm frame whose solve fails (injected) is fitted cold, then cold
+    with a looser Newton tolerance; when every try fails the cold try's error is raised."""
+    from shellpga.core.errors import ConvergenceError
+
+    layout = layout_of(tube_space, 24, seed=4)
+    markers = layout.positions(unseen)
+    cold = fit_markers(tube_space, layout, markers, OPTIONS)
+    fitter = Fitter(tube_space, layout, OPTIONS)
+    fitter.fit(markers)
+    real, tries = Fitter.fit, []
+
+    def failing(self, x, allow_missing=False):
+        tries.append(self.options.newton.tol)
+        if len(tries) <= failures:
+            raise ConvergenceError(f"try {len(tries)} stalled (injected)")
+        return real(self, x, allow_missing)
+
+    monkeypatch.setattr(Fitter, "fit", failing)
+    messages = []
+    if failures == 3:
+        with pytest.raises(ConvergenceError, match="try 2 stalled"):  # the cold try's
+            fitter.fit_with_retries(markers, on_retry=messages.append)
+        assert not fitter.is_warm  # the next frame starts cold
+    else:
+        f = fitter.fit_with_retries(markers, on_retry=messages.append)
+        assert rms_to(f.mesh, cold.mesh, tube_space.model.faces) < 2e-3 * np.ptp(cold.mesh).max()
+        assert fitter.is_warm
+    assert len(tries) == min(failures + 1, 3) and len(messages) == len(tries) - 1
+    assert "retrying the frame cold" in messages[0]
+    if len(tries) == 3:
+        assert tries[2] == 10 * tries[0] and "Newton tol" in messages[1]
+
+
 def test_sequence_round_trip_and_frame_reconstruction(tube_space, tmp_path):
     layout = layout_of(tube_space, 20, seed=4)
     shapes = tube_family(MODEL_TUBES[0], HELD_OUT_TUBE)[1]
