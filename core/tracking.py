@@ -81,6 +81,7 @@ class FrameLinearisation:
             raise SolverError(
                 f"the fit's Hessian at the exact frame is not definite ({exc})"
             ) from exc
+        # all three blocks: that kernel is compiled already (each set of blocks compiles its own)
         H12 = energy.pattern.to_csr(energy.hessian_blocks(s_ref, p_ref, ("11", "12", "22"))[1])
         self.Z = self._K.solve(H12 @ Tw.T)  # (3M, J)
         Pi = projection_jacobian(
