@@ -82,6 +82,12 @@ def main():
         "to the streamed (linearised) mesh",
     )
     p.add_argument("--no-projection", action="store_true", help="skip the projection timings")
+    p.add_argument(
+        "--gaps",
+        action="store_true",
+        help="occlusions: marker 5 missing in frames 10-24 and, in 30 %% of the frames, one more "
+        "at random (seed 1); fitted with allow_missing",
+    )
     p.add_argument("--json", action="store_true")
     args = p.parse_args()
     shapes, topology = load_mesh_set([data_file(f"goast/cactus/cactus{i}.ply") for i in range(15)])
@@ -125,6 +131,13 @@ def main():
     rng = np.random.default_rng(0)
     layout = MarkerLayout.from_vertex_ids(rng.choice(model.vertices, args.markers, replace=False))
     frames = layout.positions(truth)
+    if args.gaps:
+        gaps = np.random.default_rng(1)
+        for k in range(1, len(frames)):
+            if 10 <= k < 25:
+                frames[k, 5] = np.nan
+            if gaps.random() < 0.3:
+                frames[k, gaps.integers(args.markers)] = np.nan
     for level in args.levels.split(","):
         opts = FitOptions(level=level)
         stream_opts = opts
@@ -139,10 +152,10 @@ def main():
             if not args.no_cold:
                 cold.reset()
                 t0 = time.perf_counter()
-                fc = cold.fit(x)
+                fc = cold.fit(x, allow_missing=args.gaps)
                 tc = time.perf_counter() - t0
             t0 = time.perf_counter()
-            fw = stream.fit(x)
+            fw = stream.fit(x, allow_missing=args.gaps)
             tw = time.perf_counter() - t0
             check = {}
             tracked_so_far = sum(r.get("tracked", False) for r in rows) + fw.tracked

@@ -21,7 +21,8 @@ to the last exactly fitted one is solved on that frame's linearised fixed point 
 (`tracking.py`: a few small products and one sparse solve, no energy Hessian); a frame whose
 linearised model shape moves by more than `tracking_radius` (RMS, relative to the bounding-box
 diagonal) from the reference's or leaves the polyhedron is fitted exactly and becomes the new
-reference (a frame that misses markers is fitted exactly and is no reference). A reference keeps |beta|_1 <= 0.9 (`TRACKING_HEADROOM`): where the
+reference; a frame with gaps is tracked on its present markers (fitted exactly, it becomes a
+reference whose missing markers sit where its fit puts them). A reference keeps |beta|_1 <= 0.9 (`TRACKING_HEADROOM`): where the
 alternation ends closer to the edge of C^J, it is continued at the scale that puts beta at 0.8.
 Such an exact fit starts from the rejected linear step; if it fails from there, the frame is fitted
 again from the reference's fit. `fit_with_retries` (used by `fit_frames` and the service) retries
@@ -215,12 +216,17 @@ class Fitter:
             B, B_fine, x = B[present], B_fine[present], x[present]
         opt = self.options
 
-        def offsets(s):
-            return B_fine @ self.space.prolong(s) - B @ s if self._coarse else 0.0
+        def all_offsets(s):  # (L, 3), every marker of the layout
+            if not self._coarse:
+                return np.zeros((self.L, 3))
+            return self.B_fine @ self.space.prolong(s) - self.B @ s
+
+        def offsets(s):  # the markers present in this frame
+            return all_offsets(s)[present]
 
         from_tracked = False
-        if opt.tracking and self._linear is not None and present.all():
-            frame = self._tracked(x, offsets, start)
+        if opt.tracking and self._linear is not None:
+            frame = self._tracked(x, present, B, B_fine, offsets, start)
             if frame is not None:
                 return frame
             from_tracked = True
@@ -246,7 +252,7 @@ class Fitter:
             # projection that stalled): from the reference frame's fit instead
             s, proj = self._reference
             s, proj, rounds = self._alternate(s, proj, True, relax)
-        if opt.tracking and present.all() and float(np.abs(proj.beta).sum()) > TRACKING_HEADROOM:
+        if opt.tracking and float(np.abs(proj.beta).sum()) > TRACKING_HEADROOM:
             # A reference on the edge of C^J: a tracked step outwards would leave it. The same
             # fit at the scale that puts it at |beta|_1 = 0.8 (where the projection's own scale
             # reductions aim), warm-started from this one.
@@ -260,8 +266,12 @@ class Fitter:
         objective = AnchoredObjective(self.energy, proj.aligned_mesh, opt.gamma, B, offsets(s), x)
         self._last = (s, proj, True)
         self._linear, self._reference = None, None
-        if opt.tracking and present.all():
-            self._linear = self._linearise(x, s, proj, offsets)
+        if opt.tracking:
+            # A missing marker's reference position: where the fit puts it. That adds no residual,
+            # so (s, P[s]) stays the fixed point, now for every marker of the layout.
+            x_all = self.B @ s + all_offsets(s)
+            x_all[present] = x
+            self._linear = self._linearise(x_all, s, proj, all_offsets)
             self._reference = (s, proj)
         fit_rms = float(np.sqrt(np.mean(np.sum(objective.misfit(s) ** 2, axis=1))))
         mesh = apply_rigid(proj.rigid, self._fine(proj.mesh))
@@ -353,11 +363,15 @@ class Fitter:
         except SolverError:
             return None
 
-    def _tracked(self, x, offsets, start) -> FrameFit | None:
-        """The frame on the last exact frame's linearisation, or None if it leaves the trust
-        region (then the caller fits it exactly, from the tracked s)."""
+    def _tracked(self, x, present, B, B_fine, offsets, start) -> FrameFit | None:
+        """The frame (x: its markers `present`, B and B_fine: their rows) on the last exact
+        frame's linearisation, or None if it leaves the trust region (then the caller fits it
+        exactly, from the tracked s)."""
         linear = self._linear
-        t = linear.solve(x)
+        try:
+            t = linear.solve(x, present)
+        except SolverError:  # the Hessian with this frame's markers only
+            return None
         s_prev, proj_prev, _ = self._last
         self._last = (t.shape, proj_prev, False)  # an exact fit of this frame starts here
         if not (
@@ -367,12 +381,12 @@ class Fitter:
         ):
             return None
         mesh = apply_rigid(t.rigid, self._fine(t.model_shape))
-        misfit = self.B @ t.shape + offsets(t.shape) - x
+        misfit = B @ t.shape + offsets(t.shape) - x
         return FrameFit(
             alpha=alpha_from_coordinates(t.beta),
             rho=linear.rho,
             rigid=t.rigid,
-            marker_rms=float(np.sqrt(np.mean(np.sum((self.B_fine @ mesh - x) ** 2, axis=1)))),
+            marker_rms=float(np.sqrt(np.mean(np.sum((B_fine @ mesh - x) ** 2, axis=1)))),
             fit_rms=float(np.sqrt(np.mean(np.sum(misfit**2, axis=1)))),
             fit_residual=float(self.energy.energy(t.shape, t.model_shape)),
             rounds=0,

@@ -10,7 +10,8 @@ Around an exact frame (s_r, beta_r, markers x_r) the new markers x, first moved 
 with T = dP/dbeta (`rescaling_tangents` after the polyhedron's tangents) and Pi = d beta / d s of
 the projection at fixed rho (`projection_jacobian`). Eliminating ds:
     dbeta = (I + gamma Pi K^{-1} W_,12 T)^{-1} 2 Pi K^{-1} B^T dy' = C dy'
-a (J, 3L) matrix formed once per exact frame. dy' = dy - (o(s) - o(s_r)) takes the change of the
+a (J, 3L) matrix formed once per exact frame (and once per set of markers present in frames with
+gaps: B's rows of those markers only). dy' = dy - (o(s) - o(s_r)) takes the change of the
 coarse level's marker offsets into account (two passes). A tracked frame then costs one sparse
 solve and a few small products: it names P as beta_r + dbeta at rho_r, and its mesh is the
 linearised P_r + T dbeta (what `reconstruct` gives back for that (alpha, rho) differs from it at
@@ -60,7 +61,7 @@ class FrameLinearisation:
         self.x_ref, self.s_ref, self.rho = x_ref, s_ref, proj.rho
         self.beta_ref = proj.beta
         self.P_ref, self.rigid_ref = proj.coarse, proj.rigid
-        self.o_ref = offsets(s_ref)
+        self.o_ref = self._offsets(s_ref)
         faces = energy.topology.faces
         self.faces = faces
         J = poly.J
@@ -70,44 +71,67 @@ class FrameLinearisation:
         flat = T.reshape(J, -1)
         self._gram = flat @ flat.T / T.shape[1]  # move^2 = dbeta^T gram dbeta
         Tw = (T @ self.rigid_ref[:3, :3].T).reshape(J, -1)  # world (s_ref's) frame
-        p_ref = proj.aligned_mesh
-        objective = AnchoredObjective(energy, p_ref, gamma, self.B, self.o_ref, x_ref)
-        K = sp.csr_matrix(objective.hessian(s_ref.ravel()))
+        self._p_ref = proj.aligned_mesh
+        # all three blocks: that kernel is compiled already (each set of blocks compiles its own)
+        blocks = energy.hessian_blocks(s_ref, self._p_ref, ("11", "12", "22"))
+        self._H12Tw = energy.pattern.to_csr(blocks[1]) @ Tw.T  # (3M, J)
+        self.Pi = projection_jacobian(
+            energy, poly.mean, s_ref, proj.scaled, self.rho, proj.local, Tq
+        )  # (J, 3M)
+        self._systems: dict[bytes, tuple] = {}
+        self._system(np.ones(self.B.shape[0], dtype=bool))  # all markers: fails here if at all
+
+    def _offsets(self, s: np.ndarray) -> np.ndarray:
+        """(L, 3) marker offsets at s (zero on a single-level model)."""
+        return np.broadcast_to(self.offsets(s), self.x_ref.shape)
+
+    def _system(self, present: np.ndarray):
+        """(K solver, Z, C) for the markers `present` (K, Z and C of the module docstring with
+        B's rows of those markers); a few recent sets are kept (a gap often lasts frames)."""
+        key = present.tobytes()
+        if key in self._systems:
+            return self._systems[key]
+        B = self.B[present]
+        objective = AnchoredObjective(
+            self.energy, self._p_ref, self.gamma, B, self.o_ref[present], self.x_ref[present]
+        )
+        K = sp.csr_matrix(objective.hessian(self.s_ref.ravel()))
         K.sum_duplicates()
         K.sort_indices()
         try:
-            self._K = SPDSolver(K, None, check_symmetric=False).factorize(K)
+            solver = SPDSolver(K, None, check_symmetric=False).factorize(K)
         except FactorizationError as exc:
             raise SolverError(
                 f"the fit's Hessian at the exact frame is not definite ({exc})"
             ) from exc
-        # all three blocks: that kernel is compiled already (each set of blocks compiles its own)
-        H12 = energy.pattern.to_csr(energy.hessian_blocks(s_ref, p_ref, ("11", "12", "22"))[1])
-        self.Z = self._K.solve(H12 @ Tw.T)  # (3M, J)
-        Pi = projection_jacobian(
-            energy, poly.mean, s_ref, proj.scaled, self.rho, proj.local, Tq
-        )  # (J, 3M)
-        self.Pi = Pi
-        Q = self._K.solve(Pi.T)  # K^{-1} Pi^T, (3M, J)
-        M, L = s_ref.shape[0], self.B.shape[0]
-        BQ = (self.B @ Q.reshape(M, 3 * J)).reshape(3 * L, J)
-        A = np.eye(J) + gamma * (Pi @ self.Z)
-        self.C = np.linalg.solve(A, 2.0 * BQ.T)  # (J, 3L)
+        J, M, L = self.Pi.shape[0], self.s_ref.shape[0], B.shape[0]
+        Z = solver.solve(self._H12Tw)  # (3M, J)
+        Q = solver.solve(self.Pi.T)  # K^{-1} Pi^T, (3M, J)
+        BQ = (B @ Q.reshape(M, 3 * J)).reshape(3 * L, J)
+        C = np.linalg.solve(np.eye(J) + self.gamma * (self.Pi @ Z), 2.0 * BQ.T)  # (J, 3L)
+        if len(self._systems) >= 8:
+            del self._systems[next(iter(self._systems))]
+        self._systems[key] = (solver, Z, C)
+        return solver, Z, C
 
-    def solve(self, x: np.ndarray, passes: int = 2) -> TrackedFrame:
-        """The linearised fixed point for markers x (L, 3) (all present)."""
-        R, b = rigid_alignment(x, self.x_ref)
+    def solve(self, x: np.ndarray, present: np.ndarray | None = None, passes: int = 2):
+        """The linearised fixed point (a `TrackedFrame`) for the markers x (L', 3) of the
+        markers `present` (a mask over the layout's L; all when None)."""
+        if present is None:
+            present = np.ones(self.B.shape[0], dtype=bool)
+        K, Z, C = self._system(present)
+        B, x_ref, o_ref = self.B[present], self.x_ref[present], self.o_ref[present]
+        R, b = rigid_alignment(x, x_ref)
         y = x @ R.T + b
-        dy = y - self.x_ref
+        dy = y - x_ref
         shift = np.zeros_like(dy)
         s = self.s_ref
         for _ in range(passes):
-            d = (dy - shift).ravel()
-            step = self.C @ d
-            rhs = 2.0 * (self.B.T @ (dy - shift)).ravel()
-            ds = self._K.solve(rhs) - self.gamma * (self.Z @ step)
+            step = C @ (dy - shift).ravel()
+            rhs = 2.0 * (B.T @ (dy - shift)).ravel()
+            ds = K.solve(rhs) - self.gamma * (Z @ step)
             s = self.s_ref + ds.reshape(self.s_ref.shape)
-            shift = self.offsets(s) - self.o_ref
+            shift = self._offsets(s)[present] - o_ref
         P = self.P_ref + np.tensordot(step, self.T, axes=1)
         # s lives in the reference frame's placement; move it and P's placement back onto x
         back = np.eye(4)

@@ -188,15 +188,45 @@ def test_a_fit_failing_from_the_tracked_start_restarts_from_the_reference(
         Fitter(tube_space, layout, TRACK).fit(frames[0])  # a cold start: nothing to fall back to
 
 
-def test_tracking_leaves_frames_with_gaps_to_the_exact_fit(tube_space, motion):
+def test_a_frame_with_gaps_is_tracked_on_its_present_markers(tube_space, motion):
+    """Gaps (NaN markers): the linearisation with the present markers' rows only, the same
+    shape as the exact fit of that frame; its marker set's system is kept for the next frame
+    with the same gaps."""
     layout, frames = motion
-    fitter = Fitter(tube_space, layout, TRACK)
-    fitter.fit(frames[0])
+    faces = tube_space.model.faces
+    tracker = Fitter(tube_space, layout, TRACK)
+    exact = Fitter(tube_space, layout, FitOptions(gamma=1.0, tol=1e-9, max_rounds=60))
+    tracker.fit(frames[0]), exact.fit(frames[0])
     gap = frames[1].copy()
-    gap[3] = np.nan
-    assert not fitter.fit(gap, allow_missing=True).tracked
-    assert not fitter.fit(frames[1]).tracked  # the gap's frame is no reference
-    assert fitter.fit(frames[1]).tracked
+    gap[[3, 7, 11]] = np.nan
+    t, e = tracker.fit(gap, allow_missing=True), exact.fit(gap, allow_missing=True)
+    assert t.tracked and not e.tracked
+    size = float(np.linalg.norm(np.ptp(e.mesh, axis=0)))
+    assert rms_to(t.mesh, e.mesh, faces) < 1e-4 * size
+    assert abs(t.marker_rms - e.marker_rms) < 0.02 * e.marker_rms
+    present = np.isfinite(gap).all(axis=1)
+    np.testing.assert_allclose(
+        np.sqrt(np.mean(np.sum((layout.positions(t.mesh)[present] - gap[present]) ** 2, 1))),
+        t.marker_rms,
+        rtol=1e-12,
+    )
+    assert len(tracker._linear._systems) == 2  # all markers, and this frame's
+    again = frames[2].copy()
+    again[[3, 7, 11]] = np.nan
+    assert tracker.fit(again, allow_missing=True).tracked
+    assert len(tracker._linear._systems) == 2
+    assert tracker.fit(frames[2]).tracked  # the reference is still frame 0
+    # beyond the radius with gaps: fitted exactly, a reference all the same (its missing markers
+    # where its fit puts them), which the next full frame is tracked on
+    for x in frames[3:4]:
+        exact.fit(x), tracker.fit(x)
+    far = frames[4].copy()
+    far[[3, 7, 11]] = np.nan
+    assert not tracker.fit(far, allow_missing=True).tracked
+    exact.fit(far, allow_missing=True)
+    t, e = tracker.fit(frames[5]), exact.fit(frames[5])
+    assert t.tracked
+    assert rms_to(t.mesh, e.mesh, faces) < 1e-4 * size
 
 
 def test_tracking_options_are_checked(tube_space, motion):
