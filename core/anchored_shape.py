@@ -38,10 +38,11 @@ class AnchoredObjective:
             L = self.B.shape[0]
             self.offsets = np.zeros((L, 3)) if offsets is None else np.asarray(offsets, float)
             self.targets = np.asarray(targets, dtype=np.float64)
+            # the data term's Hessian 2 B^T B (x) I_3 as blocks on the energy's pattern
             BtB = (self.B.T @ self.B).tocoo()
             index = energy.pattern.block_index(BtB.row, BtB.col)
-            self._data_blocks = np.zeros((energy.pattern.n_blocks, 3, 3))
-            np.add.at(self._data_blocks, index, 2.0 * BtB.data[:, None, None] * np.eye(3))
+            self.data_blocks = np.zeros((energy.pattern.n_blocks, 3, 3))
+            np.add.at(self.data_blocks, index, 2.0 * BtB.data[:, None, None] * np.eye(3))
 
     def misfit(self, s: np.ndarray) -> np.ndarray:
         """(L, 3) marker residuals B s + o - x."""
@@ -65,7 +66,7 @@ class AnchoredObjective:
         s = x.reshape(self.shape)
         data = self.gamma * self.energy.hessian_blocks(s, self.p, ("11",))[0]
         if self.B is not None:
-            data = data + self._data_blocks
+            data = data + self.data_blocks
         return self.energy.pattern.to_bsr(data)
 
 

@@ -18,12 +18,13 @@ X_l(s) ~= (B P_lin s)_l + o_l. 'full': s lives on the input mesh (slower).
 A `Fitter` streams frames: each starts from the last frame's s and projection (warm start), which
 converges to the same fixed point as a cold start in fewer rounds. With `tracking`, a frame close
 to the last exactly fitted one is solved on that frame's linearised fixed point instead
-(`tracking.py`: a few small products and one sparse solve, no energy Hessian); a frame whose
-linearised model shape moves by more than `tracking_radius` (RMS, relative to the bounding-box
-diagonal) from the reference's or leaves the polyhedron is fitted exactly and becomes the new
-reference; a frame with gaps is tracked on its present markers (fitted exactly, it becomes a
-reference whose missing markers sit where its fit puts them). A reference keeps |beta|_1 <= 0.9 (`TRACKING_HEADROOM`): where the
-alternation ends closer to the edge of C^J, it is continued at the scale that puts beta at 0.8.
+(`tracking.py`: a few small products and one sparse solve; a new set of present markers also one
+factorisation); a frame whose linearised model shape moves by more than `tracking_radius` (RMS,
+relative to the bounding-box diagonal) from the reference's or leaves the polyhedron is fitted
+exactly and becomes the new reference; a frame with gaps is tracked on its present markers
+(fitted exactly, it becomes a reference whose missing markers sit where its fit puts them). A
+reference keeps |beta|_1 <= 0.9 (`TRACKING_HEADROOM`): where the alternation ends closer to the
+edge of C^J, it is continued at the scale that puts beta at 0.8.
 Such an exact fit starts from the rejected linear step; if it fails from there, the frame is fitted
 again from the reference's fit. `fit_with_retries` (used by `fit_frames` and the service) retries
 a failed frame cold, then with a looser Newton tolerance.

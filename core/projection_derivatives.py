@@ -95,7 +95,7 @@ def rescaling_tangents(
     if abs(h - 1.0) < 1e-12:
         d1 = D_q
     elif h < 1.0:
-        h11, h12 = energy.hessian_blocks(y1, q, ("11", "12", "22"))[:2]
+        h11, h12 = energy.hessian_blocks(y1, q, _ALL)[:2]
         h22_mean = energy.hessian_blocks(mean, y1, _ALL)[2]
         M = _csr(energy, (1.0 - h) * h22_mean + h * h11)
         d1 = _solve_gauged_symmetric(M, -h * (_csr(energy, h12) @ D_q), y1, "rescaling derivative")

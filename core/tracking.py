@@ -28,7 +28,7 @@ import scipy.sparse as sp
 
 from .anchored_shape import AnchoredObjective
 from .errors import FactorizationError, SolverError
-from .linear_solvers import SPDSolver
+from .linear_solvers import factorize_spd
 from .projection import Projection, apply_rigid, rigid_transform
 from .projection_derivatives import projection_jacobian, rescaling_tangents
 from .rigid import rigid_alignment
@@ -62,8 +62,7 @@ class FrameLinearisation:
         self.beta_ref = proj.beta
         self.P_ref, self.rigid_ref = proj.coarse, proj.rigid
         self.o_ref = self._offsets(s_ref)
-        faces = energy.topology.faces
-        self.faces = faces
+        self.faces = energy.topology.faces
         J = poly.J
         Tq = poly.tangents(self.beta_ref, proj.local)
         T = rescaling_tangents(energy, poly.mean, proj.local, 1.0 / self.rho, proj.path, Tq)
@@ -74,6 +73,7 @@ class FrameLinearisation:
         self._p_ref = proj.aligned_mesh
         # all three blocks: that kernel is compiled already (each set of blocks compiles its own)
         blocks = energy.hessian_blocks(s_ref, self._p_ref, ("11", "12", "22"))
+        self._gamma_w11 = gamma * blocks[0]  # the energy's part of every marker set's K
         self._H12Tw = energy.pattern.to_csr(blocks[1]) @ Tw.T  # (3M, J)
         self.Pi = projection_jacobian(
             energy, poly.mean, s_ref, proj.scaled, self.rho, proj.local, Tq
@@ -92,14 +92,13 @@ class FrameLinearisation:
         if key in self._systems:
             return self._systems[key]
         B = self.B[present]
-        objective = AnchoredObjective(
-            self.energy, self._p_ref, self.gamma, B, self.o_ref[present], self.x_ref[present]
-        )
-        K = sp.csr_matrix(objective.hessian(self.s_ref.ravel()))
+        data = AnchoredObjective(self.energy, self._p_ref, self.gamma, B).data_blocks
+        K = self.energy.pattern.to_csr(self._gamma_w11 + data)
         K.sum_duplicates()
         K.sort_indices()
         try:
-            solver = SPDSolver(K, None, check_symmetric=False).factorize(K)
+            # one factor per marker set: a refactorisation would invalidate the cached ones
+            solver = factorize_spd(K, check_symmetric=False)
         except FactorizationError as exc:
             raise SolverError(
                 f"the fit's Hessian at the exact frame is not definite ({exc})"
