@@ -96,6 +96,22 @@ class Polyhedron:
         alpha = np.asarray(alpha, dtype=np.float64)
         return np.r_[max(1.0 - alpha.sum(), 0.0), alpha]
 
+    def terms(self, alpha: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(shapes, weights) of the sum sum_k w_k W[shape_k, q] that q[alpha] minimises.
+
+        For canonical alpha (at most one of alpha_j, alpha_-j positive for every j, as
+        `alpha_from_coordinates` gives) the mean and one corner of each pair, J + 1 terms, a
+        fixed number (one kernel compilation), half the kernel work of all 2J + 1; otherwise
+        all of them (`shapes`, `weights`)."""
+        w = self.weights(alpha)
+        J = self.J
+        minus, plus = w[J:0:-1], w[J + 1 :]  # weights of p_-j and p_j, j = 1..J
+        if np.any((minus > 0) & (plus > 0)):
+            return self.shapes, w
+        pick = np.where(plus > 0, J + np.arange(J), J - 1 - np.arange(J))
+        shapes = np.concatenate([self.mean[None], self.corners[pick]])
+        return shapes, np.r_[w[0], np.maximum(minus, plus)]
+
     def point(
         self,
         alpha: np.ndarray,
@@ -108,9 +124,9 @@ class Polyhedron:
         `gradient_scale` (a fixed absolute bound stalls on large meshes)."""
         alpha = check_alpha(alpha, self.J)
         options = dataclasses.replace(options, tol=max(options.tol, 1e-7 * self.gradient_scale))
-        w = self.weights(alpha)
+        shapes, w = self.terms(alpha)
         objective = ElasticAverageObjective(
-            self.energy, undeformed=list(zip(w, self.shapes, strict=True))
+            self.energy, undeformed=list(zip(w, shapes, strict=True))
         )
         start = self.mean if x0 is None else np.asarray(x0, dtype=np.float64)
         return minimize_single_shape(self.energy, objective, start, options)
@@ -120,8 +136,8 @@ class Polyhedron:
         held). At beta_j = 0 the average of the one-sided derivatives."""
         beta = np.asarray(beta, dtype=np.float64)
         J, energy = self.J, self.energy
-        w = self.weights(alpha_from_coordinates(beta))
-        H = energy.pattern.to_csr(hessian22_sum_blocks(energy, self.shapes, q, w))
+        shapes, w = self.terms(alpha_from_coordinates(beta))
+        H = energy.pattern.to_csr(hessian22_sum_blocks(energy, shapes, q, w))
         fixed = gauge_dofs(q)
         system = ReducedSystem(H, fixed, None, shared=True)
         try:

@@ -116,6 +116,12 @@ def _hessian22_sum_values(S, weights, t, faces, hinges, groups, gather, mu, lam,
     return _assemble(contrib, groups, zero_row).reshape(-1)[gather]
 
 
+def _host(x) -> np.ndarray | jax.Array:
+    """A kernel argument as float64: a host array goes to the jitted kernel as it is (jit's C++
+    dispatch moves it; `jnp.asarray` first takes Python's device_put path, 0.2 ms an array)."""
+    return x if isinstance(x, jax.Array) else np.asarray(x, dtype=np.float64)
+
+
 class ShellEnergy:
     """W[s, t] of discrete shells on one topology, with exact derivatives.
 
@@ -188,8 +194,8 @@ class ShellEnergy:
     def _hessian_values(self, s, t, which, layouts):
         plan = self._device_plan
         return _hessian_values(
-            jnp.asarray(s),
-            jnp.asarray(t),
+            _host(s),
+            _host(t),
             self._faces,
             self._hinges,
             plan["groups"],
@@ -208,52 +214,44 @@ class ShellEnergy:
 
     def energy(self, s, t) -> float:
         """W[s, t]."""
-        return float(_energy_jit(jnp.asarray(s), jnp.asarray(t), *self._args(), self.eta))
+        return float(_energy_jit(_host(s), _host(t), *self._args(), self.eta))
 
     def energy_parts(self, s, t) -> tuple[float, float]:
         """(W_mem[s, t], eta * W_bend[s, t])."""
-        mem, bend = _energy_parts_jit(jnp.asarray(s), jnp.asarray(t), *self._args())
+        mem, bend = _energy_parts_jit(_host(s), _host(t), *self._args())
         return float(mem), self.eta * float(bend)
 
     def energy_batch(self, S, T) -> np.ndarray:
         """W[S_i, T_i] for stacks S, T (n, M, 3), vectorised over pairs."""
-        return np.asarray(
-            _energy_batch_jit(jnp.asarray(S), jnp.asarray(T), *self._args(), self.eta)
-        )
+        return np.asarray(_energy_batch_jit(_host(S), _host(T), *self._args(), self.eta))
 
     def grad1(self, s, t) -> np.ndarray:
         """W_,1[s, t]: derivative in the undeformed shape, (M, 3)."""
-        return np.asarray(_grad1_jit(jnp.asarray(s), jnp.asarray(t), *self._args(), self.eta))
+        return np.asarray(_grad1_jit(_host(s), _host(t), *self._args(), self.eta))
 
     def grad2(self, s, t) -> np.ndarray:
         """W_,2[s, t]: derivative in the deformed shape, (M, 3)."""
-        return np.asarray(_grad2_jit(jnp.asarray(s), jnp.asarray(t), *self._args(), self.eta))
+        return np.asarray(_grad2_jit(_host(s), _host(t), *self._args(), self.eta))
 
     # --- sums over many undeformed shapes (elastic averages) ---
 
     def energy_sum(self, S, t, weights) -> float:
         """sum_i a_i W[S_i, t] for S (n, M, 3), a = weights (n,)."""
-        return float(
-            _energy_sum_jit(
-                jnp.asarray(S), jnp.asarray(weights), jnp.asarray(t), *self._args(), self.eta
-            )
-        )
+        return float(_energy_sum_jit(_host(S), _host(weights), _host(t), *self._args(), self.eta))
 
     def grad2_sum(self, S, t, weights) -> np.ndarray:
         """sum_i a_i W_,2[S_i, t], (M, 3)."""
         return np.asarray(
-            _grad2_sum_jit(
-                jnp.asarray(S), jnp.asarray(weights), jnp.asarray(t), *self._args(), self.eta
-            )
+            _grad2_sum_jit(_host(S), _host(weights), _host(t), *self._args(), self.eta)
         )
 
     def hessian22_sum_blocks(self, S, t, weights) -> np.ndarray:
         """Block values (P, 3, 3) of sum_i a_i W_,22[S_i, t]: one vertex chain rule for all i."""
         plan = self._device_plan
         values = _hessian22_sum_values(
-            jnp.asarray(S),
-            jnp.asarray(weights, dtype=jnp.float64),
-            jnp.asarray(t),
+            _host(S),
+            _host(weights),
+            _host(t),
             self._faces,
             self._hinges,
             plan["groups"],

@@ -118,6 +118,27 @@ def test_opposite_corners_cancel_to_canonical_weights(tube_space):
     assert p.residual <= 1e-4 * p.mean_residual
 
 
+def test_polyhedron_terms_keep_the_weighted_energy(tube_space):
+    """Canonical alpha: J + 1 terms (the mean, one corner a pair) with the same weighted energy
+    and minimiser as all 2J + 1; alpha with both corners of a pair positive keeps all of them."""
+    poly = tube_space.coarse_polyhedron
+    energy, J = poly.energy, poly.J
+    alpha = alpha_from_coordinates(np.array([-0.3, 0.0]))
+    shapes, w = poly.terms(alpha)
+    assert shapes.shape[0] == J + 1 and w.sum() == pytest.approx(1.0)
+    q, _ = poly.point(alpha)
+
+    def weighted(f, pairs):
+        return sum(a * f(p, q) for a, p in pairs)
+
+    every = list(zip(poly.weights(alpha), poly.shapes, strict=True))
+    full = weighted(energy.energy, every)
+    assert weighted(energy.energy, zip(w, shapes, strict=True)) == pytest.approx(full, rel=1e-14)
+    assert np.linalg.norm(weighted(energy.grad2, every)) <= 1e-6 * poly.gradient_scale
+    both = np.array([0.25, 0.0, 0.0, 0.1])
+    assert poly.terms(both)[0].shape[0] == 2 * J + 1
+
+
 def test_extrapolated_shape_projects_back(tube_space):
     """rho < 1: the mesh is recovered; its name is the projection's own scale (alpha / rho is
     about the same point of the tangent polyhedron)."""
