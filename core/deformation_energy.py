@@ -54,6 +54,13 @@ def energy_sum(energy: DeformationEnergy, S, t, weights) -> float:
     return float(np.asarray(weights) @ energy.energy_batch(S, T))
 
 
+def grad2_batch(energy: DeformationEnergy, S, t) -> np.ndarray:
+    """W_,2[S_i, t] for every i, (n, M, 3)."""
+    if hasattr(energy, "grad2_batch"):
+        return energy.grad2_batch(S, t)
+    return np.stack([energy.grad2(s, t) for s in S])
+
+
 def grad2_sum(energy: DeformationEnergy, S, t, weights) -> np.ndarray:
     """sum_i a_i W_,2[S_i, t], (M, 3)."""
     if hasattr(energy, "grad2_sum"):

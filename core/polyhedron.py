@@ -26,7 +26,7 @@ from functools import cached_property
 
 import numpy as np
 
-from .deformation_energy import DeformationEnergy, hessian22_sum_blocks
+from .deformation_energy import DeformationEnergy, grad2_batch, hessian22_sum_blocks
 from .elastic_average import ElasticAverageObjective, minimize_single_shape
 from .errors import FactorizationError, ParameterError, SolverError
 from .gauge import gauge_dofs
@@ -147,12 +147,17 @@ class Polyhedron:
                 "polyhedron derivative: sum_k alpha_k W_,22[p_k, q] is not positive definite "
                 "(q is not a strict minimiser of its weighted energy)"
             ) from exc
-        g_mean = energy.grad2(self.mean, q)
+        # W_,2[p, q] of the mean and the corners on the sides of beta that are used (both at 0):
+        # J + 1 or all 2J + 1 in one batch, two sizes to compile
+        plus, minus = J + np.arange(J), J - 1 - np.arange(J)
+        sides = np.where(beta > 0, plus, minus) if np.all(beta != 0) else np.r_[minus, plus]
+        g = grad2_batch(energy, np.concatenate([self.mean[None], self.corners[sides]]), q)
+        grads = dict(zip(sides.tolist(), g[1:], strict=True))
         R = np.empty((J, q.size))
-        for j in range(J):  # only the side beta_j is on (each side costs a gradient)
-            plus = energy.grad2(self.corners[J + j], q) - g_mean if beta[j] >= 0 else 0.0
-            minus = g_mean - energy.grad2(self.corners[J - 1 - j], q) if beta[j] <= 0 else 0.0
-            R[j] = (plus if beta[j] > 0 else minus if beta[j] < 0 else 0.5 * (plus + minus)).ravel()
+        for j in range(J):
+            up = grads[plus[j]] - g[0] if beta[j] >= 0 else 0.0
+            down = g[0] - grads[minus[j]] if beta[j] <= 0 else 0.0
+            R[j] = (up if beta[j] > 0 else down if beta[j] < 0 else 0.5 * (up + down)).ravel()
         R[:, fixed] = 0.0
         T = -factor.solve(R.T).T
         T[:, fixed] = 0.0

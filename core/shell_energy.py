@@ -88,6 +88,9 @@ _energy_batch_jit = jax.jit(
 )
 
 
+_grad2_batch_jit = jax.jit(
+    jax.vmap(jax.grad(_kernels.energy, argnums=1), in_axes=(0, None, None, None, None, None, None)),
+)
 _energy_sum_jit = jax.jit(_kernels.energy_sum)
 _grad2_sum_jit = jax.jit(jax.grad(_kernels.energy_sum, argnums=2))
 
@@ -232,6 +235,10 @@ class ShellEnergy:
     def grad2(self, s, t) -> np.ndarray:
         """W_,2[s, t]: derivative in the deformed shape, (M, 3)."""
         return np.asarray(_grad2_jit(_host(s), _host(t), *self._args(), self.eta))
+
+    def grad2_batch(self, S, t) -> np.ndarray:
+        """W_,2[S_i, t] for a stack S (n, M, 3) and one t, (n, M, 3), vectorised over i."""
+        return np.asarray(_grad2_batch_jit(_host(S), _host(t), *self._args(), self.eta))
 
     # --- sums over many undeformed shapes (elastic averages) ---
 
