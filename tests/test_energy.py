@@ -331,7 +331,8 @@ def test_hessian_blocks_match_methods(closed_case):
 @pytest.mark.parametrize("mesh", ["closed_mesh", "open_mesh"])
 def test_sums_over_undeformed_shapes(request, mesh):
     """energy_sum, grad2_sum and hessian22_sum_blocks equal the weighted sums of single terms (the
-    batched kernel shares the chain rule of t; a zero weight must contribute nothing)."""
+    batched kernel shares the chain rule of t; a zero weight must contribute nothing), and
+    grad2_batch the single gradients."""
     s, topology = request.getfixturevalue(mesh)
     W = ShellEnergy(topology, eta=0.3)
     rng = np.random.default_rng(3)
@@ -344,6 +345,10 @@ def test_sums_over_undeformed_shapes(request, mesh):
     assert W.energy_sum(S, t, a) == pytest.approx(value, rel=1e-13)
     assert np.abs(W.grad2_sum(S, t, a) - grad).max() <= 1e-13 * np.abs(grad).max()
     assert np.abs(W.hessian22_sum_blocks(S, t, a) - blocks).max() <= 1e-13 * np.abs(blocks).max()
+    batch = W.grad2_batch(S, t)
+    single = np.stack([W.grad2(si, t) for si in S])
+    assert batch.shape == S.shape
+    assert np.abs(batch - single).max() <= 1e-13 * np.abs(single).max()
 
 
 def test_checkers_catch_wrong_derivatives(closed_case):
