@@ -1,7 +1,7 @@
 """Leave-one-out generalisation on the cactus (the paper's Fig. 9) against linear PCA.
 
     .venv/bin/python benchmarks/bench_generalisation.py [--n 15] [--leave-out 0,1,...] [--K 4]
-        [--coarse 1000] [--models DIR] [--json]
+        [--coarse 1000] [--models DIR] [--modes-by energy|vertex] [--scale-check] [--json]
 
 For every left-out pose i: a model of the other n-1 poses (K, J = n-2 modes, coarse vertices) is
 built once (or read from --models DIR when a build of the same setting is there; new builds are
@@ -13,11 +13,16 @@ written there), and for J = 1 .. n-2 the left-out pose is projected onto its fir
     principal components of the vertex coordinates, the left-out pose aligned to the PCA mean
     and projected orthogonally;
   - the mean's error, and projection times.
+--modes-by vertex: the same spider's modes taken from the vertex Gram matrix (the mass-weighted
+L2 inner products of the arm nodes next to the mean, aligned onto it: PCA's order) instead of
+eq. 11's; variations by eq. 14 as before. --scale-check: P[s] again at 0.5 and 0.7 times the
+projection's scale rho (interior points of C^J too); a W-closest point of the model does not move.
 """
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import sys
 import time
@@ -40,7 +45,16 @@ from shellpga.core import (  # noqa: E402
     project,
     save_model,
 )
+from shellpga.core.elastic_average import weighted_midpoint  # noqa: E402
 from shellpga.core.model import truncated  # noqa: E402
+from shellpga.core.pga import principal_variations, spectrum  # noqa: E402
+from shellpga.core.projection import (  # noqa: E402
+    ProjectionOptions,
+    local_projection,
+    rescale,
+)
+from shellpga.core.spider import Spider  # noqa: E402
+from shellpga.core.topology import lumped_masses  # noqa: E402
 
 
 def vertex_error(x, target, faces, diagonal):
@@ -62,6 +76,54 @@ def pca_reconstruction(train, faces, s, J, rounds=5):
     return mean + (basis.T @ (basis @ y)).reshape(mean.shape)
 
 
+def vertex_gram(model) -> np.ndarray:
+    """G_ij = K^2 / n <a_i - m, a_j - m>_M: the arm nodes a_i next to the coarse mean m, aligned
+    onto it, in the lumped-mass L2 inner product (eq. 11's scaling, vertex metric)."""
+    n, K = model.arms.shape[0], model.arms.shape[1] - 1
+    m, faces = model.mean_coarse, model.coarse_faces
+    mass = np.repeat(lumped_masses(m, faces), 3)
+    D = np.stack([(align_rigidly(a, m, faces) - m).ravel() for a in model.arms[:, -2]])
+    return (D * mass) @ D.T * K**2 / n
+
+
+def with_vertex_modes(model):
+    """The model with its variations from `vertex_gram` (same spider and mean)."""
+    space = ModelSpace(model)
+    energy = space.coarse_energy
+    G = vertex_gram(model)
+    pv = principal_variations(energy, Spider(energy, model.weights, model.arms), model.J, gram=G)
+    spec = spectrum(G)
+    return dataclasses.replace(
+        model,
+        gram=G,
+        eigenvalues=spec.eigenvalues,
+        eigenvectors=spec.eigenvectors,
+        variations_coarse=pv.variations,
+        reflections_coarse=pv.reflections,
+        variations=space.prolong(pv.variations),
+        reflections=space.prolong(pv.reflections),
+    )
+
+
+def scale_check(space, s, proj, faces, diagonal, factors=(0.5, 0.7)):
+    """max over `factors` of |W change| / W and |vertex error change| (% points) of P[s] solved
+    at factor * rho (scaling, local projection from the scaled beta, rescaling), coarse level."""
+    options = ProjectionOptions()
+    energy, poly = space.coarse_energy, space.coarse_polyhedron
+    s_coarse = space.restrict(s)
+    w0 = energy.energy(s_coarse, proj.coarse)
+    err0 = vertex_error(space.prolong(proj.coarse), s, faces, diagonal)
+    dw = derr = 0.0
+    for f in factors:
+        rho = f * proj.rho
+        s_loc = weighted_midpoint(energy, poly.mean, s_coarse, rho, options.newton)
+        local = local_projection(poly, s_loc, f * proj.beta, proj.local, options)
+        P = rescale(energy, poly.mean, local.q, 1.0 / rho, space.rescale_step(options), options)
+        dw = max(dw, abs(energy.energy(s_coarse, P) - w0) / w0)
+        derr = max(derr, abs(vertex_error(space.prolong(P), s, faces, diagonal) - err0))
+    return dw, derr
+
+
 def main():
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
     p.add_argument("--n", type=int, default=15)
@@ -69,6 +131,8 @@ def main():
     p.add_argument("--K", type=int, default=4)
     p.add_argument("--coarse", type=int, default=1000)
     p.add_argument("--models", default=None, help="folder to cache the leave-one-out builds")
+    p.add_argument("--modes-by", choices=("energy", "vertex"), default="energy")
+    p.add_argument("--scale-check", action="store_true")
     p.add_argument("--json", action="store_true")
     args = p.parse_args()
     paths = [data_file(f"goast/cactus/cactus{i}.ply") for i in range(args.n)]
@@ -96,6 +160,8 @@ def main():
             if cached is not None:
                 save_model(model, cached)
         build_seconds = time.perf_counter() - t0
+        if args.modes_by == "vertex":
+            model = with_vertex_modes(model)
         mean_err = vertex_error(model.mean, s, faces, diagonal)
         mean_energy = fine.energy(s, model.mean)
         for J in range(1, Jmax + 1):
@@ -118,6 +184,8 @@ def main():
                 "seconds": seconds,
                 "build_seconds": build_seconds,
             }
+            if args.scale_check and not proj.stats["fell_back_to_mean"]:
+                row["scale_dW"], row["scale_derror"] = scale_check(space, s, proj, faces, diagonal)
             rows.append(row)
             print(json.dumps(row), file=sys.stderr, flush=True)
     table = []
@@ -140,21 +208,32 @@ def main():
                     )
                 },
                 "pga_better": int(sum(r["pga_error"] < r["pca_error"] for r in sel)),
+                "pga_better_energy": int(sum(r["pga_energy"] < r["pca_energy"] for r in sel)),
                 "fell_back": int(sum(r["fell_back_to_mean"] for r in sel)),
             }
         )
+        checked = [r for r in sel if "scale_dW" in r]
+        if checked:
+            table[-1]["scale_dW_max"] = max(r["scale_dW"] for r in checked)
+            table[-1]["scale_derror_max"] = max(r["scale_derror"] for r in checked)
     if args.json:
         print(json.dumps({"table": table, "rows": rows}))
     else:
         print(
             f"{'J':>3} {'PGA err %':>10} {'PCA err %':>10} {'PGA W':>10} {'PCA W':>10} "
-            f"{'mean err %':>10} {'better':>7} {'s/proj':>7}"
+            f"{'mean err %':>10} {'better':>7} {'better W':>8} {'s/proj':>7}"
         )
         for r in table:
             print(
                 f"{r['J']:>3} {r['pga_error']:>10.3f} {r['pca_error']:>10.3f} "
                 f"{r['pga_energy']:>10.3e} {r['pca_energy']:>10.3e} {r['mean_error']:>10.3f} "
-                f"{r['pga_better']:>3}/{r['poses']:<3} {r['seconds']:>7.2f}"
+                f"{r['pga_better']:>3}/{r['poses']:<3} {r['pga_better_energy']:>4}/{r['poses']:<3} "
+                f"{r['seconds']:>7.2f}"
+                + (
+                    f"  scale check: W {r['scale_dW_max']:.1e}, error {r['scale_derror_max']:.4f}"
+                    if "scale_dW_max" in r
+                    else ""
+                )
             )
 
 

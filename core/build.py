@@ -288,6 +288,7 @@ def build_model(
         options=options.newton,
         executor=executor,
         progress=lambda f: report("variations", 0.99 * f),
+        gram=G,
     )
     seconds["variations"] = time.perf_counter() - t0
 

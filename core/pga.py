@@ -141,9 +141,12 @@ def principal_variations(
     executor: Executor | None = None,
     relative_floor: float = 1e-10,
     progress: Callable[[float], None] | None = None,
+    gram: np.ndarray | None = None,
 ) -> PrincipalVariations:
     """The first J principal variations (eq. 14) and their reflections; 1 <= J <= n - 1.
 
+    `gram`: the symmetric (n, n) Gram matrix whose eigenvectors weigh eq. 14 (default eq. 11's,
+    `gram_matrix`; another inner product of the arm nodes orders the modes differently).
     `progress(fraction)` is called as the executor's tasks finish (an exception from it stops
     the work).
 
@@ -155,7 +158,12 @@ def principal_variations(
     if int(J) != J or not 1 <= J <= max(n - 1, 1):
         raise ParameterError(f"J must be an integer in [1, {max(n - 1, 1)}], got {J}")
     J = int(J)
-    spec = spectrum(gram_matrix(energy, spider))
+    if gram is None:
+        gram = gram_matrix(energy, spider)
+    gram = np.asarray(gram, dtype=np.float64)
+    if gram.shape != (n, n) or not np.all(np.isfinite(gram)) or not np.allclose(gram, gram.T):
+        raise ParameterError(f"gram must be a finite symmetric ({n}, {n}) matrix")
+    spec = spectrum(gram)
     top = spec.eigenvalues[0]
     unit = 1e4 * energy.energy(spider.mean, 1.01 * spider.mean)  # ~ W of a unit stretch
     floor = max(relative_floor * top, 1e-12 * unit)

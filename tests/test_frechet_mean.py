@@ -217,6 +217,24 @@ def test_principal_variations_and_reflections_form_3_geodesics(tubes, spider4):
         principal_variations(energy, spider4, J=3)
 
 
+def test_principal_variations_from_a_given_gram_matrix(tubes, spider4):
+    """gram=: eq. 11's matrix gives the default variations; another (the identity: every arm
+    node its own mode, in its index order) weighs eq. 14 by its eigenvectors; a matrix of the
+    wrong shape or not symmetric is an error."""
+    energy, _ = tubes
+    default = principal_variations(energy, spider4, J=2)
+    given = principal_variations(energy, spider4, J=2, gram=gram_matrix(energy, spider4))
+    np.testing.assert_allclose(given.variations, default.variations, atol=1e-12)
+    n = spider4.arms.shape[0]
+    weights = np.diag(np.arange(n, 0, -1.0))  # distinct eigenvalues: mode j is arm node j
+    single = principal_variations(energy, spider4, J=1, gram=weights)
+    a0 = spider4.arms[0, -2]  # the variation is that node, up to a rigid motion
+    assert energy.energy(a0, single.variations[0]) <= 1e-10 * energy.energy(spider4.mean, a0)
+    for bad in (np.eye(n + 1), np.triu(np.ones((n, n)))):
+        with pytest.raises(ParameterError, match="gram must be"):
+            principal_variations(energy, spider4, J=1, gram=bad)
+
+
 # --- solvers: Schur-complement coupled Newton, reduced Newton, direct coupled Newton --------------
 
 
