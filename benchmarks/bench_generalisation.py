@@ -1,7 +1,8 @@
 """Leave-one-out generalisation on the cactus (the paper's Fig. 9) against linear PCA.
 
     .venv/bin/python benchmarks/bench_generalisation.py [--n 15] [--leave-out 0,1,...] [--K 4]
-        [--coarse 1000] [--models DIR] [--modes-by energy|vertex] [--scale-check] [--json]
+        [--coarse 1000] [--eta 1e-3] [--models DIR] [--modes-by energy|vertex] [--scale-check]
+        [--json]
 
 For every left-out pose i: a model of the other n-1 poses (K, J = n-2 modes, coarse vertices) is
 built once (or read from --models DIR when a build of the same setting is there; new builds are
@@ -53,6 +54,7 @@ from shellpga.core.projection import (  # noqa: E402
     local_projection,
     rescale,
 )
+from shellpga.core.shell_energy import DEFAULT_ETA  # noqa: E402
 from shellpga.core.spider import Spider  # noqa: E402
 from shellpga.core.topology import lumped_masses  # noqa: E402
 
@@ -130,6 +132,7 @@ def main():
     p.add_argument("--leave-out", default=None, help="comma-separated poses (default: all)")
     p.add_argument("--K", type=int, default=4)
     p.add_argument("--coarse", type=int, default=1000)
+    p.add_argument("--eta", type=float, default=DEFAULT_ETA, help="bending weight of W")
     p.add_argument("--models", default=None, help="folder to cache the leave-one-out builds")
     p.add_argument("--modes-by", choices=("energy", "vertex"), default="energy")
     p.add_argument("--scale-check", action="store_true")
@@ -138,7 +141,7 @@ def main():
     paths = [data_file(f"goast/cactus/cactus{i}.ply") for i in range(args.n)]
     shapes, topology = load_mesh_set(paths)
     faces = topology.faces
-    fine = ShellEnergy(Topology.from_faces(faces, shapes.shape[1]))
+    fine = ShellEnergy(Topology.from_faces(faces, shapes.shape[1]), eta=args.eta)
     Jmax = args.n - 2
     left_out = range(args.n) if args.leave_out is None else map(int, args.leave_out.split(","))
     folder = Path(args.models) if args.models else None
@@ -149,13 +152,17 @@ def main():
         train = np.delete(shapes, i, axis=0)
         s = shapes[i]
         diagonal = float(np.linalg.norm(np.ptp(s, axis=0)))
-        cached = folder / f"loo{i}_n{args.n}_K{args.K}_c{args.coarse}.spga" if folder else None
+        eta = "" if args.eta == DEFAULT_ETA else f"_eta{args.eta:g}"
+        name = f"loo{i}_n{args.n}_K{args.K}_c{args.coarse}{eta}.spga"
+        cached = folder / name if folder else None
         t0 = time.perf_counter()
         if cached is not None and cached.exists():
             model = load_model(cached)
         else:
             model = build_model(
-                train, faces, BuildOptions(K=args.K, J=Jmax, coarse_vertices=args.coarse)
+                train,
+                faces,
+                BuildOptions(K=args.K, J=Jmax, coarse_vertices=args.coarse, eta=args.eta),
             )
             if cached is not None:
                 save_model(model, cached)
