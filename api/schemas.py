@@ -280,6 +280,17 @@ class ProjectionResult(_Out):
     vertices: list[list[float]] | None = Field(
         default=None, description="with return_mesh: P[s] (M, 3) placed onto the input"
     )
+    metric: Literal["energy", "vertex"] = Field(
+        default="energy", description="what the local projection minimised"
+    )
+    vertex_distance: float | None = Field(
+        default=None,
+        description="metric vertex: mass-weighted RMS vertex distance of P[s] to the shape "
+        "(coarse level, after rigid alignment)",
+    )
+    mean_vertex_distance: float | None = Field(
+        default=None, description="metric vertex: the same for the mean"
+    )
 
 
 class ReconstructRequest(BaseModel):

@@ -2,7 +2,7 @@
 
     .venv/bin/python benchmarks/bench_generalisation.py [--n 15] [--leave-out 0,1,...] [--K 4]
         [--coarse 1000] [--eta 1e-3] [--models DIR] [--modes-by energy|vertex] [--scale-check]
-        [--json]
+        [--metric energy|vertex] [--json]
 
 For every left-out pose i: a model of the other n-1 poses (K, J = n-2 modes, coarse vertices) is
 built once (or read from --models DIR when a build of the same setting is there; new builds are
@@ -18,6 +18,7 @@ written there), and for J = 1 .. n-2 the left-out pose is projected onto its fir
 L2 inner products of the arm nodes next to the mean, aligned onto it: PCA's order) instead of
 eq. 11's; variations by eq. 14 as before. --scale-check: P[s] again at 0.5 and 0.7 times the
 projection's scale rho (interior points of C^J too); a W-closest point of the model does not move.
+--metric vertex: project with `ProjectionOptions(metric="vertex")` (the vertex distance minimised).
 """
 
 from __future__ import annotations
@@ -136,6 +137,7 @@ def main():
     p.add_argument("--models", default=None, help="folder to cache the leave-one-out builds")
     p.add_argument("--modes-by", choices=("energy", "vertex"), default="energy")
     p.add_argument("--scale-check", action="store_true")
+    p.add_argument("--metric", choices=("energy", "vertex"), default="energy")
     p.add_argument("--json", action="store_true")
     args = p.parse_args()
     paths = [data_file(f"goast/cactus/cactus{i}.ply") for i in range(args.n)]
@@ -174,7 +176,7 @@ def main():
         for J in range(1, Jmax + 1):
             space = ModelSpace(truncated(model, J))
             t0 = time.perf_counter()
-            proj = project(space, s)
+            proj = project(space, s, ProjectionOptions(metric=args.metric))
             seconds = time.perf_counter() - t0
             pca = pca_reconstruction(train, faces, s, J)
             row = {

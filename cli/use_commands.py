@@ -106,7 +106,7 @@ def cmd_project(args) -> dict:
     output = _check_mesh_output(args.output) if args.output else None
     space = _load_space(args.model)
     vertices = _load_input_mesh(args.mesh, space)
-    p = project(space, vertices, ProjectionOptions())
+    p = project(space, vertices, ProjectionOptions(metric=args.metric))
     stats = p.stats
     out = {
         "alpha": [float(a) for a in p.alpha],
@@ -121,7 +121,11 @@ def cmd_project(args) -> dict:
         "seconds": float(stats.get("seconds", 0.0)),
         "vertices": space.model.vertices,
         "model_id": space.digest,
+        "metric": args.metric,
     }
+    if args.metric == "vertex":
+        out["vertex_distance"] = float(stats["vertex_distance_coarse"])
+        out["mean_vertex_distance"] = float(stats["mean_vertex_distance_coarse"])
     if output is not None:
         if args.level == "fine":
             start = time.perf_counter()
@@ -366,6 +370,14 @@ def add_commands(sub) -> None:
         help="for -o: 'full' (default) the coarse projection prolonged to the input resolution; "
         "'fine' reconstruct(alpha, rho) solved again on the input mesh (slower), moved by the same "
         "rigid motion onto the input",
+    )
+    p.add_argument(
+        "--metric",
+        choices=["energy", "vertex"],
+        default="energy",
+        help="what the local projection minimises: 'energy' (default) W, the paper's; 'vertex' "
+        "the vertex distance after rigid alignment (closer in vertex terms, more elastic energy; "
+        "the JSON then also has vertex_distance and mean_vertex_distance, coarse level)",
     )
     p.set_defaults(run=cmd_project)
 

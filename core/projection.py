@@ -24,6 +24,13 @@ Where this departs from the paper, and why (DESIGN.md, "Known pitfall"):
   folded triangles, halving the steps on failure.
 - The result is never worse than the mean: if W[s, P[s]] > W[s, mean] the projection returns the
   mean (alpha = 0, rho = 1) and says so in its statistics.
+- An option, not the paper's: metric 'vertex' has the local projection minimise the mass-weighted
+  squared vertex distance to s_loc after rigid alignment (`closeness.py`), and the mean check
+  compare vertex distances. The scale is searched with W first, then reduced for the vertex
+  metric down to VERTEX_SCALE_FLOOR times it. Where that scale cannot be rescaled, the energy's
+  projection is returned. The model, the scaling and the rescaling are unchanged. Cactus
+  leave-one-out (BENCHMARKS.md): vertex errors at or below PCA's where the energy's are above, but
+  shapes with more elastic energy.
 """
 
 from __future__ import annotations
@@ -35,6 +42,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from .closeness import METRICS, VertexCloseness, closeness
 from .elastic_average import weighted_midpoint
 from .errors import ConvergenceError, ParameterError, SolverError
 from .model_space import ModelSpace, as_model_space
@@ -50,17 +58,21 @@ class ProjectionOptions:
     """kappa: scale factor of eq. 17 (see the module docstring); max_iter, tol: Gauss-Newton on
     beta, stopped when the predicted decrease falls below tol * W[s_loc, q]; max_step: longest
     rescaling step in units of the model's scale max_k dist(mean, p_k); scale_reductions: most
-    reductions of rho; newton: the inner
-    solves (polyhedron points, scaling)."""
+    reductions of rho; metric: what the local projection minimises and the mean check compares,
+    'energy' (W, the paper's) or 'vertex' (the mass-weighted squared vertex distance after rigid
+    alignment, `closeness.py`); newton: the inner solves (polyhedron points, scaling)."""
 
     kappa: float = 1.0
     max_iter: int = 50
     tol: float = 1e-8
     max_step: float = 1.0
     scale_reductions: int = 8
+    metric: str = "energy"
     newton: NewtonOptions = NewtonOptions(tol=1e-9, max_iter=100)
 
     def __post_init__(self):
+        if self.metric not in METRICS:
+            raise ParameterError(f"metric must be one of {METRICS}, got {self.metric!r}")
         for name in ("kappa", "tol", "max_step"):
             value = getattr(self, name)
             if not (np.isfinite(value) and value > 0):
@@ -77,7 +89,8 @@ class ProjectionOptions:
 
 @dataclass
 class LocalProjection:
-    """argmin over C^J of W[s_loc, q]: coordinates beta, weights alpha, the point q, and whether
+    """argmin over C^J of W[s_loc, q] (or of the vertex closeness, `ProjectionOptions.metric`;
+    `energy` is the value minimised): coordinates beta, weights alpha, the point q, and whether
     the minimiser lies on the boundary |beta|_1 = 1 of the polyhedron; unconstrained_l1 is
     |beta|_1 of the last Gauss-Newton model's unconstrained minimiser (how far outside C^J the
     best point would lie: `project` shrinks rho by it)."""
@@ -115,21 +128,22 @@ def local_projection(
     options: ProjectionOptions = ProjectionOptions(),
     stop_at_boundary: bool = False,
 ) -> LocalProjection:
-    """argmin_{|beta|_1 <= 1} W[s_loc, q[alpha(beta)]] (eq. 18) by projected Gauss-Newton.
+    """argmin_{|beta|_1 <= 1} W[s_loc, q[alpha(beta)]] (eq. 18; with options.metric 'vertex' the
+    vertex closeness of `closeness.py` instead) by projected Gauss-Newton.
 
     stop_at_boundary: return as soon as an iterate is on |beta|_1 = 1 with the unconstrained
     minimiser beyond it (the caller will shrink the scale and solve again anyway)."""
-    energy, J = poly.energy, poly.J
+    J = poly.J
+    measure = closeness(options.metric, poly.energy, s_loc, poly.mean)
     beta = np.zeros(J) if beta0 is None else project_l1_ball(np.asarray(beta0, dtype=np.float64))
     q, _ = poly.point(alpha_from_coordinates(beta), q0, options.newton)
-    f = f0 = energy.energy(s_loc, q)
+    f = f0 = measure.value(q)
     damping, converged, it, unconstrained = 1e-6, False, 0, float("nan")
     # A trial point far from q either converges in a few Newton steps from q or is backtracked.
     trial_newton = dataclasses.replace(options.newton, max_iter=min(options.newton.max_iter, 25))
     for it in range(1, options.max_iter + 1):  # noqa: B007 (it is reported)
         T = poly.tangents(beta, q).reshape(J, -1)
-        g_s = energy.grad2(s_loc, q).ravel()
-        H_s = energy.pattern.to_csr(energy.hessian_blocks(s_loc, q, ("22",))[0])
+        g_s, H_s = measure.derivatives(q)
         grad = T @ g_s
         B = T @ (H_s @ T.T)
         # W_,22[s_loc, q] is indefinite away from s_loc: keep the model convex (eigenvalues
@@ -164,7 +178,7 @@ def local_projection(
                 trial = beta + step * d
                 try:
                     q_new, _ = poly.point(alpha_from_coordinates(trial), q, trial_newton)
-                    f_new = energy.energy(s_loc, q_new)
+                    f_new = measure.value(q_new)
                 except (ConvergenceError, SolverError):
                     f_new = np.inf
                 if np.isfinite(f_new) and f_new <= f - 1e-4 * step * predicted:
@@ -186,9 +200,86 @@ def local_projection(
     if not converged and not on_boundary:
         raise ConvergenceError(
             f"local projection did not converge in {it} Gauss-Newton iterations "
-            f"(W[s_loc, q] = {f:.6e})"
+            f"({options.metric} closeness {f:.6e})"
         )
     return LocalProjection(beta, q, float(f), on_boundary, it, converged, unconstrained)
+
+
+def _search_scale(space, s_coarse, rho, beta0, q0, s_loc_start, options, cold, stats, floor=0.0):
+    """(rho, s_loc, local projection) from the scale rho down: reduced while the local projection
+    (in `options.metric`) ends on the boundary of C^J, at most options.scale_reductions times and
+    never below `floor`. Timings and counts go into `stats`."""
+    energy, poly = space.coarse_energy, space.coarse_polyhedron
+    t0 = time.perf_counter()
+    for reduction in range(options.scale_reductions + 1):
+        s_loc = (
+            s_coarse
+            if rho == 1.0
+            else weighted_midpoint(energy, poly.mean, s_coarse, rho, options.newton, s_loc_start)
+        )
+        s_loc_start = None  # a warm start serves the first scale only
+        stats["seconds_scaling"] = stats.get("seconds_scaling", 0.0) + time.perf_counter() - t0
+        t0 = time.perf_counter()
+        last_try = reduction == options.scale_reductions or rho <= floor * (1.0 + 1e-9)
+        local = local_projection(poly, s_loc, beta0, q0, options, not last_try)
+        stats["seconds_local"] = stats.get("seconds_local", 0.0) + time.perf_counter() - t0
+        stats["iterations"] += local.iterations
+        t0 = time.perf_counter()
+        if not local.on_boundary or last_try:
+            break
+        stats["scale_reductions"] += 1
+        # beta grows about linearly with rho: aim at |beta|_1 = 0.8 (at least halve when
+        # the estimate is unusable, at most shrink by 0.9 so the loop makes progress). A
+        # cold start's first estimate comes from one iterate far from the result and falls
+        # short (measured on the cactus: the next projection's ends at 1.0-1.6): aim at 0.6
+        # there, which saves a third local projection on most poses.
+        b = local.unconstrained_l1
+        aim = 0.6 if cold and stats["scale_reductions"] == 1 else 0.8
+        factor = float(np.clip(aim / b, 0.05, 0.9)) if np.isfinite(b) and b > 0 else 0.5
+        factor = max(factor, floor / rho)
+        rho *= factor
+        beta0, q0 = factor * local.beta, local.q
+    return rho, s_loc, local
+
+
+#: the vertex metric's scale search stops at this fraction of the energy's scale
+VERTEX_SCALE_FLOOR = 0.05
+
+
+def _vertex_search(space, s_coarse, rho, s_loc, local, options, stats):
+    """The vertex metric's (rho, s_loc, local projection), searched from the energy's result: its
+    scale first, reduced while the vertex-closest point lies beyond C^J, down to
+    VERTEX_SCALE_FLOOR times it. Searched on its own, the vertex metric shrank rho without
+    bound along variations that barely move the vertices (cactus: 1/rho = 1000, and the
+    rescaling failed). Where it does not converge: the energy's result, said in `stats`."""
+    try:
+        return _search_scale(
+            space,
+            s_coarse,
+            rho,
+            local.beta,
+            local.q,
+            s_loc,
+            options,
+            False,
+            stats,
+            floor=VERTEX_SCALE_FLOOR * rho,
+        )
+    except ConvergenceError as exc:
+        stats["message"] = f"vertex metric: {exc}; kept the energy's local projection"
+        return rho, s_loc, local
+
+
+def _try_rescale(space, q, rho, options, warm_path=None):
+    """(P, its path, None), or (None, None, the SolverError) where the rescaling fails."""
+    energy, mean = space.coarse_energy, space.coarse_polyhedron.mean
+    try:
+        path = rescale_path(
+            energy, mean, q, 1.0 / rho, space.rescale_step(options), options, warm_path
+        )
+    except SolverError as exc:
+        return None, None, exc
+    return path[-1], path, None
 
 
 def rescale_path(
@@ -327,6 +418,7 @@ def project(
     (reduced if needed) unless the result would use less than 0.4 of C^J, then chosen afresh."""
     space = as_model_space(model)
     start = time.perf_counter()
+    by_energy = dataclasses.replace(options, metric="energy")
     s_coarse, s_fine = _as_levels(space, shape)
     energy, poly = space.coarse_energy, space.coarse_polyhedron
     mean = poly.mean
@@ -334,7 +426,7 @@ def project(
     distance = math.sqrt(max(energy.energy(mean, s_coarse), 0.0))
     if distance == 0.0:
         beta, q, rho = np.zeros(space.J), mean, 1.0
-        local = None
+        local, energy_choice = None, None
     else:
         rule = min(1.0, options.kappa * float(space.corner_distances.max()) / distance)
         rho, beta0, q0, s_loc_start = rule, None, None, None
@@ -346,60 +438,46 @@ def project(
             beta0 = warm.beta * min(rho_warm / warm.rho, 1.0)
             q0 = warm.local
             rho = rho_warm
-        t0 = time.perf_counter()
-        for reduction in range(options.scale_reductions + 1):
-            s_loc = (
-                s_coarse
-                if rho == 1.0
-                else weighted_midpoint(energy, mean, s_coarse, rho, options.newton, s_loc_start)
-            )
-            s_loc_start = None  # a warm start serves the first scale only
-            stats["seconds_scaling"] = stats.get("seconds_scaling", 0.0) + time.perf_counter() - t0
-            t0 = time.perf_counter()
-            last_try = reduction == options.scale_reductions
-            local = local_projection(poly, s_loc, beta0, q0, options, not last_try)
-            stats["seconds_local"] = stats.get("seconds_local", 0.0) + time.perf_counter() - t0
-            stats["iterations"] += local.iterations
-            t0 = time.perf_counter()
-            if not local.on_boundary or last_try:
-                break
-            stats["scale_reductions"] += 1
-            # beta grows about linearly with rho: aim at |beta|_1 = 0.8 (at least halve when
-            # the estimate is unusable, at most shrink by 0.9 so the loop makes progress). A
-            # cold start's first estimate comes from one iterate far from the result and falls
-            # short (measured on the cactus: the next projection's ends at 1.0-1.6): aim at 0.6
-            # there, which saves a third local projection on most poses.
-            b = local.unconstrained_l1
-            aim = 0.6 if warm is None and stats["scale_reductions"] == 1 else 0.8
-            factor = float(np.clip(aim / b, 0.05, 0.9)) if np.isfinite(b) and b > 0 else 0.5
-            rho *= factor
-            beta0, q0 = factor * local.beta, local.q
-        beta, q = local.beta, local.q
-        if warm is not None and rho < rule and np.abs(beta).sum() < 0.4:
+        rho, s_loc, local = _search_scale(
+            space, s_coarse, rho, beta0, q0, s_loc_start, by_energy, warm is None, stats
+        )
+        if warm is not None and rho < rule and np.abs(local.beta).sum() < 0.4:
             # the warm scale is much smaller than this shape needs: choose it afresh
             return project(space, shape, options)
         if local.on_boundary:
             stats["message"] = (
                 "local projection on the boundary of the polyhedron at the smallest scale"
             )
+        energy_choice = (rho, s_loc, local)
+        if options.metric == "vertex":
+            rho, s_loc, local = _vertex_search(space, s_coarse, rho, s_loc, local, options, stats)
+        beta, q = local.beta, local.q
     t0 = time.perf_counter()
-    try:
-        warm_path = warm.path if warm is not None and warm.rho == rho else None
-        path = rescale_path(
-            energy, mean, q, 1.0 / rho, space.rescale_step(options), options, warm_path
-        )
-        P, failure = path[-1], None
-    except SolverError as exc:
-        P, path, failure = None, None, exc
+    warm_path = warm.path if warm is not None and warm.rho == rho else None
+    P, path, failure = _try_rescale(space, q, rho, options, warm_path)
+    if P is None and energy_choice is not None and local is not energy_choice[2]:
+        # the vertex metric's scale could not be rescaled: the energy's projection instead
+        stats["message"] = f"vertex metric: rescaling failed ({failure}); the energy's projection"
+        rho, s_loc, local = energy_choice
+        beta, q = local.beta, local.q
+        P, path, failure = _try_rescale(space, q, rho, options)
     stats["seconds_rescaling"] = time.perf_counter() - t0
     mean_residual_coarse = energy.energy(s_coarse, mean)
     residual_coarse = energy.energy(s_coarse, P) if P is not None else np.inf
-    if not residual_coarse <= mean_residual_coarse * (1.0 + 1e-12):
+    # never worse than the mean, in the measure the projection minimised
+    if options.metric == "vertex":
+        to_s = VertexCloseness(energy, s_coarse, mean)
+        worse = to_s.distance(P) if P is not None else np.inf
+        best = to_s.distance(mean)
+        stats["vertex_distance_coarse"], stats["mean_vertex_distance_coarse"] = worse, best
+        exceeded = f"the vertex distance {worse:.6e} exceeded the mean's, {best:.6e}; "
+    else:
+        worse, best = residual_coarse, mean_residual_coarse
+        exceeded = f"W[s, P[s]] = {worse:.6e} exceeded W[s, mean] = {best:.6e}; "
+    if not worse <= best * (1.0 + 1e-12):
         stats["fell_back_to_mean"] = True
         stats["message"] = (
-            f"rescaling failed ({failure}); "
-            if failure
-            else f"W[s, P[s]] = {residual_coarse:.6e} exceeded W[s, mean] = {mean_residual_coarse:.6e}; "
+            f"rescaling failed ({failure}); " if failure else exceeded
         ) + "returned the mean (alpha = 0, rho = 1)"
         beta, q, rho, P, residual_coarse = np.zeros(space.J), mean, 1.0, mean, mean_residual_coarse
     alpha = alpha_from_coordinates(beta)
@@ -414,7 +492,11 @@ def project(
         mean_fine = space.prolong(mean)
         residual, mean_residual = fine.energy(s_fine, mesh), fine.energy(s_fine, mean_fine)
         target, faces = s_fine, space.model.faces
-        if residual > mean_residual and not stats["fell_back_to_mean"]:
+        if (
+            residual > mean_residual
+            and options.metric == "energy"
+            and not stats["fell_back_to_mean"]
+        ):
             # The coarse solve is better than the mean there (checked above); at the input
             # resolution the prolongation's detail error (the same for both) can dominate W.
             stats["message"] = (

@@ -87,11 +87,16 @@ def check_connectivity(entry: Entry, vertices: np.ndarray, faces, name: str) -> 
 
 
 def project_vertices(
-    services: Services, entry: Entry, vertices: np.ndarray, return_mesh: bool
+    services: Services,
+    entry: Entry,
+    vertices: np.ndarray,
+    return_mesh: bool,
+    metric: str = "energy",
 ) -> ProjectionResult:
-    """The projection of `vertices` (M, 3), already checked by `check_connectivity`."""
+    """The projection of `vertices` (M, 3), already checked by `check_connectivity`, in the
+    `metric` of `ProjectionOptions`."""
     start = time.perf_counter()
-    proj = project(entry.space, vertices, ProjectionOptions())
+    proj = project(entry.space, vertices, ProjectionOptions(metric=metric))
     services.metrics.model_op_seconds.labels("project").observe(time.perf_counter() - start)
     stats = proj.stats
     return ProjectionResult(
@@ -105,6 +110,9 @@ def project_vertices(
         seconds=float(stats.get("seconds", time.perf_counter() - start)),
         rigid=np.asarray(proj.rigid).tolist(),
         vertices=np.asarray(proj.aligned_mesh).tolist() if return_mesh else None,
+        metric=metric,
+        vertex_distance=stats.get("vertex_distance_coarse"),
+        mean_vertex_distance=stats.get("mean_vertex_distance_coarse"),
     )
 
 

@@ -121,6 +121,14 @@ def test_project_json_and_the_aligned_mesh(files, tube_model, tmp_path, capsys):
     assert rms(written.vertices, files["shape"]) < 0.5 * rms(mean, files["shape"])
 
 
+def test_project_in_the_vertex_metric(files, tube_model, capsys):
+    energy = run_json(capsys, "project", files["model"], files["mesh"])
+    out = run_json(capsys, "project", files["model"], files["mesh"], "--metric", "vertex")
+    assert energy["metric"] == "energy" and "vertex_distance" not in energy
+    assert out["metric"] == "vertex" and len(out["alpha"]) == 2 * tube_model.J
+    assert 0 <= out["vertex_distance"] < out["mean_vertex_distance"]
+
+
 def test_project_fine_level_and_human_output(files, tube_model, tmp_path, capsys):
     target = tmp_path / "fine.obj"
     code, out, err = run(

@@ -14,6 +14,8 @@ from shellpga.core import (
     project,
     reconstruct,
 )
+from shellpga.core.closeness import VertexCloseness
+from shellpga.core.gauge import rigid_fields
 from shellpga.core.polyhedron import alpha_from_coordinates, check_alpha, coordinates_from_alpha
 from shellpga.core.projection import local_projection, project_l1_ball
 from shellpga.core.rigid import random_rigid_motion
@@ -216,3 +218,72 @@ def test_bad_input_is_rejected(tube_space, held_out):
         reconstruct(tube_space, np.zeros(4), 1.0, level="medium")
     with pytest.raises(ParameterError, match="kappa"):
         ProjectionOptions(kappa=0.0)
+    with pytest.raises(ParameterError, match="metric"):
+        ProjectionOptions(metric="l2")
+
+
+# --- the vertex metric (ProjectionOptions.metric = "vertex") ------------------------------------
+
+VERTEX = ProjectionOptions(metric="vertex")
+
+
+def test_vertex_closeness_derivatives_match_finite_differences(tube_space, held_out):
+    """grad V against central differences of V; near s (small residual) the Gauss-Newton Hessian
+    M - M F (F^T M F)^-1 F^T M against differences of grad V along a non-rigid direction."""
+    poly = tube_space.coarse_polyhedron
+    s = tube_space.restrict(held_out)
+    rng = np.random.default_rng(5)
+    for q, hessian_tol in ((poly.corners[0], None), (s + 1e-3 * rng.normal(size=s.shape), 0.02)):
+        V = VertexCloseness(poly.energy, s, poly.mean)
+        g, H = V.derivatives(q)
+        direction = rng.normal(size=q.shape)
+        h = 1e-6
+        fd = (V.value(q + h * direction) - V.value(q - h * direction)) / (2 * h)
+        assert fd == pytest.approx(g @ direction.ravel(), rel=1e-6)
+        if hessian_tol is not None:
+            fields = rigid_fields(q)
+            d = (
+                direction.ravel()
+                - fields @ np.linalg.lstsq(fields, direction.ravel(), rcond=None)[0]
+            )
+            g_plus = V.derivatives(q + h * d.reshape(q.shape))[0]
+            g_minus = V.derivatives(q - h * d.reshape(q.shape))[0]
+            fd_hessian = (g_plus - g_minus) / (2 * h)
+            hd = H @ d
+            assert np.linalg.norm(fd_hessian - hd) <= hessian_tol * np.linalg.norm(hd)
+    # a rigid motion of q leaves V unchanged, and the operator annihilates the rigid fields
+    q = poly.corners[1]
+    R, b = random_rigid_motion(np.random.default_rng(6), scale=1.0)
+    V = VertexCloseness(poly.energy, s, poly.mean)
+    assert V.value(q @ R.T + b) == pytest.approx(V.value(q), rel=1e-9)
+    F = rigid_fields(q)
+    assert np.abs(V.derivatives(q)[1] @ F).max() <= 1e-10 * np.abs(F).max()
+
+
+@pytest.mark.parametrize("alpha", [[0.0, 0.3, 0.0, 0.2], [0.25, 0.0, 0.1, 0.0]])
+def test_vertex_metric_recovers_a_shape_made_on_the_model(tube_space, alpha):
+    alpha = np.array(alpha)
+    x = reconstruct(tube_space, alpha, 1.0, level="full")
+    p = project(tube_space, x, VERTEX)
+    np.testing.assert_allclose(p.aligned_mesh, x, atol=1e-4)
+    np.testing.assert_allclose(p.alpha / p.rho, alpha, atol=2e-3)
+    assert p.stats["vertex_distance_coarse"] <= 1e-4 * p.stats["mean_vertex_distance_coarse"]
+    np.testing.assert_allclose(
+        reconstruct(tube_space, p.alpha, p.rho, level="full"), p.mesh, atol=1e-6
+    )
+
+
+def test_vertex_metric_is_rigid_invariant_and_never_worse_than_the_mean(tube_space, held_out):
+    """The same (alpha, rho) for a rigidly moved input; the vertex distance to the held-out
+    shape no larger than the mean's, nor than the energy projection's (what it minimises)."""
+    p = project(tube_space, held_out, VERTEX)
+    R, b = random_rigid_motion(np.random.default_rng(3), scale=2.0)
+    q = project(tube_space, held_out @ R.T + b, VERTEX)
+    np.testing.assert_allclose(q.alpha, p.alpha, atol=1e-6)
+    assert q.rho == pytest.approx(p.rho, abs=1e-9)
+    assert not p.stats["fell_back_to_mean"]
+    assert p.stats["vertex_distance_coarse"] < p.stats["mean_vertex_distance_coarse"]
+    by_energy = project(tube_space, held_out)
+    mean = tube_space.coarse_polyhedron.mean
+    V = VertexCloseness(tube_space.coarse_energy, tube_space.restrict(held_out), mean)
+    assert p.stats["vertex_distance_coarse"] <= V.distance(by_energy.coarse) * (1 + 1e-6)

@@ -15,7 +15,7 @@ from __future__ import annotations
 
 import shutil
 import time
-from typing import Annotated
+from typing import Annotated, Literal
 
 import numpy as np
 from fastapi import APIRouter, Depends, Header, Query, Request, Response
@@ -122,18 +122,27 @@ async def _read_shape(request: Request, services: Services, entry: Entry):
     description="The mesh (at the model's input resolution, its connectivity) as the multipart "
     "field `file` (PLY, OBJ, OFF, STL, .gz, or an .npz of vertices and faces) or JSON "
     '`{"vertices": [[x, y, z], ...]}`. `return_mesh` (query, form field or JSON) adds P[s] '
-    "placed onto the input; `rigid` maps the model-frame reconstruction onto the input.",
+    "placed onto the input; `rigid` maps the model-frame reconstruction onto the input; "
+    "`metric=vertex` (query) minimises the vertex distance instead of W.",
 )
 async def project_mesh(
     model_id: str,
     request: Request,
     return_mesh: Annotated[bool | None, Query(description="also send the projected mesh")] = None,
+    metric: Annotated[
+        Literal["energy", "vertex"],
+        Query(
+            description="what the local projection minimises: energy (W, the paper's) or vertex "
+            "(the vertex distance after rigid alignment: closer in vertex terms, more elastic "
+            "energy)"
+        ),
+    ] = "energy",
     services: Services = Depends(get_services),
 ) -> ProjectionResult:
     entry = services.registry.entry(model_id)
     vertices, body_flag = await _read_shape(request, services, entry)
     want_mesh = body_flag if return_mesh is None else return_mesh
-    return await run_in_threadpool(project_vertices, services, entry, vertices, want_mesh)
+    return await run_in_threadpool(project_vertices, services, entry, vertices, want_mesh, metric)
 
 
 @router.post(

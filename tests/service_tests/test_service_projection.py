@@ -32,6 +32,19 @@ def test_projection_is_cores(client, built, model):
     np.testing.assert_allclose(body["vertices"], alone.aligned_mesh, atol=1e-6)
     assert abs(body["residual"] - alone.residual) < 1e-8 * max(1.0, alone.residual)
 
+    # the vertex metric: core's result, its vertex distances; a metric it does not know is 422
+    from shellpga.core import ProjectionOptions
+
+    vertex = project(model, x, ProjectionOptions(metric="vertex"))
+    r = client.post(f"/v1/models/{mid}/project?metric=vertex", json={"vertices": x.tolist()})
+    assert r.status_code == 200, r.text
+    v = r.json()
+    assert v["metric"] == "vertex" and body["metric"] == "energy"
+    np.testing.assert_allclose(v["alpha"], vertex.alpha, atol=1e-6)
+    assert v["vertex_distance"] < v["mean_vertex_distance"] and body["vertex_distance"] is None
+    r = client.post(f"/v1/models/{mid}/project?metric=l2", json={"vertices": x.tolist()})
+    assert_problem(r, 422, "metric")
+
     r = client.post(
         f"/v1/models/{mid}/reconstruct?format=json&level=coarse",
         json={"alpha": body["alpha"], "rho": body["rho"], "level": "coarse"},
