@@ -99,6 +99,12 @@ def test_project_reconstruct_edit(client, built, held_out, tmp_path):
     from_file = client.project(model, file=path)
     np.testing.assert_allclose(from_file.alpha, p.alpha, atol=1e-7)
     assert from_file.vertices is None
+    # the vertex metric, as JSON and as a file: one result, its distance below the mean's
+    v = client.project(model, x, metric="vertex")
+    v_file = client.project(model, file=path, metric="vertex")
+    np.testing.assert_allclose(v_file.alpha, v.alpha, atol=1e-7)
+    assert v.raw["metric"] == "vertex" and p.raw["metric"] == "energy"
+    assert v.raw["vertex_distance"] < v.raw["mean_vertex_distance"]
     # over gRPC: the same projection
     g = client.grpc.project(model, x, return_mesh=True)
     np.testing.assert_allclose(g.alpha, p.alpha, atol=1e-7)

@@ -189,9 +189,15 @@ class AsyncClient:
         return to_trimesh_if(await self._send(calls.variation(model, j, t)), as_trimesh)
 
     async def project(
-        self, model, vertices=None, *, file: PathLike | None = None, return_mesh: bool = False
+        self,
+        model,
+        vertices=None,
+        *,
+        file: PathLike | None = None,
+        return_mesh: bool = False,
+        metric: str = "energy",
     ) -> Projection:
-        return await self._send(calls.project(model, vertices, file, return_mesh))
+        return await self._send(calls.project(model, vertices, file, return_mesh, metric))
 
     async def reconstruct(
         self, model, alpha, rho: float = 1.0, level: str = "full", as_trimesh: bool = False

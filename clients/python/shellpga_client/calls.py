@@ -209,19 +209,26 @@ def mesh_file(path: str, fmt: str, params: dict | None = None, json_body=None) -
 # --- projection, reconstruction, editing ----------------------------------------------------
 
 
-def project(model, vertices=None, file: PathLike | None = None, return_mesh: bool = False) -> Call:
-    """Vertices (M, 3) as JSON, or a mesh file as multipart."""
+def project(
+    model,
+    vertices=None,
+    file: PathLike | None = None,
+    return_mesh: bool = False,
+    metric: str = "energy",
+) -> Call:
+    """Vertices (M, 3) as JSON, or a mesh file as multipart; metric 'energy' (W) or 'vertex'."""
     path = f"/v1/models/{ref(model)}/project"
     parse = lambda r: Projection.from_json(r.json())  # noqa: E731
     if (vertices is None) == (file is None):
         raise ValueError("give either vertices or file")
     if file is not None:
-        params = {"return_mesh": "true" if return_mesh else "false"}
+        params = {"return_mesh": "true" if return_mesh else "false", "metric": metric}
         return Call("POST", path, parse, params, files=[file_part(file, "file")])
     return Call(
         "POST",
         path,
         parse,
+        {"metric": metric},
         json={"vertices": vertices_json(vertices), "return_mesh": bool(return_mesh)},
     )
 

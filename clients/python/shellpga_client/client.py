@@ -284,10 +284,17 @@ class Client:
     # --- projection, reconstruction, editing -----------------------------------------------
 
     def project(
-        self, model, vertices=None, *, file: PathLike | None = None, return_mesh: bool = False
+        self,
+        model,
+        vertices=None,
+        *,
+        file: PathLike | None = None,
+        return_mesh: bool = False,
+        metric: str = "energy",
     ) -> Projection:
-        """Project a shape, vertices (M, 3) in the model's vertex order or a mesh file."""
-        return self._send(calls.project(model, vertices, file, return_mesh))
+        """Project a shape, vertices (M, 3) in the model's vertex order or a mesh file; metric
+        'vertex' minimises the vertex distance instead of W (the server's `?metric=`)."""
+        return self._send(calls.project(model, vertices, file, return_mesh, metric))
 
     def reconstruct(
         self, model, alpha, rho: float = 1.0, level: str = "full", as_trimesh: bool = False
