@@ -88,6 +88,11 @@ class FitOptions:
             raise ParameterError(
                 f"tracking_radius must be a positive number, got {self.tracking_radius}"
             )
+        if self.tracking and self.projection.metric != "energy":
+            raise ParameterError(
+                "tracking linearises the projection in the energy metric; it cannot follow "
+                f"projection metric {self.projection.metric!r}"
+            )
         if int(self.acceleration) != self.acceleration or self.acceleration < 0:
             raise ParameterError(
                 f"acceleration must be a non-negative integer, got {self.acceleration}"

@@ -235,6 +235,10 @@ def test_tracking_options_are_checked(tube_space, motion):
         FitOptions(tracking=True, tracking_radius=0.0)
     with pytest.raises(ParameterError, match="coarse"):
         Fitter(tube_space, layout, FitOptions(tracking=True, level="full"))
+    vertex = ProjectionOptions(metric="vertex")
+    with pytest.raises(ParameterError, match="energy metric"):
+        FitOptions(tracking=True, projection=vertex)
+    assert FitOptions(projection=vertex).projection.metric == "vertex"  # exact fits can use it
 
 
 def rms_to(x, target, faces):
