@@ -469,7 +469,6 @@ def project(
         to_s = VertexCloseness(energy, s_coarse, mean)
         worse = to_s.distance(P) if P is not None else np.inf
         best = to_s.distance(mean)
-        stats["vertex_distance_coarse"], stats["mean_vertex_distance_coarse"] = worse, best
         exceeded = f"the vertex distance {worse:.6e} exceeded the mean's, {best:.6e}; "
     else:
         worse, best = residual_coarse, mean_residual_coarse
@@ -480,6 +479,9 @@ def project(
             f"rescaling failed ({failure}); " if failure else exceeded
         ) + "returned the mean (alpha = 0, rho = 1)"
         beta, q, rho, P, residual_coarse = np.zeros(space.J), mean, 1.0, mean, mean_residual_coarse
+        worse = best
+    if options.metric == "vertex":  # of the shape returned (finite: the mean's at worst)
+        stats["vertex_distance_coarse"], stats["mean_vertex_distance_coarse"] = worse, best
     alpha = alpha_from_coordinates(beta)
     stats["residual_coarse"] = float(residual_coarse)
     stats["mean_residual_coarse"] = float(mean_residual_coarse)

@@ -287,3 +287,38 @@ def test_vertex_metric_is_rigid_invariant_and_never_worse_than_the_mean(tube_spa
     mean = tube_space.coarse_polyhedron.mean
     V = VertexCloseness(tube_space.coarse_energy, tube_space.restrict(held_out), mean)
     assert p.stats["vertex_distance_coarse"] <= V.distance(by_energy.coarse) * (1 + 1e-6)
+
+
+def test_vertex_metric_falls_back_to_the_energy_projection_then_the_mean(
+    tube_space, held_out, monkeypatch
+):
+    """A vertex scale that cannot be rescaled gets the energy's projection; when no rescaling
+    succeeds, the mean, with finite distances (the mean's) in its statistics."""
+    import shellpga.core.projection as projection
+    from shellpga.core.errors import SolverError
+
+    real = projection.rescale_path
+    energy_rho = project(tube_space, held_out).rho
+    calls = []
+
+    def first_fails(energy, mean, q, t, *args, **kwargs):
+        calls.append(t)
+        if len(calls) == 1:
+            raise SolverError("injected rescaling failure")
+        return real(energy, mean, q, t, *args, **kwargs)
+
+    monkeypatch.setattr(projection, "rescale_path", first_fails)
+    p = project(tube_space, held_out, VERTEX)
+    assert len(calls) == 2 and "the energy's projection" in p.stats["message"]
+    assert p.rho == pytest.approx(energy_rho) and not p.stats["fell_back_to_mean"]
+    energy = project(tube_space, held_out)
+    np.testing.assert_allclose(p.alpha, energy.alpha, atol=1e-9)
+
+    def always_fails(*args, **kwargs):
+        raise SolverError("injected rescaling failure")
+
+    monkeypatch.setattr(projection, "rescale_path", always_fails)
+    p = project(tube_space, held_out, VERTEX)
+    assert p.stats["fell_back_to_mean"] and p.rho == 1.0
+    assert np.isfinite(p.stats["vertex_distance_coarse"])
+    assert p.stats["vertex_distance_coarse"] == p.stats["mean_vertex_distance_coarse"]
