@@ -182,6 +182,11 @@ class BuildRequest(BaseModel):
     lam: float = Field(default=1.0, gt=0, allow_inf_nan=False, description="membrane area weight")
     eta: float = Field(default=1e-3, ge=0, allow_inf_nan=False, description="bending weight")
     fine_relaxation: bool = Field(default=False, description="relax at the input resolution")
+    modes_by: Literal["energy", "vertex"] = Field(
+        default="energy",
+        description="inner product that orders the modes: 'energy' (eq. 11, the paper's) or "
+        "'vertex' (lumped-mass L2, linear PCA's)",
+    )
     max_iter: int = Field(default=200, ge=1, le=100_000, description="Newton iteration cap")
     tol: float = Field(default=1e-8, gt=0, allow_inf_nan=False, description="Newton tolerance")
     name: str | None = Field(
@@ -202,6 +207,7 @@ class ModelParameters(_Out):
     J: int
     coarse_vertices_target: int | None
     fine_relaxation: bool | None
+    modes_by: str = Field(default="energy", description="the inner product that ordered the modes")
     tolerance: float | None
     mu: float
     lam: float

@@ -16,7 +16,7 @@ written there), and for J = 1 .. n-2 the left-out pose is projected onto its fir
   - the mean's error, and projection times.
 --modes-by vertex: the same spider's modes taken from the vertex Gram matrix (the mass-weighted
 L2 inner products of the arm nodes next to the mean, aligned onto it: PCA's order) instead of
-eq. 11's; variations by eq. 14 as before. --scale-check: P[s] again at 0.5 and 0.7 times the
+eq. 11's, as `BuildOptions(modes_by="vertex")` builds them; variations by eq. 14 as before. --scale-check: P[s] again at 0.5 and 0.7 times the
 projection's scale rho (interior points of C^J too); a W-closest point of the model does not move.
 --metric vertex: project with `ProjectionOptions(metric="vertex")` (the vertex distance minimised).
 """
@@ -49,7 +49,7 @@ from shellpga.core import (  # noqa: E402
 )
 from shellpga.core.elastic_average import weighted_midpoint  # noqa: E402
 from shellpga.core.model import truncated  # noqa: E402
-from shellpga.core.pga import principal_variations, spectrum  # noqa: E402
+from shellpga.core.pga import gram_matrix, principal_variations  # noqa: E402
 from shellpga.core.projection import (  # noqa: E402
     ProjectionOptions,
     local_projection,
@@ -57,7 +57,6 @@ from shellpga.core.projection import (  # noqa: E402
 )
 from shellpga.core.shell_energy import DEFAULT_ETA  # noqa: E402
 from shellpga.core.spider import Spider  # noqa: E402
-from shellpga.core.topology import lumped_masses  # noqa: E402
 
 
 def vertex_error(x, target, faces, diagonal):
@@ -79,32 +78,24 @@ def pca_reconstruction(train, faces, s, J, rounds=5):
     return mean + (basis.T @ (basis @ y)).reshape(mean.shape)
 
 
-def vertex_gram(model) -> np.ndarray:
-    """G_ij = K^2 / n <a_i - m, a_j - m>_M: the arm nodes a_i next to the coarse mean m, aligned
-    onto it, in the lumped-mass L2 inner product (eq. 11's scaling, vertex metric)."""
-    n, K = model.arms.shape[0], model.arms.shape[1] - 1
-    m, faces = model.mean_coarse, model.coarse_faces
-    mass = np.repeat(lumped_masses(m, faces), 3)
-    D = np.stack([(align_rigidly(a, m, faces) - m).ravel() for a in model.arms[:, -2]])
-    return (D * mass) @ D.T * K**2 / n
-
-
 def with_vertex_modes(model):
-    """The model with its variations from `vertex_gram` (same spider and mean)."""
+    """The model with its modes ordered by the vertex Gram matrix (`BuildOptions(modes_by=
+    "vertex")`), computed again from the same spider and mean instead of a new build."""
     space = ModelSpace(model)
     energy = space.coarse_energy
-    G = vertex_gram(model)
-    pv = principal_variations(energy, Spider(energy, model.weights, model.arms), model.J, gram=G)
-    spec = spectrum(G)
+    spider = Spider(energy, model.weights, model.arms)
+    G = gram_matrix(energy, spider, "vertex")
+    pv = principal_variations(energy, spider, model.J, gram=G, modes_by="vertex")
     return dataclasses.replace(
         model,
         gram=G,
-        eigenvalues=spec.eigenvalues,
-        eigenvectors=spec.eigenvectors,
+        eigenvalues=pv.spectrum.eigenvalues,
+        eigenvectors=pv.spectrum.eigenvectors,
         variations_coarse=pv.variations,
         reflections_coarse=pv.reflections,
         variations=space.prolong(pv.variations),
         reflections=space.prolong(pv.reflections),
+        stats={**model.stats, "modes_by": "vertex"},
     )
 
 

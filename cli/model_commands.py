@@ -110,6 +110,7 @@ def cmd_build(args) -> dict:
         J=args.J,
         variance=args.variance,
         fine_relaxation=args.fine_relaxation,
+        modes_by=args.modes_by,
         name=args.name or Path(args.output).stem,
     )
     progress, close = _stage_bar(args.quiet or args.json)
@@ -131,6 +132,7 @@ def _summary(model) -> dict:
         "coarse_vertices": model.coarse_vertices,
         "K": model.K,
         "J": model.J,
+        "modes_by": s.get("modes_by", "energy"),
         "eigenvalues": [float(v) for v in model.eigenvalues[: max(model.J, 1)]],
         "compactness": [float(c) for c in model.compactness[: model.J]],
         "energy": s.get("energy"),
@@ -251,6 +253,13 @@ def add_commands(sub, add_energy_params, add_newton_params) -> None:
         "--variance", type=float, default=None, help="or: smallest J capturing this fraction"
     )
     p.add_argument("--fine-relaxation", action="store_true", help="relax at the input resolution")
+    p.add_argument(
+        "--modes-by",
+        choices=("energy", "vertex"),
+        default="energy",
+        help="inner product that orders the modes: energy (eq. 11, the paper's) or vertex "
+        "(lumped-mass L2, linear PCA's: large vertex motions come earlier)",
+    )
     p.add_argument("--name", default=None, help="model name (default: the output file's stem)")
     p.add_argument("-o", "--output", required=True, help="model file to write (.spga)")
     p.set_defaults(run=cmd_build)

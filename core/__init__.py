@@ -59,12 +59,14 @@ from .model_space import ModelSpace
 from .newton import NewtonOptions, NewtonReport, newton_minimize
 from .path_energy import PathObjective, euler_lagrange_residual, path_energy
 from .pga import (
+    MODE_METRICS,
     ApproximateReflections,
     PrincipalVariations,
     Spectrum,
     gram_matrix,
     principal_variations,
     spectrum,
+    vertex_gram_matrix,
 )
 from .polyhedron import Polyhedron
 from .projection import Projection, ProjectionOptions, apply_rigid, project, reconstruct
@@ -122,10 +124,12 @@ __all__ = [
     "path_energy",
     "ApproximateReflections",
     "PrincipalVariations",
+    "MODE_METRICS",
     "Spectrum",
     "gram_matrix",
     "principal_variations",
     "spectrum",
+    "vertex_gram_matrix",
     "reflect",
     "rigid_alignment",
     "rigid_constraint_matrix",

@@ -4,7 +4,7 @@ Stages, each timed in the model's build statistics:
   1. decimation   all n inputs decimated together to about `coarse_vertices` (`decimation.py`);
   2. mean         the discrete Fréchet mean with K-geodesic arms on the coarse mesh
                   (`frechet_mean.py`: cascadic in K, alternating rounds, coupled Newton);
-  3. variations   Gram matrix (eq. 11), spectrum, J principal variations and reflections (`pga.py`);
+  3. variations   Gram matrix (eq. 11, or the vertex one: `BuildOptions.modes_by`), spectrum, J principal variations and reflections (`pga.py`);
   4. prolongation mean and variations back to the input resolution (`prolongation.py`), optionally
                   relaxed there: the mean as argmin sum_i w_i W[s_i, x], the variations as
                   argmin W[mean, x], with the kept (coarse) vertices held.
@@ -30,7 +30,7 @@ from .geodesic import Geodesic
 from .model import ShapeModel
 from .newton import NewtonOptions
 from .path_energy import path_energy
-from .pga import Spectrum, gram_matrix, principal_variations, spectrum
+from .pga import Spectrum, check_mode_metric, gram_matrix, principal_variations, spectrum
 from .prolongation import Prolongation, relax_fine
 from .shell_energy import DEFAULT_ETA, DEFAULT_LAM, DEFAULT_MU, ShellEnergy
 from .topology import Topology, check_vertices
@@ -49,6 +49,9 @@ class BuildOptions:
     coarse_vertices: target vertex count of the groupwise decimation; None or >= M: no decimation.
     mu, lam, eta: the shell energy's parameters.
     fine_relaxation: relax the prolonged mean and variations at the input resolution.
+    modes_by: the inner product of the arm nodes whose Gram matrix orders the modes
+       (`pga.MODE_METRICS`): 'energy', eq. 11 (the paper's), or 'vertex', the lumped-mass L2
+       product (linear PCA's), which ranks large vertex motions earlier.
     """
 
     K: int = 4
@@ -64,9 +67,11 @@ class BuildOptions:
     alternating_rounds: int = 3
     coupled: bool = True
     fine_relaxation: bool = False
+    modes_by: str = "energy"
     name: str = "model"
 
     def __post_init__(self):
+        check_mode_metric(self.modes_by)
         if int(self.K) != self.K or self.K < 1:
             raise ParameterError(f"K must be a positive integer, got {self.K}")
         if self.J is not None and (int(self.J) != self.J or self.J < 1):
@@ -277,7 +282,7 @@ def build_model(
     # 3. Gram matrix, spectrum, principal variations
     t0 = time.perf_counter()
     report("variations")
-    G = gram_matrix(energy, spider)
+    G = gram_matrix(energy, spider, options.modes_by)
     spec = spectrum(G)
     J = _choose_J(options, spec.eigenvalues, n)
     executor.on_task = None
@@ -289,6 +294,7 @@ def build_model(
         executor=executor,
         progress=lambda f: report("variations", 0.99 * f),
         gram=G,
+        modes_by=options.modes_by,
     )
     seconds["variations"] = time.perf_counter() - t0
 
@@ -333,6 +339,7 @@ def build_model(
             "max_cost": float(decimation.max_cost),
         },
         "fine_relaxation": bool(options.fine_relaxation),
+        "modes_by": options.modes_by,
         "peak_memory_mb": _peak_memory_mb(),
     }
     return ShapeModel(

@@ -14,6 +14,15 @@ where that has no minimiser either (it is unbounded below for distant a), the ar
 of eq. 14 for the modes that weigh it negatively (the other weights renormalised).
 `PrincipalVariations.approximate` lists both and the largest weight fraction dropped from a mode;
 the model's stats carry it. A variation p_j that cannot be reflected is an error.
+
+Which inner product orders the modes (`MODE_METRICS`, a build option): 'energy' is eq. 11 (the
+metric of W at the mean, the paper's); 'vertex' is the lumped-mass L2 product of the arm nodes
+aligned onto the mean,
+    G_ij = K^2 / n <a_i - m, a_j - m>_M,
+the inner product linear PCA maximises variance in. W prices a limb's swing about its base at the
+hinges there, while the swing moves every vertex of the limb: eq. 11 ranks such a mode late, the
+vertex product early (cactus leave-one-out, BENCHMARKS.md). Eq. 14 builds the variations from
+either's eigenvectors alike.
 """
 
 from __future__ import annotations
@@ -30,11 +39,25 @@ from .errors import ParameterError, SolverError
 from .executor import Executor, LocalExecutor
 from .geodesic import reflect, variational_reflection
 from .newton import NewtonOptions
+from .rigid import align_rigidly
 from .spider import Spider
+from .topology import lumped_masses
+
+#: the inner products of the arm nodes that can order the modes (`gram_matrix`)
+MODE_METRICS = ("energy", "vertex")
 
 
-def gram_matrix(energy: DeformationEnergy, spider: Spider) -> np.ndarray:
-    """The approximate Gram matrix G (n, n) of eq. 11, sigma = 1/K, from W evaluations only."""
+def check_mode_metric(metric: str) -> str:
+    if metric not in MODE_METRICS:
+        raise ParameterError(f"modes_by must be one of {MODE_METRICS}, got {metric!r}")
+    return metric
+
+
+def gram_matrix(energy: DeformationEnergy, spider: Spider, metric: str = "energy") -> np.ndarray:
+    """The Gram matrix G (n, n) of the arm nodes next to the mean in `metric` (module docstring):
+    'energy', eq. 11 with sigma = 1/K from W evaluations only; 'vertex', `vertex_gram_matrix`."""
+    if check_mode_metric(metric) == "vertex":
+        return vertex_gram_matrix(energy, spider)
     n, K = spider.arms.shape[0], spider.K
     near = spider.arms[:, -2]
     mean = np.broadcast_to(spider.mean, near.shape)
@@ -46,6 +69,27 @@ def gram_matrix(energy: DeformationEnergy, spider: Spider) -> np.ndarray:
         cross[j, i] = energy.energy_batch(near[j], near[i])
     sym = 0.5 * (cross + cross.T)
     return (to_mean[:, None] + to_mean[None, :] - sym) * K**2 / (2.0 * n)
+
+
+def vertex_gram_matrix(energy: DeformationEnergy, spider: Spider) -> np.ndarray:
+    """G_ij = K^2 / n <a_i - m, a_j - m>_M (n, n): the arm nodes a_i next to the mean m, each
+    rigidly aligned onto m, in the L2 product with the mean's lumped vertex masses M."""
+    n, K = spider.arms.shape[0], spider.K
+    m, faces = spider.mean, energy.topology.faces
+    mass = np.repeat(lumped_masses(m, faces), 3)
+    D = np.stack([(align_rigidly(a, m, faces) - m).ravel() for a in spider.arms[:, -2]])
+    G = (D * mass) @ D.T * K**2 / n
+    return 0.5 * (G + G.T)
+
+
+def _unit_eigenvalue(energy: DeformationEnergy, spider: Spider, metric: str) -> float:
+    """About the Gram eigenvalue of a unit stretch of the mean, in `metric` (scale-aware floor)."""
+    m = spider.mean
+    if metric == "vertex":
+        mass = lumped_masses(m, energy.topology.faces)
+        centred = m - (mass[:, None] * m).sum(0) / mass.sum()
+        return float((mass[:, None] * centred**2).sum())
+    return float(1e4 * energy.energy(m, 1.01 * m))
 
 
 @dataclass
@@ -142,30 +186,33 @@ def principal_variations(
     relative_floor: float = 1e-10,
     progress: Callable[[float], None] | None = None,
     gram: np.ndarray | None = None,
+    modes_by: str = "energy",
 ) -> PrincipalVariations:
     """The first J principal variations (eq. 14) and their reflections; 1 <= J <= n - 1.
 
-    `gram`: the symmetric (n, n) Gram matrix whose eigenvectors weigh eq. 14 (default eq. 11's,
-    `gram_matrix`; another inner product of the arm nodes orders the modes differently).
+    `gram`: the symmetric (n, n) Gram matrix whose eigenvectors weigh eq. 14 (default
+    `gram_matrix(energy, spider, modes_by)`); `modes_by` names its inner product ('energy', eq. 11,
+    or 'vertex'), which sets the units of the eigenvalue floor below.
     `progress(fraction)` is called as the executor's tasks finish (an exception from it stops
     the work).
 
     Raises ParameterError when J is out of range or the data has no variation there: the J-th
-    eigenvalue below `relative_floor` times the largest, or below 1e-12 times the energy of a unit
+    eigenvalue below `relative_floor` times the largest, or below 1e-12 times that of a unit
     stretch of the mean (n rigid copies of one shape).
     """
     n = spider.arms.shape[0]
     if int(J) != J or not 1 <= J <= max(n - 1, 1):
         raise ParameterError(f"J must be an integer in [1, {max(n - 1, 1)}], got {J}")
     J = int(J)
+    check_mode_metric(modes_by)
     if gram is None:
-        gram = gram_matrix(energy, spider)
+        gram = gram_matrix(energy, spider, modes_by)
     gram = np.asarray(gram, dtype=np.float64)
     if gram.shape != (n, n) or not np.all(np.isfinite(gram)) or not np.allclose(gram, gram.T):
         raise ParameterError(f"gram must be a finite symmetric ({n}, {n}) matrix")
     spec = spectrum(gram)
     top = spec.eigenvalues[0]
-    unit = 1e4 * energy.energy(spider.mean, 1.01 * spider.mean)  # ~ W of a unit stretch
+    unit = _unit_eigenvalue(energy, spider, modes_by)
     floor = max(relative_floor * top, 1e-12 * unit)
     if not top > 0 or spec.eigenvalues[J - 1] <= floor:
         raise ParameterError(

@@ -59,6 +59,7 @@ def build_options(params: dict) -> BuildOptions:
         eta=params["eta"],
         newton=NewtonOptions(tol=params["tol"], max_iter=params["max_iter"]),
         fine_relaxation=bool(params.get("fine_relaxation", False)),
+        modes_by=params.get("modes_by", "energy"),
         name=params.get("name") or "model",
     )
 

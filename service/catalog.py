@@ -52,6 +52,7 @@ def describe(model: ShapeModel) -> dict:
                 "J": int(model.J),
                 "coarse_vertices_target": decimation.get("target"),
                 "fine_relaxation": stats.get("fine_relaxation"),
+                "modes_by": stats.get("modes_by", "energy"),
                 "tolerance": stats.get("tolerance"),
                 **energy,
             },

@@ -152,10 +152,24 @@ def test_build_json_summary(built_model, tube_folder):
 def test_info_reads_the_model(built_model):
     path, built = built_model
     out = json.loads(run_cli("info", path, "--json").stdout)
-    for key in ("n", "vertices", "coarse_vertices", "K", "J", "eigenvalues", "seconds", "digest"):
+    keys = ("n", "vertices", "coarse_vertices", "K", "J", "modes_by", "eigenvalues", "seconds")
+    for key in keys + ("digest",):
         assert out[key] == built[key], key
+    assert out["modes_by"] == "energy"
     human = run_cli("info", path).stdout
     assert "eigenvalues" in human and "coarse_vertices" in human
+
+
+def test_build_with_vertex_ordered_modes(tube_folder, tmp_path):
+    from shellpga.core import load_model
+
+    d, _, _ = tube_folder
+    path = tmp_path / "vertex.spga"
+    args = ("build", d, "--K", 1, "--J", 1, "--coarse", 120, "--modes-by", "vertex", "-o", path)
+    out = json.loads(run_cli(*args, "--json").stdout)
+    assert out["modes_by"] == "vertex" == load_model(path).stats["modes_by"]
+    bad = run_cli("build", d, "--modes-by", "euclid", "-o", tmp_path / "x.spga", check=False)
+    assert bad.returncode == 2 and "--modes-by" in bad.stderr
 
 
 def test_export_mean_and_principal_geodesic(built_model, tmp_path):

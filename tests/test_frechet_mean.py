@@ -17,8 +17,9 @@ from shellpga.core import (
 )
 from shellpga.core.executor import LocalExecutor
 from shellpga.core.frechet_mean import frechet_mean
-from shellpga.core.pga import gram_matrix, principal_variations
+from shellpga.core.pga import gram_matrix, principal_variations, spectrum
 from shellpga.core.rigid import random_rigid_motion
+from shellpga.core.topology import lumped_masses
 
 
 @pytest.fixture(scope="module")
@@ -233,6 +234,71 @@ def test_principal_variations_from_a_given_gram_matrix(tubes, spider4):
     for bad in (np.eye(n + 1), np.triu(np.ones((n, n)))):
         with pytest.raises(ParameterError, match="gram must be"):
             principal_variations(energy, spider4, J=1, gram=bad)
+
+
+@pytest.fixture(scope="module")
+def bends_and_stretches():
+    """Two tubes bent by +-0.3 rad and two stretched by +-4 % along their axis, and their K = 1
+    spider. Per unit of W a bend moves the vertices about three times as far as a stretch."""
+    from conftest import TUBE_SIZE
+    from shellpga.core import Topology
+    from shellpga.core.demo_shapes import tube_faces, tube_vertices
+
+    shapes = np.stack(
+        [tube_vertices(*TUBE_SIZE, bend=b) for b in (0.3, -0.3)]
+        + [tube_vertices(*TUBE_SIZE, length=4.0 * f) for f in (1.04, 0.96)]
+    )
+    energy = ShellEnergy(Topology.from_faces(tube_faces(*TUBE_SIZE), shapes.shape[1]))
+    return energy, shapes, frechet_mean(energy, shapes, K=1)
+
+
+def _mass_product(energy, mean, X, Y):
+    mass = np.repeat(lumped_masses(mean, energy.topology.faces), 3)
+    return (X.reshape(len(X), -1) * mass) @ Y.reshape(len(Y), -1).T
+
+
+def test_vertex_gram_matrix_is_psd_rigid_invariant_and_pca_like(tubes, spider4):
+    """G_ij = K^2 / n <a_i - m, a_j - m>_M: symmetric PSD, unchanged by rigid motions of the
+    inputs, and close to linear PCA's (1/n) <s_i - m, s_j - m>_M (the arm nodes next to the mean
+    lie about 1/K of the way to the inputs)."""
+    energy, shapes = tubes
+    G = gram_matrix(energy, spider4, "vertex")
+    np.testing.assert_array_equal(G, G.T)
+    eig = np.linalg.eigvalsh(G)
+    assert eig.min() > -1e-12 * eig.max() and eig.max() > 0
+    m, faces = spider4.mean, energy.topology.faces
+    D = np.stack([align_rigidly(s, m, faces) - m for s in shapes])
+    pca = _mass_product(energy, m, D, D) / len(shapes)
+    assert np.abs(G - pca).max() < 0.03 * np.abs(pca).max()  # 1.6 % measured
+    rng = np.random.default_rng(12)
+    moved = []
+    for s in shapes:
+        R, t = random_rigid_motion(rng, scale=2.0)
+        moved.append(s @ R.T + t)
+    G_moved = gram_matrix(energy, frechet_mean(energy, np.stack(moved), K=4), "vertex")
+    assert np.abs(G_moved - G).max() < 1e-7 * np.abs(G).max()
+    with pytest.raises(ParameterError, match="modes_by must be"):
+        gram_matrix(energy, spider4, "euclid")
+    with pytest.raises(ParameterError, match="modes_by must be"):
+        principal_variations(energy, spider4, J=1, modes_by="euclid")
+
+
+def test_vertex_gram_matrix_orders_large_vertex_motions_first(bends_and_stretches):
+    """W ranks the stretch first (membrane strain everywhere), the vertex product the bend (its
+    ends move far); the first vertex-ordered variation moves the mean along the bend."""
+    energy, shapes, spider = bends_and_stretches
+    by_energy = spectrum(gram_matrix(energy, spider)).eigenvectors[:, 0]
+    by_vertex = spectrum(gram_matrix(energy, spider, "vertex")).eigenvectors[:, 0]
+    assert np.abs(by_energy[:2]).sum() < 0.1 < np.abs(by_energy[2:]).sum()
+    assert np.abs(by_vertex[2:]).sum() < 0.1 < np.abs(by_vertex[:2]).sum()
+    pv = principal_variations(energy, spider, J=1, modes_by="vertex")
+    m, faces = spider.mean, energy.topology.faces
+    d = (align_rigidly(pv.variations[0], m, faces) - m)[None]
+    bend = (align_rigidly(shapes[0], m, faces) - m)[None]
+    cosine = _mass_product(energy, m, d, bend)[0, 0] / np.sqrt(
+        _mass_product(energy, m, d, d)[0, 0] * _mass_product(energy, m, bend, bend)[0, 0]
+    )
+    assert abs(cosine) > 0.95
 
 
 # --- solvers: Schur-complement coupled Newton, reduced Newton, direct coupled Newton --------------

@@ -20,6 +20,7 @@ from shellpga.core import (
 )
 from shellpga.core.build import coarse_energy, model_prolongation
 from shellpga.core.rigid import random_rigid_motion
+from shellpga.core.spider import Spider
 
 #: Five tubes of `TUBE_SIZE` (192 vertices) and one coarse size for every build here, so that the
 #: builds share compiled kernels (the model itself is conftest's session-wide `tube_model`).
@@ -143,8 +144,35 @@ def test_rigid_copies_refuse_variations(tubes):
     copies = np.stack(
         [shapes[1] @ R.T + t for R, t in (random_rigid_motion(rng) for _ in range(3))]
     )
-    with pytest.raises(ParameterError, match="modes of variation"):
-        build_model(copies, energy.topology.faces, BuildOptions(K=1, J=1, coarse_vertices=None))
+    for modes_by in ("energy", "vertex"):
+        with pytest.raises(ParameterError, match="modes of variation"):
+            build_model(
+                copies,
+                energy.topology.faces,
+                BuildOptions(K=1, J=1, coarse_vertices=None, modes_by=modes_by),
+            )
+
+
+def test_build_with_vertex_ordered_modes(tubes, tmp_path):
+    """modes_by='vertex': the same spider, its modes from the vertex Gram matrix (recorded in
+    the model's stats and kept by its file); the default build's are eq. 11's."""
+    energy, shapes = tubes
+    faces = energy.topology.faces
+    by_vertex = build_model(
+        shapes, faces, BuildOptions(K=1, J=2, coarse_vertices=COARSE, modes_by="vertex")
+    )
+    by_energy = build_model(shapes, faces, BuildOptions(K=1, J=2, coarse_vertices=COARSE))
+    assert by_vertex.stats["modes_by"] == "vertex" and by_energy.stats["modes_by"] == "energy"
+    np.testing.assert_array_equal(by_vertex.arms, by_energy.arms)
+    coarse = coarse_energy(by_vertex)
+    spider = Spider(coarse, by_vertex.weights, by_vertex.arms)
+    np.testing.assert_allclose(by_vertex.gram, gram_matrix(coarse, spider, "vertex"), rtol=1e-12)
+    np.testing.assert_allclose(by_energy.gram, gram_matrix(coarse, spider), rtol=1e-12)
+    assert not np.allclose(by_vertex.eigenvalues, by_energy.eigenvalues)
+    assert by_vertex.compactness[-1] == pytest.approx(1.0)
+    path = tmp_path / "vertex.spga"
+    save_model(by_vertex, path)
+    assert load_model(path).stats["modes_by"] == "vertex"
 
 
 def test_build_parameters_are_checked(tubes):
@@ -161,6 +189,7 @@ def test_build_parameters_are_checked(tubes):
         {"J": 2, "variance": 0.9},
         {"coarse_vertices": 2},
         {"alternating_rounds": 0},
+        {"modes_by": "euclid"},
     ):
         with pytest.raises(ParameterError):
             BuildOptions(**bad)

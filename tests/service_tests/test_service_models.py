@@ -72,6 +72,7 @@ def test_model_metadata(client, built, model):
     assert len(info["compactness"]) == 5 and info["compactness"][-1] == pytest.approx(1.0)
     assert info["energy_params"] == {"mu": 1.0, "lam": 1.0, "eta": 1e-3}
     assert info["parameters"]["coarse_vertices_target"] == BUILD["coarse_vertices"]
+    assert info["parameters"]["modes_by"] == "energy"
     assert set(info["stats"]["seconds"]) >= set(STAGES) | {"total"}
     assert info["job_id"] == built["job"]["id"] and info["format_version"] == FORMAT_VERSION
     listed = client.get("/v1/models").json()["models"]
@@ -220,6 +221,7 @@ def test_bad_build_requests(client, dataset):
         ({"dataset_id": ds, **BUILD, "mu": -1}, 422, "mu"),
         ({"dataset_id": ds, **BUILD, "eta": -1e-3}, 422, "eta"),
         ({"dataset_id": ds, **BUILD, "tol": 0}, 422, "tol"),
+        ({"dataset_id": ds, **BUILD, "modes_by": "euclid"}, 422, "modes_by"),
         ({"dataset_id": ds, **BUILD, "name": "../x"}, 422, "name"),
         ({"dataset_id": ds, **BUILD, "k": 2}, 422, "body.k: unknown field"),
         ({"dataset_id": one["id"], "K": 2}, 422, "at least 2"),

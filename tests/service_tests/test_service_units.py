@@ -9,7 +9,8 @@ import hashlib
 import pytest
 from fastapi import WebSocket  # module level: the route's annotation is resolved here
 from pydantic import ValidationError
-from shellpga.api.schemas import MeshFormat, ModelInfo, Scope
+from shellpga.api.schemas import BuildRequest, MeshFormat, ModelInfo, Scope
+from shellpga.service.builds import build_options
 from shellpga.service.db import Database, JobRow, utcnow
 from shellpga.service.errors import Conflict, Forbidden, InvalidId, NotAcceptable, NotFound
 from shellpga.service.jobs import JobManager
@@ -125,6 +126,18 @@ def test_failing_runner_reports_without_internals(tmp_path):
     assert state == "failed" and error.startswith("solver error: Newton stopped")
     assert stage == "mean"  # where it stopped
     jobs.shutdown(1.0)
+
+
+def test_build_options_of_job_parameters():
+    """A build request's fields become the job's parameters, and those the core's options; a job
+    queued before modes_by existed builds eq. 11's modes."""
+    params = BuildRequest(dataset_id="a" * 32, K=2, J=2, modes_by="vertex").model_dump()
+    options = build_options(params)
+    assert (options.K, options.J, options.modes_by) == (2, 2, "vertex")
+    params.pop("modes_by")
+    assert build_options(params).modes_by == "energy"
+    with pytest.raises(ValidationError, match="modes_by"):
+        BuildRequest(dataset_id="a" * 32, modes_by="euclid")
 
 
 def test_settings_parse_keys_and_defaults(tmp_path, monkeypatch):

@@ -164,7 +164,7 @@ def cancel_job(job) -> Call:
 
 def build_model(dataset, **params: Any) -> Call:
     """POST /v1/models: parameters of `BuildRequest` (K, J, variance, coarse_vertices, mu, lam,
-    eta, fine_relaxation, max_iter, tol, name); answers the accepted job's id."""
+    eta, fine_relaxation, modes_by, max_iter, tol, name); answers the accepted job's id."""
     body = {"dataset_id": getattr(dataset, "id", dataset), **params}
     return Call("POST", "/v1/models", lambda r: r.json()["job_id"], json=body)
 

@@ -232,7 +232,7 @@ class Client:
         **params: Any,
     ) -> Model | Job:
         """Build a model from a dataset as a job (`params`: variance, mu, lam, eta,
-        fine_relaxation, max_iter, tol). With `wait` (default) follow its progress and return
+        fine_relaxation, modes_by, max_iter, tol). With `wait` (default) follow its progress and return
         the `Model`; else return the queued `Job` at once."""
         body = {"K": K, "J": J, "coarse_vertices": coarse_vertices, "name": name, **params}
         body = {k: v for k, v in body.items() if v is not None or k == "coarse_vertices"}
