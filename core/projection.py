@@ -27,10 +27,12 @@ Where this departs from the paper, and why (DESIGN.md, "Known pitfall"):
 - An option, not the paper's: metric 'vertex' has the local projection minimise the mass-weighted
   squared vertex distance to s_loc after rigid alignment (`closeness.py`), and the mean check
   compare vertex distances. The scale is searched with W first, then reduced for the vertex
-  metric down to VERTEX_SCALE_FLOOR times it. Where that scale cannot be rescaled, the energy's
-  projection is returned. The model, the scaling and the rescaling are unchanged. Cactus
-  leave-one-out (BENCHMARKS.md): vertex errors at or below PCA's where the energy's are above, but
-  shapes with more elastic energy.
+  metric down to VERTEX_SCALE_FLOOR times it. Where that scale cannot be rescaled, the smallest
+  scale from the energy's down that can (`_vertex_walk`), else the energy's projection. The
+  model, the scaling and the rescaling are unchanged. Cactus leave-one-out (BENCHMARKS.md):
+  vertex errors at or below PCA's where the energy's are above, but shapes with more elastic
+  energy; best with a model whose modes are ordered by the vertex product too
+  (`BuildOptions(modes_by="vertex")`).
 """
 
 from __future__ import annotations
@@ -270,6 +272,42 @@ def _vertex_search(space, s_coarse, rho, s_loc, local, options, stats):
         return rho, s_loc, local
 
 
+#: the scale factor between the steps of `_vertex_walk`
+VERTEX_WALK_FACTOR = 0.7
+
+
+def _vertex_walk(space, s_coarse, energy_choice, rho_failed, options, stats):
+    """Where the vertex metric's scale rho_failed cannot be rescaled: the vertex-closest points
+    at the scales rho_E, 0.7 rho_E, 0.7^2 rho_E, ... above rho_failed (rho_E the energy's scale,
+    whose projection rescales), each rescaled, until one does not rescale or lies inside C^J
+    (the search's optimum). (rho, s_loc, local projection, P, path) of the last that rescaled,
+    or None. On the cactus's distant pose 3 (J = 7) the vertex search's 1/rho = 48 folds; the
+    walk stops at 1/rho = 30, 1.56 % of the diagonal from the pose against the energy's 2.65 %."""
+    energy, poly = space.coarse_energy, space.coarse_polyhedron
+    rho, s_loc, local = energy_choice
+    beta, q, found = local.beta, local.q, None
+    t0 = time.perf_counter()
+    stats["vertex_walk_scales"] = 0
+    while rho > rho_failed * (1.0 + 1e-9):
+        if rho != energy_choice[0]:
+            s_loc = weighted_midpoint(energy, poly.mean, s_coarse, rho, options.newton)
+        try:
+            local = local_projection(poly, s_loc, beta, q, options)
+        except ConvergenceError:
+            break
+        stats["vertex_walk_scales"] += 1
+        P, path, _ = _try_rescale(space, local.q, rho, options)
+        if P is None:
+            break
+        found = (rho, s_loc, local, P, path)
+        if not local.on_boundary:
+            break
+        beta, q = VERTEX_WALK_FACTOR * local.beta, local.q
+        rho *= VERTEX_WALK_FACTOR
+    stats["seconds_vertex_walk"] = time.perf_counter() - t0
+    return found
+
+
 def _try_rescale(space, q, rho, options, warm_path=None):
     """(P, its path, None), or (None, None, the SolverError) where the rescaling fails."""
     energy, mean = space.coarse_energy, space.coarse_polyhedron.mean
@@ -456,11 +494,23 @@ def project(
     warm_path = warm.path if warm is not None and warm.rho == rho else None
     P, path, failure = _try_rescale(space, q, rho, options, warm_path)
     if P is None and energy_choice is not None and local is not energy_choice[2]:
-        # the vertex metric's scale could not be rescaled: the energy's projection instead
-        stats["message"] = f"vertex metric: rescaling failed ({failure}); the energy's projection"
-        rho, s_loc, local = energy_choice
-        beta, q = local.beta, local.q
-        P, path, failure = _try_rescale(space, q, rho, options)
+        # the vertex metric's scale could not be rescaled: the smallest scale that can be, or
+        # else the energy's projection
+        found = _vertex_walk(space, s_coarse, energy_choice, rho, options, stats)
+        if found is None:
+            stats["message"] = (
+                f"vertex metric: rescaling failed ({failure}); the energy's projection"
+            )
+            rho, s_loc, local = energy_choice
+            beta, q = local.beta, local.q
+            P, path, failure = _try_rescale(space, q, rho, options)
+        else:
+            stats["message"] = (
+                f"vertex metric: rescaling by 1/rho = {1.0 / rho:.4g} failed ({failure}); "
+                f"the vertex-closest point at 1/rho = {1.0 / found[0]:.4g} instead"
+            )
+            rho, s_loc, local, P, path = found
+            beta, q, failure = local.beta, local.q, None
     stats["seconds_rescaling"] = time.perf_counter() - t0
     mean_residual_coarse = energy.energy(s_coarse, mean)
     residual_coarse = energy.energy(s_coarse, P) if P is not None else np.inf

@@ -322,3 +322,49 @@ def test_vertex_metric_falls_back_to_the_energy_projection_then_the_mean(
     assert p.stats["fell_back_to_mean"] and p.rho == 1.0
     assert np.isfinite(p.stats["vertex_distance_coarse"])
     assert p.stats["vertex_distance_coarse"] == p.stats["mean_vertex_distance_coarse"]
+
+
+def test_vertex_walk_returns_the_smallest_scale_that_rescales(tube_space, monkeypatch):
+    """`_vertex_walk` from scale 1 (s itself, whose vertex-closest point lies beyond C^J):
+    vertex-closest points at 1, 0.7, 0.7^2, ..., each rescaled. Where rescaling fails below a
+    scale it returns the last scale above it, with that scale's vertex-closest point and its
+    rescaling; with no failure it stops at the first point inside C^J."""
+    import shellpga.core.projection as projection
+    from shellpga.core.errors import SolverError
+
+    far = tube_family((1.5, -0.3))[1][0]
+    s = tube_space.restrict(far)
+    poly, energy = tube_space.coarse_polyhedron, tube_space.coarse_energy
+    start = local_projection(poly, s)  # the energy's, at rho = 1: on the boundary
+    assert start.on_boundary
+    choice = (1.0, s, start)
+    factor = projection.VERTEX_WALK_FACTOR
+
+    stats = {}
+    rho, s_loc, local, P, path = projection._vertex_walk(tube_space, s, choice, 1e-3, VERTEX, stats)
+    assert not local.on_boundary and stats["vertex_walk_scales"] >= 2
+    steps = round(np.log(rho) / np.log(factor))
+    assert rho == pytest.approx(factor**steps) and steps == stats["vertex_walk_scales"] - 1
+    np.testing.assert_allclose(path[-1], P)
+    # the walk's point is the vertex-closest one at its scale
+    fresh = local_projection(poly, s_loc, options=VERTEX)
+    np.testing.assert_allclose(local.beta, fresh.beta, atol=1e-5)
+
+    real = projection.rescale_path
+    cap = 1.01 / factor ** (steps - 1)  # the walk's last scale fails, the one before rescales
+
+    def fails_beyond_cap(energy, mean, q, t, *args, **kwargs):
+        if t > cap:
+            raise SolverError("injected rescaling failure")
+        return real(energy, mean, q, t, *args, **kwargs)
+
+    monkeypatch.setattr(projection, "rescale_path", fails_beyond_cap)
+    capped = projection._vertex_walk(tube_space, s, choice, 1e-3, VERTEX, {})
+    assert capped[0] == pytest.approx(factor ** (steps - 1))
+    assert capped[2].on_boundary
+    expected = real(
+        energy, poly.mean, capped[2].q, 1.0 / capped[0], tube_space.rescale_step(VERTEX), VERTEX
+    )
+    np.testing.assert_allclose(capped[3], expected[-1], atol=1e-8)
+    # no scale lies between the energy's and the failed one: nothing to walk
+    assert projection._vertex_walk(tube_space, s, choice, 1.0, VERTEX, {}) is None
