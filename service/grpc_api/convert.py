@@ -11,6 +11,7 @@ from __future__ import annotations
 import numpy as np
 from shellpga.api import schemas
 from shellpga.api.grpc_stubs import shellpga_pb2 as pb
+from shellpga.core.closeness import METRICS
 from shellpga.core.errors import MarkerError
 
 from ..errors import InvalidInput
@@ -91,6 +92,14 @@ def frame_reply(result: dict, vertices: np.ndarray | None = None) -> pb.FitReply
     return pb.FitReply(frame=fit)
 
 
+def projection_metric(metric: str) -> str:
+    """A ProjectRequest's metric ("" is the default, 'energy'); InvalidInput for others."""
+    metric = metric or "energy"
+    if metric not in METRICS:
+        raise InvalidInput(f"metric must be one of {METRICS}, got {metric!r}")
+    return metric
+
+
 def project_reply(result: schemas.ProjectionResult) -> pb.ProjectReply:
     reply = pb.ProjectReply(
         alpha=result.alpha,
@@ -102,9 +111,14 @@ def project_reply(result: schemas.ProjectionResult) -> pb.ProjectReply:
         iterations=result.iterations,
         seconds=result.seconds,
         rigid=_flat(result.rigid),
+        metric=result.metric,
     )
     if result.vertices is not None:
         reply.vertices.extend(_flat(result.vertices))
+    if result.vertex_distance is not None:
+        reply.vertex_distance = result.vertex_distance
+    if result.mean_vertex_distance is not None:
+        reply.mean_vertex_distance = result.mean_vertex_distance
     return reply
 
 

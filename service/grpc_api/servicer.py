@@ -68,7 +68,8 @@ class ShellPGAServicer(pb_grpc.ShellPGAServicer):
         entry = self.services.registry.entry(request.model_id)
         x = convert.rows(request.vertices, "vertices")
         check_connectivity(entry, x, None, "the mesh")
-        result = project_vertices(self.services, entry, x, request.return_mesh)
+        metric = convert.projection_metric(request.metric)
+        result = project_vertices(self.services, entry, x, request.return_mesh, metric)
         return convert.project_reply(result)
 
     @rpc(Scope.fit)

@@ -103,12 +103,18 @@ def test_project_reconstruct_edit(client, built, held_out, tmp_path):
     v = client.project(model, x, metric="vertex")
     v_file = client.project(model, file=path, metric="vertex")
     np.testing.assert_allclose(v_file.alpha, v.alpha, atol=1e-7)
-    assert v.raw["metric"] == "vertex" and p.raw["metric"] == "energy"
-    assert v.raw["vertex_distance"] < v.raw["mean_vertex_distance"]
-    # over gRPC: the same projection
+    assert v.metric == v.raw["metric"] == "vertex" and p.metric == "energy"
+    assert v.vertex_distance < v.mean_vertex_distance and p.vertex_distance is None
+    # over gRPC: the same projections
     g = client.grpc.project(model, x, return_mesh=True)
     np.testing.assert_allclose(g.alpha, p.alpha, atol=1e-7)
     np.testing.assert_allclose(g.vertices, p.vertices, atol=1e-6)
+    assert g.metric == "energy" and g.vertex_distance is None
+    gv = client.grpc.project(model, x, metric="vertex")
+    np.testing.assert_allclose(gv.alpha, v.alpha, atol=1e-7)
+    assert gv.metric == "vertex"
+    assert gv.vertex_distance == pytest.approx(v.vertex_distance, rel=1e-6)
+    assert gv.mean_vertex_distance == pytest.approx(v.mean_vertex_distance, rel=1e-6)
 
     rec = client.reconstruct(model, p.alpha, p.rho)
     assert rec.vertices.shape == x.shape

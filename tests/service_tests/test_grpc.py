@@ -158,6 +158,7 @@ def test_project_and_reconstruct_match_rest(stub, rest, demo):
     np.testing.assert_allclose(proj.alpha, ref["alpha"], atol=1e-7)
     np.testing.assert_allclose(proj.rho, ref["rho"], atol=1e-7)
     assert proj.residual < proj.mean_residual and not proj.fell_back_to_mean
+    assert proj.metric == "energy" and not proj.HasField("vertex_distance")
     aligned = np.asarray(proj.vertices).reshape(-1, 3)
     assert aligned.shape == x.shape
 
@@ -361,6 +362,12 @@ def test_bad_unary_input_is_invalid_argument(stub):
         lambda: stub.Project(pb.ProjectRequest(model_id=DEMO, vertices=y.ravel()), metadata=FIT)
     )
     assert code == grpc.StatusCode.INVALID_ARGUMENT and "not finite" in details
+    code, details, _ = status_of(
+        lambda: stub.Project(
+            pb.ProjectRequest(model_id=DEMO, vertices=x.ravel(), metric="euclid"), metadata=FIT
+        )
+    )
+    assert code == grpc.StatusCode.INVALID_ARGUMENT and "metric must be one of" in details
     code, details, _ = status_of(
         lambda: stub.Reconstruct(
             pb.ReconstructRequest(model_id=DEMO, alpha=[0.1, 0, 0, 0], rho=0), metadata=FIT

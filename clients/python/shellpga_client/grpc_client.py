@@ -124,12 +124,16 @@ class GrpcClient:
         mid = getattr(model, "id", model)
         return model_info(self._unary(self._stub.GetModel, pb.GetModelRequest(model_id=mid)))
 
-    def project(self, model, vertices, return_mesh: bool = False) -> Projection:
-        """P[s] of vertices (M, 3) in the model's input vertex order."""
+    def project(
+        self, model, vertices, return_mesh: bool = False, metric: str = "energy"
+    ) -> Projection:
+        """P[s] of vertices (M, 3) in the model's input vertex order; metric 'vertex' minimises
+        the vertex distance instead of W."""
         request = pb.ProjectRequest(
             model_id=getattr(model, "id", model),
             vertices=_flat(vertices, "vertices"),
             return_mesh=return_mesh,
+            metric=metric,
         )
         r = self._unary(self._stub.Project, request)
         return Projection(
@@ -144,6 +148,11 @@ class GrpcClient:
             rigid=np.asarray(r.rigid, dtype=np.float64).reshape(4, 4),
             vertices=np.asarray(r.vertices, dtype=np.float64).reshape(-1, 3)
             if len(r.vertices)
+            else None,
+            metric=r.metric or "energy",
+            vertex_distance=r.vertex_distance if r.HasField("vertex_distance") else None,
+            mean_vertex_distance=r.mean_vertex_distance
+            if r.HasField("mean_vertex_distance")
             else None,
         )
 

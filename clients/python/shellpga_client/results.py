@@ -152,6 +152,11 @@ class Projection:
     rigid: np.ndarray
     vertices: np.ndarray | None = None
     raw: dict = field(repr=False, compare=False, default_factory=dict)
+    #: what the projection minimised ('energy' or 'vertex'); with 'vertex', the mass-weighted RMS
+    #: vertex distances of P[s] and of the mean to the shape (coarse level)
+    metric: str = "energy"
+    vertex_distance: float | None = None
+    mean_vertex_distance: float | None = None
 
     @classmethod
     def from_json(cls, b: dict) -> Projection:
@@ -168,6 +173,9 @@ class Projection:
             _f64(b["rigid"], (4, 4)),
             None if v is None else _f64(v).reshape(-1, 3),
             b,
+            str(b.get("metric", "energy")),
+            _opt_float(b.get("vertex_distance")),
+            _opt_float(b.get("mean_vertex_distance")),
         )
 
 

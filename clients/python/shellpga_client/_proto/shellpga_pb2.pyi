@@ -103,17 +103,19 @@ class FitReply(_message.Message):
     def __init__(self, session_id: _Optional[str] = ..., frame: _Optional[_Union[FrameFit, _Mapping]] = ...) -> None: ...
 
 class ProjectRequest(_message.Message):
-    __slots__ = ("model_id", "vertices", "return_mesh")
+    __slots__ = ("model_id", "vertices", "return_mesh", "metric")
     MODEL_ID_FIELD_NUMBER: _ClassVar[int]
     VERTICES_FIELD_NUMBER: _ClassVar[int]
     RETURN_MESH_FIELD_NUMBER: _ClassVar[int]
+    METRIC_FIELD_NUMBER: _ClassVar[int]
     model_id: str
     vertices: _containers.RepeatedScalarFieldContainer[float]
     return_mesh: bool
-    def __init__(self, model_id: _Optional[str] = ..., vertices: _Optional[_Iterable[float]] = ..., return_mesh: _Optional[bool] = ...) -> None: ...
+    metric: str
+    def __init__(self, model_id: _Optional[str] = ..., vertices: _Optional[_Iterable[float]] = ..., return_mesh: _Optional[bool] = ..., metric: _Optional[str] = ...) -> None: ...
 
 class ProjectReply(_message.Message):
-    __slots__ = ("alpha", "rho", "residual", "mean_residual", "fell_back_to_mean", "message", "iterations", "seconds", "rigid", "vertices")
+    __slots__ = ("alpha", "rho", "residual", "mean_residual", "fell_back_to_mean", "message", "iterations", "seconds", "rigid", "vertices", "metric", "vertex_distance", "mean_vertex_distance")
     ALPHA_FIELD_NUMBER: _ClassVar[int]
     RHO_FIELD_NUMBER: _ClassVar[int]
     RESIDUAL_FIELD_NUMBER: _ClassVar[int]
@@ -124,6 +126,9 @@ class ProjectReply(_message.Message):
     SECONDS_FIELD_NUMBER: _ClassVar[int]
     RIGID_FIELD_NUMBER: _ClassVar[int]
     VERTICES_FIELD_NUMBER: _ClassVar[int]
+    METRIC_FIELD_NUMBER: _ClassVar[int]
+    VERTEX_DISTANCE_FIELD_NUMBER: _ClassVar[int]
+    MEAN_VERTEX_DISTANCE_FIELD_NUMBER: _ClassVar[int]
     alpha: _containers.RepeatedScalarFieldContainer[float]
     rho: float
     residual: float
@@ -134,7 +139,10 @@ class ProjectReply(_message.Message):
     seconds: float
     rigid: _containers.RepeatedScalarFieldContainer[float]
     vertices: _containers.RepeatedScalarFieldContainer[float]
-    def __init__(self, alpha: _Optional[_Iterable[float]] = ..., rho: _Optional[float] = ..., residual: _Optional[float] = ..., mean_residual: _Optional[float] = ..., fell_back_to_mean: _Optional[bool] = ..., message: _Optional[str] = ..., iterations: _Optional[int] = ..., seconds: _Optional[float] = ..., rigid: _Optional[_Iterable[float]] = ..., vertices: _Optional[_Iterable[float]] = ...) -> None: ...
+    metric: str
+    vertex_distance: float
+    mean_vertex_distance: float
+    def __init__(self, alpha: _Optional[_Iterable[float]] = ..., rho: _Optional[float] = ..., residual: _Optional[float] = ..., mean_residual: _Optional[float] = ..., fell_back_to_mean: _Optional[bool] = ..., message: _Optional[str] = ..., iterations: _Optional[int] = ..., seconds: _Optional[float] = ..., rigid: _Optional[_Iterable[float]] = ..., vertices: _Optional[_Iterable[float]] = ..., metric: _Optional[str] = ..., vertex_distance: _Optional[float] = ..., mean_vertex_distance: _Optional[float] = ...) -> None: ...
 
 class ReconstructRequest(_message.Message):
     __slots__ = ("model_id", "alpha", "rho", "level")
