@@ -4,7 +4,8 @@ Stages, each timed in the model's build statistics:
   1. decimation   all n inputs decimated together to about `coarse_vertices` (`decimation.py`);
   2. mean         the discrete Fréchet mean with K-geodesic arms on the coarse mesh
                   (`frechet_mean.py`: cascadic in K, alternating rounds, coupled Newton);
-  3. variations   Gram matrix (eq. 11, or the vertex one: `BuildOptions.modes_by`), spectrum, J principal variations and reflections (`pga.py`);
+  3. variations   Gram matrix (eq. 11, or the vertex one: `BuildOptions.modes_by`), spectrum,
+                  J principal variations and reflections (`pga.py`);
   4. prolongation mean and variations back to the input resolution (`prolongation.py`), optionally
                   relaxed there: the mean as argmin sum_i w_i W[s_i, x], the variations as
                   argmin W[mean, x], with the kept (coarse) vertices held.

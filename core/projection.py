@@ -282,7 +282,7 @@ def _vertex_walk(space, s_coarse, energy_choice, rho_failed, options, stats):
     whose projection rescales), each rescaled, until one does not rescale or lies inside C^J
     (the search's optimum). (rho, s_loc, local projection, P, path) of the last that rescaled,
     or None. On the cactus's distant pose 3 (J = 7) the vertex search's 1/rho = 48 folds; the
-    walk stops at 1/rho = 30, 1.56 % of the diagonal from the pose against the energy's 2.65 %."""
+    walk stops at 1/rho = 30, 1.55 % of the diagonal from the pose against the energy's 2.65 %."""
     energy, poly = space.coarse_energy, space.coarse_polyhedron
     rho, s_loc, local = energy_choice
     beta, q, found = local.beta, local.q, None
