@@ -122,6 +122,12 @@ def project_l1_ball(v: np.ndarray, radius: float = 1.0) -> np.ndarray:
     return np.sign(v) * np.maximum(np.abs(v) - theta, 0.0)
 
 
+#: the local projection counts as converged after STALL_ITERATIONS consecutive accepted steps
+#: that decrease f by less than STALL_DECREASE f where the model predicted less than
+#: STALL_PREDICTED f
+STALL_ITERATIONS, STALL_DECREASE, STALL_PREDICTED = 3, 1e-6, 1e-3
+
+
 def local_projection(
     poly: Polyhedron,
     s_loc: np.ndarray,
@@ -141,6 +147,7 @@ def local_projection(
     q, _ = poly.point(alpha_from_coordinates(beta), q0, options.newton)
     f = f0 = measure.value(q)
     damping, converged, it, unconstrained = 1e-6, False, 0, float("nan")
+    stalled = 0  # consecutive short steps that barely decrease f (see STALL_* below)
     # A trial point far from q either converges in a few Newton steps from q or is backtracked.
     trial_newton = dataclasses.replace(options.newton, max_iter=min(options.newton.max_iter, 25))
     for it in range(1, options.max_iter + 1):  # noqa: B007 (it is reported)
@@ -194,7 +201,16 @@ def local_projection(
             # no step decreases f any more: converged when what is left is round-off of f0
             converged = converged or f <= 1e-12 * f0 or predicted <= 1e-10 * f0
             break
+        # Near the minimiser the predicted decrease can stay above tol * f while f moves only in
+        # its 7th digit: at the precision of the inner solves (an inexact gradient: steps cut to
+        # 1e-3) or zigzagging at half steps (the Gauss-Newton curvature too low). Cactus,
+        # vertex-ordered modes: 50 such iterations, then an error.
+        small = f - f_new < STALL_DECREASE * f and predicted < STALL_PREDICTED * f
+        stalled = stalled + 1 if small else 0
         beta, q, f = trial, q_new, f_new
+        if stalled >= STALL_ITERATIONS:
+            converged = True
+            break
         damping = max(damping / 10.0, 1e-9)
         if stop_at_boundary and np.abs(beta).sum() >= 1.0 - 1e-9 and unconstrained > 1.0:
             break

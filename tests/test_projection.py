@@ -368,3 +368,57 @@ def test_vertex_walk_returns_the_smallest_scale_that_rescales(tube_space, monkey
     np.testing.assert_allclose(capped[3], expected[-1], atol=1e-8)
     # no scale lies between the energy's and the failed one: nothing to walk
     assert projection._vertex_walk(tube_space, s, choice, 1.0, VERTEX, {}) is None
+
+
+class _LinearPolyhedron:
+    """q[beta] = sum_j beta_j D_j: the polyhedron interface with points linear in beta."""
+
+    def __init__(self, D):
+        self.D, self.J, self.energy = D, D.shape[0], None
+        self.mean = np.zeros(D.shape[1:])
+
+    def point(self, alpha, q0=None, options=None):
+        return np.tensordot(coordinates_from_alpha(alpha), self.D, 1), None
+
+    def tangents(self, beta, q):
+        return self.D
+
+
+class _LowCurvature:
+    """f(q) = f* + |q - x*|^2 / 2 with a Gauss-Newton curvature 1/1.9 of the true one: every
+    full step lands at -0.9 times the error, so f - f* shrinks by 0.81 a step while the model
+    keeps predicting 1.9 (f - f*) (what the cactus's vertex-ordered models showed)."""
+
+    def __init__(self, x_star, f_star):
+        self.x_star, self.f_star = x_star, f_star
+
+    def value(self, q):
+        return self.f_star + 0.5 * float(np.sum((q - self.x_star) ** 2))
+
+    def derivatives(self, q):
+        return (q - self.x_star).ravel(), np.eye(q.size) / 1.9
+
+
+def test_local_projection_stops_where_f_stalls(monkeypatch):
+    """Three accepted steps that move f by less than 1e-6 f, as the model predicts little: converged,
+    near the minimiser. Without that rule the same solve runs into its 50-iteration cap and
+    raises (the predicted decrease stays above tol * f for 58 steps)."""
+    import shellpga.core.projection as projection
+    from shellpga.core.errors import ConvergenceError
+
+    rng = np.random.default_rng(8)
+    D = rng.normal(size=(2, 4, 3))
+    beta_star = np.array([0.3, -0.2])
+    x_star = np.tensordot(beta_star, D, 1)
+    poly = _LinearPolyhedron(D)
+    monkeypatch.setattr(projection, "closeness", lambda *args: _LowCurvature(x_star, 1.0))
+    delta = np.linalg.lstsq(D.reshape(2, -1).T, rng.normal(size=12), rcond=None)[0]
+    offset = np.tensordot(delta, D, 1)
+    start = beta_star + delta * np.sqrt(2e-3 / np.sum(offset**2))  # f - f* = 1e-3
+    result = local_projection(poly, None, start)
+    assert result.converged and not result.on_boundary and result.iterations < 40
+    assert result.energy - 1.0 < 1e-5
+    np.testing.assert_allclose(result.beta, beta_star, atol=1e-2)
+    monkeypatch.setattr(projection, "STALL_ITERATIONS", 10**9)
+    with pytest.raises(ConvergenceError, match="did not converge in 50"):
+        local_projection(poly, None, start)
