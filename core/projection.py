@@ -18,7 +18,8 @@ Where this departs from the paper, and why (DESIGN.md, "Known pitfall"):
 - The local projection is solved to a stopping rule by Gauss-Newton on the canonical coordinates
   beta (`polyhedron.py`): gradient from the adjoint equations 27-28, curvature
   T^T W_,22[s_loc, q] T with T = dq/dbeta, Levenberg damping and an Armijo line search, projected
-  onto |beta|_1 <= 1.
+  onto |beta|_1 <= 1; converged when the predicted decrease falls below tol * W, or when three
+  accepted steps in a row move W by less than 1e-6 of it (the precision of the inner solves).
 - The rescaling shoots from the mean in equal steps no longer than the model's own scale
   max_k dist(mean, p_k) (the first node an eq. 24 point between mean and q), each checked for
   folded triangles, halving the steps on failure.
