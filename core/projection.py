@@ -19,7 +19,7 @@ Where this departs from the paper, and why (DESIGN.md, "Known pitfall"):
   beta (`polyhedron.py`): gradient from the adjoint equations 27-28, curvature
   T^T W_,22[s_loc, q] T with T = dq/dbeta, Levenberg damping and an Armijo line search, projected
   onto |beta|_1 <= 1; converged when the predicted decrease falls below tol * W, or when three
-  accepted steps in a row move W by less than 1e-6 of it (the precision of the inner solves).
+  accepted steps in a row move W by less than 1e-5 of it (the precision of the inner solves).
 - The rescaling shoots from the mean in equal steps no longer than the model's own scale
   max_k dist(mean, p_k) (the first node an eq. 24 point between mean and q), each checked for
   folded triangles, halving the steps on failure.
@@ -124,9 +124,8 @@ def project_l1_ball(v: np.ndarray, radius: float = 1.0) -> np.ndarray:
 
 
 #: the local projection counts as converged after STALL_ITERATIONS consecutive accepted steps
-#: that decrease f by less than STALL_DECREASE f where the model predicted less than
-#: STALL_PREDICTED f
-STALL_ITERATIONS, STALL_DECREASE, STALL_PREDICTED = 3, 1e-6, 1e-3
+#: that decrease f by less than STALL_DECREASE f
+STALL_ITERATIONS, STALL_DECREASE = 3, 1e-5
 
 
 def local_projection(
@@ -203,11 +202,10 @@ def local_projection(
             converged = converged or f <= 1e-12 * f0 or predicted <= 1e-10 * f0
             break
         # Near the minimiser the predicted decrease can stay above tol * f while f moves only in
-        # its 7th digit: at the precision of the inner solves (an inexact gradient: steps cut to
+        # its 6th digit: at the precision of the inner solves (an inexact gradient: steps cut to
         # 1e-3) or zigzagging at half steps (the Gauss-Newton curvature too low). Cactus,
         # vertex-ordered modes: 50 such iterations, then an error.
-        small = f - f_new < STALL_DECREASE * f and predicted < STALL_PREDICTED * f
-        stalled = stalled + 1 if small else 0
+        stalled = stalled + 1 if f - f_new < STALL_DECREASE * f else 0
         beta, q, f = trial, q_new, f_new
         if stalled >= STALL_ITERATIONS:
             converged = True

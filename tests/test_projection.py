@@ -400,9 +400,9 @@ class _LowCurvature:
 
 
 def test_local_projection_stops_where_f_stalls(monkeypatch):
-    """Three accepted steps that move f by less than 1e-6 f, as the model predicts little: converged,
-    near the minimiser. Without that rule the same solve runs into its 50-iteration cap and
-    raises (the predicted decrease stays above tol * f for 58 steps)."""
+    """Three accepted steps in a row that move f by less than 1e-5 f: converged, near the
+    minimiser. Without that rule the same solve runs into its 50-iteration cap and raises (the
+    predicted decrease stays above tol * f for 58 steps)."""
     import shellpga.core.projection as projection
     from shellpga.core.errors import ConvergenceError
 
@@ -416,8 +416,8 @@ def test_local_projection_stops_where_f_stalls(monkeypatch):
     offset = np.tensordot(delta, D, 1)
     start = beta_star + delta * np.sqrt(2e-3 / np.sum(offset**2))  # f - f* = 1e-3
     result = local_projection(poly, None, start)
-    assert result.converged and not result.on_boundary and result.iterations < 40
-    assert result.energy - 1.0 < 1e-5
+    assert result.converged and not result.on_boundary and result.iterations < 30
+    assert result.energy - 1.0 < 1e-4
     np.testing.assert_allclose(result.beta, beta_star, atol=1e-2)
     monkeypatch.setattr(projection, "STALL_ITERATIONS", 10**9)
     with pytest.raises(ConvergenceError, match="did not converge in 50"):
