@@ -222,10 +222,13 @@ def local_projection(
     return LocalProjection(beta, q, float(f), on_boundary, it, converged, unconstrained)
 
 
-def _search_scale(space, s_coarse, rho, beta0, q0, s_loc_start, options, cold, stats, floor=0.0):
+def _search_scale(
+    space, s_coarse, rho, beta0, q0, s_loc_start, options, cold, stats, floor=0.0, tried=None
+):
     """(rho, s_loc, local projection) from the scale rho down: reduced while the local projection
     (in `options.metric`) ends on the boundary of C^J, at most options.scale_reductions times and
-    never below `floor`. Timings and counts go into `stats`."""
+    never below `floor`. Timings and counts go into `stats`; `tried`, a list, gets every
+    (rho, s_loc, local projection) solved, in order."""
     energy, poly = space.coarse_energy, space.coarse_polyhedron
     t0 = time.perf_counter()
     for reduction in range(options.scale_reductions + 1):
@@ -241,6 +244,8 @@ def _search_scale(space, s_coarse, rho, beta0, q0, s_loc_start, options, cold, s
         local = local_projection(poly, s_loc, beta0, q0, options, not last_try)
         stats["seconds_local"] = stats.get("seconds_local", 0.0) + time.perf_counter() - t0
         stats["iterations"] += local.iterations
+        if tried is not None:
+            tried.append((rho, s_loc, local))
         t0 = time.perf_counter()
         if not local.on_boundary or last_try:
             break
@@ -263,7 +268,7 @@ def _search_scale(space, s_coarse, rho, beta0, q0, s_loc_start, options, cold, s
 VERTEX_SCALE_FLOOR = 0.05
 
 
-def _vertex_search(space, s_coarse, rho, s_loc, local, options, stats):
+def _vertex_search(space, s_coarse, rho, s_loc, local, options, stats, tried=None):
     """The vertex metric's (rho, s_loc, local projection), searched from the energy's result: its
     scale first, reduced while the vertex-closest point lies beyond C^J, down to
     VERTEX_SCALE_FLOOR times it. Searched on its own, the vertex metric shrank rho without
@@ -281,6 +286,7 @@ def _vertex_search(space, s_coarse, rho, s_loc, local, options, stats):
             False,
             stats,
             floor=VERTEX_SCALE_FLOOR * rho,
+            tried=tried,
         )
     except ConvergenceError as exc:
         stats["message"] = f"vertex metric: {exc}; kept the energy's local projection"
@@ -289,18 +295,25 @@ def _vertex_search(space, s_coarse, rho, s_loc, local, options, stats):
 
 #: the scale factor between the steps of `_vertex_walk`
 VERTEX_WALK_FACTOR = 0.7
+#: refinements of the rescaling's steps tried in turn (`rescale_path`): the default, and the
+#: walk's, which gives up sooner (a scale that fails at twice the steps is left for a smaller one)
+RESCALE_REFINEMENTS = (1, 2, 4)
+VERTEX_WALK_REFINEMENTS = (1, 2)
 
 
-def _vertex_walk(space, s_coarse, energy_choice, rho_failed, options, stats):
+def _vertex_walk(space, s_coarse, energy_choice, rho_failed, options, stats, first=None):
     """Where the vertex metric's scale rho_failed cannot be rescaled: the vertex-closest points
     at the scales rho_E, 0.7 rho_E, 0.7^2 rho_E, ... above rho_failed (rho_E the energy's scale,
     whose projection rescales), each rescaled, until one does not rescale or lies inside C^J
     (the search's optimum). (rho, s_loc, local projection, P, path) of the last that rescaled,
-    or None. On the cactus's distant pose 3 (J = 7) the vertex search's 1/rho = 48 folds; the
-    walk stops at 1/rho = 30, 1.55 % of the diagonal from the pose against the energy's 2.65 %."""
+    or None. `first`: the vertex search's local projection at rho_E (stopped where it met the
+    boundary), where the walk's first one starts. On the cactus's distant pose 3 (J = 7) the
+    vertex search's 1/rho = 48 folds; the walk stops at 1/rho = 30, 1.55 % of the diagonal from
+    the pose against the energy's 2.65 %."""
     energy, poly = space.coarse_energy, space.coarse_polyhedron
     rho, s_loc, local = energy_choice
-    beta, q, found = local.beta, local.q, None
+    beta, q = (local.beta, local.q) if first is None else (first.beta, first.q)
+    found = None
     t0 = time.perf_counter()
     stats["vertex_walk_scales"] = 0
     while rho > rho_failed * (1.0 + 1e-9):
@@ -311,7 +324,7 @@ def _vertex_walk(space, s_coarse, energy_choice, rho_failed, options, stats):
         except ConvergenceError:
             break
         stats["vertex_walk_scales"] += 1
-        P, path, _ = _try_rescale(space, local.q, rho, options)
+        P, path, _ = _try_rescale(space, local.q, rho, options, refinements=VERTEX_WALK_REFINEMENTS)
         if P is None:
             break
         found = (rho, s_loc, local, P, path)
@@ -323,12 +336,19 @@ def _vertex_walk(space, s_coarse, energy_choice, rho_failed, options, stats):
     return found
 
 
-def _try_rescale(space, q, rho, options, warm_path=None):
+def _try_rescale(space, q, rho, options, warm_path=None, refinements=RESCALE_REFINEMENTS):
     """(P, its path, None), or (None, None, the SolverError) where the rescaling fails."""
     energy, mean = space.coarse_energy, space.coarse_polyhedron.mean
     try:
         path = rescale_path(
-            energy, mean, q, 1.0 / rho, space.rescale_step(options), options, warm_path
+            energy,
+            mean,
+            q,
+            1.0 / rho,
+            space.rescale_step(options),
+            options,
+            warm_path,
+            refinements,
         )
     except SolverError as exc:
         return None, None, exc
@@ -343,15 +363,17 @@ def rescale_path(
     step_length: float,
     options: ProjectionOptions = ProjectionOptions(),
     warm: list[np.ndarray] | None = None,
+    refinements: tuple[int, ...] = RESCALE_REFINEMENTS,
 ) -> list[np.ndarray]:
     """The nodes [mean, y_1, ..., y_N] of I(mean, q, t), t >= 1, by geodesic shooting from the
     mean in N equal steps of length at most `step_length` (in sqrt(W) units),
     N = ceil(t dist(mean, q) / step_length): y_1 = I(mean, q, h), h = t / N (an eq. 24 point if
     h < 1, a fractional shooting step from q if h > 1), then N - 1 shooting steps from
-    (mean, y_1). The steps are halved (twice) if one folds a triangle or fails to converge. y_N
-    is rigidly placed onto the mean (the model frame). `warm`: the nodes for a nearby q and the
-    same t; with the same N each node's Newton solve starts from its counterpart (a stream of
-    projections moves little between calls), and a failure retries cold."""
+    (mean, y_1). If one folds a triangle or fails to converge, N is multiplied by the next of
+    `refinements` (the steps halved, then quartered, by default). y_N is rigidly placed onto the
+    mean (the model frame). `warm`: the nodes for a nearby q and the same t; with the same N each
+    node's Newton solve starts from its counterpart (a stream of projections moves little between
+    calls), and a failure retries cold."""
     if t < 1.0:
         raise ParameterError(f"rescaling factor 1/rho must be >= 1, got {t}")
     faces = energy.topology.faces
@@ -362,7 +384,7 @@ def rescale_path(
     failure = None
     steps = max(1, math.ceil(length / step_length - 1e-6))
     tries = [(1, warm)] if warm is not None and len(warm) == steps + 1 else []
-    for refine, start in tries + [(1, None), (2, None), (4, None)]:
+    for refine, start in tries + [(r, None) for r in refinements]:
         steps = max(1, math.ceil(length / step_length * refine - 1e-6))
         h = t / steps
         guess = [None] * (steps + 1) if start is None else start
@@ -476,6 +498,7 @@ def project(
     energy, poly = space.coarse_energy, space.coarse_polyhedron
     mean = poly.mean
     stats = {"scale_reductions": 0, "iterations": 0, "fell_back_to_mean": False, "message": ""}
+    vertex_tried = []  # the vertex search's (rho, s_loc, local projection)s, in order
     distance = math.sqrt(max(energy.energy(mean, s_coarse), 0.0))
     if distance == 0.0:
         beta, q, rho = np.zeros(space.J), mean, 1.0
@@ -503,7 +526,9 @@ def project(
             )
         energy_choice = (rho, s_loc, local)
         if options.metric == "vertex":
-            rho, s_loc, local = _vertex_search(space, s_coarse, rho, s_loc, local, options, stats)
+            rho, s_loc, local = _vertex_search(
+                space, s_coarse, rho, s_loc, local, options, stats, vertex_tried
+            )
         beta, q = local.beta, local.q
     t0 = time.perf_counter()
     warm_path = warm.path if warm is not None and warm.rho == rho else None
@@ -511,7 +536,8 @@ def project(
     if P is None and energy_choice is not None and local is not energy_choice[2]:
         # the vertex metric's scale could not be rescaled: the smallest scale that can be, or
         # else the energy's projection
-        found = _vertex_walk(space, s_coarse, energy_choice, rho, options, stats)
+        first = vertex_tried[0][2] if vertex_tried else None
+        found = _vertex_walk(space, s_coarse, energy_choice, rho, options, stats, first)
         if found is None:
             stats["message"] = (
                 f"vertex metric: rescaling failed ({failure}); the energy's projection"

@@ -368,6 +368,39 @@ def test_vertex_walk_returns_the_smallest_scale_that_rescales(tube_space, monkey
     np.testing.assert_allclose(capped[3], expected[-1], atol=1e-8)
     # no scale lies between the energy's and the failed one: nothing to walk
     assert projection._vertex_walk(tube_space, s, choice, 1.0, VERTEX, {}) is None
+    # warm-started from the vertex search's first local projection (stopped at the boundary)
+    monkeypatch.setattr(projection, "rescale_path", real)
+    first = local_projection(poly, s, start.beta, start.q, VERTEX, stop_at_boundary=True)
+    assert first.on_boundary
+    warm = projection._vertex_walk(tube_space, s, choice, 1e-3, VERTEX, {}, first)
+    assert warm[0] == pytest.approx(rho)
+    np.testing.assert_allclose(warm[2].beta, local.beta, atol=1e-5)
+
+
+def test_rescale_path_tries_each_refinement_then_raises(tube_space, monkeypatch):
+    """A rescaling whose shooting fails is tried again with N times each of `refinements`
+    (1, 2, 4 by default; the vertex walk's 1, 2), then raises naming the failure."""
+    import shellpga.core.projection as projection
+    from shellpga.core.errors import SolverError
+
+    energy, poly = tube_space.coarse_energy, tube_space.coarse_polyhedron
+    beta = np.zeros(poly.J)
+    beta[0] = 0.5
+    q = poly.point(alpha_from_coordinates(beta))[0]
+    step = 0.25 * np.sqrt(energy.energy(poly.mean, q))  # 1/rho = 2: N = 8 steps at least
+    firsts = []
+
+    def fails(energy, s0, s1, **kwargs):
+        firsts.append(len(firsts))
+        raise SolverError("injected shooting failure")
+
+    monkeypatch.setattr(projection, "shoot_forward", fails)
+    for refinements in (projection.RESCALE_REFINEMENTS, projection.VERTEX_WALK_REFINEMENTS):
+        firsts.clear()
+        with pytest.raises(SolverError, match="injected shooting failure"):
+            projection.rescale_path(energy, poly.mean, q, 2.0, step, refinements=refinements)
+        assert len(firsts) == len(refinements)
+    assert projection.RESCALE_REFINEMENTS == (1, 2, 4)
 
 
 class _LinearPolyhedron:
