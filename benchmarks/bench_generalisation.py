@@ -5,8 +5,8 @@
         [--metric energy|vertex] [--json]
 
 For every left-out pose i: a model of the other n-1 poses (K, J = n-2 modes, coarse vertices) is
-built once (or read from --models DIR when a build of the same setting is there; new builds are
-written there), and for J = 1 .. n-2 the left-out pose is projected onto its first J modes
+built once (or read from --models DIR when a build of the same setting is there, its modes then
+computed again from its spider by this code; new builds are written there), and for J = 1 .. n-2 the left-out pose is projected onto its first J modes
 (`core.model.truncated`). Reported per J, averaged over the left-out poses:
   - mean vertex error of P[s] after rigid alignment, in % of the bounding-box diagonal, and the
     energy W[s, P[s]] (input resolution);
@@ -16,8 +16,8 @@ written there), and for J = 1 .. n-2 the left-out pose is projected onto its fir
   - the mean's error, and projection times.
 --modes-by vertex: the same spider's modes taken from the vertex Gram matrix (the mass-weighted
 L2 inner products of the arm nodes next to the mean, aligned onto it: PCA's order) instead of
-eq. 11's, as `BuildOptions(modes_by="vertex")` builds them; variations by eq. 14 as before. --scale-check: P[s] again at 0.5 and 0.7 times the
-projection's scale rho (interior points of C^J too); a W-closest point of the model does not move.
+eq. 11's, as `BuildOptions(modes_by="vertex")` builds them; variations by eq. 14 as before.
+--scale-check: P[s] again at 0.5 and 0.7 times the projection's scale rho (interior points of C^J too); a W-closest point of the model does not move.
 --metric vertex: project with `ProjectionOptions(metric="vertex")` (the vertex distance minimised).
 """
 
@@ -78,14 +78,15 @@ def pca_reconstruction(train, faces, s, J, rounds=5):
     return mean + (basis.T @ (basis @ y)).reshape(mean.shape)
 
 
-def with_vertex_modes(model):
-    """The model with its modes ordered by the vertex Gram matrix (`BuildOptions(modes_by=
-    "vertex")`), computed again from the same spider and mean instead of a new build."""
+def with_modes(model, modes_by):
+    """The model with its modes computed again from its spider and mean by this code's
+    `gram_matrix` and eq. 14 (`BuildOptions(modes_by=...)`), instead of a new build: a cached
+    build keeps the modes of the code that made it."""
     space = ModelSpace(model)
     energy = space.coarse_energy
     spider = Spider(energy, model.weights, model.arms)
-    G = gram_matrix(energy, spider, "vertex")
-    pv = principal_variations(energy, spider, model.J, gram=G, modes_by="vertex")
+    G = gram_matrix(energy, spider, modes_by)
+    pv = principal_variations(energy, spider, model.J, gram=G, modes_by=modes_by)
     return dataclasses.replace(
         model,
         gram=G,
@@ -95,7 +96,7 @@ def with_vertex_modes(model):
         reflections_coarse=pv.reflections,
         variations=space.prolong(pv.variations),
         reflections=space.prolong(pv.reflections),
-        stats={**model.stats, "modes_by": "vertex"},
+        stats={**model.stats, "modes_by": modes_by},
     )
 
 
@@ -149,7 +150,8 @@ def main():
         name = f"loo{i}_n{args.n}_K{args.K}_c{args.coarse}{eta}.spga"
         cached = folder / name if folder else None
         t0 = time.perf_counter()
-        if cached is not None and cached.exists():
+        loaded = cached is not None and cached.exists()
+        if loaded:
             model = load_model(cached)
         else:
             model = build_model(
@@ -160,8 +162,8 @@ def main():
             if cached is not None:
                 save_model(model, cached)
         build_seconds = time.perf_counter() - t0
-        if args.modes_by == "vertex":
-            model = with_vertex_modes(model)
+        if loaded or args.modes_by != "energy":
+            model = with_modes(model, args.modes_by)
         mean_err = vertex_error(model.mean, s, faces, diagonal)
         mean_energy = fine.energy(s, model.mean)
         for J in range(1, Jmax + 1):

@@ -12,7 +12,7 @@ Arrays (float64 unless said; n shapes, M fine and m coarse vertices, J modes):
   weights          (n,)            the Fréchet-mean weights (sum 1)
   arms             (n, K+1, m, 3)  the coarse spider: arm i runs from input i (node 0) to the mean (K)
   mean             (M, 3)          the mean, prolonged
-  gram             (n, n)          the approximate Gram matrix (eq. 11)
+  gram             (n, n)          the approximate Gram matrix (eq. 11 centred, or the vertex one)
   eigenvalues      (n,)            descending, clipped at 0
   eigenvectors     (n, n)          orthonormal columns
   variations_coarse, reflections_coarse  (J, m, 3)   p_j and p_-j on the coarse mesh

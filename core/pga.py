@@ -23,6 +23,11 @@ the inner product linear PCA maximises variance in. W prices a limb's swing abou
 hinges there, while the swing moves every vertex of the limb: eq. 11 ranks such a mode late, the
 vertex product early (cactus leave-one-out, BENCHMARKS.md). Eq. 14 builds the variations from
 either's eigenvectors alike.
+
+Eq. 11's matrix is centred by the spider's weights omega (`centred_gram`), a departure from the
+paper: at the Frechet mean sum_i omega_i log_m(s_i) = 0, which eq. 11 keeps only to first order.
+Uncentred, the near-null direction omega took the 8th mode of every 14-pose cactus model, and
+its variation was the mean again.
 """
 
 from __future__ import annotations
@@ -55,9 +60,34 @@ def check_mode_metric(metric: str) -> str:
 
 def gram_matrix(energy: DeformationEnergy, spider: Spider, metric: str = "energy") -> np.ndarray:
     """The Gram matrix G (n, n) of the arm nodes next to the mean in `metric` (module docstring):
-    'energy', eq. 11 with sigma = 1/K from W evaluations only; 'vertex', `vertex_gram_matrix`."""
+    'energy', eq. 11 (`energy_gram_matrix`) centred by the spider's weights (`centred_gram`);
+    'vertex', `vertex_gram_matrix`."""
     if check_mode_metric(metric) == "vertex":
         return vertex_gram_matrix(energy, spider)
+    return centred_gram(energy_gram_matrix(energy, spider), spider.weights)
+
+
+def centred_gram(G: np.ndarray, weights: np.ndarray) -> np.ndarray:
+    """C G C^T with C = I - 1 omega^T, omega = weights / sum(weights): the Gram matrix of the
+    centred nodes a_i - sum_k omega_k a_k.
+
+    At a Frechet mean sum_i omega_i log_m(s_i) = 0 in W's metric, so omega spans a null direction
+    of the Gram matrix of the logs in that metric. Eq. 11 keeps that only to first order: on the
+    cactus (14 poses) the eigenvector nearest omega (cosine 0.97) came 8th, with 5 % of the top
+    eigenvalue, and its eq. 14 variation, an elastic average of every arm node with about equal
+    weights, is the mean again (a mode spent on nothing). Centred, omega gets eigenvalue 0 (ranked
+    last) and every other eigenvector w is orthogonal to it (sum_i w_i = 0 for equal weights).
+    The vertex product is left as it is: the Frechet mean is not the L2 centroid of the nodes,
+    and the offset between them is a direction the model can use (centred, the cactus
+    leave-one-out got worse on poses 1-3 at most J >= 9, by up to 0.9 % points)."""
+    w = np.asarray(weights, dtype=np.float64)
+    C = np.eye(len(w)) - np.outer(np.ones(len(w)), w / w.sum())
+    G = C @ np.asarray(G, dtype=np.float64) @ C.T
+    return 0.5 * (G + G.T)
+
+
+def energy_gram_matrix(energy: DeformationEnergy, spider: Spider) -> np.ndarray:
+    """Eq. 11 (n, n) with sigma = 1/K, from W evaluations only, as the paper has it (uncentred)."""
     n, K = spider.arms.shape[0], spider.K
     near = spider.arms[:, -2]
     mean = np.broadcast_to(spider.mean, near.shape)

@@ -17,7 +17,13 @@ from shellpga.core import (
 )
 from shellpga.core.executor import LocalExecutor
 from shellpga.core.frechet_mean import frechet_mean
-from shellpga.core.pga import gram_matrix, principal_variations, spectrum
+from shellpga.core.pga import (
+    centred_gram,
+    energy_gram_matrix,
+    gram_matrix,
+    principal_variations,
+    spectrum,
+)
 from shellpga.core.rigid import random_rigid_motion
 from shellpga.core.topology import lumped_masses
 
@@ -176,9 +182,13 @@ def test_gram_matrix_is_symmetric_psd_and_rigid_invariant(tubes, spider4):
     G = gram_matrix(energy, spider4)
     np.testing.assert_array_equal(G, G.T)
     eig = np.linalg.eigvalsh(G)
-    # PSD up to the time discretisation: for 3 shapes one eigenvalue is ~0 in the limit K -> inf
-    # (the logs at the mean sum to zero); at K = 4 it is -2.8e-4 of the largest.
+    # PSD up to the time discretisation (at K = 4 eq. 11 alone has an eigenvalue of -2.8e-4 of the
+    # largest); centred, the weights are an exact null direction (the logs sum to zero)
     assert eig.min() > -1e-3 * eig.max()
+    weights = spider4.weights / spider4.weights.sum()
+    assert np.abs(G @ weights).max() < 1e-12 * eig.max()
+    raw = energy_gram_matrix(energy, spider4)
+    assert np.abs(raw @ weights).max() > 1e-4 * eig.max()  # uncentred, it is not
     rng = np.random.default_rng(11)
     moved = []
     for s in shapes:
@@ -186,6 +196,23 @@ def test_gram_matrix_is_symmetric_psd_and_rigid_invariant(tubes, spider4):
         moved.append(s @ R.T + t)
     G_moved = gram_matrix(energy, frechet_mean(energy, np.stack(moved), K=4))
     assert np.abs(G_moved - G).max() < 1e-7 * np.abs(G).max()
+
+
+def test_centred_gram_is_the_gram_matrix_of_the_centred_vectors():
+    """centred_gram(X X^T, w) = (X - 1 xbar^T)(X - 1 xbar^T)^T with xbar = sum_i w_i x_i / sum w:
+    a common offset of the vectors leaves no trace, w becomes a null vector, and the other
+    eigenvectors are orthogonal to w."""
+    rng = np.random.default_rng(4)
+    X = rng.normal(size=(6, 9))
+    w = rng.uniform(0.5, 2.0, size=6)
+    xbar = (w / w.sum()) @ X
+    expected = (X - xbar) @ (X - xbar).T
+    np.testing.assert_allclose(centred_gram(X @ X.T, w), expected, atol=1e-12)
+    offset = X + 3.0 * rng.normal(size=9)  # the same vectors about another origin
+    np.testing.assert_allclose(centred_gram(offset @ offset.T, w), expected, atol=1e-10)
+    spec = spectrum(centred_gram(X @ X.T, w))
+    assert spec.eigenvalues[-1] < 1e-12 * spec.eigenvalues[0]
+    np.testing.assert_allclose(spec.eigenvectors[:, :-1].T @ w, 0.0, atol=1e-10)
 
 
 def test_rigid_copies_give_zero_gram_and_no_variations(tubes):
