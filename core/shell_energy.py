@@ -28,6 +28,7 @@ import scipy.sparse as sp
 from . import (
     _kernels,
     jax_config,  # noqa: F401  (float64 before any kernel is traced)
+    kernel_cache,
 )
 from ._kernels import _membrane_density
 from .errors import ParameterError
@@ -119,6 +120,10 @@ def _hessian22_sum_values(S, weights, t, faces, hinges, groups, gather, mu, lam,
     return _assemble(contrib, groups, zero_row).reshape(-1)[gather]
 
 
+kernel_cache.register(_hessian_values)
+kernel_cache.register(_hessian22_sum_values, keys_per_topology=4)
+
+
 def _host(x) -> np.ndarray | jax.Array:
     """A kernel argument as float64: a host array goes to the jitted kernel as it is (jit's C++
     dispatch moves it; `jnp.asarray` first takes Python's device_put path, 0.2 ms an array)."""
@@ -194,8 +199,15 @@ class ShellEnergy:
             "csr_t": jnp.asarray(a.value_index(transposed[perm]).astype(dtype)),
         }
 
+    @cached_property
+    def _kernel_signature(self) -> tuple:
+        """What the Hessian kernels compile for: the shapes of this topology's plan."""
+        groups = tuple(g.shape for g in self._device_plan["groups"])
+        return (self.topology.n_vertices, self._faces.shape, self._hinges.shape, groups)
+
     def _hessian_values(self, s, t, which, layouts):
         plan = self._device_plan
+        kernel_cache.use(_hessian_values, self._kernel_signature)
         return _hessian_values(
             _host(s),
             _host(t),
@@ -255,6 +267,7 @@ class ShellEnergy:
     def hessian22_sum_blocks(self, S, t, weights) -> np.ndarray:
         """Block values (P, 3, 3) of sum_i a_i W_,22[S_i, t]: one vertex chain rule for all i."""
         plan = self._device_plan
+        kernel_cache.use(_hessian22_sum_values, (self._kernel_signature, np.shape(S)[0]))
         values = _hessian22_sum_values(
             _host(S),
             _host(weights),
