@@ -3,21 +3,20 @@
 The kernels of `shell_energy.py` are jitted once per array shape. The Hessian kernels' shapes
 follow a mesh's connectivity (its blocks grouped by their number of element contributions,
 `sparsity.Assembly`), so each new topology compiles its own, and JAX keeps every executable for
-the life of the process. On the cactus's 1,000-vertex meshes that is 0.75 GB per topology for
-the Hessian blocks and 0.05-0.15 GB more per topology and number of shapes for the summed
-Hessian (the polyhedron's 2J + 1 corners); a leave-one-out run over 15 such models filled 24 GB.
+the life of the process: about 0.7 GB per topology for the Hessian blocks of a 1,000-vertex
+cactus mesh (`benchmarks/bench_kernel_memory.py`; the summed Hessian adds 1-3 MB per number of
+shapes), and a leave-one-out run over 15 such models filled 24 GB.
 
-A registered kernel is told, before each call, the key it compiles for (`use`). When more keys
-are in use than its budget (`max_topologies()` times its keys per topology), its compiled code
-is cleared, and what is used again recompiles (from the on-disk compilation cache, `jax_config`).
-The limit is SHELLPGA_KERNEL_TOPOLOGIES (default 6).
+A registered kernel is told, before each call, the topology it runs for (`use`). When more
+topologies are in use than `max_topologies()`, its compiled code is cleared, and what is used
+again recompiles (from the on-disk compilation cache, `jax_config`). The limit is
+SHELLPGA_KERNEL_TOPOLOGIES (default 6).
 """
 
 from __future__ import annotations
 
 import os
 import threading
-from collections import OrderedDict
 from collections.abc import Hashable
 
 from .errors import ParameterError
@@ -25,14 +24,13 @@ from .errors import ParameterError
 DEFAULT_MAX_TOPOLOGIES = 6
 
 _lock = threading.Lock()
-_budgets: dict[int, tuple[object, int, OrderedDict]] = {}  # id(kernel) -> (kernel, scale, keys)
+_budgets: dict[int, tuple[object, set]] = {}  # id(kernel) -> (kernel, topologies in use)
 _state = {"limit": None, "clears": 0}
 
 
-def register(kernel, keys_per_topology: int = 1) -> None:
-    """Bound a jitted function (with `clear_cache()`) to max_topologies() * keys_per_topology
-    keys."""
-    _budgets[id(kernel)] = (kernel, _checked(keys_per_topology), OrderedDict())
+def register(kernel) -> None:
+    """Bound a jitted function (with `clear_cache()`) to max_topologies() topologies."""
+    _budgets[id(kernel)] = (kernel, set())
 
 
 def max_topologies() -> int:
@@ -60,20 +58,20 @@ def _checked(limit) -> int:
 
 
 def use(kernel, key: Hashable) -> bool:
-    """Note that `kernel` is about to run for `key` (the shapes it compiles for); True when that
-    cleared its compiled code (one key too many)."""
+    """Note that `kernel` is about to run for the topology `key` (the shapes it compiles for);
+    True when that cleared its compiled code (one topology too many)."""
     limit = max_topologies()
     with _lock:
-        kernel, scale, keys = _budgets[id(kernel)]
+        _, keys = _budgets[id(kernel)]
         if key in keys:
-            keys.move_to_end(key)
             return False
-        keys[key] = None
-        if len(keys) <= limit * scale:
+        keys.add(key)
+        if len(keys) <= limit:
             return False
+        # clear_cache drops every shape's code, so every key starts afresh (no recency to keep)
         kernel.clear_cache()
         keys.clear()
-        keys[key] = None
+        keys.add(key)
         _state["clears"] += 1
         return True
 

@@ -121,7 +121,7 @@ def _hessian22_sum_values(S, weights, t, faces, hinges, groups, gather, mu, lam,
 
 
 kernel_cache.register(_hessian_values)
-kernel_cache.register(_hessian22_sum_values, keys_per_topology=4)
+kernel_cache.register(_hessian22_sum_values)
 
 
 def _host(x) -> np.ndarray | jax.Array:
@@ -267,7 +267,7 @@ class ShellEnergy:
     def hessian22_sum_blocks(self, S, t, weights) -> np.ndarray:
         """Block values (P, 3, 3) of sum_i a_i W_,22[S_i, t]: one vertex chain rule for all i."""
         plan = self._device_plan
-        kernel_cache.use(_hessian22_sum_values, (self._kernel_signature, np.shape(S)[0]))
+        kernel_cache.use(_hessian22_sum_values, self._kernel_signature)
         values = _hessian22_sum_values(
             _host(S),
             _host(weights),

@@ -18,25 +18,23 @@ def limit():
     kernel_cache.set_max_topologies(saved)
 
 
-def test_the_key_beyond_the_budget_clears_that_kernel(limit):
-    """Within its budget (limit x keys per topology) nothing is cleared, and a key used again
-    counts as recent; one more clears that kernel's compiled code, not another's."""
+def test_the_topology_beyond_the_limit_clears_that_kernel(limit):
+    """Within the limit nothing is cleared, and a topology used again costs nothing; one more
+    clears that kernel's compiled code, not another's."""
     f, g = jax.jit(lambda x: 2.0 * x), jax.jit(lambda x: 3.0 * x)
-    kernel_cache.register(f, keys_per_topology=2)
+    kernel_cache.register(f)
     kernel_cache.register(g)
-    limit(1)
+    limit(2)
     f(np.ones(3)), g(np.ones(3))
     before = kernel_cache.clears()
     assert not kernel_cache.use(f, "a") and not kernel_cache.use(f, "b")
-    assert not kernel_cache.use(f, "a")  # used again: the most recent
+    assert not kernel_cache.use(f, "a")  # used again
     assert not kernel_cache.use(g, "a")
     assert f._cache_size() == 1 and kernel_cache.clears() == before
-    assert kernel_cache.use(f, "c")  # a third key for a budget of 2: cleared
+    assert kernel_cache.use(f, "c")  # a third topology for a limit of 2: cleared
     assert f._cache_size() == 0 and g._cache_size() == 1
     assert kernel_cache.clears() == before + 1
     np.testing.assert_allclose(f(np.ones(3)), 2.0)  # recompiled on use
-    with pytest.raises(ParameterError, match="positive integer"):
-        kernel_cache.register(f, keys_per_topology=0)
 
 
 def test_shell_energy_hessians_are_the_same_after_a_clear(limit):
