@@ -10,7 +10,7 @@ Hessians use the structure of the energy instead of one big autodiff Hessian per
   first fundamental forms g = (u.u, u.v, v.v) (u, v the edge vectors).  The 6x6 Hessian and the
   gradient of that scalar function (autodiff, cheap) give the 3x3 vertex blocks in closed form,
   D^T [sum_kl F_kl (dg_k)(dg_l)^T + sum_k f_k d^2 g_k] D, with d^2 g_k constant multiples of I_3.
-* bending: eta (theta_t - theta_s)^2 w_s with w_s = |e_s|^2 / (a_s(f) + a_s(f')):
+* bending: eta delta^2 w_s, delta = theta_t - theta_s wrapped into [-pi, pi] (`_angle_change`), with w_s = |e_s|^2 / (a_s(f) + a_s(f')):
     W_,22 = 2 eta w_s (grad theta_t grad theta_t^T + delta Hess theta_t)
     W_,12 = 2 eta (delta grad w_s - w_s grad theta_s) grad theta_t^T
     W_,11 = Jacobian of the closed-form s-gradient eta (delta^2 grad w_s - 2 delta w_s grad theta_s)
@@ -88,6 +88,16 @@ def _theta(x0, x1, x2, x3):
     return jnp.arctan2(_dot(_cross(n0, n1), e) / jnp.sqrt(_dot(e, e)), _dot(n0, n1))
 
 
+def _angle_change(theta_t, theta_s):
+    """theta_t - theta_s wrapped into [-pi, pi]: the change of a dihedral angle by the shorter way
+    round. The signed angle has its branch cut at +-pi, so a hinge folded close to flat-back (near
+    +-pi) that crosses the cut between two shapes would otherwise count a change of nearly 2 pi,
+    and the energy would jump where an iterate crosses it. The wrap's offset is piecewise constant,
+    so the derivatives are those of theta_t - theta_s."""
+    d = theta_t - theta_s
+    return d - (2.0 * jnp.pi) * jax.lax.stop_gradient(jnp.round(d / (2.0 * jnp.pi)))
+
+
 def _bending_weight(x0, x1, x2, x3):
     """|e|^2 / (a(f) + a(f')) of the undeformed hinge."""
     e = _sub(x1, x0)
@@ -115,7 +125,7 @@ def _weight_flat(*x):
 
 def _bend_s_flat(*args):
     *x, theta_t = args
-    d = theta_t - _theta(*_corners12(x))
+    d = _angle_change(theta_t, _theta(*_corners12(x)))
     return d * d * _bending_weight(*_corners12(x))
 
 
@@ -229,7 +239,7 @@ def energy_parts(s, t, faces, hinges, mu, lam):
     mem = _membrane_density(gs, gt, mu, lam)
     hs = _gather(s, hinges)
     ht = _gather(t, hinges)
-    d = _theta(*ht) - _theta(*hs)
+    d = _angle_change(_theta(*ht), _theta(*hs))
     bend = d * d * _bending_weight(*hs)
     return jnp.sum(mem), jnp.sum(bend)
 
@@ -365,7 +375,7 @@ def element_hessians(s, t, faces, hinges, mu, lam, eta, which):
     xt = _flat12(_gather(t, hinges))
     theta_t = _theta_flat(*xt)
     theta_s = _theta_flat(*xs)
-    delta = theta_t - theta_s
+    delta = _angle_change(theta_t, theta_s)
     w, gw = _weight_and_grad(*_corners12(xs))
     hinge = {}
     if "22" in which or "12" in which:
@@ -387,7 +397,7 @@ def element_hessians(s, t, faces, hinges, mu, lam, eta, which):
 
         def grad_s(*x):  # d/ds of eta (theta_t - theta(s))^2 w(s)
             corners = _corners12(x)
-            d = theta_t - _theta(*corners)
+            d = _angle_change(theta_t, _theta(*corners))
             w_, gw_ = _weight_and_grad(*corners)
             gth = _theta_grad(*corners)
             return [eta * (d * d * a - 2.0 * d * w_ * b) for a, b in zip(gw_, gth, strict=True)]
@@ -418,30 +428,31 @@ def element_hessian22_sum(S, weights, t, faces, hinges, mu, lam, eta):
     per-element scalars and the chain rule to the vertices runs once, not n times:
       membrane: sum_i a_i d^2 W_m/dg_t^2 and sum_i a_i dW_m/dg_t (3 + 6 numbers a face);
       bending:  2 eta [ (sum_i a_i w_i) grad theta grad theta^T
-                        + (sum_i a_i w_i (theta_t - theta_i)) Hess theta ],
+                        + (sum_i a_i w_i wrap(theta_t - theta_i)) Hess theta ],
     with w_i = |e|^2 / (area(f) + area(f')) and theta_i the dihedral angle, both of S_i.
     """
     ft = _gather(t, faces)
     ut, vt, gt = _fundamental_forms(*ft)
+
+    xt = _flat12(_gather(t, hinges))
+    theta_t = _theta_flat(*xt)
 
     def per_shape(s):
         _, _, gs = _fundamental_forms(*_gather(s, faces))
         grad, hess = _membrane_derivs_in_gt(gs, gt, mu, lam)
         xs = _gather(s, hinges)
         w = _bending_weight(*xs)
-        return grad, hess, w, w * _theta(*xs)
+        return grad, hess, w, w * _angle_change(theta_t, _theta(*xs))
 
-    grad, hess, w, w_theta = jax.tree_util.tree_map(
+    grad, hess, w, w_delta = jax.tree_util.tree_map(
         lambda x: jnp.tensordot(weights, x, axes=1), jax.vmap(per_shape)(S)
     )
-    xt = _flat12(_gather(t, hinges))
-    theta_t = _theta_flat(*xt)
     gth_t = _theta_grad(*_corners12(xt))
-    grad, hess, ut, vt, w, w_theta, gth_t = _barrier((grad, hess, ut, vt, w, w_theta, gth_t))
+    grad, hess, ut, vt, w, w_delta, gth_t = _barrier((grad, hess, ut, vt, w, w_delta, gth_t))
     face = _vertex_blocks_face(*_edge_blocks(hess, grad, ut, vt, ut, vt))
     hth_t = _barrier(_jacobian_columns(lambda *x: _theta_grad(*_corners12(x)), xt))
     c = 2.0 * eta * w
-    cd = 2.0 * eta * (theta_t * w - w_theta)
+    cd = 2.0 * eta * w_delta
     hinge = [[c * gth_t[i] * gth_t[j] + cd * hth_t[i][j] for j in range(12)] for i in range(12)]
     return jnp.concatenate([_stack_face_blocks(face), _stack_hinge_blocks(hinge)])
 

@@ -6,6 +6,8 @@ Membrane (per face f, undeformed area a_f, G_f = g_s(f)^{-1} g_t(f) with g the f
     W_mem = sum_f a_f * ( mu/2 tr G + lam/4 det G - (mu/2 + lam/4) log det G - mu - lam/4 )
 Bending (per interior edge e with faces f, f', signed dihedral angle theta):
     W_bend = sum_e (theta_t(e) - theta_s(e))^2 * |e_s|^2 / (a_s(f) + a_s(f'))
+with the angle change taken the shorter way round, in [-pi, pi] (a hinge folded nearly flat-back
+may cross the atan2 branch cut at +-pi between two shapes without bending by 2 pi).
 (Heeren et al. 2018, eq. 8; the bending weight has no factor 3, as in GOAST, so `eta` equals GOAST's
 `bendWeight`.)
 
@@ -30,7 +32,7 @@ from . import (
     jax_config,  # noqa: F401  (float64 before any kernel is traced)
     kernel_cache,
 )
-from ._kernels import _membrane_density
+from ._kernels import _angle_change, _membrane_density
 from .errors import ParameterError
 from .sparsity import Assembly, BlockPattern
 from .topology import Topology
@@ -67,12 +69,12 @@ def dihedral_angle(x):
 
 
 def bending_element(xs, xt):
-    """(theta_t - theta_s)^2 |e_s|^2 / (a_s(f) + a_s(f')) for one hinge (4, 3)."""
+    """wrap(theta_t - theta_s)^2 |e_s|^2 / (a_s(f) + a_s(f')) for one hinge (4, 3)."""
     e = xs[1] - xs[0]
     area_sum = 0.5 * (
         jnp.linalg.norm(jnp.cross(e, xs[2] - xs[0])) + jnp.linalg.norm(jnp.cross(e, xs[3] - xs[0]))
     )
-    delta = dihedral_angle(xt) - dihedral_angle(xs)
+    delta = _angle_change(dihedral_angle(xt), dihedral_angle(xs))
     return delta * delta * jnp.dot(e, e) / area_sum
 
 

@@ -596,3 +596,17 @@ def test_inverted_triangle_stays_finite(open_mesh):
     mem, bend = W.energy_parts(s, t)
     assert np.isfinite(mem) and np.isfinite(bend)
     assert bend > 100 * W.energy_parts(s, _deformed(s, np.random.default_rng(2), 1e-3))[1]
+
+
+def test_bending_takes_the_shorter_way_round_the_branch_cut():
+    """A fold turned from 170 to 190 degrees bends its hinges by 20 degrees, as one turned back to
+    150 does: the signed angle jumps from about 170 to -170 at the atan2 cut, and the change is
+    wrapped into [-pi, pi]. The energy is continuous as the fold passes through 180."""
+    s, topology = folded_grid(170.0)
+    W = ShellEnergy(topology)
+    across = W.energy_parts(s, folded_grid(190.0)[0])[1]
+    back = W.energy_parts(s, folded_grid(150.0)[0])[1]
+    assert across == pytest.approx(back, rel=1e-9)
+    # 0.002 degrees apart: the energy moves by about 2 x 0.002 / 10 of itself, not by a 2 pi jump
+    below, above = (W.energy(s, folded_grid(a)[0]) for a in (179.999, 180.001))
+    assert abs(above - below) < 1e-3 * below
