@@ -181,6 +181,13 @@ class BuildRequest(BaseModel):
     mu: float = Field(default=1.0, gt=0, allow_inf_nan=False, description="membrane shear weight")
     lam: float = Field(default=1.0, gt=0, allow_inf_nan=False, description="membrane area weight")
     eta: float = Field(default=1e-3, ge=0, allow_inf_nan=False, description="bending weight")
+    length_scale: float | None = Field(
+        default=None,
+        gt=0,
+        allow_inf_nan=False,
+        description="the energy's unit of length in mesh units; null (default): sqrt of the first "
+        "mesh's area, so that the model does not depend on the meshes' units",
+    )
     fine_relaxation: bool = Field(default=False, description="relax at the input resolution")
     modes_by: Literal["energy", "vertex"] = Field(
         default="energy",
@@ -198,6 +205,7 @@ class EnergyParams(_Out):
     mu: float
     lam: float
     eta: float
+    length_scale: float = Field(description="the energy's unit of length, in mesh units")
 
 
 class ModelParameters(_Out):
@@ -212,6 +220,7 @@ class ModelParameters(_Out):
     mu: float
     lam: float
     eta: float
+    length_scale: float = Field(description="the energy's unit of length, in mesh units")
 
 
 class ModelSummary(_Out):

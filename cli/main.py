@@ -18,10 +18,25 @@ EXIT_INPUT = 2  # bad input or parameters
 EXIT_SOLVER = 3  # a solve did not converge
 
 
-def _energy_from_args(args, topology):
+def length_scale_from_args(args, first, topology) -> float:
+    """--length-scale: a number, or 'auto': sqrt of the first shape's area."""
+    from shellpga.core import reference_length
+
+    if args.length_scale == "auto":
+        return reference_length(first, topology.faces)
+    return float(args.length_scale)
+
+
+def _energy_from_args(args, topology, first):
     from shellpga.core import ShellEnergy
 
-    return ShellEnergy(topology, mu=args.mu, lam=args.lam, eta=args.eta)
+    return ShellEnergy(
+        topology,
+        mu=args.mu,
+        lam=args.lam,
+        eta=args.eta,
+        length_scale=length_scale_from_args(args, first, topology),
+    )
 
 
 def _load_pair(args):
@@ -59,7 +74,7 @@ def _solve_geodesic(energy, a, b, args, label: str):
 
 def cmd_energy(args) -> dict:
     a, b, topology = _load_pair(args)
-    energy = _energy_from_args(args, topology)
+    energy = _energy_from_args(args, topology, a)
     membrane, bending = energy.energy_parts(a, b)
     return {
         "energy": membrane + bending,
@@ -91,7 +106,7 @@ def _options(args):
 
 def cmd_geodesic(args) -> dict:
     a, b, topology = _load_pair(args)
-    energy = _energy_from_args(args, topology)
+    energy = _energy_from_args(args, topology, a)
     start = time.perf_counter()
     g = _solve_geodesic(energy, a, b, args, f"K={args.K} geodesic")
     seconds = time.perf_counter() - start
@@ -121,7 +136,7 @@ def cmd_interpolate(args) -> dict:
     from shellpga.core import save_mesh
 
     a, b, topology = _load_pair(args)
-    energy = _energy_from_args(args, topology)
+    energy = _energy_from_args(args, topology, a)
     start = time.perf_counter()
     g = _solve_geodesic(energy, a, b, args, f"K={args.K} geodesic")
     shape = g.at(args.t, _options(args))
@@ -137,13 +152,13 @@ def cmd_interpolate(args) -> dict:
 
 def cmd_demo(args) -> dict:
     """Generated tubes: the geodesic from the straight to the most bent one, and extrapolation."""
-    from shellpga.core import ShellEnergy, Topology, path_energy, save_mesh
+    from shellpga.core import Topology, path_energy, save_mesh
     from shellpga.core.demo_shapes import demo_tubes
     from shellpga.core.initial_paths import linear_blend
 
     shapes, faces = demo_tubes(n=args.n)
     topology = Topology.from_faces(faces, shapes.shape[1])
-    energy = ShellEnergy(topology, mu=args.mu, lam=args.lam, eta=args.eta)
+    energy = _energy_from_args(args, topology, shapes[0])
     a, b = shapes[0], shapes[-1]
     start = time.perf_counter()
     g = _solve_geodesic(energy, a, b, args, f"demo: K={args.K} geodesic")
@@ -178,6 +193,27 @@ def _add_energy_params(p):
     p.add_argument("--mu", type=float, default=1.0, help="membrane shear weight (default 1)")
     p.add_argument("--lam", type=float, default=1.0, help="membrane area weight (default 1)")
     p.add_argument("--eta", type=float, default=1e-3, help="bending weight (default 1e-3)")
+    p.add_argument(
+        "--length-scale",
+        type=_length_scale_arg,
+        default="auto",
+        metavar="L",
+        help="the energy's unit of length: 'auto' (default; sqrt of the first mesh's area, so "
+        "results do not depend on the meshes' units) or a length in mesh units (1: the meshes' "
+        "own units, GOAST's convention)",
+    )
+
+
+def _length_scale_arg(text: str):
+    if text == "auto":
+        return text
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"'auto' or a number > 0, got {text!r}") from None
+    if not (np.isfinite(value) and value > 0):
+        raise argparse.ArgumentTypeError(f"'auto' or a number > 0, got {text!r}")
+    return value
 
 
 def _add_solver_params(p):

@@ -75,6 +75,7 @@ def _build_options(args, **extra):
         mu=args.mu,
         lam=args.lam,
         eta=args.eta,
+        length_scale=None if args.length_scale == "auto" else args.length_scale,
         newton=NewtonOptions(tol=args.tol, max_iter=args.max_iter, backend=args.solver),
         **extra,
     )

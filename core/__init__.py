@@ -75,7 +75,7 @@ from .projection import Projection, ProjectionOptions, apply_rigid, project, rec
 from .prolongation import Prolongation, relax_fine
 from .rigid import align_rigidly, rigid_alignment, rigid_constraint_matrix
 from .sequence import FittedSequence, FrameRecord, load_sequence, save_sequence
-from .shell_energy import ShellEnergy
+from .shell_energy import ShellEnergy, reference_length
 from .shooting import shoot_backward, shoot_forward
 from .topology import Topology, check_vertices, face_areas, lumped_masses
 
@@ -98,6 +98,7 @@ __all__ = [
     "ParameterError",
     "PathObjective",
     "ShellEnergy",
+    "reference_length",
     "ShellPGAError",
     "SolverError",
     "Topology",

@@ -16,7 +16,13 @@ import scipy.sparse as sp
 
 from .deformation_energy import DeformationEnergy
 from .errors import ConvergenceError, ParameterError
-from .newton import NewtonOptions, NewtonReport, PinnedObjective, newton_minimize
+from .newton import (
+    NewtonOptions,
+    NewtonReport,
+    PinnedObjective,
+    length_scale_of,
+    newton_minimize,
+)
 
 
 class AnchoredObjective:
@@ -89,7 +95,11 @@ def relax_anchored(
         # The marker term and W cancel at the minimum; their sum's round-off can keep |gradient|
         # just above an absolute tol. A stall within 100 x tol is that floor, not a failure.
         report = exc.report
-        if report is None or report.x is None or not report.gradient_norm <= 100 * options.tol:
+        if (
+            report is None
+            or report.x is None
+            or not report.gradient_norm <= 100 * options.tol / length_scale_of(objective)
+        ):
             raise
         x = report.x
     return x.reshape(objective.shape), report

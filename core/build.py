@@ -33,7 +33,7 @@ from .newton import NewtonOptions
 from .path_energy import path_energy
 from .pga import Spectrum, check_mode_metric, gram_matrix, principal_variations, spectrum
 from .prolongation import Prolongation, relax_fine
-from .shell_energy import DEFAULT_ETA, DEFAULT_LAM, DEFAULT_MU, ShellEnergy
+from .shell_energy import DEFAULT_ETA, DEFAULT_LAM, DEFAULT_MU, ShellEnergy, reference_length
 from .topology import Topology, check_vertices
 
 #: Overall progress at the start of each stage (the mean dominates the cost).
@@ -49,6 +49,8 @@ class BuildOptions:
        capturing that fraction of the variance; both None: min(10, n - 1).
     coarse_vertices: target vertex count of the groupwise decimation; None or >= M: no decimation.
     mu, lam, eta: the shell energy's parameters.
+    length_scale: the energy's unit of length (`ShellEnergy`); None: `reference_length` of the
+       first shape, so that the model does not depend on the meshes' units.
     fine_relaxation: relax the prolonged mean and variations at the input resolution.
     modes_by: the inner product of the arm nodes whose Gram matrix orders the modes
        (`pga.MODE_METRICS`): 'energy', eq. 11 (the paper's), or 'vertex', the lumped-mass L2
@@ -62,6 +64,7 @@ class BuildOptions:
     mu: float = DEFAULT_MU
     lam: float = DEFAULT_LAM
     eta: float = DEFAULT_ETA
+    length_scale: float | None = None
     # A cap, not a target: an elastic average of many distant poses (48 horse frames) takes ~90
     # mostly regularised Newton steps from the medoid.
     newton: NewtonOptions = field(default_factory=lambda: NewtonOptions(max_iter=200))
@@ -81,6 +84,12 @@ class BuildOptions:
             raise ParameterError("give J or a variance fraction, not both")
         if self.variance is not None and not 0 < self.variance <= 1:
             raise ParameterError(f"variance fraction must lie in (0, 1], got {self.variance}")
+        if self.length_scale is not None and not (
+            np.isfinite(self.length_scale) and self.length_scale > 0
+        ):
+            raise ParameterError(
+                f"length_scale must be a finite number > 0 (or None), got {self.length_scale}"
+            )
         if self.coarse_vertices is not None and (
             int(self.coarse_vertices) != self.coarse_vertices or self.coarse_vertices < 4
         ):
@@ -217,7 +226,7 @@ def _multiresolution_mean(shapes, topology, options, executor, progress) -> Mult
     )
     coarse = decimation.restrict(shapes)
     coarse_topology = decimation.topology()
-    energy = ShellEnergy(coarse_topology, mu=options.mu, lam=options.lam, eta=options.eta)
+    energy = ShellEnergy(coarse_topology, **_energy_params(options, shapes[0], topology))
     seconds["decimation"] = time.perf_counter() - t0
 
     t0 = time.perf_counter()
@@ -369,7 +378,7 @@ def build_model(
 def _relax_fine(shapes, topology, options, decimation, weights, mean, variations, reflections, ex):
     """Fine-level relaxation, kept vertices held: the mean as the elastic average of the inputs,
     every variation against the relaxed mean."""
-    fine = ShellEnergy(topology, mu=options.mu, lam=options.lam, eta=options.eta)
+    fine = ShellEnergy(topology, **_energy_params(options, shapes[0], topology))
     mean = relax_fine(
         fine, list(zip(weights, shapes, strict=True)), mean, decimation.kept, options.newton
     )
@@ -379,6 +388,15 @@ def _relax_fine(shapes, topology, options, decimation, weights, mean, variations
     )
     J = variations.shape[0]
     return mean, np.stack(relaxed[:J]), np.stack(relaxed[J:])
+
+
+def _energy_params(options: BuildOptions, first, topology) -> dict:
+    """The shell energy's parameters of a build: the options', the unit of length from the
+    first input shape where the options leave it open."""
+    unit = options.length_scale
+    if unit is None:
+        unit = reference_length(first, topology.faces)
+    return {"mu": options.mu, "lam": options.lam, "eta": options.eta, "length_scale": unit}
 
 
 def model_decimation(model: ShapeModel) -> Decimation:

@@ -27,7 +27,7 @@ from .elastic_average import ElasticAverageObjective, minimize_single_shape
 from .errors import ConvergenceError, ParameterError
 from .executor import Executor, LocalExecutor
 from .geodesic import _check_K, geodesic
-from .newton import NewtonOptions
+from .newton import NewtonOptions, length_scale_of
 from .spider import Spider, mean_update, refine_arm, relax_arms
 from .spider_newton import coupled_newton, mean_newton, schur_newton
 from .topology import check_vertices
@@ -142,7 +142,8 @@ def frechet_mean(
             spider.history.append((level, spider.functional, residual))
             if callback is not None:
                 callback(f"K={level} round {round_ + 1}", spider)
-            if residual <= options.tol and spider.mean_residual <= options.tol:
+            tol = options.tol / length_scale_of(energy)
+            if residual <= tol and spider.mean_residual <= tol:
                 converged = True
                 break
         if converged or not final:

@@ -25,7 +25,11 @@ from .linear_solvers import SPDSolver
 
 
 class Objective(Protocol):
-    """A twice differentiable function of the flat vector of free dofs."""
+    """A twice differentiable function of the flat vector of free dofs.
+
+    An objective over shapes may carry `length_scale` (or an `energy` that does): the unit of
+    length of x. Gradient tolerances apply to length_scale * |grad f|, which does not change when
+    the shapes and the unit are scaled together (`shell_energy.ShellEnergy`)."""
 
     def value(self, x: np.ndarray) -> float: ...
 
@@ -83,7 +87,18 @@ def newton_minimize(
     callback: Callable[[NewtonReport], None] | None = None,
 ) -> tuple[np.ndarray, NewtonReport]:
     """argmin f(x) with the dofs `fixed_dofs` held at their values in x0 (the rigid gauge, see
-    `gauge.py`), by damped Newton with the Hessian regularised until it is positive definite.
+    `gauge.py`), by Newton's method globalised by a trust region on the exact Hessian.
+
+    Each step solves (H + lambda c I) d = -g on the reduced system (c the mean absolute diagonal
+    of H, so lambda has no units), lambda >= 0 the smallest shift tried that makes the matrix
+    positive definite. The step is accepted when the energy falls by at least `ACCEPT_RATIO` of
+    what the quadratic model m(d) = f + g.d + d.H d / 2 predicts (the model always predicts a
+    decrease for such a d); lambda shrinks by `SHIFT_FACTOR` after a step the model predicted well
+    (ratio >= 3/4), grows by it after a poor one (ratio < 1/4) or a rejected one, and is 0 as soon
+    as the model is trusted: exact Newton steps, and quadratic convergence, near a strict minimum.
+    A shift chosen only to make H + lambda c I positive definite leaves it nearly singular along
+    the most negative curvature, and the step is long and poor there: the ratio test is what
+    moves lambda off that edge, where a line search would only shorten the step.
 
     Returns (x, report); raises ConvergenceError (with `.report`) when the tolerance is not met.
     """
@@ -91,6 +106,7 @@ def newton_minimize(
     rep = NewtonReport()
     x = np.array(x0, dtype=np.float64).ravel()
     fixed = np.asarray(fixed_dofs, dtype=np.int64)
+    tol = options.tol / length_scale_of(objective)
     f = objective.value(x)
     if not np.isfinite(f):
         raise ConvergenceError(
@@ -99,7 +115,7 @@ def newton_minimize(
     g_full = objective.gradient(x)
     g = _free(g_full, fixed)
     rep.initial_gradient_norm = float(np.linalg.norm(g_full))
-    tau, system = 0.0, None
+    shift, system, H = 0.0, None, None
     while True:
         # Converged on the whole gradient: its gauge components vanish with the free ones (the
         # energy is rigid-invariant) but can lag them where the gauge dofs are poorly conditioned.
@@ -108,13 +124,13 @@ def newton_minimize(
         rep.history.append((float(f), gnorm))
         if callback is not None:
             callback(rep)
-        if gnorm <= options.tol:
+        if gnorm <= tol:
             rep.converged = True
             break
         if rep.iterations >= options.max_iter:
             rep.message = f"no convergence in {options.max_iter} iterations (|grad| = {gnorm:.3e})"
             break
-        if _stalled_at_floor(rep.history, options.tol):
+        if _stalled_at_floor(rep.history, tol):
             rep.message = (
                 f"stalled within 100 x tol: |grad| = {gnorm:.3e} did not halve in "
                 f"{_STALL_WINDOW} iterations (round-off floor)"
@@ -125,45 +141,70 @@ def newton_minimize(
         rep.seconds_assembly += time.perf_counter() - t0
         if system is None:
             system = ReducedSystem(H, fixed, options.backend, shared=True)
-        dx, tau = _regularised_step(system, H, g, tau, rep)
-        t0 = time.perf_counter()
-        slope = float(g @ dx)
-        step, accepted = 1.0, False
-        while step >= options.min_step:
-            x_new = x + step * dx
+        accepted = False
+        for _ in range(_MAX_TRIALS):
+            dx, shift = _shifted_step(system, H, g, shift, rep)
+            t0 = time.perf_counter()
+            x_new = x + dx
             f_new = objective.value(x_new)
-            if np.isfinite(f_new) and f_new <= f + options.armijo * step * slope:
+            predicted = -float(g @ dx + 0.5 * dx @ (H @ dx))
+            ratio = (f - f_new) / predicted if np.isfinite(f_new) and predicted > 0 else -np.inf
+            if not accepted and np.isfinite(f_new) and _at_round_off(f, f_new, g, dx):
+                # Energy differences are at round-off (a sum of many element terms carries a
+                # relative error of ~1e-13): judge the step by the gradient instead, asking for
+                # a real decrease (a Newton step near a minimum cuts it by far more than half).
+                if np.linalg.norm(objective.gradient(x_new)) < 0.5 * gnorm:
+                    ratio = 1.0
+            rep.seconds_line_search += time.perf_counter() - t0
+            if ratio >= 0.75:
+                shift = shift / SHIFT_FACTOR if shift > _MIN_SHIFT else 0.0
+            elif ratio < 0.25:
+                shift = max(SHIFT_FACTOR * shift, _MIN_SHIFT)
+                rep.regularisations += 1
+            if ratio >= ACCEPT_RATIO:
                 accepted = True
                 break
-            if (
-                np.isfinite(f_new)
-                and abs(f_new - f) <= 1e-12 * max(abs(f), 1e-300)
-                and abs(slope) <= 1e-10 * max(abs(f), 1e-300)
-            ):
-                # Energy differences are at round-off (a sum of many element terms carries a
-                # relative error of ~1e-13): judge the step by the gradient instead, asking
-                # for a real decrease (a Newton step near a minimum cuts it by far more than
-                # half), so that round-off wiggles do not keep Newton going to max_iter.
-                if np.linalg.norm(objective.gradient(x_new)) < 0.5 * gnorm:
-                    accepted = True
-                    break
-            step *= 0.5
-        rep.seconds_line_search += time.perf_counter() - t0
         if not accepted:
             rep.message = (
-                f"line search stalled at iteration {rep.iterations} (|grad| = {gnorm:.3e})"
+                f"trust region collapsed at iteration {rep.iterations} (|grad| = {gnorm:.3e}): "
+                f"no step of {_MAX_TRIALS} tried decreased the energy"
             )
             break
         x, f = x_new, f_new
         g_full = objective.gradient(x)
         g = _free(g_full, fixed)
         rep.iterations += 1
-        tau = tau / 10.0 if tau > 0 else 0.0
     rep.seconds = time.perf_counter() - start
     if not rep.converged:
         rep.x = x
         raise ConvergenceError("Newton solve failed: " + rep.message, rep)
     return x, rep
+
+
+#: A step is taken when the energy falls by at least this share of the model's prediction.
+ACCEPT_RATIO = 1e-4
+#: The factor by which the trust region's shift grows after a poor step and shrinks after a good one.
+SHIFT_FACTOR = 4.0
+#: The smallest non-zero shift, relative to the mean absolute diagonal of H.
+_MIN_SHIFT = 1e-8
+#: Trial steps per Newton iteration before the trust region gives up (the shift grows 4^40-fold).
+_MAX_TRIALS = 40
+
+
+def length_scale_of(objective) -> float:
+    """The unit of length of an objective's x: its `length_scale`, its energy's, or that of the
+    objective it wraps; 1 when none says."""
+    for holder in (objective, getattr(objective, "energy", None)):
+        if holder is not None and getattr(holder, "length_scale", None) is not None:
+            return float(holder.length_scale)
+    inner = getattr(objective, "objective", None)
+    return length_scale_of(inner) if inner is not None else 1.0
+
+
+def _at_round_off(f: float, f_new: float, g: np.ndarray, dx: np.ndarray) -> bool:
+    """Whether the change of f and its predicted slope along dx are both at round-off."""
+    scale = max(abs(f), 1e-300)
+    return abs(f_new - f) <= 1e-12 * scale and abs(float(g @ dx)) <= 1e-10 * scale
 
 
 #: Newton iterations without the gradient halving, within 100 x tol, that count as a stall.
@@ -266,16 +307,16 @@ def _pattern_solver(H: sp.csr_matrix, backend: str | None) -> SPDSolver:
     return solver
 
 
-def _regularised_step(system: ReducedSystem, H, g, tau, rep):
-    """Newton direction of the reduced system with H + tau * scale * I, raising tau until the
-    matrix is positive definite and the direction descends."""
-    for _ in range(40):
+def _shifted_step(system: ReducedSystem, H, g, shift, rep):
+    """The step of (H + shift c I) d = -g on the reduced system, raising the shift until the matrix
+    is positive definite (its Cholesky succeeds) and d descends. Returns (d, shift)."""
+    for _ in range(_MAX_TRIALS):
         t0 = time.perf_counter()
         try:
-            factor = system.solver.factorize(system.matrix(H, tau))
+            factor = system.solver.factorize(system.matrix(H, shift))
         except FactorizationError:
             rep.seconds_factorisation += time.perf_counter() - t0
-            tau = max(10.0 * tau, 1e-8)
+            shift = max(SHIFT_FACTOR * shift, _MIN_SHIFT)
             rep.regularisations += 1
             continue
         rep.seconds_factorisation += time.perf_counter() - t0
@@ -284,7 +325,7 @@ def _regularised_step(system: ReducedSystem, H, g, tau, rep):
         dx[system.fixed] = 0.0
         rep.seconds_solve += time.perf_counter() - t0
         if np.all(np.isfinite(dx)) and g @ dx < 0:
-            return dx, tau
-        tau = max(10.0 * tau, 1e-8)
+            return dx, shift
+        shift = max(SHIFT_FACTOR * shift, _MIN_SHIFT)
         rep.regularisations += 1
     raise ConvergenceError("no descent direction found even with strong regularisation", rep)

@@ -135,7 +135,14 @@ def _host(x) -> np.ndarray | jax.Array:
 class ShellEnergy:
     """W[s, t] of discrete shells on one topology, with exact derivatives.
 
-    Parameters: mu, lam (membrane Lamé-type constants, > 0) and eta (bending weight, >= 0).
+    Parameters: mu, lam (membrane Lamé-type constants, > 0), eta (bending weight, >= 0) and
+    length_scale (> 0): the unit of length the shapes are measured in. The membrane term is an
+    area and the bending term has no units, so W changes its balance with the shapes' units;
+    with length_scale L the energy is that of the shapes measured in units of L,
+        W_L[s, t] = W[s / L, t / L] = W_mem[s, t] / L^2 + eta W_bend[s, t],
+    and W_L[c s, c t] with L -> c L equals W_L[s, t]. `reference_length` gives an L that moves
+    with the shapes (the entry points use it, so results do not depend on the mesh's units);
+    L = 1 is GOAST's convention, the shapes' own units, and the default here.
     Defaults mu = lam = 1, eta = 1e-3: the values of GOAST's examples and of the cactus test vectors.
     """
 
@@ -145,32 +152,45 @@ class ShellEnergy:
         mu: float = DEFAULT_MU,
         lam: float = DEFAULT_LAM,
         eta: float = DEFAULT_ETA,
+        length_scale: float = 1.0,
     ):
         for name, value, lower in (("mu", mu, 0.0), ("lam", lam, 0.0)):
             if not np.isfinite(value) or value <= lower:
                 raise ParameterError(f"{name} must be a finite number > 0, got {value}")
         if not np.isfinite(eta) or eta < 0:
             raise ParameterError(f"eta must be a finite number >= 0, got {eta}")
+        if not (np.isfinite(length_scale) and length_scale > 0):
+            raise ParameterError(f"length_scale must be a finite number > 0, got {length_scale}")
         self.topology = topology
         self.mu, self.lam, self.eta = float(mu), float(lam), float(eta)
+        self.length_scale = float(length_scale)
+        # W_mem is linear in (mu, lam) and scales with area: the unit enters as mu / L^2, lam / L^2
+        self._mu, self._lam = self.mu / self.length_scale**2, self.lam / self.length_scale**2
         self._faces = jnp.asarray(topology.faces)
         self._hinges = jnp.asarray(topology.hinges)
 
     def __repr__(self) -> str:
         return (
             f"ShellEnergy(M={self.topology.n_vertices}, F={self.topology.n_faces}, "
-            f"mu={self.mu}, lam={self.lam}, eta={self.eta})"
+            f"mu={self.mu}, lam={self.lam}, eta={self.eta}, length_scale={self.length_scale})"
         )
 
     @property
     def params(self) -> dict:
-        return {"mu": self.mu, "lam": self.lam, "eta": self.eta}
+        return {"mu": self.mu, "lam": self.lam, "eta": self.eta, "length_scale": self.length_scale}
 
     def __reduce__(self):
         """Pickled as faces, vertex count and parameters (what an executor task carries to a
         worker); unpickled through `shell_energy_for`, one instance per process and topology."""
         t = self.topology
-        return shell_energy_for, (t.faces, t.n_vertices, self.mu, self.lam, self.eta)
+        return shell_energy_for, (
+            t.faces,
+            t.n_vertices,
+            self._mu,
+            self._lam,
+            self.eta,
+            self.length_scale,
+        )
 
     # --- sparsity, computed once per topology ---
 
@@ -217,8 +237,8 @@ class ShellEnergy:
             self._hinges,
             plan["groups"],
             tuple(plan[layout] for layout in layouts),
-            self.mu,
-            self.lam,
+            self._mu,
+            self._lam,
             self.eta,
             which=tuple(which),
             zero_row=self._assembly.needs_zero_row,
@@ -227,7 +247,7 @@ class ShellEnergy:
     # --- values and gradients ---
 
     def _args(self):
-        return self._faces, self._hinges, self.mu, self.lam
+        return self._faces, self._hinges, self._mu, self._lam
 
     def energy(self, s, t) -> float:
         """W[s, t]."""
@@ -278,8 +298,8 @@ class ShellEnergy:
             self._hinges,
             plan["groups"],
             plan["blocks"],
-            self.mu,
-            self.lam,
+            self._mu,
+            self._lam,
             self.eta,
             zero_row=self._assembly.needs_zero_row,
         )
@@ -321,6 +341,19 @@ class ShellEnergy:
         return self._csr(s, t, "12", "csr_t")
 
 
+def reference_length(x: np.ndarray, faces: np.ndarray) -> float:
+    """sqrt(total area) of the shape x (M, 3) on `faces` (F, 3): a length unit that moves with the
+    shape under scaling and stays fixed under rigid motions and bending (isometries), so every
+    pose of one object gets the same unit. Raises ParameterError for a shape with no area."""
+    x = np.asarray(x, dtype=np.float64)
+    tri = x[np.asarray(faces)]
+    area = 0.5 * np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=1)
+    total = float(np.sum(area))
+    if not (np.isfinite(total) and total > 0):
+        raise ParameterError(f"the shape has no finite positive area (got {total})")
+    return float(np.sqrt(total))
+
+
 # --- one instance per process and topology (executor workers) ------------------------------------
 
 #: ShellEnergy instances of this process by (faces digest, vertex count, mu, lam, eta).
@@ -335,6 +368,7 @@ def shell_energy_for(
     mu: float = DEFAULT_MU,
     lam: float = DEFAULT_LAM,
     eta: float = DEFAULT_ETA,
+    length_scale: float = 1.0,
 ) -> ShellEnergy:
     """The process's `ShellEnergy` on (faces, n_vertices) with these parameters.
 
@@ -344,11 +378,25 @@ def shell_energy_for(
     """
     faces = np.ascontiguousarray(faces, dtype=np.int64)
     digest = hashlib.sha256(faces.tobytes()).hexdigest()
-    key = (digest, faces.shape, int(n_vertices), float(mu), float(lam), float(eta))
+    key = (
+        digest,
+        faces.shape,
+        int(n_vertices),
+        float(mu),
+        float(lam),
+        float(eta),
+        float(length_scale),
+    )
     with _INSTANCES_LOCK:
         energy = _INSTANCES.get(key)
         if energy is None:
-            energy = ShellEnergy(Topology.from_faces(faces, n_vertices), mu=mu, lam=lam, eta=eta)
+            energy = ShellEnergy(
+                Topology.from_faces(faces, n_vertices),
+                mu=mu,
+                lam=lam,
+                eta=eta,
+                length_scale=length_scale,
+            )
             if len(_INSTANCES) >= _MAX_INSTANCES:
                 _INSTANCES.pop(next(iter(_INSTANCES)))
             _INSTANCES[key] = energy

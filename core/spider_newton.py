@@ -23,7 +23,7 @@ from .deformation_energy import DeformationEnergy, grad2_sum, hessian22_sum_bloc
 from .errors import ConvergenceError, FactorizationError, ParameterError
 from .executor import Executor, LocalExecutor
 from .gauge import align_to_references, gauge_dofs, stacked_gauge_dofs
-from .newton import NewtonOptions, ReducedSystem, newton_minimize
+from .newton import NewtonOptions, ReducedSystem, length_scale_of, newton_minimize
 from .path_energy import PathObjective, euler_lagrange_residual, path_energy, tridiagonal_layout
 from .spider import Spider, mean_update, relax_arms, spider_residuals, spider_value
 
@@ -241,7 +241,7 @@ def schur_newton(
     (default options.tol).
     """
     t_start = time.perf_counter()
-    tol = options.tol if tol is None else float(tol)
+    tol = (options.tol if tol is None else float(tol)) / length_scale_of(spider.energy)
     max_iter = options.max_iter if max_iter is None else int(max_iter)
     executor = executor or LocalExecutor()
     rep = SchurNewtonReport()
@@ -426,7 +426,7 @@ def mean_newton(
     Stops when every arm's (eq. 23) and the mean's (eq. 25) residual is <= tol (options.tol).
     """
     t_start = time.perf_counter()
-    tol = options.tol if tol is None else float(tol)
+    tol = (options.tol if tol is None else float(tol)) / length_scale_of(spider.energy)
     max_iter = options.max_iter if max_iter is None else int(max_iter)
     executor = executor or LocalExecutor()
     rep = MeanNewtonReport()

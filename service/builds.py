@@ -57,6 +57,7 @@ def build_options(params: dict) -> BuildOptions:
         mu=params["mu"],
         lam=params["lam"],
         eta=params["eta"],
+        length_scale=params.get("length_scale"),
         newton=NewtonOptions(tol=params["tol"], max_iter=params["max_iter"]),
         fine_relaxation=bool(params.get("fine_relaxation", False)),
         modes_by=params.get("modes_by", "energy"),

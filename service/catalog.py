@@ -40,6 +40,8 @@ def describe(model: ShapeModel) -> dict:
     stats = dict(model.stats)
     decimation = stats.get("decimation") if isinstance(stats.get("decimation"), dict) else {}
     energy = {k: float(model.energy_params.get(k, float("nan"))) for k in ("mu", "lam", "eta")}
+    # models built before the energy had a unit of length are in their meshes' units
+    energy["length_scale"] = float(model.energy_params.get("length_scale", 1.0))
     return _finite(
         {
             "faces": int(model.faces.shape[0]),

@@ -42,10 +42,37 @@ def test_energy_json_matches_the_cactus_test_vector(tmp_path):
     root = require_data("goast/cactus")
     gz = tmp_path / "cactus1.ply.gz"
     gz.write_bytes(gzip.compress((root / "cactus1.ply").read_bytes()))
-    out = json.loads(run_cli("energy", root / "cactus0.ply", gz, "--json").stdout)
+    # GOAST's values are in the meshes' own units: length scale 1
+    out = json.loads(
+        run_cli("energy", root / "cactus0.ply", gz, "--length-scale", "1", "--json").stdout
+    )
     assert out["energy"] == pytest.approx(3.3472197219e-2, rel=1e-9)
     assert out["membrane"] + out["bending"] == pytest.approx(out["energy"], rel=1e-14)
     assert out["bending"] == pytest.approx(6.626820e-4, rel=1e-6)
+
+
+def test_energy_and_geodesic_do_not_depend_on_the_meshes_units(tube_files, tmp_path):
+    """The same pair in units 100 times smaller: the same energy and geodesic energy, the same
+    Newton iterations (the default length scale moves with the meshes); in the meshes' own units
+    (--length-scale 1) the energy changes with them."""
+    a, b = tube_files
+    mesh_a, mesh_b = load_mesh(a), load_mesh(b)
+    small = tmp_path / "a_small.ply", tmp_path / "b_small.ply"
+    for mesh, path in zip((mesh_a, mesh_b), small, strict=True):
+        save_mesh(path, 0.01 * mesh.vertices, mesh.faces)
+    runs = [
+        json.loads(run_cli("geodesic", x, y, "--K", "2", "--json").stdout)
+        for x, y in ((a, b), small)
+    ]
+    assert runs[1]["path_energy"] == pytest.approx(runs[0]["path_energy"], rel=1e-8)
+    assert runs[1]["iterations"] == runs[0]["iterations"]
+    energies = [
+        json.loads(run_cli("energy", x, y, "--json", *extra).stdout)["energy"]
+        for x, y in ((a, b), small)
+        for extra in ((), ("--length-scale", "1"))
+    ]
+    assert energies[2] == pytest.approx(energies[0], rel=1e-10)
+    assert abs(energies[3] - energies[1]) > 0.1 * energies[1]
 
 
 def test_energy_parameters_change_the_parts(tube_files):
