@@ -27,7 +27,9 @@ def _energy_from_args(args, topology):
 def _load_pair(args):
     from shellpga.core import load_mesh_set
 
-    shapes, topology = load_mesh_set([args.a, args.b])
+    from . import mesh_limit
+
+    shapes, topology = load_mesh_set([args.a, args.b], max_decompressed_bytes=mesh_limit())
     return shapes[0], shapes[1], topology
 
 

@@ -8,6 +8,8 @@ import time
 from contextlib import contextmanager
 from pathlib import Path
 
+from . import mesh_limit
+
 MESH_SUFFIXES = (".ply", ".obj", ".off", ".stl")
 
 
@@ -104,7 +106,7 @@ def cmd_build(args) -> dict:
     from shellpga.core.model_file import save_model
 
     paths = mesh_paths(args.meshes)
-    shapes, topology = load_mesh_set(paths)
+    shapes, topology = load_mesh_set(paths, max_decompressed_bytes=mesh_limit())
     options = _build_options(
         args,
         J=args.J,
@@ -190,7 +192,7 @@ def cmd_mean(args) -> dict:
     from shellpga.core import load_mesh_set, save_mesh
     from shellpga.core.build import multiresolution_mean
 
-    shapes, topology = load_mesh_set(mesh_paths(args.meshes))
+    shapes, topology = load_mesh_set(mesh_paths(args.meshes), max_decompressed_bytes=mesh_limit())
     progress, close = _stage_bar(args.quiet or args.json)
     start = time.perf_counter()
     try:

@@ -44,7 +44,9 @@ def _load_input_mesh(path, space):
     from shellpga.core import load_mesh
     from shellpga.core.errors import TopologyMismatchError
 
-    mesh = load_mesh(path)
+    from . import mesh_limit
+
+    mesh = load_mesh(path, max_decompressed_bytes=mesh_limit())
     m = space.model
     name = Path(path).name
     n = mesh.vertices.shape[0]

@@ -17,6 +17,15 @@ class MeshFormatError(MeshError):
     """A file cannot be read as a triangle mesh (unknown format, unreadable, not triangles)."""
 
 
+class MeshTooLargeError(MeshFormatError):
+    """A mesh file expands past the limit on decompressed data (a .gz or an .npz entry larger than
+    `limit` bytes once decompressed): refused before more is read. `limit` is that bound."""
+
+    def __init__(self, message: str, limit: int | None = None):
+        super().__init__(message)
+        self.limit = limit
+
+
 class NonFiniteError(MeshError):
     """Vertex coordinates (or other numeric input) contain NaN or inf."""
 

@@ -3,7 +3,8 @@
 Each response body is an `api.schemas.Problem`: `detail` names the problem, `code` classifies it.
 What core rejects (`shellpga.core.errors`) is the client's input: MeshError, ParameterError,
 MarkerError, SequenceError, ModelFileError -> 422, SolverError -> 422 ("solver error: ..."; the
-input made the solve fail). Unknown ids -> 404, malformed ids -> 422, oversized bodies -> 413.
+input made the solve fail), MeshTooLargeError (a .gz past the decompression limit) -> 413. Unknown
+ids -> 404, malformed ids -> 422, oversized bodies -> 413.
 Anything else is a bug: 500 with a fixed message, the traceback goes to the server log only.
 """
 
@@ -18,6 +19,7 @@ from shellpga.api.schemas import Problem
 from shellpga.core.errors import (
     MarkerError,
     MeshError,
+    MeshTooLargeError,
     ModelFileError,
     ModelVersionError,
     ParameterError,
@@ -91,6 +93,7 @@ class InsecureConfiguration(Exception):
 
 #: core's error classes, most specific first: (class, status, code).
 CORE_ERRORS: tuple[tuple[type[ShellPGAError], int, str], ...] = (
+    (MeshTooLargeError, 413, "payload_too_large"),
     (SolverError, 422, "solver_error"),
     (ModelVersionError, 422, "model_version_error"),
     (ModelFileError, 422, "model_file_error"),
@@ -191,7 +194,7 @@ def problem_responses(*statuses: int) -> dict:
         404: "Unknown id",
         406: "No acceptable representation",
         409: "Conflict with the resource's state",
-        413: "Request body too large",
+        413: "Request body too large, or compressed files that expand past the limit",
         422: "Invalid input (the message names the problem)",
         503: "Not ready",
     }

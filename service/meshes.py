@@ -4,7 +4,8 @@ Reading (`read_mesh_uploads`): mesh files in any format `shellpga.core.load_mesh
 OFF, STL, each optionally .gz; the format from the file name), checked by `load_mesh_set` (one
 connectivity, finite, manifold, no degenerate faces); or a single .npz holding `vertices` (n, M,
 3) (or (M, 3)) and `faces` (F, 3), checked by `mesh_from_arrays` / `check_vertices`. Every error
-is a `shellpga.core` MeshError naming the file (-> 422).
+is a `shellpga.core` MeshError naming the file (-> 422); compressed data (.gz, .npz entries) is
+read through a limit on its expanded size (`max_decompressed_bytes`, -> 413 past it).
 
 Writing (`mesh_response`): ply (binary, float64, bit-exact), obj / off (17 digits), stl, glb
 (binary glTF, through trimesh) or json (`api.schemas.MeshJSON`); chosen by a `format` parameter,
@@ -29,7 +30,8 @@ from shellpga.core import (
     mesh_from_arrays,
     save_mesh,
 )
-from shellpga.core.errors import MeshFormatError
+from shellpga.core.errors import MeshFormatError, MeshTooLargeError
+from shellpga.core.safe_files import read_npy
 
 from .errors import InvalidInput, NotAcceptable, PayloadTooLarge
 
@@ -136,19 +138,23 @@ def mesh_response(vertices, faces, fmt: MeshFormat, stem: str) -> Response:
 # --- reading -------------------------------------------------------------------------------------
 
 
+#: Named in the message of a 413 for compressed data past the limit.
+LIMIT_SETTING = "SHELLPGA_MAX_DECOMPRESSED_BYTES"
+
+
+def _too_large(detail: str) -> PayloadTooLarge:
+    return PayloadTooLarge(f"{detail} ({LIMIT_SETTING})")
+
+
 def _read_npz(data: bytes, name: str, max_bytes: int):
     try:
         with zipfile.ZipFile(io.BytesIO(data)) as zf:
             expanded = sum(i.file_size for i in zf.infolist())
-    except zipfile.BadZipFile:
-        raise MeshFormatError(f"{name}: not a valid .npz file (not a zip archive)") from None
-    if expanded > max_bytes:
-        raise PayloadTooLarge(
-            f"{name}: the .npz expands to {expanded} bytes, over the limit of {max_bytes}"
-        )
-    try:
-        with np.load(io.BytesIO(data), allow_pickle=False) as npz:
-            keys = set(npz.files)
+            if expanded > max_bytes:
+                raise _too_large(
+                    f"{name}: the .npz expands to {expanded} bytes, over the limit of {max_bytes}"
+                )
+            keys = {n[:-4] for n in zf.namelist() if n.endswith(".npy")}
             missing = [k for k in ("vertices", "faces") if k not in keys]
             if missing:
                 raise MeshFormatError(
@@ -156,11 +162,17 @@ def _read_npz(data: bytes, name: str, max_bytes: int):
                     f"{', '.join(sorted(keys)) or 'nothing'}); expected vertices (n, M, 3) and "
                     "faces (F, 3)"
                 )
-            vertices, faces = npz["vertices"], npz["faces"]
-    except MeshFormatError:
-        raise
-    except Exception as exc:  # pickled arrays, corrupt members, ...
-        raise MeshFormatError(f"{name}: cannot read the .npz ({exc})") from None
+            # zipfile stops each entry at its declared size (summed above); read_npy checks the
+            # header's shape against the bytes before it allocates, and never unpickles
+            try:
+                vertices = read_npy(zf.read("vertices.npy"), "fiu")
+                faces = read_npy(zf.read("faces.npy"), "fiu")
+            except ValueError as exc:  # object arrays, forged headers
+                raise MeshFormatError(f"{name}: cannot read the .npz ({exc})") from None
+            except Exception as exc:  # corrupt members: CRC, zlib errors, ...
+                raise MeshFormatError(f"{name}: cannot read the .npz ({exc})") from None
+    except zipfile.BadZipFile:
+        raise MeshFormatError(f"{name}: not a valid .npz file (not a zip archive)") from None
     if vertices.dtype.kind not in "fiu":
         raise MeshFormatError(f"{name}: vertices have dtype {vertices.dtype}, not numbers")
     if faces.dtype.kind not in "iu":
@@ -184,8 +196,10 @@ def _read_npz(data: bytes, name: str, max_bytes: int):
 def read_mesh_uploads(uploads, tmp_dir: Path, *, max_meshes: int, max_bytes: int):
     """(shapes (n, M, 3), faces (F, 3), names) from uploaded files [(file name, binary file)].
 
-    Raises MeshError subclasses (422) naming the offending file, InvalidInput for an empty or
-    mixed upload, PayloadTooLarge for an .npz that expands beyond `max_bytes`."""
+    `max_bytes` (the `max_decompressed_bytes` setting) bounds what the upload's .gz files expand
+    to together, and an .npz's entries. Raises MeshError subclasses (422) naming the offending
+    file, InvalidInput for an empty or mixed upload, PayloadTooLarge (413, naming the limit) for
+    compressed data past `max_bytes`, at once."""
     if not uploads:
         raise InvalidInput("no files: send one or more mesh files as the multipart field 'files'")
     if len(uploads) > max_meshes:
@@ -213,5 +227,8 @@ def read_mesh_uploads(uploads, tmp_dir: Path, *, max_meshes: int, max_bytes: int
             while chunk := f.read(1 << 20):
                 out.write(chunk)
         paths.append(path)
-    shapes, topology = load_mesh_set(paths)
+    try:
+        shapes, topology = load_mesh_set(paths, max_decompressed_bytes=max_bytes)
+    except MeshTooLargeError as exc:
+        raise _too_large(str(exc)) from None
     return shapes, topology.faces, names

@@ -94,6 +94,13 @@ class Settings(BaseSettings):
     max_upload_bytes: int = Field(
         default=256 * MiB, ge=1024, description="any request body (uploads, JSON, batches)"
     )
+    max_decompressed_bytes: int | None = Field(
+        default=None,
+        ge=1024,
+        description="what the compressed files of one request (.gz meshes, .npz entries) may "
+        "expand to, together; past it: 413. Default: max_upload_bytes, so compression never lets "
+        "a request cost more than an uncompressed upload could",
+    )
     max_dataset_meshes: int = Field(default=1000, ge=1)
     max_markers: int = Field(default=10_000, ge=1, description="markers per frame")
     max_frame_bytes: int = Field(default=4 * MiB, ge=64, description="one WebSocket message")
@@ -144,6 +151,11 @@ class Settings(BaseSettings):
     @property
     def db_url(self) -> str:
         return self.database_url or f"sqlite:///{Path(self.data_dir) / 'shellpga.db'}"
+
+    @property
+    def decompressed_limit(self) -> int:
+        """`max_decompressed_bytes`, or `max_upload_bytes` when unset."""
+        return self.max_decompressed_bytes or self.max_upload_bytes
 
     @property
     def auth_enabled(self) -> bool:

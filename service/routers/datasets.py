@@ -67,7 +67,7 @@ def upload_dataset(
             [(f.filename, f.file) for f in files],
             tmp,
             max_meshes=settings.max_dataset_meshes,
-            max_bytes=4 * settings.max_upload_bytes,
+            max_bytes=settings.decompressed_limit,
         )
     finally:
         shutil.rmtree(tmp, ignore_errors=True)

@@ -87,7 +87,7 @@ async def _read_shape(request: Request, services: Services, entry: Entry):
                 [(upload.filename, upload.file)],
                 tmp,
                 max_meshes=1,
-                max_bytes=4 * services.settings.max_upload_bytes,
+                max_bytes=services.settings.decompressed_limit,
             )
         finally:
             shutil.rmtree(tmp, ignore_errors=True)
