@@ -151,8 +151,8 @@ def gunzip_limited(source, limit: int, *, name: str = "upload") -> bytes:
 #
 # trimesh reads ASCII PLY and OFF line by line into Python lists (a str and a numpy array per
 # line: up to ~180 bytes per line, 90 times the size of a file of short lines). These read the
-# numbers into flat float64 arrays instead: at most 4 bytes per byte of text (8 per number, every
-# number at least one digit and a separator), plus the mesh's own arrays.
+# numbers into one flat float64 array instead: at most 4 bytes per byte of text (8 per number, every
+# number at least one digit and a separator), then the mesh's own arrays (as many again at most).
 
 _PLY_TYPES = {
     "char": "i1", "int8": "i1", "uchar": "u1", "uint8": "u1",
@@ -265,8 +265,10 @@ def _ply_element(tokens, pos: int, count: int, props, name: str, element: str):
                 raise short
             if len(p) == 3:
                 n = tokens[pos]
-                if not (0 <= n <= tokens.size - pos - 1) or n != int(n):
+                if not (np.isfinite(n) and 0 <= n == int(n)):
                     raise MeshFormatError(f"{name}: cannot parse as PLY (bad list length {n})")
+                if n > tokens.size - pos - 1:
+                    raise short
                 columns[p[0]].append(tokens[pos + 1 : pos + 1 + int(n)])
                 pos += 1 + int(n)
             else:
@@ -295,14 +297,16 @@ def _read_ply_ascii(data: bytes, name: str):
     types = {p[0]: p[1] for p in props if len(p) == 2}
     if not {"x", "y", "z"} <= set(types):
         raise MeshFormatError(f"{name}: cannot parse as PLY (vertices lack x, y or z)")
-    vertices = np.column_stack(
-        [np.asarray(columns[c]).astype(types[c]).astype(np.float64) for c in "xyz"]
-    )
+    vertices = np.empty((len(columns["x"]), 3))
+    for i, c in enumerate("xyz"):  # at the declared precision, as trimesh reads it
+        vertices[:, i] = np.asarray(columns[c]).astype(types[c])
     columns, props = found["face"]
     index = next((p[0] for p in props if len(p) == 3 and p[0] in _FACE_LISTS), None)
     if index is None:
         raise MeshFormatError(f"{name}: cannot parse as PLY (faces lack vertex_indices)")
     faces = columns[index]
+    if min((len(f) for f in faces) if isinstance(faces, list) else [faces.shape[1]]) < 3:
+        raise MeshFormatError(f"{name}: cannot parse as PLY (a face has fewer than 3 vertices)")
     if isinstance(faces, list):  # ragged: triangles and quads (or other polygons)
         faces = [_integers(f, name, "face indices") for f in faces]
     else:
@@ -374,7 +378,7 @@ def _read_off(data: bytes, name: str):
 def _parse(data: bytes, kind: str, name: str):
     """(vertices, faces) of a mesh file's bytes: ASCII PLY and OFF by the lean readers above,
     binary PLY, OBJ and STL by trimesh (numpy arrays from the bytes for binary PLY and STL; its
-    OBJ reader holds up to ~25 bytes per byte of text)."""
+    OBJ reader holds up to ~40 bytes per byte of text)."""
     if kind == "ply":
         read = _read_ply_ascii(data, name)
     elif kind == "off":
@@ -442,7 +446,7 @@ def load_mesh(
     `file_type` is e.g. "ply", "obj.gz"; for paths it is taken from the suffix. A .gz file is
     decompressed through `gunzip_limited`: past `max_decompressed_bytes` it raises
     `MeshTooLargeError` at once. Parsing holds a bounded multiple of the decompressed size: at most
-    ~4 bytes per byte for ASCII PLY and OFF (plus the arrays), ~25 for OBJ (trimesh's reader).
+    ~10 bytes per byte for ASCII PLY and OFF, ~40 for OBJ (trimesh's reader).
     """
     return _load(source, file_type, name, max_decompressed_bytes)[0]
 

@@ -6,6 +6,7 @@ it); tests that need them skip with a clear reason when that folder is absent.
 
 from __future__ import annotations
 
+import gzip
 import os
 
 # Before anything imports jax: the tests run on the CPU, whatever accelerator the machine has.
@@ -152,6 +153,32 @@ def tube_space(tube_model):
     from shellpga.core import ModelSpace
 
     return ModelSpace(tube_model)
+
+
+# --- decompression bombs -------------------------------------------------------------------------
+
+#: A valid ASCII PLY header (three vertices, one face); a bomb's spaces follow it.
+BOMB_HEADER = (
+    b"ply\nformat ascii 1.0\nelement vertex 3\nproperty float x\nproperty float y\n"
+    b"property float z\nelement face 1\nproperty list uchar int vertex_indices\nend_header\n"
+)
+
+
+def write_gzip_bomb(path, expanded: int, head: bytes = BOMB_HEADER, fill: bytes = b" ") -> Path:
+    """A gzip file at `path` that decompresses to `head` and then `expanded` bytes of `fill`.
+
+    Written piece by piece: one gzip member of `head`, then the same small member (1 MiB of
+    `fill`, about 1 KB compressed) repeated, so a 3 GB bomb is a 3 MB file and making it costs
+    ~1 MiB of memory. Concatenated members are one valid gzip stream (RFC 1952).
+    """
+    piece = 1 << 20
+    member = gzip.compress(fill * (piece // len(fill)), 9)
+    path = Path(path)
+    with open(path, "wb") as f:
+        f.write(gzip.compress(head))
+        for _ in range(-(-expanded // piece)):
+            f.write(member)
+    return path
 
 
 # --- parallel runs --------------------------------------------------------------------------------
