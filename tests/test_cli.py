@@ -218,3 +218,26 @@ def test_mean_energy_is_the_spider_functional(tube_folder, tmp_path):
     assert out["energy"] == pytest.approx(sum(energy.energy(s, mean) for s in shapes), rel=1e-10)
     proc = run_cli("mean", d / "tube1.ply", check=False)
     assert proc.returncode == 2 and "at least 2 shapes" in proc.stderr
+
+
+def test_gzip_bomb_is_exit_2_naming_the_limit(tmp_path):
+    """A .gz mesh that expands past SHELLPGA_MAX_DECOMPRESSED_BYTES (the server's setting, also
+    read by the CLI; default 1 GiB): MeshTooLargeError, printed, exit code 2, at once."""
+    import os
+
+    from conftest import write_gzip_bomb
+
+    bomb = write_gzip_bomb(tmp_path / "bomb.ply.gz", 256 << 20)
+    plain = tmp_path / "b.ply"
+    save_mesh(plain, tube_vertices(4, 6), tube_faces(4, 6))
+    env = {**os.environ, "SHELLPGA_MAX_DECOMPRESSED_BYTES": "1000000"}
+    proc = subprocess.run(
+        [sys.executable, "-m", "shellpga.cli.main", "energy", str(bomb), str(plain)],
+        capture_output=True,
+        text=True,
+        timeout=300,
+        env=env,
+    )
+    assert proc.returncode == 2, proc.stderr
+    assert "bomb.ply.gz" in proc.stderr and "more than 1000000 bytes" in proc.stderr
+    assert "Traceback" not in proc.stderr
