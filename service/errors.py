@@ -28,6 +28,7 @@ from shellpga.core.errors import (
     SolverError,
 )
 from starlette.exceptions import HTTPException as StarletteHTTPException
+from starlette.routing import Match
 
 log = logging.getLogger("shellpga.service")
 
@@ -135,6 +136,25 @@ def core_error_status(exc: ShellPGAError) -> tuple[int, str, str]:
     return 422, "invalid_input", str(exc)  # pragma: no cover (ShellPGAError is last above)
 
 
+#: FastAPI's detail when it cannot read a body (`fastapi.routing`: anything but a JSON decode error).
+_FASTAPI_BODY_ERROR = "There was an error parsing the body"
+
+
+_METHODS = ("DELETE", "GET", "HEAD", "PATCH", "POST", "PUT")
+
+
+def allowed_methods(request: Request) -> list[str]:
+    """The methods the app serves on the request's path: the Allow header of a 405 (Starlette's
+    names only the first route that matched the path, e.g. POST alone for GET + POST). Each
+    method is tried against the routing table as it is, included routers and all."""
+    routes = request.app.router.routes
+    return [
+        method
+        for method in _METHODS
+        if any(r.matches({**request.scope, "method": method})[0] is Match.FULL for r in routes)
+    ]
+
+
 def _loc(loc) -> str:
     return ".".join(str(part) for part in loc)
 
@@ -168,13 +188,22 @@ def install(app: FastAPI) -> None:
     @app.exception_handler(StarletteHTTPException)
     async def _http(request: Request, exc: StarletteHTTPException):
         detail = exc.detail if isinstance(exc.detail, str) else str(exc.detail)
+        headers = getattr(exc, "headers", None)
         if exc.status_code == 404 and detail == "Not Found":
             detail = f"no such resource: {request.url.path}"
+        if exc.status_code == 405:
+            allowed = allowed_methods(request)
+            detail = f"method {request.method} not allowed on {request.url.path}; allowed: " + (
+                ", ".join(allowed) or "none"
+            )
+            headers = {**(headers or {}), "Allow": ", ".join(allowed)}
+        if exc.status_code == 400 and detail == _FASTAPI_BODY_ERROR:
+            # FastAPI's answer to a body it cannot decode at all (JSON that is not UTF-8, a
+            # broken multipart body): a 422 like every other invalid body
+            message = "the body cannot be decoded (not UTF-8 JSON, or a malformed form)"
+            return problem(422, message, "validation_error", [{"loc": "body", "message": message}])
         return problem(
-            exc.status_code,
-            detail,
-            _HTTP_CODES.get(exc.status_code, "http_error"),
-            headers=getattr(exc, "headers", None),
+            exc.status_code, detail, _HTTP_CODES.get(exc.status_code, "http_error"), headers=headers
         )
 
     @app.exception_handler(Exception)
@@ -195,7 +224,8 @@ def problem_responses(*statuses: int) -> dict:
         406: "No acceptable representation",
         409: "Conflict with the resource's state",
         413: "Request body too large, or compressed files that expand past the limit",
-        422: "Invalid input (the message names the problem)",
+        422: "Invalid input: a malformed id, parameter or body (JSON that cannot be parsed "
+        "included); the message names the problem",
         503: "Not ready",
     }
     return {s: {"model": Problem, "description": words.get(s, "Error")} for s in statuses}

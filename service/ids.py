@@ -1,13 +1,51 @@
 """Identifier checks at the edge: anything that is not exactly an id is refused before it reaches
-the database or the file store (ids never come near a path otherwise)."""
+the database or the file store (ids never come near a path otherwise).
+
+The path parameters' types (`DatasetId`, `JobId`, `SessionId`, `ModelRef`) declare in the OpenAPI
+document the very patterns the server checks (`check_id`, `registry.resolve`): a value outside
+them is a 422 naming the id, a value inside them that names nothing a 404.
+"""
 
 from __future__ import annotations
 
 import re
+from typing import Annotated
+
+from fastapi import Path
 
 from .errors import InvalidId
 
-_ID = re.compile(r"[0-9a-f]{32}")
+#: A random id (datasets, jobs, fit sessions, recordings): 32 lowercase hex digits.
+ID_REGEX = "[0-9a-f]{32}"
+#: A model id: the model's SHA-256 content digest.
+DIGEST_REGEX = "[0-9a-f]{64}"
+#: A model name (what a model reference may be instead of its digest).
+NAME_REGEX = "[A-Za-z0-9][A-Za-z0-9._-]{0,63}"
+
+_ID = re.compile(ID_REGEX)
+
+
+def pattern(regex: str) -> str:
+    """The OpenAPI (JSON Schema, ECMA-262, unanchored) form of a regex matched in full."""
+    return f"^(?:{regex})$"
+
+
+def _param(regex: str, description: str):
+    # Documented only: the check is check_id's / resolve's, whose 422 names the id and the rule.
+    return Path(description=description, json_schema_extra={"pattern": pattern(regex)})
+
+
+DatasetId = Annotated[str, _param(ID_REGEX, "A dataset id: 32 lowercase hex digits")]
+JobId = Annotated[str, _param(ID_REGEX, "A job id: 32 lowercase hex digits")]
+SessionId = Annotated[str, _param(ID_REGEX, "A fit session id: 32 lowercase hex digits")]
+ModelRef = Annotated[
+    str,
+    _param(
+        f"{DIGEST_REGEX}|{NAME_REGEX}",
+        "A model id (64 lowercase hex digits, the content digest) or the name of exactly one "
+        "model (letters, digits, '.', '_', '-'; at most 64)",
+    ),
+]
 
 
 def check_id(value: str, what: str) -> str:

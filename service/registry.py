@@ -19,9 +19,10 @@ from dataclasses import dataclass
 from shellpga.core import ModelSpace, ShapeModel
 
 from .errors import Conflict, InvalidId, NotFound
+from .ids import DIGEST_REGEX, NAME_REGEX
 
-_DIGEST = re.compile(r"[0-9a-f]{64}")
-_NAME = re.compile(r"[A-Za-z0-9][A-Za-z0-9._-]{0,63}")
+_DIGEST = re.compile(DIGEST_REGEX)
+_NAME = re.compile(NAME_REGEX)
 
 
 @dataclass(frozen=True)

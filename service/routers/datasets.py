@@ -12,7 +12,7 @@ from sqlalchemy import select
 from ..db import DatasetRow, utcnow
 from ..deps import Services, get_services
 from ..errors import Conflict, NotFound, problem_responses
-from ..ids import check_id
+from ..ids import DatasetId, check_id
 from ..meshes import MESH_CONTENT, mesh_response, negotiate, read_mesh_uploads
 from ..security import require
 from ..store import new_id
@@ -115,7 +115,7 @@ def list_datasets(services: Services = Depends(get_services)) -> DatasetList:
     responses=problem_responses(401, 403, 404, 422),
     summary="A dataset's metadata",
 )
-def get_dataset(dataset_id: str, services: Services = Depends(get_services)) -> DatasetInfo:
+def get_dataset(dataset_id: DatasetId, services: Services = Depends(get_services)) -> DatasetInfo:
     return dataset_info(get_dataset_row(services, dataset_id))
 
 
@@ -127,7 +127,7 @@ def get_dataset(dataset_id: str, services: Services = Depends(get_services)) -> 
     summary="One mesh of a dataset",
 )
 def get_dataset_mesh(
-    dataset_id: str,
+    dataset_id: DatasetId,
     index: int,
     format: Annotated[MeshFormat | None, Query(description="default: by Accept, else ply")] = None,
     accept: Annotated[str | None, Header()] = None,
@@ -149,7 +149,7 @@ def get_dataset_mesh(
     responses=problem_responses(401, 403, 404, 409, 422),
     summary="Delete a dataset (models built from it stay)",
 )
-def delete_dataset(dataset_id: str, services: Services = Depends(get_services)) -> Response:
+def delete_dataset(dataset_id: DatasetId, services: Services = Depends(get_services)) -> Response:
     get_dataset_row(services, dataset_id)
     active = services.jobs.active(dataset_id=dataset_id)
     if active:

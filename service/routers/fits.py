@@ -61,7 +61,7 @@ from ..db import FitSessionRow
 from ..deps import Services, get_services
 from ..errors import InvalidInput, NotFound, ServiceError, core_error_status, problem_responses
 from ..fitting_sessions import rows_array, session_info, sessions_of
-from ..ids import check_id
+from ..ids import DIGEST_REGEX, NAME_REGEX, SessionId, check_id, pattern
 from ..jobs import JobContext
 from ..meshes import MESH_CONTENT, mesh_response, negotiate, safe_name
 from ..operations import frame_vertices, level_faces, open_session
@@ -139,7 +139,7 @@ def _info(row: FitSessionRow) -> FitSessionInfo:
     status_code=201,
     response_model=FitSessionInfo,
     dependencies=[Depends(require(Scope.fit))],
-    responses=problem_responses(401, 403, 404, 409, 422),
+    responses=problem_responses(401, 403, 404, 409, 413, 422),
     summary="Create a fit session (model, marker layout, gamma)",
     description="The layout (`vertex_ids`, or `face_ids` with `barycentric`) is checked against "
     "the model's input mesh: ids in range, no two markers at one point, at least 3 markers not "
@@ -162,7 +162,14 @@ def create_session(body: FitSessionCreate, services: Services = Depends(get_serv
     description="Oldest first; `model_id` (a model's id or unique name) keeps that model's.",
 )
 def list_sessions(
-    model_id: Annotated[str | None, Query(max_length=128)] = None,
+    model_id: Annotated[
+        str | None,
+        Query(
+            max_length=128,
+            description="a model id or unique name",
+            json_schema_extra={"pattern": pattern(f"{DIGEST_REGEX}|{NAME_REGEX}")},
+        ),
+    ] = None,
     limit: Annotated[int, Query(ge=1, le=10_000)] = 1000,
     services: Services = Depends(get_services),
 ) -> FitSessionList:
@@ -181,7 +188,9 @@ def list_sessions(
     responses=problem_responses(401, 403, 404, 422),
     summary="A fit session: model, layout, gamma, frame count",
 )
-def get_session(session_id: str, services: Services = Depends(get_services)) -> FitSessionInfo:
+def get_session(
+    session_id: SessionId, services: Services = Depends(get_services)
+) -> FitSessionInfo:
     return _info(sessions_of(services).row(session_id))
 
 
@@ -193,7 +202,7 @@ def get_session(session_id: str, services: Services = Depends(get_services)) -> 
     responses=problem_responses(401, 403, 404, 422),
     summary="Delete a fit session and its frames",
 )
-def delete_session(session_id: str, services: Services = Depends(get_services)) -> Response:
+def delete_session(session_id: SessionId, services: Services = Depends(get_services)) -> Response:
     sessions_of(services).delete(session_id)
     return Response(status_code=204)
 
@@ -211,7 +220,7 @@ def delete_session(session_id: str, services: Services = Depends(get_services)) 
     "any is fitted; then each is fitted, warm-started from the one before, and stored.",
 )
 async def post_frames(
-    session_id: str, body: FramesRequest, services: Services = Depends(get_services)
+    session_id: SessionId, body: FramesRequest, services: Services = Depends(get_services)
 ) -> FramesResult:
     sessions = sessions_of(services)
     limit = services.settings.max_batch_frames
@@ -355,7 +364,7 @@ def _load_recording(services: Services, session_id: str, path: Path, units: str)
     "mm); a C3D file declares its own.",
 )
 def post_recording(
-    session_id: str,
+    session_id: SessionId,
     file: Annotated[UploadFile, File(description="a .c3d, .csv or .npy recording")],
     units: Annotated[Literal["m", "cm", "mm"], Form()] = "m",
     services: Services = Depends(get_services),
@@ -411,7 +420,7 @@ def post_recording(
     summary="The session's compressed sequence (JSON, or ?format=npz)",
 )
 def get_sequence(
-    session_id: str,
+    session_id: SessionId,
     format: Annotated[Literal["json", "npz"], Query()] = "json",
     services: Services = Depends(get_services),
 ):
@@ -466,7 +475,7 @@ def _model_J(services: Services, model_id: str) -> int:
     "`level` full (default: the input mesh), coarse or fine.",
 )
 def get_frame_mesh(
-    session_id: str,
+    session_id: SessionId,
     k: int,
     level: Annotated[Literal["coarse", "full", "fine"], Query()] = "full",
     format: Annotated[MeshFormat | None, Query(description="default: by Accept, else ply")] = None,

@@ -12,7 +12,7 @@ from starlette.concurrency import run_in_threadpool
 
 from ..deps import Services, get_services
 from ..errors import problem_responses
-from ..ids import check_id
+from ..ids import JobId, check_id
 from ..security import require
 
 router = APIRouter(prefix="/v1/jobs", tags=["jobs"])
@@ -45,7 +45,7 @@ def list_jobs(
     responses=problem_responses(401, 403, 404, 422),
     summary="A job's state, stage and progress",
 )
-def get_job(job_id: str, services: Services = Depends(get_services)) -> JobInfo:
+def get_job(job_id: JobId, services: Services = Depends(get_services)) -> JobInfo:
     check_id(job_id, "job")
     return JobInfo(**services.jobs.get(job_id))
 
@@ -66,7 +66,7 @@ def get_job(job_id: str, services: Services = Depends(get_services)) -> JobInfo:
     "`cancel_requested` true) and becomes `cancelled` at its next progress report. 409 for a "
     "job that has already ended.",
 )
-def cancel_job(job_id: str, services: Services = Depends(get_services)):
+def cancel_job(job_id: JobId, services: Services = Depends(get_services)):
     check_id(job_id, "job")
     info, done = services.jobs.cancel(job_id)
     body = JobInfo(**info)
@@ -91,7 +91,7 @@ def _event(kind: str, seq: int, info: dict) -> str:
     },
     summary="Stream a job's progress (Server-Sent Events)",
 )
-async def job_events(job_id: str, services: Services = Depends(get_services)):
+async def job_events(job_id: JobId, services: Services = Depends(get_services)):
     check_id(job_id, "job")
     jobs = services.jobs
     await run_in_threadpool(jobs.get, job_id)  # 404 before the stream starts

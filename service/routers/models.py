@@ -30,6 +30,7 @@ from ..catalog import delete_model, model_info, model_summary, record_model
 from ..db import FitSessionRow
 from ..deps import Services, get_services
 from ..errors import Conflict, NotFound, problem_responses
+from ..ids import ModelRef
 from ..meshes import MESH_CONTENT, mesh_response, negotiate, safe_name
 from ..operations import model_entry as _entry
 from ..operations import model_row as _row
@@ -53,7 +54,7 @@ def setup(services: Services) -> None:
     status_code=202,
     response_model=JobAccepted,
     dependencies=[Depends(require(Scope.admin))],
-    responses=problem_responses(401, 403, 404, 422),
+    responses=problem_responses(401, 403, 404, 413, 422),
     summary="Build a model from a dataset (a background job)",
     description="Checks the parameters, then queues a build job and answers at once; follow it "
     "at `href` (poll) or `events` (Server-Sent Events). The job's `model_id` names the model.",
@@ -120,7 +121,7 @@ def upload_model(
     responses=problem_responses(401, 403, 404, 409, 422),
     summary="A model's metadata",
 )
-def get_model(model_id: str, services: Services = Depends(get_services)) -> ModelInfo:
+def get_model(model_id: ModelRef, services: Services = Depends(get_services)) -> ModelInfo:
     return ModelInfo(**model_info(_row(services, model_id)))
 
 
@@ -134,7 +135,7 @@ def get_model(model_id: str, services: Services = Depends(get_services)) -> Mode
     description="Refused (409) while fit sessions refer to the model, unless `force` is set.",
 )
 def remove_model(
-    model_id: str,
+    model_id: ModelRef,
     force: bool = False,
     services: Services = Depends(get_services),
 ) -> Response:
@@ -159,7 +160,7 @@ def remove_model(
     summary="The model's mean shape as a mesh",
 )
 def get_mean(
-    model_id: str,
+    model_id: ModelRef,
     format: Annotated[MeshFormat | None, Query(description="default: by Accept, else ply")] = None,
     accept: Annotated[str | None, Header()] = None,
     services: Services = Depends(get_services),
@@ -180,7 +181,7 @@ def get_mean(
     "prolonged).",
 )
 def get_variation(
-    model_id: str,
+    model_id: ModelRef,
     j: int,
     t: Annotated[float, Query(ge=-10.0, le=10.0, allow_inf_nan=False)] = 1.0,
     format: Annotated[MeshFormat | None, Query(description="default: by Accept, else ply")] = None,
@@ -205,7 +206,7 @@ def get_variation(
     },
     summary="Download the model file (.spga)",
 )
-def get_model_file(model_id: str, services: Services = Depends(get_services)) -> FileResponse:
+def get_model_file(model_id: ModelRef, services: Services = Depends(get_services)) -> FileResponse:
     entry = _entry(services, model_id)
     path = services.store.model_path(entry.id)
     if not path.exists():

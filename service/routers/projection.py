@@ -38,6 +38,7 @@ from starlette.datastructures import UploadFile
 from ..deps import Services, get_services
 from ..errors import BadRequest, InvalidInput, problem_responses
 from ..fitting_sessions import rows_array
+from ..ids import ModelRef
 from ..meshes import MESH_CONTENT, mesh_response, negotiate, read_mesh_uploads
 from ..operations import check_connectivity, project_vertices, reconstruct_shape
 from ..registry import Entry
@@ -126,7 +127,7 @@ async def _read_shape(request: Request, services: Services, entry: Entry):
     "`metric=vertex` (query) minimises the vertex distance instead of W.",
 )
 async def project_mesh(
-    model_id: str,
+    model_id: ModelRef,
     request: Request,
     return_mesh: Annotated[bool | None, Query(description="also send the projected mesh")] = None,
     metric: Annotated[
@@ -149,13 +150,13 @@ async def project_mesh(
     "/{model_id}/reconstruct",
     response_class=Response,
     dependencies=[Depends(require(Scope.fit))],
-    responses={200: MESH_CONTENT, **problem_responses(401, 403, 404, 406, 409, 422)},
+    responses={200: MESH_CONTENT, **problem_responses(401, 403, 404, 406, 409, 413, 422)},
     summary="The mesh named by (alpha, rho)",
     description="In the model's frame; `level` full (default: the input mesh), coarse or fine. "
     "The format by `?format=` or the Accept header, as for the mean.",
 )
 def reconstruct_mesh(
-    model_id: str,
+    model_id: ModelRef,
     body: ReconstructRequest,
     format: Annotated[MeshFormat | None, Query(description="default: by Accept, else ply")] = None,
     accept: Annotated[str | None, Header()] = None,
@@ -171,14 +172,14 @@ def reconstruct_mesh(
     "/{model_id}/edit",
     response_model=EditResult,
     dependencies=[Depends(require(Scope.fit))],
-    responses=problem_responses(401, 403, 404, 409, 422),
+    responses=problem_responses(401, 403, 404, 409, 413, 422),
     summary="Edit with handles: the shape nearest the model that meets them (eq. 21)",
     description="`handle_ids` index the model's input vertices (at least 3, not on one line); "
     "`handle_positions` are where they go. Returns the edited mesh, its projection P[s] placed "
     "onto it, and (alpha, rho).",
 )
 def edit_mesh(
-    model_id: str, body: EditRequest, services: Services = Depends(get_services)
+    model_id: ModelRef, body: EditRequest, services: Services = Depends(get_services)
 ) -> EditResult:
     entry = services.registry.entry(model_id)
     positions = rows_array(body.handle_positions, "handle_positions")
