@@ -90,15 +90,16 @@ def newton_minimize(
     `gauge.py`), by Newton's method globalised by a trust region on the exact Hessian.
 
     Each step solves (H + lambda c I) d = -g on the reduced system (c the mean absolute diagonal
-    of H, so lambda has no units), lambda >= 0 the smallest shift tried that makes the matrix
-    positive definite. The step is accepted when the energy falls by at least `ACCEPT_RATIO` of
-    what the quadratic model m(d) = f + g.d + d.H d / 2 predicts (the model always predicts a
-    decrease for such a d); lambda shrinks by `SHIFT_FACTOR` after a step the model predicted well
-    (ratio >= 3/4), grows by it after a poor one (ratio < 1/4) or a rejected one, and is 0 as soon
-    as the model is trusted: exact Newton steps, and quadratic convergence, near a strict minimum.
-    A shift chosen only to make H + lambda c I positive definite leaves it nearly singular along
-    the most negative curvature, and the step is long and poor there: the ratio test is what
-    moves lambda off that edge, where a line search would only shorten the step.
+    of H, so lambda has no units). The step is accepted when the energy falls by at least
+    `ACCEPT_RATIO` of what the quadratic model m(d) = f + g.d + d.H d / 2 predicts (the model
+    always predicts a decrease for such a d). After a step the model predicted well (ratio >= 3/4)
+    the next one is tried as an exact Newton step, lambda = 0, and where H is not positive
+    definite there, at the trust region's lambda, which shrinks by `SHIFT_FACTOR`; after a poor
+    step (ratio < 1/4) or a rejected one lambda grows by that factor. So near a strict minimum the
+    steps are exact Newton steps and convergence is quadratic. A shift chosen only to make
+    H + lambda c I positive definite leaves it nearly singular along the most negative
+    curvature, and the step is long and poor there: the ratio test moves lambda off that edge,
+    where a line search would only shorten the step.
 
     Returns (x, report); raises ConvergenceError (with `.report`) when the tolerance is not met.
     """
@@ -115,7 +116,7 @@ def newton_minimize(
     g_full = objective.gradient(x)
     g = _free(g_full, fixed)
     rep.initial_gradient_norm = float(np.linalg.norm(g_full))
-    shift, system, H = 0.0, None, None
+    shift, trusted, system, H = _MIN_SHIFT, True, None, None
     while True:
         # Converged on the whole gradient: its gauge components vanish with the free ones (the
         # energy is rigid-invariant) but can lag them where the gauge dofs are poorly conditioned.
@@ -143,24 +144,28 @@ def newton_minimize(
             system = ReducedSystem(H, fixed, options.backend, shared=True)
         accepted = False
         for _ in range(_MAX_TRIALS):
-            dx, shift = _shifted_step(system, H, g, shift, rep)
+            dx, used = _shifted_step(system, H, g, 0.0 if trusted else shift, shift, rep)
             t0 = time.perf_counter()
             x_new = x + dx
             f_new = objective.value(x_new)
             predicted = -float(g @ dx + 0.5 * dx @ (H @ dx))
             ratio = (f - f_new) / predicted if np.isfinite(f_new) and predicted > 0 else -np.inf
-            if not accepted and np.isfinite(f_new) and _at_round_off(f, f_new, g, dx):
+            if np.isfinite(f_new) and ratio < ACCEPT_RATIO and _at_round_off(f, f_new, g, dx):
                 # Energy differences are at round-off (a sum of many element terms carries a
                 # relative error of ~1e-13): judge the step by the gradient instead, asking for
                 # a real decrease (a Newton step near a minimum cuts it by far more than half).
                 if np.linalg.norm(objective.gradient(x_new)) < 0.5 * gnorm:
                     ratio = 1.0
             rep.seconds_line_search += time.perf_counter() - t0
-            if ratio >= 0.75:
-                shift = shift / SHIFT_FACTOR if shift > _MIN_SHIFT else 0.0
+            base = used if used > 0 else shift
+            trusted = ratio >= 0.75
+            if trusted:
+                shift = max(base / SHIFT_FACTOR, _MIN_SHIFT)
             elif ratio < 0.25:
-                shift = max(SHIFT_FACTOR * shift, _MIN_SHIFT)
+                shift = max(SHIFT_FACTOR * base, _MIN_SHIFT)
                 rep.regularisations += 1
+            else:
+                shift = max(base, _MIN_SHIFT)
             if ratio >= ACCEPT_RATIO:
                 accepted = True
                 break
@@ -307,16 +312,17 @@ def _pattern_solver(H: sp.csr_matrix, backend: str | None) -> SPDSolver:
     return solver
 
 
-def _shifted_step(system: ReducedSystem, H, g, shift, rep):
-    """The step of (H + shift c I) d = -g on the reduced system, raising the shift until the matrix
-    is positive definite (its Cholesky succeeds) and d descends. Returns (d, shift)."""
+def _shifted_step(system: ReducedSystem, H, g, shift, floor, rep):
+    """The step of (H + shift c I) d = -g on the reduced system; where the matrix is not positive
+    definite (its Cholesky fails) or d does not descend, the shift rises to `floor` (the trust
+    region's current shift), then by `SHIFT_FACTOR` at a time. Returns (d, the shift used)."""
     for _ in range(_MAX_TRIALS):
         t0 = time.perf_counter()
         try:
             factor = system.solver.factorize(system.matrix(H, shift))
         except FactorizationError:
             rep.seconds_factorisation += time.perf_counter() - t0
-            shift = max(SHIFT_FACTOR * shift, _MIN_SHIFT)
+            shift = max(SHIFT_FACTOR * shift, floor, _MIN_SHIFT)
             rep.regularisations += 1
             continue
         rep.seconds_factorisation += time.perf_counter() - t0
@@ -326,6 +332,6 @@ def _shifted_step(system: ReducedSystem, H, g, shift, rep):
         rep.seconds_solve += time.perf_counter() - t0
         if np.all(np.isfinite(dx)) and g @ dx < 0:
             return dx, shift
-        shift = max(SHIFT_FACTOR * shift, _MIN_SHIFT)
+        shift = max(SHIFT_FACTOR * shift, floor, _MIN_SHIFT)
         rep.regularisations += 1
     raise ConvergenceError("no descent direction found even with strong regularisation", rep)
