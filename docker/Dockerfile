@@ -17,6 +17,8 @@ COPY core ./core
 COPY api ./api
 COPY service ./service
 COPY cli ./cli
+# src/shellpga: the package folder pyproject.toml names, links to the four folders above
+COPY src ./src
 # the postgres extra: the psycopg driver for SHELLPGA_DATABASE_URL=postgresql+psycopg://...
 RUN /opt/shellpga/bin/pip install ".[postgres]" \
     && /opt/shellpga/bin/python -c "import shellpga.service.app, shellpga.core, distributed"

@@ -333,3 +333,76 @@ def test_compose_dask_profile_commands_and_address():
     assert Settings(dask_address=address).dask_address == address  # a valid address
     for name in ("dask-scheduler", "dask-worker"):
         assert services[name]["healthcheck"]["disable"] is True  # the image's probes REST
+
+
+# --- the build context ---------------------------------------------------------------------
+
+
+def dockerignore_patterns() -> list[str]:
+    lines = (ROOT / ".dockerignore").read_text().splitlines()
+    patterns = [line.strip() for line in lines if line.strip() and not line.startswith("#")]
+    assert not any(p.startswith("!") for p in patterns), "exceptions (!) are not checked here"
+    return patterns
+
+
+def dockerignored(path: str, patterns: list[str]) -> bool:
+    """Whether Docker leaves `path` (relative to the context) out: a pattern matches the path or
+    one of its parent folders; `**/` matches any number of folders (filepath.Match otherwise)."""
+    from fnmatch import fnmatchcase
+
+    parts = path.split("/")
+    prefixes = ["/".join(parts[: i + 1]) for i in range(len(parts))]
+    for pattern in patterns:
+        pattern = pattern.strip("/")
+        for prefix in prefixes:
+            if pattern.startswith("**/"):
+                tail = pattern[3:]
+                if fnmatchcase(prefix.split("/")[-1], tail) or fnmatchcase(prefix, tail):
+                    return True
+            elif "/" not in pattern and fnmatchcase(prefix, pattern):
+                return True
+            elif fnmatchcase(prefix, pattern):
+                return True
+    return False
+
+
+def test_dockerignore_keeps_the_environment_and_data_out_and_the_sources_in():
+    patterns = dockerignore_patterns()
+    for path in (
+        ".venv/lib/python3.11/site-packages/jax/__init__.py",
+        ".git/HEAD",
+        "core/__pycache__/newton.cpython-311.pyc",
+        ".pytest_cache/v/cache/lastfailed",
+        ".ruff_cache/CACHEDIR.TAG",
+        ".jax_cache/jit_x",
+        "build/lib/x.py",
+        "dist/shellpga-0.1.0.whl",
+        "src/shellpga.egg-info/PKG-INFO",
+        "demo-out/tube_0.ply",
+        "data/cactus0.ply",
+        "mean.ply",
+        "cactus.spga",
+        "seq.npz",
+    ):
+        assert dockerignored(path, patterns), f"{path} would be sent as build context"
+    for args in instructions("COPY"):
+        words = shlex.split(args)
+        if any(w.startswith("--from=") for w in words):
+            continue
+        for src in [w for w in words if not w.startswith("--")][:-1]:
+            files = [ROOT / src] if (ROOT / src).is_file() else (ROOT / src).rglob("*.py")
+            for f in files:
+                rel = f.relative_to(ROOT).as_posix() if f.is_absolute() else str(f)
+                if "__pycache__" not in rel:
+                    assert not dockerignored(rel, patterns), f"COPY {src}: {rel} is ignored"
+    # the package links themselves (rglob does not enter linked folders)
+    for name in ("core", "api", "service", "cli"):
+        assert not dockerignored(f"src/shellpga/{name}", patterns)
+
+
+def test_compose_version_requirement_is_stated():
+    """`depends_on: {required: false}` needs Compose 2.20 or later: docker/README.md says so."""
+    text = COMPOSE.read_text()
+    if "required: false" in text:
+        readme = (DOCKER / "README.md").read_text()
+        assert re.search(r"Compose v?2\.20", readme), "docker/README.md states Compose 2.20+"
