@@ -1,11 +1,12 @@
-"""The `shellpga` command line: energies, geodesics, interpolation, a self-contained demo, PGA
-models (build, info, export, mean; see `model_commands`) and their use (project, fit,
-reconstruct; see `use_commands`)."""
+"""The `shellpga` command line: shell energies, geodesics and interpolation between meshes, a
+self-contained demo, PGA shape models (build, info, export, mean), their use (project, edit, fit,
+reconstruct) and the HTTP/gRPC service (serve)."""
 
 from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
 import time
 from pathlib import Path
@@ -204,8 +205,35 @@ def _add_newton_params(p):
     p.add_argument("--solver", default=None, help="sparse Cholesky backend (default: best found)")
 
 
+#: Commands that print a summary (human, or one JSON object with --json): all but `serve`.
+SUMMARY_COMMANDS = frozenset(
+    {
+        "energy",
+        "geodesic",
+        "interpolate",
+        "demo",
+        "build",
+        "info",
+        "export",
+        "mean",
+        "project",
+        "edit",
+        "fit",
+        "reconstruct",
+    }
+)
+#: Commands that show a progress bar on stderr (-q turns it off; --json does too).
+PROGRESS_COMMANDS = frozenset({"geodesic", "interpolate", "demo", "build", "mean", "fit"})
+
+EPILOG = (
+    "Run `shellpga COMMAND --help` for a command's arguments. Exit codes: 0 success, 2 bad input "
+    "or parameters (the message names the problem, and the full path of a file it could not "
+    "read), 3 a solve that did not converge."
+)
+
+
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="shellpga", description=__doc__)
+    parser = argparse.ArgumentParser(prog="shellpga", description=__doc__, epilog=EPILOG)
     sub = parser.add_subparsers(dest="command", required=True)
 
     p = sub.add_parser("energy", help="W[A, B] with its membrane and bending parts")
@@ -215,8 +243,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(run=cmd_energy)
 
     p = sub.add_parser("geodesic", help="discrete K-geodesic from A to B")
-    p.add_argument("a")
-    p.add_argument("b")
+    p.add_argument("a", help="start mesh (ply, obj, off, stl, optionally .gz)")
+    p.add_argument("b", help="end mesh, same connectivity")
     p.add_argument("-o", "--output", help="directory for the inner shapes")
     p.add_argument("--format", default="ply", choices=["ply", "obj", "off", "stl"])
     _add_energy_params(p)
@@ -224,8 +252,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(run=cmd_geodesic)
 
     p = sub.add_parser("interpolate", help="I(A, B, t) for any real t (t < 0 or > 1 extrapolates)")
-    p.add_argument("a")
-    p.add_argument("b")
+    p.add_argument("a", help="mesh at t = 0 (ply, obj, off, stl, optionally .gz)")
+    p.add_argument("b", help="mesh at t = 1, same connectivity")
     p.add_argument("--t", type=float, required=True)
     p.add_argument("-o", "--output", required=True, help="output mesh file")
     _add_energy_params(p)
@@ -243,9 +271,11 @@ def build_parser() -> argparse.ArgumentParser:
     use_commands.add_commands(sub)
     serve_command.add_parser(sub)
 
-    for p in sub.choices.values():
-        p.add_argument("--json", action="store_true", help="print one JSON object")
-        p.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
+    for name, p in sub.choices.items():
+        if name in SUMMARY_COMMANDS:
+            p.add_argument("--json", action="store_true", help="print one JSON object")
+        if name in PROGRESS_COMMANDS:
+            p.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
     return parser
 
 
@@ -275,9 +305,10 @@ def main(argv=None) -> int:
         print(f"shellpga: error: {exc}", file=sys.stderr)
         return EXIT_INPUT
     except OSError as exc:  # a missing or unreadable file, a folder that cannot be written
-        print(f"shellpga: error: {exc.strerror or exc}: {exc.filename or ''}", file=sys.stderr)
+        where = os.path.abspath(exc.filename) if exc.filename else ""
+        print(f"shellpga: error: {exc.strerror or exc}: {where}", file=sys.stderr)
         return EXIT_INPUT
-    if args.json:
+    if getattr(args, "json", False):
         print(json.dumps(result))
     else:
         _print_human(result)

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import os
 import re
 import sys
 import time
@@ -9,6 +10,25 @@ from contextlib import contextmanager
 from pathlib import Path
 
 MESH_SUFFIXES = (".ply", ".obj", ".off", ".stl")
+
+
+def tried(path) -> str:
+    """The full path a file was looked for at (what a message about a missing file names)."""
+    return os.path.abspath(path)
+
+
+def load_model_file(path):
+    """The `ShapeModel` of a model file; a missing or unreadable file is a `ModelFileError` that
+    names the full path tried."""
+    from shellpga.core.errors import ModelFileError
+    from shellpga.core.model_file import load_model
+
+    try:
+        return load_model(path)
+    except OSError as exc:
+        raise ModelFileError(
+            f"{tried(path)}: cannot read model file ({exc.strerror or exc})"
+        ) from exc
 
 
 def _natural_key(path: Path):
@@ -149,9 +169,9 @@ def _summary(model) -> dict:
 
 
 def cmd_info(args) -> dict:
-    from shellpga.core.model_file import load_model, model_digest
+    from shellpga.core.model_file import model_digest
 
-    model = load_model(args.model)
+    model = load_model_file(args.model)
     return {
         **_summary(model),
         "all_eigenvalues": [float(v) for v in model.eigenvalues],
@@ -163,7 +183,6 @@ def cmd_info(args) -> dict:
 def cmd_export(args) -> dict:
     from shellpga.core import principal_geodesic_point, save_mesh
     from shellpga.core.errors import ParameterError
-    from shellpga.core.model_file import load_model
 
     what = args.what
     if what[0] == "mean" and len(what) == 1:
@@ -172,7 +191,7 @@ def cmd_export(args) -> dict:
         j, t = int(what[1]), args.t
     else:
         raise ParameterError("--what takes 'mean' or 'variation J' (J = 1 .. the model's J)")
-    model = load_model(args.model)
+    model = load_model_file(args.model)
     start = time.perf_counter()
     x = model.mean if j is None else principal_geodesic_point(model, j, t)
     save_mesh(args.output, x, model.faces)
@@ -264,12 +283,23 @@ def add_commands(sub, add_energy_params, add_newton_params) -> None:
     p.add_argument("-o", "--output", required=True, help="model file to write (.spga)")
     p.set_defaults(run=cmd_build)
 
-    p = sub.add_parser("info", help="summary of a model file")
-    p.add_argument("model")
+    p = sub.add_parser(
+        "info",
+        help="summary of a model file",
+        description="Sizes, energy parameters, eigenvalues, compactness, build residuals and "
+        "timings of a model file, and its content digest (the model's id on a server).",
+    )
+    p.add_argument("model", help="model file (.spga)")
     p.set_defaults(run=cmd_info)
 
-    p = sub.add_parser("export", help="the mean, or a shape along a principal geodesic, as a mesh")
-    p.add_argument("model")
+    p = sub.add_parser(
+        "export",
+        help="the mean, or a shape along a principal geodesic, as a mesh",
+        description="Writes the model's mean, or the shape at position t on its j-th principal "
+        "geodesic (t = 1: p_j, -1: its reflection p_-j, 0: the mean; beyond extrapolates), at "
+        "the input resolution.",
+    )
+    p.add_argument("model", help="model file (.spga)")
     p.add_argument(
         "--what", nargs="+", default=["mean"], metavar="WHAT", help="'mean' or 'variation J'"
     )

@@ -1,7 +1,10 @@
-"""`shellpga project | fit | reconstruct`: using a built model on meshes and marker recordings.
+"""`shellpga project | edit | fit | reconstruct`: using a built model on meshes and marker
+recordings.
 
 project       a mesh at the model's input resolution -> its model coordinates (alpha, rho), the
               residual W[s, P[s]], and optionally P[s] as a mesh placed onto the input
+edit          handle vertices and their targets (a JSON file) -> the mesh nearest the model that
+              meets them, with its (alpha, rho)
 fit           marker frames (.npy, .csv, .c3d) -> a compressed sequence file (.npz), frame by frame
 reconstruct   a frame of a sequence, or (alpha, rho) given directly, back as a mesh
 
@@ -16,7 +19,7 @@ import sys
 import time
 from pathlib import Path
 
-from .model_commands import MESH_SUFFIXES
+from .model_commands import MESH_SUFFIXES, load_model_file, tried
 
 #: Marker arrays whose extent differs from the model's at the markers by more than this factor
 #: draw a warning (mm against m is 1000).
@@ -27,15 +30,11 @@ UNITS_WARNING_RATIO = 20.0
 
 
 def _load_space(path):
-    """The `ModelSpace` of a model file; a missing or unreadable file is a `ModelFileError`."""
-    from shellpga.core import ModelSpace, load_model
-    from shellpga.core.errors import ModelFileError
+    """The `ModelSpace` of a model file; a missing or unreadable file is a `ModelFileError`
+    naming the full path tried."""
+    from shellpga.core import ModelSpace
 
-    try:
-        model = load_model(path)
-    except OSError as exc:
-        raise ModelFileError(f"{path}: cannot read model file ({exc.strerror or exc})") from exc
-    return ModelSpace(model)
+    return ModelSpace(load_model_file(path))
 
 
 def _load_input_mesh(path, space):
@@ -137,6 +136,111 @@ def cmd_project(args) -> dict:
         out["level"] = args.level
         out["written"] = _write_mesh(output, mesh, space.model.faces)
     return out
+
+
+# --- edit ---------------------------------------------------------------------------------------
+
+#: The keys of a handle file: those of the REST edit body (POST /v1/models/{id}/edit), so that one
+#: file serves both.
+HANDLE_KEYS = ("handle_ids", "handle_positions")
+
+
+def _load_handles(path) -> tuple[list, list, str | None]:
+    """(handle ids, handle positions, level or None) from a handle file:
+    {"handle_ids": [i, ...], "handle_positions": [[x, y, z], ...]} and optionally "level"."""
+    import json
+
+    from shellpga.core.errors import ParameterError
+
+    where = tried(path)
+    try:
+        text = Path(path).read_text(encoding="utf-8")
+    except OSError as exc:
+        raise ParameterError(f"{where}: cannot read handle file ({exc.strerror or exc})") from exc
+    except UnicodeDecodeError:
+        raise ParameterError(f"{where}: handle file is not UTF-8 text") from None
+    try:
+        data = json.loads(text)
+    except json.JSONDecodeError as exc:
+        raise ParameterError(f"{where}: not valid JSON ({exc})") from None
+    expected = '{"handle_ids": [i, ...], "handle_positions": [[x, y, z], ...]}'
+    if not isinstance(data, dict) or any(k not in data for k in HANDLE_KEYS):
+        raise ParameterError(f"{where}: a handle file is a JSON object {expected}")
+    unknown = sorted(set(data) - {*HANDLE_KEYS, "level"})
+    if unknown:
+        raise ParameterError(f"{where}: unknown key {unknown[0]!r}; a handle file is {expected}")
+    ids, positions = data["handle_ids"], data["handle_positions"]
+    if not isinstance(ids, list) or not all(isinstance(i, int) and i is not True for i in ids):
+        raise ParameterError(f"{where}: handle_ids must be a list of vertex ids (integers)")
+    if not isinstance(positions, list) or not all(
+        isinstance(q, list)
+        and len(q) == 3
+        and all(isinstance(c, (int, float)) and not isinstance(c, bool) for c in q)
+        for q in positions
+    ):
+        raise ParameterError(f"{where}: handle_positions must be a list of [x, y, z] points")
+    level = data.get("level")
+    if level is not None and level not in ("full", "coarse"):
+        raise ParameterError(f"{where}: level must be 'full' or 'coarse', got {level!r}")
+    return ids, positions, level
+
+
+def cmd_edit(args) -> dict:
+    import numpy as np
+    from shellpga.core import edit
+    from shellpga.core.editing import check_handles
+    from shellpga.core.errors import ParameterError
+
+    output = _check_mesh_output(args.output)
+    projected = _check_mesh_output(args.projected) if args.projected else None
+    ids, positions, file_level = _load_handles(args.handles)
+    level = args.level or file_level or "full"
+    space = _load_space(args.model)
+    m = space.model
+    try:  # the same checks edit() makes, here to name the file
+        ids, positions = check_handles(ids, positions, m.vertices)
+    except ParameterError as exc:
+        raise ParameterError(f"{tried(args.handles)}: {exc}") from None
+    result = edit(space, ids, positions, level=level)
+    faces = m.coarse_faces if level == "coarse" and space.is_multiresolution else m.faces
+    proj = result.projection
+    mean = np.asarray(m.mean if level == "full" else space.coarse_polyhedron.mean)
+    out = {
+        "alpha": [float(a) for a in proj.alpha],
+        "rho": float(proj.rho),
+        "residual": float(proj.residual),
+        "handles": int(ids.size),
+        "rounds": int(result.rounds),
+        "converged": bool(result.converged),
+        "level": level,
+        "vertices": int(result.shape.shape[0]),
+        # the edit against the mean rigidly placed onto it (0: the handles moved rigidly)
+        "change_from_mean_rms": _aligned_rms(result.shape, mean, faces),
+        "seconds": float(result.seconds),
+        "model_id": space.digest,
+        "written": _write_mesh(output, result.shape, faces),
+    }
+    if projected is not None:
+        out["projected_written"] = _write_mesh(projected, proj.aligned_mesh, faces)
+    if not result.converged:
+        print(
+            f"shellpga: warning: the edit stopped after {result.rounds} rounds before its "
+            "alternation settled; the mesh meets the handles, its distance to the model may "
+            "still shrink",
+            file=sys.stderr,
+        )
+    return out
+
+
+def _aligned_rms(x, reference, faces) -> float:
+    """RMS vertex distance of x from `reference` rigidly aligned onto it."""
+    import numpy as np
+    from shellpga.core import align_rigidly
+
+    if x.shape != reference.shape:
+        return float("nan")
+    aligned = align_rigidly(reference, x, faces)
+    return float(np.sqrt(np.mean(np.sum((aligned - x) ** 2, axis=1))))
 
 
 # --- fit ----------------------------------------------------------------------------------------
@@ -300,7 +404,7 @@ def _load_sequence(path):
         return load_sequence(path)
     except OSError as exc:
         raise SequenceFileError(
-            f"{path}: cannot read sequence file ({exc.strerror or exc})"
+            f"{tried(path)}: cannot read sequence file ({exc.strerror or exc})"
         ) from exc
 
 
@@ -350,7 +454,7 @@ def cmd_reconstruct(args) -> dict:
 
 
 def add_commands(sub) -> None:
-    """Register project, fit and reconstruct on the `shellpga` sub-parser collection."""
+    """Register project, edit, fit and reconstruct on the `shellpga` sub-parser collection."""
     p = sub.add_parser(
         "project",
         help="project a mesh onto a model: its coordinates (alpha, rho) and residual",
@@ -380,6 +484,42 @@ def add_commands(sub) -> None:
         "the JSON then also has vertex_distance and mean_vertex_distance, coarse level)",
     )
     p.set_defaults(run=cmd_project)
+
+    p = sub.add_parser(
+        "edit",
+        help="edit with handles: the shape nearest the model that meets them",
+        description="Model-based editing (eq. 21): the mesh that puts the handle vertices "
+        "exactly where the handle file says and is otherwise as close to the model as it can be "
+        "(W[s, P[s]] smallest), with its model coordinates (alpha, rho). Moving every handle by "
+        "one rigid motion gives the mean so moved (alpha = 0): hold some handles and move others "
+        "to deform it.",
+        epilog='Handle file (the body of the REST edit request): {"handle_ids": [0, 4, 8, 180], '
+        '"handle_positions": [[x, y, z], ...]}, at least 3 vertex ids of the model\'s input mesh '
+        "(not on one line) and one target point per id, in the model's frame or any other (the "
+        'result is placed onto the handles); optionally "level".',
+    )
+    p.add_argument("model", help="model file (.spga)")
+    p.add_argument(
+        "--handles",
+        required=True,
+        metavar="HANDLES",
+        help="handle file (JSON): vertex ids and their target positions (see below)",
+    )
+    p.add_argument("-o", "--output", required=True, help="mesh file for the edited shape")
+    p.add_argument(
+        "--projected",
+        default=None,
+        metavar="FILE",
+        help="also write P[s], the model shape nearest the edit, placed onto it, to this mesh file",
+    )
+    p.add_argument(
+        "--level",
+        choices=["full", "coarse"],
+        default=None,
+        help="'full' (default): solved on the input mesh; 'coarse': on the coarse mesh (faster; "
+        "every handle must be a vertex the decimation kept), the output is coarse",
+    )
+    p.set_defaults(run=cmd_edit)
 
     p = sub.add_parser(
         "fit",

@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import csv
 import io
+import os
 import re
 import struct
 from dataclasses import dataclass
@@ -341,9 +342,11 @@ def load_marker_frames(
             f"use one of {', '.join('.' + k for k in MARKER_FORMATS)}"
         )
     if not path.exists():
-        raise MarkerFileError(f"{name}: cannot read file (no such file: {path})")
+        raise MarkerFileError(f"{name}: cannot read file (no such file: {os.path.abspath(path)})")
     if not path.is_file():  # ezc3d never returns on a directory
-        raise MarkerFileError(f"{name}: cannot read file ({path} is not a regular file)")
+        raise MarkerFileError(
+            f"{name}: cannot read file ({os.path.abspath(path)} is not a regular file)"
+        )
     try:
         if kind == "npy":
             xyz, labels, rate, declared = _read_npy(path, name)

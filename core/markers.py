@@ -234,7 +234,9 @@ class MarkerLayout:
             try:
                 text = path.read_text(encoding="utf-8")
             except OSError as exc:
-                raise MarkerError(f"{path}: cannot read marker layout ({exc.strerror})") from exc
+                raise MarkerError(
+                    f"{os.path.abspath(path)}: cannot read marker layout ({exc.strerror})"
+                ) from exc
             except UnicodeDecodeError as exc:
                 raise MarkerError(f"{path}: marker layout is not UTF-8 text") from exc
             try:

@@ -80,8 +80,10 @@ def load_mesh(source, file_type: str | None = None, *, name: str | None = None) 
         kind, gz = _file_type(path if file_type is None else Path("x." + file_type))
         try:
             data = path.read_bytes()
-        except OSError as exc:
-            raise MeshFormatError(f"{name}: cannot read file ({exc.strerror})") from exc
+        except OSError as exc:  # the full path tried: a relative one is not always obvious
+            raise MeshFormatError(
+                f"{name}: cannot read file ({exc.strerror}: {os.path.abspath(path)})"
+            ) from exc
     else:
         if file_type is None:
             raise MeshFormatError("file_type is required when reading from a file object")

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import gzip
 import json
+import re
 import shutil
 import subprocess
 import sys
@@ -218,3 +219,144 @@ def test_mean_energy_is_the_spider_functional(tube_folder, tmp_path):
     assert out["energy"] == pytest.approx(sum(energy.energy(s, mean) for s in shapes), rel=1e-10)
     proc = run_cli("mean", d / "tube1.ply", check=False)
     assert proc.returncode == 2 and "at least 2 shapes" in proc.stderr
+
+
+# --- help texts and missing files ------------------------------------------------------------------
+
+
+def test_top_level_help_names_commands_not_modules():
+    text = run_cli("--help").stdout
+    for internal in ("model_commands", "use_commands", "serve_command", "shellpga.cli"):
+        assert internal not in text, internal
+    for command in ("build", "project", "edit", "fit", "reconstruct", "serve"):
+        assert command in text, command
+    assert "Exit codes" in text
+
+
+def _options(command: str, text: str | None = None) -> tuple[str, set[str]]:
+    """(help text, the option strings it offers) of `shellpga COMMAND --help` (run in a fresh
+    process unless the text is given)."""
+    text = run_cli(command, "--help").stdout if text is None else text
+    return text, set(re.findall(r"(?<![\w-])(--?[a-z][\w-]*)", text.split("options:", 1)[1]))
+
+
+def test_every_positional_is_documented_and_options_mean_something():
+    from shellpga.cli.main import PROGRESS_COMMANDS, SUMMARY_COMMANDS, build_parser
+
+    commands = build_parser()._subparsers._group_actions[0].choices
+    for command, parser in commands.items():
+        for action in parser._actions:
+            if not action.option_strings:
+                assert action.help, f"shellpga {command}: positional {action.dest} has no help"
+    for command, parser in commands.items():  # in this process: 13 fresh ones take a minute
+        _, options = _options(command, parser.format_help())
+        assert ("--json" in options) == (command in SUMMARY_COMMANDS), command
+        assert ("--quiet" in options) == (command in PROGRESS_COMMANDS), command
+    for command in ("info", "export"):
+        text, options = _options(command)
+        assert "model file (.spga)" in text, command
+        assert "--quiet" not in options and "-q" not in options, command
+    _, options = _options("serve")
+    assert not options & {"--json", "--quiet", "-q"}
+    proc = run_cli("info", "x.spga", "-q", check=False)
+    assert proc.returncode == 2 and "unrecognized arguments: -q" in proc.stderr
+
+
+def test_missing_files_are_named_by_the_full_path_tried(tmp_path):
+    import os
+
+    cwd = os.getcwd()
+    cases = [
+        ("info", "absent.spga"),
+        ("export", "absent.spga", "-o", tmp_path / "x.ply"),
+        ("energy", "absent.ply", "absent2.ply"),
+        ("project", "absent.spga", "absent.ply"),
+        ("reconstruct", "absent.spga", "--alpha", "0,0", "-o", tmp_path / "x.ply"),
+    ]
+    for args in cases:
+        proc = run_cli(*args, check=False)
+        assert proc.returncode == 2, (args, proc.stderr)
+        assert os.path.join(cwd, args[1]) in proc.stderr, (args, proc.stderr)
+
+
+# --- edit ------------------------------------------------------------------------------------------
+
+#: Three vertices of the tube's first ring held, three of its last ring lifted in z: a bend (12
+#: vertices around, 16 rings along; vertex id = ring * 12 + position around).
+HELD, LIFTED = [0, 4, 8], [180, 184, 188]
+
+
+def _handles(model, lift: float) -> dict:
+    ids = HELD + LIFTED
+    targets = model.mean[ids].copy()
+    targets[len(HELD) :, 2] += lift
+    return {"handle_ids": ids, "handle_positions": targets.tolist()}
+
+
+def test_edit_meets_the_handles_and_deforms(built_model, tmp_path):
+    from shellpga.core import load_model
+
+    path, _ = built_model
+    model = load_model(path)
+    handles = _handles(model, 0.5)
+    (tmp_path / "h.json").write_text(json.dumps(handles))
+    out_mesh, projected = tmp_path / "edited.ply", tmp_path / "p.ply"
+    proc = run_cli(
+        "edit", path, "--handles", tmp_path / "h.json", "-o", out_mesh,
+        "--projected", projected, "--json",
+    )  # fmt: skip
+    out = json.loads(proc.stdout)
+    for key in ("alpha", "rho", "residual", "rounds", "converged", "change_from_mean_rms"):
+        assert key in out, key
+    assert out["handles"] == 6 and out["level"] == "full" and out["vertices"] == 192
+    assert out["written"] == str(out_mesh) and out["projected_written"] == str(projected)
+    edited = load_mesh(out_mesh)
+    np.testing.assert_array_equal(edited.faces, model.faces)
+    # the handles are met (PLY stores float32 coordinates)
+    np.testing.assert_allclose(
+        edited.vertices[handles["handle_ids"]], handles["handle_positions"], atol=1e-6
+    )
+    # a real deformation: not the mean moved rigidly, and model coordinates away from the mean
+    assert len(out["alpha"]) == 2 * model.J and sum(out["alpha"]) > 0.05, out["alpha"]
+    assert out["change_from_mean_rms"] > 0.02, out
+    assert load_mesh(projected).vertices.shape == (192, 3)
+    # the human summary, and the coarse level (these handles are vertices the decimation kept)
+    args = ("edit", path, "--handles", tmp_path / "h.json", "-o", out_mesh, "--level", "coarse")
+    human = run_cli(*args).stdout
+    assert re.search(r"level: coarse\n", human) and re.search(r"vertices: 120\n", human), human
+    assert "alpha" in human and "change_from_mean_rms" in human
+    assert load_mesh(out_mesh).vertices.shape == (120, 3)
+
+
+def test_edit_bad_handle_files_exit_2(built_model, tmp_path):
+    import os
+
+    from shellpga.core import load_model
+
+    path, _ = built_model
+    model = load_model(path)
+    out_mesh = tmp_path / "e.ply"
+
+    def fails(body) -> str:
+        f = tmp_path / "bad.json"
+        f.write_text(body if isinstance(body, str) else json.dumps(body))
+        proc = run_cli("edit", path, "--handles", f, "-o", out_mesh, check=False)
+        assert proc.returncode == 2, proc.stderr
+        assert proc.stderr.startswith("shellpga: error: ") and str(f) in proc.stderr
+        assert "Traceback" not in proc.stderr and not out_mesh.exists()
+        return proc.stderr
+
+    handles = _handles(model, 0.5)
+    out_of_range = {**handles, "handle_ids": [*handles["handle_ids"][:-1], 192]}
+    assert "handle id 192 (handle 5) is out of range [0, 192)" in fails(out_of_range)
+    assert "one point per handle id" in fails(
+        {**handles, "handle_positions": handles["handle_positions"][:-1]}
+    )
+    assert "not valid JSON" in fails("{handle_ids: [0]")
+    assert "handle_positions" in fails({"handle_ids": [0, 1, 2]})
+    assert "unknown key 'ids'" in fails({**handles, "ids": [1]})
+    assert "at least 3 handles" in fails(
+        {"handle_ids": [0, 4], "handle_positions": handles["handle_positions"][:2]}
+    )
+    proc = run_cli("edit", path, "--handles", "absent.json", "-o", out_mesh, check=False)
+    assert proc.returncode == 2 and os.path.abspath("absent.json") in proc.stderr

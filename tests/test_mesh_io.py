@@ -283,9 +283,15 @@ def test_bad_file_rejected(tmp_path, name, content, error, words):
     assert isinstance(info.value, ValueError)
 
 
-def test_missing_file(tmp_path):
+def test_missing_file(tmp_path, monkeypatch):
     with pytest.raises(errors.MeshFormatError, match="cannot read"):
         load_mesh(tmp_path / "absent.ply")
+    # a relative path: the message names the full path tried
+    monkeypatch.chdir(tmp_path)
+    with pytest.raises(errors.MeshFormatError) as info:
+        load_mesh("sub/absent.ply")
+    assert str(info.value).startswith("absent.ply: cannot read file (")
+    assert str(tmp_path / "sub" / "absent.ply") in str(info.value)
 
 
 def _square():
