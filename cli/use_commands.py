@@ -334,17 +334,19 @@ def cmd_fit(args) -> dict:
     sequence = fitter.new_sequence()
     bar, close = _frames_bar(recording.frames, args.quiet or args.json)
     start = time.perf_counter()
-    try:
-        fitter.fit_frames(
-            markers,
-            allow_missing=not args.no_gaps,
-            progress=lambda done, total: bar(done, total, float(sequence.marker_rms[-1])),
-            sequence=sequence,
-            on_retry=lambda message: print(
-                f"shellpga: warning: {path.name}: frame {sequence.frames}: {message}",
-                file=sys.stderr,
-            ),
+
+    def on_retry(message):
+        print(
+            f"shellpga: warning: {path.name}: frame {sequence.frames}: {message}", file=sys.stderr
         )
+
+    tracked = 0  # frames solved on the last exact frame's linearisation (--tracking)
+    try:  # Fitter.fit_frames, frame by frame here to count the tracked frames
+        for k, frame in enumerate(markers):
+            f = fitter.fit_with_retries(frame, not args.no_gaps, on_retry)
+            sequence.append(f.alpha, f.rho, f.rigid, f.marker_rms, f.fit_residual, f.seconds)
+            tracked += bool(f.tracked)
+            bar(k + 1, recording.frames, float(f.marker_rms))
     except ShellPGAError as exc:  # name the frame: the core's message speaks of "the frame"
         message = f"{path.name}: frame {sequence.frames}: {exc}"
         if isinstance(exc, ConvergenceError):
@@ -360,6 +362,9 @@ def cmd_fit(args) -> dict:
     missing = int((~present).sum())
     return {
         "frames": sequence.frames,
+        # how the frames were solved: on the linearisation (--tracking), or by the full fit
+        "frames_tracked": tracked,
+        "frames_exact": sequence.frames - tracked,
         "markers": layout.L,
         "missing_samples": missing,
         "seconds": seconds,

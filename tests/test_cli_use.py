@@ -4,6 +4,7 @@
 from __future__ import annotations
 
 import json
+import re
 
 import numpy as np
 import pytest
@@ -166,6 +167,7 @@ def test_fit_json_statistics(files, tmp_path, capsys):
     for key in ("frames", "seconds_per_frame", "marker_rms", "marker_rms_max", "seconds"):
         assert key in out, key
     assert out["frames"] == 2 and out["gamma"] == 0.5 and out["missing_samples"] == 0
+    assert (out["frames_tracked"], out["frames_exact"]) == (0, 2)  # no --tracking: all exact
     assert (out["units"], out["source_units"]) == ("m", "mm") and "warning" not in out
     assert out["marker_rms"] <= out["marker_rms_max"] < 0.05
     seq = load_sequence(tmp_path / "sub" / "two.npz")
@@ -187,6 +189,14 @@ def test_fit_with_tracking(files, tmp_path, capsys):
     seq = load_sequence(tmp_path / "tracked.npz")
     assert seq.options["tracking_radius"] == 0.01 and seq.frames == 4
     assert tracked["marker_rms"] == pytest.approx(exact["marker_rms"], rel=0.02)
+    # the summaries say how the frames were solved: the first is always fitted exactly
+    assert (exact["frames_tracked"], exact["frames_exact"]) == (0, 4)
+    assert tracked["frames_tracked"] >= 1 and tracked["frames_exact"] >= 1
+    assert tracked["frames_tracked"] + tracked["frames_exact"] == 4
+    code, human, _ = run(capsys, *common, "-o", tmp_path / "human.npz", "--tracking", "0.01")
+    assert code == 0
+    counts = {k: int(v) for k, v in re.findall(r"(frames_tracked|frames_exact): (\d+)", human)}
+    assert counts == {k: tracked[k] for k in ("frames_tracked", "frames_exact")}, human
 
 
 def test_fit_csv_with_labels_and_a_gap(files, tmp_path, capsys):
