@@ -98,7 +98,19 @@ class DemoStatus(_Out):
 
 
 class Readiness(_Out):
-    status: Literal["ready"] = "ready"
+    """The body of `GET /readyz` when it answers 200: every route answers. `status` says
+    whether everything configured is there too."""
+
+    status: Literal["ready", "degraded"] = Field(
+        description="ready: nothing pending; degraded: every route answers, but something "
+        "configured is missing (listed in `degraded`), e.g. the demo model while it is built"
+    )
+    degraded: list[Literal["demo_building", "demo_failed"]] = Field(
+        default_factory=list,
+        description="why status is degraded: demo_building (the demo model is queued or being "
+        "built; /v1/models/demo-tubes answers 404 until it is ready), demo_failed (its build "
+        "failed or was cancelled: GET /v1/jobs/{demo.job_id} says why)",
+    )
     version: str
     models: int = Field(description="models loaded in memory")
     jobs: dict[str, int] = Field(description="jobs by state")

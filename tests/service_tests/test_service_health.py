@@ -26,7 +26,7 @@ def test_health_and_readiness(client):
     r = client.get("/readyz")
     assert r.status_code == 200, r.text
     body = r.json()
-    assert body["status"] == "ready"
+    assert body["status"] == "ready" and body["degraded"] == []
     assert body["demo"]["state"] == "off"  # SHELLPGA_DEMO=0 in the tests
     assert body["auth"] is False
     assert isinstance(body["models"], int) and isinstance(body["jobs"], dict)

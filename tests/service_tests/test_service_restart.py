@@ -36,7 +36,12 @@ def test_restarts_lose_nothing(make_server, model_file):
     jobs = c.get("/v1/jobs").json()["jobs"]
     assert len(jobs) == 1 and jobs[0]["source"] == "demo" and jobs[0]["kind"] == "build"
     demo_job = jobs[0]["id"]
-    assert c.get("/readyz").json()["demo"]["state"] == "building"
+    # ready for traffic (200), but not all there: the body says so (see test_service_units)
+    ready = c.get("/readyz")
+    assert ready.status_code == 200 and ready.json()["status"] == "degraded", ready.text
+    assert ready.json()["degraded"] == ["demo_building"]
+    assert ready.json()["demo"]["state"] == "building"
+    assert c.get("/readyz", params={"strict": "true"}).status_code == 503
     r = c.get("/v1/models/demo-tubes/mean")
     assert r.status_code == 404 and "still being built" in r.json()["detail"]
     datasets = c.get("/v1/datasets").json()["datasets"]
@@ -61,7 +66,9 @@ def test_restarts_lose_nothing(make_server, model_file):
     assert c.get(f"/v1/models/{up['id']}/mean").status_code == 200
     final = wait_job(c, demo_job, timeout=180)
     assert final["state"] == "succeeded" and final["attempts"] == 2, final
-    demo = c.get("/readyz").json()["demo"]
+    ready = c.get("/readyz", params={"strict": "true"})
+    assert ready.status_code == 200 and ready.json()["status"] == "ready", ready.text
+    demo = ready.json()["demo"]
     assert demo["state"] == "ready" and demo["model_id"] == final["model_id"]
     r = c.get("/v1/models/demo-tubes/mean?format=ply")
     assert r.status_code == 200 and r.content.startswith(b"ply")

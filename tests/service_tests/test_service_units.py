@@ -325,3 +325,84 @@ def test_websocket_scopes():
             with client.websocket_connect("/ws", **kwargs) as c:
                 c.receive_json()
         assert info.value.code == 1008 and word in info.value.reason
+
+
+def test_readiness_tells_starting_degraded_and_ready_apart(tmp_path):
+    """/readyz as a load balancer (the status code) and a person (`status`, `degraded`) read it:
+    503 while starting; 200 "degraded" with demo_building while the demo model is built, and
+    demo_failed after its build failed; 200 "ready" once it is there or when the demo is off.
+    `?strict=true` answers 503 while degraded."""
+    from types import SimpleNamespace
+
+    from fastapi import FastAPI
+    from fastapi.testclient import TestClient
+    from shellpga.service.db import ModelRow
+    from shellpga.service.deps import get_services
+    from shellpga.service.routers import health
+
+    db, jobs = _manager(tmp_path)
+    services = SimpleNamespace(
+        ready=False,
+        db=db,
+        jobs=jobs,
+        registry=[],
+        keys=SimpleNamespace(enabled=False),
+        settings=SimpleNamespace(demo=True),
+    )
+    app = FastAPI()
+    app.include_router(health.router)
+    app.dependency_overrides[get_services] = lambda: services
+    client = TestClient(app)
+
+    def get(strict=False):
+        r = client.get("/readyz", params={"strict": "true"} if strict else None)
+        return r.status_code, r.json()
+
+    code, body = get()
+    assert code == 503 and body["code"] == "not_ready" and "starting" in body["detail"]
+
+    services.ready = True
+    _add(db, "d" * 32, "build", "running", 1)
+    with db.session() as s:
+        s.get(JobRow, "d" * 32).source = "demo"
+        s.commit()
+    code, body = get()
+    assert code == 200, body
+    assert body["status"] == "degraded" and body["degraded"] == ["demo_building"]
+    assert body["demo"] == {"state": "building", "job_id": "d" * 32, "model_id": None}
+    code, body = get(strict=True)
+    assert code == 503 and body == {
+        "detail": "degraded: the demo model is being built",
+        "code": "not_ready",
+    }
+
+    with db.session() as s:
+        s.get(JobRow, "d" * 32).state = "failed"
+        s.commit()
+    code, body = get()
+    assert (code, body["status"], body["degraded"]) == (200, "degraded", ["demo_failed"])
+
+    with db.session() as s:
+        s.add(
+            ModelRow(
+                id="e" * 64,
+                name="demo-tubes",
+                n=5,
+                vertices=192,
+                coarse_vertices=120,
+                K=2,
+                J=2,
+                source="demo",
+                bytes=1,
+                info={},
+            )
+        )
+        s.commit()
+    for strict in (False, True):
+        code, body = get(strict)
+        assert (code, body["status"], body["degraded"]) == (200, "ready", []), body
+        assert body["demo"]["state"] == "ready"
+
+    services.settings.demo = False
+    code, body = get()
+    assert (code, body["status"], body["demo"]["state"]) == (200, "ready", "off")
