@@ -84,7 +84,7 @@ def test_readme_explains_the_model_coordinates_as_the_code_has_them():
     for alpha in ([0, 0, 0.3, 0], [0.2, 0, 0.3, 0]):
         assert f"`alpha = {alpha}`" in section
         check_alpha(alpha, 2)
-    assert "`[0.6, 0, 0.6, 0]` is refused" in section
+    assert re.search(r"`\[0.6, 0, 0.6, 0\]` is\s+refused", section)
     with pytest.raises(ParameterError, match="sum to at most 1"):
         check_alpha([0.6, 0, 0.6, 0], 2)
     with pytest.raises(ParameterError, match=">= 0"):
