@@ -13,13 +13,25 @@ import sys
 
 EXIT_CONFIG = 2
 
+#: The help text (the module docstring is for readers of the code).
+DESCRIPTION = """\
+The HTTP service (REST and WebSocket; interactive documentation at /docs) and, beside it, the
+gRPC service (port 50051 by default; --no-grpc turns it off).
+
+Settings: these flags, over the environment variables SHELLPGA_* (SHELLPGA_API_KEYS,
+SHELLPGA_DATABASE_URL, ...; the README's "The service" lists them), over the defaults: a per-user
+data directory with SQLite, loopback only, and a demo model built at the first start.
+GET /readyz answers 503 until start-up is done, then 200 with "status": "ready", or "degraded"
+while the demo model is still being built. Exit status 2: a refused configuration (for example a
+public --host without SHELLPGA_API_KEYS)."""
+
 
 def add_parser(subparsers) -> argparse.ArgumentParser:
     """Register `serve` on the `shellpga` sub-parser collection."""
     p = subparsers.add_parser(
         "serve",
         help="run the HTTP service (models, builds as jobs, meshes)",
-        description=__doc__,
+        description=DESCRIPTION,
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
     _add_arguments(p)
@@ -98,7 +110,11 @@ def cmd_serve(args) -> dict:
 
 
 def main(argv=None) -> int:
-    parser = argparse.ArgumentParser(prog="shellpga serve", description=__doc__)
+    parser = argparse.ArgumentParser(
+        prog="shellpga serve",
+        description=DESCRIPTION,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
     _add_arguments(parser)
     cmd_serve(parser.parse_args(argv))
     return 0

@@ -256,8 +256,9 @@ def test_every_positional_is_documented_and_options_mean_something():
         text, options = _options(command)
         assert "model file (.spga)" in text, command
         assert "--quiet" not in options and "-q" not in options, command
-    _, options = _options("serve")
+    text, options = _options("serve")
     assert not options & {"--json", "--quiet", "-q"}
+    assert "shellpga.service" not in text and "shellpga.cli" not in text
     proc = run_cli("info", "x.spga", "-q", check=False)
     assert proc.returncode == 2 and "unrecognized arguments: -q" in proc.stderr
 
