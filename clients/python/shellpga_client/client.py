@@ -122,7 +122,9 @@ class Client:
         return self._send(calls.health())
 
     def ready(self) -> dict:
-        """/readyz: models loaded, jobs by state, the demo's state, whether keys are required."""
+        """/readyz: status ("ready", or "degraded" with the reasons in "degraded", e.g. while the
+        demo model is built), models loaded, jobs by state, the demo's state, whether keys are
+        required. A server still starting answers 503 (`ServerError`)."""
         return self._send(calls.ready())
 
     # --- datasets --------------------------------------------------------------------------
