@@ -205,23 +205,8 @@ def _add_newton_params(p):
     p.add_argument("--solver", default=None, help="sparse Cholesky backend (default: best found)")
 
 
-#: Commands that print a summary (human, or one JSON object with --json): all but `serve`.
-SUMMARY_COMMANDS = frozenset(
-    {
-        "energy",
-        "geodesic",
-        "interpolate",
-        "demo",
-        "build",
-        "info",
-        "export",
-        "mean",
-        "project",
-        "edit",
-        "fit",
-        "reconstruct",
-    }
-)
+#: Commands that print no summary, so take no --json (every other command does).
+NO_SUMMARY_COMMANDS = frozenset({"serve"})
 #: Commands that show a progress bar on stderr (-q turns it off; --json does too).
 PROGRESS_COMMANDS = frozenset({"geodesic", "interpolate", "demo", "build", "mean", "fit"})
 
@@ -272,7 +257,8 @@ def build_parser() -> argparse.ArgumentParser:
     serve_command.add_parser(sub)
 
     for name, p in sub.choices.items():
-        if name in SUMMARY_COMMANDS:
+        p.set_defaults(json=False, quiet=False)  # for commands that do not offer them
+        if name not in NO_SUMMARY_COMMANDS:
             p.add_argument("--json", action="store_true", help="print one JSON object")
         if name in PROGRESS_COMMANDS:
             p.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
@@ -308,7 +294,7 @@ def main(argv=None) -> int:
         where = os.path.abspath(exc.filename) if exc.filename else ""
         print(f"shellpga: error: {exc.strerror or exc}: {where}", file=sys.stderr)
         return EXIT_INPUT
-    if getattr(args, "json", False):
+    if args.json:
         print(json.dumps(result))
     else:
         _print_human(result)

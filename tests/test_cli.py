@@ -241,7 +241,7 @@ def _options(command: str, text: str | None = None) -> tuple[str, set[str]]:
 
 
 def test_every_positional_is_documented_and_options_mean_something():
-    from shellpga.cli.main import PROGRESS_COMMANDS, SUMMARY_COMMANDS, build_parser
+    from shellpga.cli.main import NO_SUMMARY_COMMANDS, PROGRESS_COMMANDS, build_parser
 
     commands = build_parser()._subparsers._group_actions[0].choices
     for command, parser in commands.items():
@@ -250,8 +250,12 @@ def test_every_positional_is_documented_and_options_mean_something():
                 assert action.help, f"shellpga {command}: positional {action.dest} has no help"
     for command, parser in commands.items():  # in this process: 13 fresh ones take a minute
         _, options = _options(command, parser.format_help())
-        assert ("--json" in options) == (command in SUMMARY_COMMANDS), command
+        assert ("--json" in options) == (command not in NO_SUMMARY_COMMANDS), command
         assert ("--quiet" in options) == (command in PROGRESS_COMMANDS), command
+    # commands without the flags still read them (as False)
+    args = build_parser().parse_args(["serve"])
+    assert (args.json, args.quiet) == (False, False)
+    assert build_parser().parse_args(["info", "m.spga"]).quiet is False
     for command in ("info", "export"):
         text, options = _options(command)
         assert "model file (.spga)" in text, command
