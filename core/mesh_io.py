@@ -419,7 +419,10 @@ def _load(source, file_type, name, budget: int) -> tuple[Mesh, int]:
             with open(path, "rb") as f:
                 data = gunzip_limited(f, budget, name=name) if gz else f.read()
         except OSError as exc:
-            raise MeshFormatError(f"{name}: cannot read file ({exc.strerror})") from exc
+            # the full path tried: a relative one is not always obvious
+            raise MeshFormatError(
+                f"{name}: cannot read file ({exc.strerror}: {os.path.abspath(path)})"
+            ) from exc
     else:
         if file_type is None:
             raise MeshFormatError("file_type is required when reading from a file object")
