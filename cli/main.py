@@ -103,8 +103,10 @@ def _write_shapes(directory: Path, shapes, faces, stem: str, fmt: str):
 
 def _options(args):
     from shellpga.core import NewtonOptions
+    from shellpga.core.geodesic import GEODESIC_MAX_ITER
 
-    return NewtonOptions(tol=args.tol, max_iter=args.max_iter, backend=args.solver)
+    cap = GEODESIC_MAX_ITER if args.max_iter is None else args.max_iter
+    return NewtonOptions(tol=args.tol, max_iter=cap, backend=args.solver)
 
 
 def cmd_geodesic(args) -> dict:
@@ -238,7 +240,10 @@ def _add_newton_params(p):
         help="stop when the Euler-Lagrange residual norm is below this (default 1e-8)",
     )
     p.add_argument(
-        "--max-iter", type=int, default=50, help="Newton iteration cap (default %(default)s)"
+        "--max-iter",
+        type=int,
+        default=None,
+        help="Newton iteration cap (default: 300 for a geodesic, 200 for each solve of a mean)",
     )
     p.add_argument("--solver", default=None, help="sparse Cholesky backend (default: best found)")
 

@@ -98,7 +98,11 @@ def _build_options(args, **extra):
         lam=args.lam,
         eta=args.eta,
         length_scale=None if args.length_scale == "auto" else args.length_scale,
-        newton=NewtonOptions(tol=args.tol, max_iter=args.max_iter, backend=args.solver),
+        newton=NewtonOptions(
+            tol=args.tol,
+            max_iter=BuildOptions().newton.max_iter if args.max_iter is None else args.max_iter,
+            backend=args.solver,
+        ),
         **extra,
     )
 

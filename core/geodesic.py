@@ -20,6 +20,10 @@ from .path_energy import PathObjective, euler_lagrange_residual, path_energy
 from .shooting import shoot_backward, shoot_forward
 from .topology import check_vertices
 
+#: Newton's cap for a geodesic: the trust region descends at every step, and far poses of real
+#: articulated shapes (limbs swung, hinges folded sharply) take 100-200 steps from the starts.
+GEODESIC_MAX_ITER = 300
+
 
 def _check_K(K) -> int:
     if int(K) != K or K < 1:
@@ -109,7 +113,7 @@ def geodesic(
     b: np.ndarray,
     K: int = 4,
     init="rotation",
-    options: NewtonOptions = NewtonOptions(),
+    options: NewtonOptions = NewtonOptions(max_iter=GEODESIC_MAX_ITER),
     callback=None,
 ) -> Geodesic:
     """The discrete K-geodesic from a to b: minimiser of E over s_1..s_{K-1} (eqs. 7, 23).
