@@ -299,3 +299,99 @@ def test_degenerate_start_is_refused_with_a_clear_error(tubes):
     inner[0, f[1]] = inner[0, f[0]]  # collapse one triangle of the start
     with pytest.raises(ConvergenceError, match="non-finite"):
         geodesic(energy, a, b, K=2, init=inner)
+
+
+# --- the trust region and the unit of length ------------------------------------------------------
+
+
+def test_every_accepted_step_decreases_the_energy_and_the_end_is_newton(tubes):
+    """From the vertex-linear blend of a strongly bent, twisted pair (an indefinite start): the
+    path energy falls at every accepted step (or moves at round-off only), and the last steps
+    are exact Newton steps: the gradient falls faster than linearly."""
+    energy, a, b = tubes
+    c = tube_family((2.5, 1.2))[1][0]
+    seen = []
+    g = geodesic(energy, a, c, K=3, init="linear", callback=lambda r: seen.append(r.history[-1]))
+    values = [f for f, _ in seen]
+    assert len(values) == g.report.iterations + 1 > 3
+    for before, after in zip(values, values[1:], strict=False):
+        assert after <= before + 1e-12 * abs(before)
+    grads = [gn for _, gn in seen]
+    assert grads[-1] < 1e-3 * grads[-3]
+
+
+class _Rosenbrock:
+    """(1 - x)^2 + 100 (y - x^2)^2: a curved valley, the Hessian indefinite off it."""
+
+    def value(self, z):
+        x, y = z
+        return (1 - x) ** 2 + 100 * (y - x * x) ** 2
+
+    def gradient(self, z):
+        x, y = z
+        return np.array([-2 * (1 - x) - 400 * x * (y - x * x), 200 * (y - x * x)])
+
+    def hessian(self, z):
+        import scipy.sparse as sp
+
+        x, y = z
+        return sp.csr_matrix(np.array([[2 - 400 * (y - 3 * x * x), -400 * x], [-400 * x, 200.0]]))
+
+
+def test_trust_region_on_an_indefinite_valley():
+    """From (-1.2, 1) and from (0.5, -1) (where the Hessian is indefinite): the minimum (1, 1),
+    every accepted step decreasing f, steps rejected and the shift raised on the way."""
+    from shellpga.core.newton import newton_minimize
+
+    for start in ((-1.2, 1.0), (0.5, -1.0)):
+        seen = []
+        x, report = newton_minimize(
+            _Rosenbrock(),
+            np.array(start),
+            np.zeros(0, dtype=np.int64),
+            NewtonOptions(tol=1e-10, max_iter=100),
+            callback=lambda r, seen=seen: seen.append(r.energy),
+        )
+        assert np.abs(x - 1.0).max() < 1e-8
+        assert all(after < before for before, after in zip(seen, seen[1:], strict=False))
+        assert report.regularisations > 0
+
+
+def test_scaled_meshes_give_the_scaled_geodesic(tubes):
+    """With the unit of length scaled with the meshes (100 and 1/100): the same nodes scaled, the
+    same path energy, the same Newton steps."""
+    from shellpga.core import reference_length
+
+    energy, a, b = tubes
+    runs = []
+    for scale in (1.0, 100.0, 0.01):
+        unit = reference_length(scale * a, energy.topology.faces)
+        W = ShellEnergy(energy.topology, length_scale=unit)
+        runs.append((scale, geodesic(W, scale * a, scale * b, K=3)))
+    _, base = runs[0]
+    for scale, g in runs[1:]:
+        assert g.report.iterations == base.report.iterations
+        assert g.path_energy == pytest.approx(base.path_energy, rel=1e-9)
+        assert np.abs(g.nodes / scale - base.nodes).max() < 1e-8 * np.ptp(a)
+
+
+def test_unit_of_length_is_refused_when_not_positive(tubes):
+    energy, _, _ = tubes
+    for bad in (0.0, -1.0, float("nan"), float("inf")):
+        with pytest.raises(ParameterError, match="length_scale"):
+            ShellEnergy(energy.topology, length_scale=bad)
+
+
+@pytest.mark.slow
+def test_cat_pair_converges_at_defaults():
+    """Sumner cat reference -> pose 5, K = 2, full resolution, default start and cap: it crosses
+    folded hinges (the wrapped bending) and needs the trust region (the smallest-shift Newton
+    stalled)."""
+    from shellpga.core import reference_length
+
+    root = require_data("sumner-cat-poses")
+    shapes, topology = load_mesh_set([root / "reference.obj.gz", root / "0005.obj.gz"])
+    W = ShellEnergy(topology, length_scale=reference_length(shapes[0], topology.faces))
+    g = geodesic(W, shapes[0], shapes[1], K=2)
+    assert g.residual * W.length_scale < 1e-8
+    assert g.path_energy < path_energy(W, initial_path(W, shapes[0], shapes[1], 2, "rotation"))
