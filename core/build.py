@@ -18,13 +18,14 @@ from __future__ import annotations
 import resource
 import time
 from collections.abc import Callable
+from contextlib import contextmanager
 from dataclasses import dataclass, field
 from functools import partial
 
 import numpy as np
 
 from .decimation import Decimation, decimate_groupwise
-from .errors import ParameterError
+from .errors import ConvergenceError, ParameterError, SolverError
 from .executor import Executor, LocalExecutor
 from .frechet_mean import frechet_mean
 from .geodesic import Geodesic
@@ -242,24 +243,28 @@ def _multiresolution_mean(shapes, topology, options, executor, progress) -> Mult
         reported[0] = max(reported[0], fraction)  # never backwards
         report("mean", reported[0])
 
+    last_step = ["the elastic average from the medoid (K = 1)"]
+
     def on_round(stage, spider):
         done[0] += 1
+        last_step[0] = f"the step after '{stage}'"
         report_mean(done[0])
 
     executor = _reporting(executor)
     # within a round: the fraction of its tasks done (up to the next round's start)
     executor.on_task = lambda d, t: report_mean(done[0] + 0.99 * d / max(t, 1))
 
-    spider = frechet_mean(
-        energy,
-        coarse,
-        K=options.K,
-        options=options.newton,
-        alternating_rounds=options.alternating_rounds,
-        coupled=options.coupled,
-        executor=executor,
-        callback=on_round,
-    )
+    with stage_failure("mean", lambda: f"{last_step[0]} of the K = {options.K} Fréchet mean"):
+        spider = frechet_mean(
+            energy,
+            coarse,
+            K=options.K,
+            options=options.newton,
+            alternating_rounds=options.alternating_rounds,
+            coupled=options.coupled,
+            executor=executor,
+            callback=on_round,
+        )
     seconds["mean"] = time.perf_counter() - t0
     prolongation = Prolongation.fit(decimation, shapes)
     return MultiresolutionMean(
@@ -296,16 +301,17 @@ def build_model(
     spec = spectrum(G)
     J = _choose_J(options, spec.eigenvalues, n)
     executor.on_task = None
-    pv = principal_variations(
-        energy,
-        spider,
-        J,
-        options=options.newton,
-        executor=executor,
-        progress=lambda f: report("variations", 0.99 * f),
-        gram=G,
-        modes_by=options.modes_by,
-    )
+    with stage_failure("variations", lambda: f"the {J} principal variations and reflections"):
+        pv = principal_variations(
+            energy,
+            spider,
+            J,
+            options=options.newton,
+            executor=executor,
+            progress=lambda f: report("variations", 0.99 * f),
+            gram=G,
+            modes_by=options.modes_by,
+        )
     seconds["variations"] = time.perf_counter() - t0
 
     # 4. prolongation
@@ -315,17 +321,18 @@ def build_model(
     mean = base.mean
     variations, reflections = prolong(pv.variations), prolong(pv.reflections)
     if options.fine_relaxation and decimation.removed.size:
-        mean, variations, reflections = _relax_fine(
-            shapes,
-            topology,
-            options,
-            decimation,
-            spider.weights,
-            mean,
-            variations,
-            reflections,
-            executor,
-        )
+        with stage_failure("prolongation", lambda: "the fine-level relaxation"):
+            mean, variations, reflections = _relax_fine(
+                shapes,
+                topology,
+                options,
+                decimation,
+                spider.weights,
+                mean,
+                variations,
+                reflections,
+                executor,
+            )
     seconds["prolongation"] = time.perf_counter() - t0
     seconds["total"] = time.perf_counter() - t_start
     report("prolongation", 1.0)
@@ -388,6 +395,18 @@ def _relax_fine(shapes, topology, options, decimation, weights, mean, variations
     )
     J = variations.shape[0]
     return mean, np.stack(relaxed[:J]), np.stack(relaxed[J:])
+
+
+@contextmanager
+def stage_failure(stage: str, what: Callable[[], str]):
+    """Re-raise a solver failure inside a build stage with the stage and what it was solving
+    (the same error class, the Newton report kept): 'build stage mean, <what>: <why>'."""
+    try:
+        yield
+    except ConvergenceError as exc:
+        raise ConvergenceError(f"build stage {stage}, {what()}: {exc}", exc.report) from exc
+    except SolverError as exc:
+        raise type(exc)(f"build stage {stage}, {what()}: {exc}") from exc
 
 
 def _energy_params(options: BuildOptions, first, topology) -> dict:

@@ -129,11 +129,7 @@ def frechet_mean(
         converged = False
         for round_ in range(rounds):
             mean = spider.mean
-            result = relax_arms(energy, spider.arms, mean, loose, executor)
-            if result is None:
-                raise ConvergenceError(
-                    f"Fréchet mean: an arm does not relax towards the mean at K = {level}"
-                )
+            result = relax_arms(energy, spider.arms, mean, loose, executor, required=True)
             spider.arms = result[0]
             mean = mean_update(energy, spider.arms, weights, options)
             spider.arms[:, -1] = mean

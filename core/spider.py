@@ -126,14 +126,25 @@ def relax_arm_task(energy, mean, options, item):
     return relax_arm(energy, arm, mean, options, fallback)
 
 
-def relax_arms(energy, arms, mean, options, executor, fallback=None):
-    """All arms relaxed towards `mean` through the executor: (arms, iterations) or None."""
+def relax_arms(energy, arms, mean, options, executor, fallback=None, *, required=False):
+    """All arms relaxed towards `mean` through the executor: (arms, iterations), or None when an
+    arm does not relax; `required`: raise ConvergenceError naming the arms that failed, what was
+    tried and why, instead of returning None."""
     fallback = [None] * len(arms) if fallback is None else list(fallback)
     results = executor.map(
         partial(relax_arm_task, energy, mean, options),
         list(zip(arms, fallback, strict=True)),
     )
-    if any(nodes is None for nodes, _ in results):
+    failed = [i for i, (nodes, _) in enumerate(results) if nodes is None]
+    if failed and required:
+        i = failed[0]
+        raise ConvergenceError(
+            f"Fréchet mean: arm {i} (from input shape {i}; {len(failed)} of {len(arms)} arms "
+            f"failed) does not relax towards the mean at K = {arms.shape[1] - 1} from its current "
+            f"nodes{', the fallback' if fallback[i] is not None else ''} or the rotation start: "
+            f"{results[i][1]}"
+        )
+    if failed:
         return None
     out = np.stack([nodes for nodes, _ in results])
     out[:, -1] = mean

@@ -443,9 +443,7 @@ def mean_newton(
     pattern = energy.pattern
     if not relaxed:
         t0 = time.perf_counter()
-        result = relax_arms(energy, arms, mean_ref, arm_options, executor)
-        if result is None:
-            raise ConvergenceError("Fréchet mean: an arm does not relax towards the mean")
+        result = relax_arms(energy, arms, mean_ref, arm_options, executor, required=True)
         arms, its = result
         rep.arm_iterations.append(its)
         rep.seconds_relaxation += time.perf_counter() - t0
@@ -546,10 +544,8 @@ def mean_newton(
             rep.fallbacks += 1
             t0 = time.perf_counter()
             mean = mean_update(energy, arms, weights, arm_options)
-            result = relax_arms(energy, arms, mean, arm_options, executor)
+            result = relax_arms(energy, arms, mean, arm_options, executor, required=True)
             rep.seconds_relaxation += time.perf_counter() - t0
-            if result is None:
-                raise ConvergenceError("Fréchet mean: an arm does not relax towards the mean")
             arms = result[0]
             rep.arm_iterations.append(result[1])
             rep.steps.append(0.0)

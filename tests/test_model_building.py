@@ -175,6 +175,32 @@ def test_build_with_vertex_ordered_modes(tubes, tmp_path):
     assert load_model(path).stats["modes_by"] == "vertex"
 
 
+def test_a_failed_build_names_its_stage_and_what_it_solved(tubes):
+    """Newton capped at one step: the mean's first solve fails, and the error says the build
+    stage, the solve (the K = 1 elastic average from the medoid) and why, with the report."""
+    from shellpga.core import ConvergenceError, NewtonOptions
+
+    energy, shapes = tubes
+    options = BuildOptions(K=2, J=2, coarse_vertices=COARSE, newton=NewtonOptions(max_iter=1))
+    with pytest.raises(ConvergenceError) as info:
+        build_model(shapes, energy.topology.faces, options)
+    message = str(info.value)
+    assert message.startswith("build stage mean, the elastic average from the medoid (K = 1)")
+    assert "no convergence in 1 iterations" in message
+    assert info.value.report is not None
+
+
+def test_build_unit_of_length_is_recorded(tubes, model):
+    """The default unit is sqrt of the first shape's area; a given one is kept."""
+    from shellpga.core import reference_length
+
+    energy, shapes = tubes
+    unit = reference_length(shapes[0], energy.topology.faces)
+    assert model.energy_params["length_scale"] == pytest.approx(unit, rel=1e-12)
+    with pytest.raises(ParameterError, match="length_scale"):
+        BuildOptions(length_scale=0.0)
+
+
 def test_build_parameters_are_checked(tubes):
     energy, shapes = tubes
     faces = energy.topology.faces
