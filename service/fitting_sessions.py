@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import logging
 import threading
+import time
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -268,7 +269,10 @@ class FitSessions:
                         raise type(exc)(f"frame {i}: {exc}") from None
             next_index = row.frames
             results = []
+            delay = self.services.settings.test_fit_delay_seconds
             for i, x in enumerate(frames):
+                if delay:  # test only (Settings.test_fit_delay_seconds): a slow solve
+                    time.sleep(delay)
                 try:
                     f = self._fit_one(fitter, x, allow_missing)
                 except ShellPGAError as exc:

@@ -105,6 +105,12 @@ class Settings(BaseSettings):
     max_markers: int = Field(default=10_000, ge=1, description="markers per frame")
     max_frame_bytes: int = Field(default=4 * MiB, ge=64, description="one WebSocket message")
     max_batch_frames: int = Field(default=100_000, ge=1, description="frames in one batch request")
+    max_stream_backlog: int = Field(
+        default=256,
+        ge=1,
+        description="frames of one WebSocket stream received and not yet fitted; a frame past "
+        "it is answered with the error too_many_frames",
+    )
 
     max_build_jobs: int = Field(default=1, ge=1, description="builds running at once")
     resume_jobs: bool = Field(
@@ -124,6 +130,20 @@ class Settings(BaseSettings):
         "(tcp://host:8786), or local:N for a LocalCluster of N worker processes; unset: in-process",
     )
     demo: bool = Field(default=True, description="build a small demo model on first start")
+
+    # Test only (tests/service_tests/test_service_streams.py): leave at their defaults.
+    test_fit_delay_seconds: float = Field(
+        default=0.0,
+        ge=0,
+        description="TEST ONLY: every frame's fit first sleeps this long (a slow solve, for the "
+        "stream tests); 0 in any real deployment",
+    )
+    test_fallback_frames: str = Field(
+        default="",
+        description="TEST ONLY: comma-separated frame indices (of every session) whose fit is "
+        "replaced by the mean and flagged as a projection that fell back to it; empty in any "
+        "real deployment",
+    )
 
     @field_validator("api_keys", mode="before")
     @classmethod

@@ -13,12 +13,12 @@
   on its markers), `DELETE /v1/fits/{id}`.
 
 Every frame is stored as it is computed (`fitting_sessions.py`); fitting runs in worker threads,
-one frame of a session at a time, in order.
+one frame of a session at a time, in order. The WebSocket keeps reading (and answering keepalive
+pings) while frames are fitted, whatever the client's window (`fit_streams.py`).
 """
 
 from __future__ import annotations
 
-import json
 import logging
 import shutil
 import tempfile
@@ -36,7 +36,6 @@ from fastapi import (
     Response,
     UploadFile,
     WebSocket,
-    WebSocketDisconnect,
 )
 from fastapi.responses import JSONResponse
 from shellpga.api.schemas import (
@@ -52,14 +51,14 @@ from shellpga.api.schemas import (
 )
 from shellpga.core import load_marker_frames, save_sequence
 from shellpga.core.errors import MarkerError, MarkerFileError, ShellPGAError
-from shellpga.core.fitting import check_markers
 from shellpga.core.safe_files import write_atomically
 from sqlalchemy import select
 from starlette.concurrency import run_in_threadpool
 
 from ..db import FitSessionRow
 from ..deps import Services, get_services
-from ..errors import InvalidInput, NotFound, ServiceError, core_error_status, problem_responses
+from ..errors import InvalidInput, NotFound, ServiceError, problem_responses
+from ..fit_streams import error_reply, serve_stream
 from ..fitting_sessions import rows_array, session_info, sessions_of
 from ..ids import DIGEST_REGEX, NAME_REGEX, SessionId, check_id, pattern
 from ..jobs import JobContext
@@ -237,54 +236,6 @@ async def post_frames(
     return FramesResult(session_id=session_id, frames=results)
 
 
-def _decode(message: dict, L: int, max_bytes: int) -> np.ndarray:
-    """One WebSocket message as an (L, 3) frame; MarkerError / InvalidInput naming the problem."""
-    data, text = message.get("bytes"), message.get("text")
-    if data is not None:
-        if len(data) > max_bytes:
-            raise InvalidInput(f"message of {len(data)} bytes; the limit is {max_bytes}")
-        if len(data) == L * 3 * 8:
-            x = np.frombuffer(data, dtype="<f8").astype(np.float64)
-        elif len(data) == L * 3 * 4:
-            x = np.frombuffer(data, dtype="<f4").astype(np.float64)
-        else:
-            raise MarkerError(
-                f"binary frame of {len(data)} bytes: {L} markers are {L * 3 * 8} bytes as "
-                f"float64 or {L * 3 * 4} as float32 (little-endian, L x 3)"
-            )
-        return x.reshape(L, 3)
-    if text is None:
-        raise InvalidInput("empty message")
-    if len(text) > max_bytes:
-        raise InvalidInput(f"message of {len(text)} characters; the limit is {max_bytes}")
-    try:
-        obj = json.loads(text)
-    except json.JSONDecodeError as exc:
-        raise InvalidInput(f"invalid JSON: {exc.msg}") from None
-    if not isinstance(obj, dict) or "markers" not in obj:
-        raise InvalidInput('a text frame is a JSON object {"markers": [[x, y, z], ...]}')
-    markers = obj["markers"]
-    if not isinstance(markers, list):
-        raise MarkerError("markers must be a list of [x, y, z] rows")
-    if len(markers) != L:
-        raise MarkerError(f"a frame must hold {L} markers, got {len(markers)}")
-    try:
-        x = rows_array(markers, "markers")
-    except (TypeError, ValueError):
-        raise MarkerError("markers must be numbers, [x, y, z] per marker") from None
-    return x
-
-
-def _error_reply(exc: Exception) -> dict:
-    if isinstance(exc, ShellPGAError):
-        _, code, detail = core_error_status(exc)
-        return {"error": detail, "code": code}
-    if isinstance(exc, ServiceError):
-        return {"error": exc.detail, "code": exc.code}
-    log.exception("fit stream: unexpected failure", exc_info=exc)
-    return {"error": "internal server error (the server log has the details)", "code": "internal"}
-
-
 @router.websocket("/{session_id}/stream")
 async def stream(
     websocket: WebSocket,
@@ -298,33 +249,14 @@ async def stream(
     try:
         L = await run_in_threadpool(sessions.markers, session_id)
     except (ServiceError, ShellPGAError) as exc:
-        reply = _error_reply(exc)
+        reply = error_reply(exc)
         await websocket.send_json(reply)
         await websocket.close(code=4404 if reply["code"] == "not_found" else 4422)
         return
-    max_bytes = services.settings.max_frame_bytes
     metrics = services.metrics
     metrics.fit_sessions_open.inc()
     try:
-        while True:
-            message = await websocket.receive()
-            if message["type"] == "websocket.disconnect":
-                break
-            try:
-                x = _decode(message, L, max_bytes)
-                check_markers(x, L)
-                result = await run_in_threadpool(sessions.fit, session_id, [x], "websocket")
-                await websocket.send_json(result[0])
-            except WebSocketDisconnect:
-                break
-            except Exception as exc:  # a bad frame: say so, keep the stream open
-                reply = _error_reply(exc)
-                await websocket.send_json(reply)
-                if reply["code"] == "not_found":  # the session was deleted
-                    await websocket.close(code=4404)
-                    break
-    except WebSocketDisconnect:
-        pass
+        await serve_stream(websocket, services, session_id, L)
     finally:
         metrics.fit_sessions_open.dec()
 

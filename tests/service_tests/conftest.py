@@ -15,13 +15,14 @@ from .helpers import BUILD, UPLOAD_LIMIT, Server, read_events, tube_files
 
 @pytest.fixture(scope="session")
 def make_server(tmp_path_factory):
-    """make_server(name, **env) -> a started Server on a fresh data directory; all are stopped
-    at the end of the session."""
+    """make_server(name, **env) -> a started Server on a fresh data directory (`args`: more
+    uvicorn options); all are stopped at the end of the session."""
     servers: list[Server] = []
 
-    def make(name: str = "server", data_dir: Path | None = None, **env) -> Server:
+    def make(name: str = "server", data_dir: Path | None = None, args: tuple = (), **env) -> Server:
         base = tmp_path_factory.mktemp(name)
-        server = Server(data_dir or base / "data", {k: str(v) for k, v in env.items()}, name)
+        env = {k: str(v) for k, v in env.items()}
+        server = Server(data_dir or base / "data", env, name, args)
         servers.append(server)
         return server.start()
 

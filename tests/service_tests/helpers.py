@@ -96,7 +96,10 @@ def server_env(data_dir: Path, extra: dict | None = None) -> dict:
 class Server:
     """One uvicorn process serving `create_app()` on `data_dir` (restartable)."""
 
-    def __init__(self, data_dir: Path, env: dict | None = None, name: str = "server"):
+    def __init__(
+        self, data_dir: Path, env: dict | None = None, name: str = "server", args: tuple = ()
+    ):
+        self.args = tuple(str(a) for a in args)  # more uvicorn options (e.g. --ws-ping-interval)
         self.data_dir = Path(data_dir)
         self.data_dir.mkdir(parents=True, exist_ok=True)
         self.extra_env = dict(env or {})
@@ -125,6 +128,7 @@ class Server:
                         "127.0.0.1",
                         "--port",
                         str(port),
+                        *self.args,
                     ],
                     env=env,
                     cwd=str(self.data_dir.parent),

@@ -246,6 +246,8 @@ class AsyncClient:
         frames: Iterable[Any] | AsyncIterable[Any],
         window: int = 1,
         reply_timeout: float | None = 300.0,
+        ping_interval: float | None = 20.0,
+        ping_timeout: float | None = 20.0,
     ) -> AsyncFrameStream:
         """Frames over the session's WebSocket; `async for fit in await c.stream_websocket(...)`."""
         info = await self.get_fit(session)
@@ -257,6 +259,8 @@ class AsyncClient:
             window=window,
             open_timeout=min(self.timeout, 60.0),
             reply_timeout=reply_timeout,
+            ping_interval=ping_interval,
+            ping_timeout=ping_timeout,
         )
         return AsyncFrameStream(info.id, results)
 

@@ -374,9 +374,12 @@ class Client:
         frames: Iterable[Any],
         window: int = 1,
         reply_timeout: float | None = 300.0,
+        ping_interval: float | None = 20.0,
+        ping_timeout: float | None = 20.0,
     ) -> FrameStream:
         """Frames ((L, 3) each) over the session's WebSocket; one `FrameFit` per frame, in
-        order; a bad frame raises its typed exception. `window`: frames in flight."""
+        order; a bad frame raises its typed exception. `window`: frames in flight;
+        `ping_interval`, `ping_timeout`: the connection's keepalive (seconds; None: off)."""
         info = self.get_fit(session)  # typed 401/404 before the handshake; L for the encoding
         url = ws_url(self.base_url, info.id)
         results = stream_frames(
@@ -388,6 +391,8 @@ class Client:
             open_timeout=min(self.timeout, 60.0),
             reply_timeout=reply_timeout,
             authorized=True,
+            ping_interval=ping_interval,
+            ping_timeout=ping_timeout,
         )
         return FrameStream(info.id, results)
 

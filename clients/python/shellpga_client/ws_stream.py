@@ -109,14 +109,24 @@ def stream_frames(
     open_timeout: float = 30.0,
     reply_timeout: float | None = 300.0,
     authorized: bool = True,
+    ping_interval: float | None = 20.0,
+    ping_timeout: float | None = 20.0,
 ) -> Iterator[FrameFit]:
-    """Send `frames` over one WebSocket and yield each reply as a `FrameFit`, in order."""
+    """Send `frames` over one WebSocket and yield each reply as a `FrameFit`, in order.
+    `ping_interval`, `ping_timeout`: the keepalive (websockets' own; None turns it off)."""
     from websockets.sync.client import connect
 
     if window < 1:
         raise ValueError("window must be >= 1")
     try:
-        ws = connect(url, additional_headers=headers, max_size=None, open_timeout=open_timeout)
+        ws = connect(
+            url,
+            additional_headers=headers,
+            max_size=None,
+            open_timeout=open_timeout,
+            ping_interval=ping_interval,
+            ping_timeout=ping_timeout,
+        )
     except (InvalidHandshake, OSError, TimeoutError) as exc:
         raise handshake_error(exc, authorized) from None
     with ws:
@@ -162,6 +172,8 @@ async def astream_frames(
     open_timeout: float = 30.0,
     reply_timeout: float | None = 300.0,
     authorized: bool = True,
+    ping_interval: float | None = 20.0,
+    ping_timeout: float | None = 20.0,
 ) -> AsyncIterator[FrameFit]:
     """`stream_frames` on asyncio: frames from a sync or async iterable."""
     from websockets.asyncio.client import connect
@@ -170,7 +182,12 @@ async def astream_frames(
         raise ValueError("window must be >= 1")
     try:
         ws = await connect(
-            url, additional_headers=headers, max_size=None, open_timeout=open_timeout
+            url,
+            additional_headers=headers,
+            max_size=None,
+            open_timeout=open_timeout,
+            ping_interval=ping_interval,
+            ping_timeout=ping_timeout,
         )
     except (InvalidHandshake, OSError, TimeoutError) as exc:
         raise handshake_error(exc, authorized) from None
