@@ -439,6 +439,19 @@ class FrameResult(_Out):
     )
     seconds: float
     rigid: Rigid
+    fallback: bool = Field(
+        default=False,
+        description="the answer is not the solve's own: the projection fell back to the mean "
+        "(flag mean), the alternation did not converge (not_converged), the frame needed a retry "
+        "(retried, reference_restart); see flags and message",
+    )
+    degenerate: bool = Field(
+        default=False,
+        description="the fit looks wrong: marker_rms far above the session's typical one "
+        "(high_residual), or the mean although the markers are not at it (at_mean)",
+    )
+    flags: list[str] = Field(default_factory=list, description="the codes of fallback, degenerate")
+    message: str = Field(default="", description="the flags in words; empty for a clean frame")
 
 
 class FramesRequest(BaseModel):
@@ -459,6 +472,19 @@ class SequenceFrame(_Out):
     marker_rms: float
     fit_residual: float | None = None
     rigid: Rigid
+    fallback: bool = Field(
+        default=False,
+        description="the answer is not the solve's own: the projection fell back to the mean "
+        "(flag mean), the alternation did not converge (not_converged), the frame needed a retry "
+        "(retried, reference_restart); see flags and message",
+    )
+    degenerate: bool = Field(
+        default=False,
+        description="the fit looks wrong: marker_rms far above the session's typical one "
+        "(high_residual), or the mean although the markers are not at it (at_mean)",
+    )
+    flags: list[str] = Field(default_factory=list, description="the codes of fallback, degenerate")
+    message: str = Field(default="", description="the flags in words; empty for a clean frame")
 
 
 class SequenceOut(_Out):

@@ -346,7 +346,9 @@ def cmd_fit(args) -> dict:
     try:  # Fitter.fit_frames, frame by frame here to count the tracked frames
         for k, frame in enumerate(markers):
             f = fitter.fit_with_retries(frame, not args.no_gaps, on_retry)
-            sequence.append(f.alpha, f.rho, f.rigid, f.marker_rms, f.fit_residual, f.seconds)
+            sequence.append(
+                f.alpha, f.rho, f.rigid, f.marker_rms, f.fit_residual, f.seconds, f.flags, f.message
+            )
             tracked += bool(f.tracked)
             bar(k + 1, recording.frames, float(f.marker_rms))
     except ShellPGAError as exc:  # name the frame: the core's message speaks of "the frame"

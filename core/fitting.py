@@ -28,12 +28,24 @@ edge of C^J, it is continued at the scale that puts beta at 0.8.
 Such an exact fit starts from the rejected linear step; if it fails from there, the frame is fitted
 again from the reference's fit. `fit_with_retries` (used by `fit_frames` and the service) retries
 a failed frame cold, then with a looser Newton tolerance.
+
+Every frame says whether it can be trusted, as a projection does (`Projection.stats`'
+`fell_back_to_mean` and `message`): `FrameFit.flags` holds a code per reason and `message` the
+reasons in words. Fallbacks (`sequence.FALLBACK_FLAGS`): the projection returned the mean
+("mean"), the alternation stopped at max_rounds before converging ("not_converged"), the frame
+was fitted again after a failed solve ("retried"), the exact fit from a tracked step failed and
+restarted from the reference ("reference_restart"). Degenerate fits (`DEGENERATE_FLAGS`): a marker
+RMS more than `DEGENERATE_RATIO` times the median of the fitter's last unflagged frames
+("high_residual"), or the mean (alpha = 0, rho = 1) although the markers are not at it
+("at_mean"); both only above `DEGENERATE_FLOOR` times the mean's bounding-box diagonal, so the
+round-off of exact markers is never flagged.
 """
 
 from __future__ import annotations
 
 import dataclasses
 import time
+from collections import deque
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -47,11 +59,18 @@ from .newton import NewtonOptions
 from .polyhedron import alpha_from_coordinates
 from .projection import Projection, ProjectionOptions, apply_rigid, project, reconstruct
 from .rigid import rigid_alignment
-from .sequence import FittedSequence
+from .sequence import DEGENERATE_FLAGS, FALLBACK_FLAGS, FittedSequence
 from .tracking import FrameLinearisation
 
 #: A tracking fit's reference frame keeps |beta|_1 at most this (room for steps outwards).
 TRACKING_HEADROOM = 0.9
+#: A frame whose marker RMS exceeds this times the typical one (the median of the last
+#: `TYPICAL_FRAMES` unflagged frames, once there are `TYPICAL_MIN_FRAMES`) is flagged degenerate.
+DEGENERATE_RATIO = 5.0
+TYPICAL_FRAMES, TYPICAL_MIN_FRAMES = 32, 3
+#: ... and only where that RMS exceeds this times the mean's bounding-box diagonal (also the
+#: distance from the markers above which a fit at the mean is "at_mean").
+DEGENERATE_FLOOR = 1e-3
 
 
 @dataclass(frozen=True)
@@ -119,6 +138,30 @@ class FrameFit:
     mesh: np.ndarray = field(repr=False)
     projection: Projection | None = field(repr=False)
     tracked: bool = False
+    flags: tuple[str, ...] = ()
+    message: str = ""
+
+    @property
+    def fallback(self) -> bool:
+        """Whether the answer is not the solve's own (a code of `FALLBACK_FLAGS`)."""
+        return any(f in FALLBACK_FLAGS for f in self.flags)
+
+    @property
+    def degenerate(self) -> bool:
+        """Whether the fit looks wrong (a code of `DEGENERATE_FLAGS`)."""
+        return any(f in DEGENERATE_FLAGS for f in self.flags)
+
+    def noted(self, notes) -> FrameFit:
+        """This frame with more (code, words) notes added to `flags` and `message`."""
+        notes = [(c, w) for c, w in notes if c not in self.flags]
+        if not notes:
+            return self
+        words = [self.message] if self.message else []
+        return dataclasses.replace(
+            self,
+            flags=self.flags + tuple(c for c, _ in notes),
+            message="; ".join(words + [w for _, w in notes]),
+        )
 
     def as_dict(self) -> dict:
         return {
@@ -130,6 +173,10 @@ class FrameFit:
             "rounds": self.rounds,
             "seconds": self.seconds,
             "tracked": self.tracked,
+            "fallback": self.fallback,
+            "degenerate": self.degenerate,
+            "flags": list(self.flags),
+            "message": self.message,
         }
 
 
@@ -187,6 +234,8 @@ class Fitter:
         self._coarse = options.level == "coarse" and space.is_multiresolution
         self._size = float(np.linalg.norm(np.ptp(self.mean, axis=0)))
         self._check_placement()
+        # marker RMS of the last unflagged frames: what is typical (kept across `reset`)
+        self._typical: deque = deque(maxlen=TYPICAL_FRAMES)
         self.reset()
 
     def _check_placement(self):
@@ -203,6 +252,35 @@ class Fitter:
     def is_warm(self) -> bool:
         """Whether the next frame starts from the last one."""
         return self._last is not None
+
+    def assess(self, frame: FrameFit) -> FrameFit:
+        """`frame` with its degenerate-fit flags ("high_residual", "at_mean"; the module
+        docstring) added; an unflagged frame joins what is typical."""
+        rms, floor = float(frame.marker_rms), DEGENERATE_FLOOR * self._size
+        typical = None
+        if len(self._typical) >= TYPICAL_MIN_FRAMES:
+            typical = float(np.median(np.asarray(self._typical)))
+        notes = []
+        if not np.any(np.asarray(frame.alpha)) and frame.rho == 1.0:
+            if rms > max(floor, 2.0 * (typical or 0.0)):
+                notes.append(
+                    (
+                        "at_mean",
+                        f"the fit is the mean (alpha = 0, rho = 1) although the markers are "
+                        f"{rms:.3g} (RMS) from it",
+                    )
+                )
+        if typical is not None and rms > DEGENERATE_RATIO * typical and rms > floor:
+            notes.append(
+                (
+                    "high_residual",
+                    f"marker_rms {rms:.3g} is {rms / typical:.1f}x the typical {typical:.3g} "
+                    f"(the median of the last {len(self._typical)} unflagged frames)",
+                )
+            )
+        if not notes and not frame.flags:
+            self._typical.append(rms)
+        return frame.noted(notes)
 
     def continue_from(self, other: Fitter) -> None:
         """Start the next frame from `other`'s last frame (same model and layout)."""
@@ -230,11 +308,11 @@ class Fitter:
         def offsets(s):  # the markers present in this frame
             return all_offsets(s)[present]
 
-        from_tracked = False
+        from_tracked, notes = False, []
         if opt.tracking and self._linear is not None:
             frame = self._tracked(x, present, B, B_fine, offsets, start)
             if frame is not None:
-                return frame
+                return self.assess(frame)
             from_tracked = True
 
         def relax(p, s):
@@ -258,6 +336,12 @@ class Fitter:
             # projection that stalled): from the reference frame's fit instead
             s, proj = self._reference
             s, proj, rounds = self._alternate(s, proj, True, relax)
+            notes.append(
+                (
+                    "reference_restart",
+                    "the exact fit from the tracked step failed; fitted from the reference frame",
+                )
+            )
         if opt.tracking and float(np.abs(proj.beta).sum()) > TRACKING_HEADROOM:
             # A reference on the edge of C^J: a tracked step outwards would leave it. The same
             # fit at the scale that puts it at |beta|_1 = 0.8 (where the projection's own scale
@@ -282,7 +366,18 @@ class Fitter:
         fit_rms = float(np.sqrt(np.mean(np.sum(objective.misfit(s) ** 2, axis=1))))
         mesh = apply_rigid(proj.rigid, self._fine(proj.mesh))
         marker_rms = float(np.sqrt(np.mean(np.sum((B_fine @ mesh - x) ** 2, axis=1))))
-        return FrameFit(
+        if proj.stats.get("fell_back_to_mean"):
+            why = proj.stats.get("message") or "returned the mean (alpha = 0, rho = 1)"
+            notes.append(("mean", f"the projection fell back to the mean: {why}"))
+        if not self._converged:
+            notes.append(
+                (
+                    "not_converged",
+                    f"the alternation stopped after max_rounds = {opt.max_rounds} rounds before "
+                    f"it converged (tol {opt.tol:g})",
+                )
+            )
+        frame = FrameFit(
             alpha=proj.alpha,
             rho=proj.rho,
             rigid=proj.rigid,
@@ -295,6 +390,7 @@ class Fitter:
             mesh=mesh,
             projection=proj,
         )
+        return self.assess(frame.noted(notes))
 
     def fit_with_retries(self, markers, allow_missing: bool = False, on_retry=None) -> FrameFit:
         """`fit`, and a frame whose solve fails tried again: cold (when it started warm), then
@@ -312,7 +408,9 @@ class Fitter:
             if on_retry is not None:
                 on_retry(f"fit from the warm start failed ({first}); retrying the frame cold")
             try:
-                return self.fit(markers, allow_missing)
+                result = self.fit(markers, allow_missing)
+                why = f"the fit from the warm start failed ({first}); fitted cold"
+                return result.noted([("retried", why)])
             except SolverError as exc:
                 first = exc
                 self.reset()
@@ -323,12 +421,14 @@ class Fitter:
         if on_retry is not None:
             on_retry(f"fit failed cold ({first}); retrying with Newton tol {loose.newton.tol:g}")
         retry = Fitter(self.space, self.layout, loose)
+        retry._typical = self._typical
         try:
             result = retry.fit(markers, allow_missing)
         except SolverError:
             raise first from None
         self.continue_from(retry)  # the next frame starts warm from this one
-        return result
+        why = f"the fit failed cold ({first}); fitted with Newton tol {loose.newton.tol:g}"
+        return result.noted([("retried", why)])
 
     def _alternate(self, s, proj, current: bool, relax):
         """The alternation from s (proj: P[s] when `current`, else a warm start for projecting
@@ -336,6 +436,7 @@ class Fitter:
         opt = self.options
         mixer, s_plain = Anderson(opt.acceleration), s
         projected = proj if current else None
+        self._converged = False
         for rounds in range(1, opt.max_rounds + 1):  # noqa: B007 (rounds is reported)
             try:
                 if projected is None:
@@ -351,6 +452,7 @@ class Fitter:
             s_plain, _ = relax(proj.aligned_mesh, s)
             moved = float(np.sqrt(np.mean(np.sum((s_plain - s) ** 2, axis=1)))) / self._size
             if moved <= opt.tol:
+                self._converged = True
                 break
             s = mixer.step(s, s_plain)
         return s, proj, rounds
@@ -432,7 +534,9 @@ class Fitter:
         seq = self.new_sequence() if sequence is None else sequence
         for k, markers in enumerate(frames):
             f = self.fit_with_retries(markers, allow_missing, on_retry)
-            seq.append(f.alpha, f.rho, f.rigid, f.marker_rms, f.fit_residual, f.seconds)
+            seq.append(
+                f.alpha, f.rho, f.rigid, f.marker_rms, f.fit_residual, f.seconds, f.flags, f.message
+            )
             if progress is not None:
                 progress(k + 1, frames.shape[0])
         return seq

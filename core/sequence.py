@@ -15,6 +15,12 @@ File format (`save_sequence`, version 1): an `.npz` (a zip of `.npy` entries, st
   <field>.npy       float64, one per per-frame array: alpha, rho, rigid, marker_rms, fit_residual,
                     seconds
 
+Each frame also says whether its answer fell back or looks degenerate (`flags`, codes of
+`FALLBACK_FLAGS` and `DEGENERATE_FLAGS`, and `message`, the same in words; nothing for a clean
+frame), kept in the metadata as `frame_flags` (a list of lists of codes) and `frame_messages` (a
+list of strings), one entry per frame. Files written before these keys existed read as frames
+without flags, and readers that do not know them ignore them, so the format stays version 1.
+
 Nothing is pickled; `load_sequence` checks format, version, shapes, checksums and finiteness.
 """
 
@@ -37,6 +43,8 @@ from .markers import MarkerLayout
 from .safe_files import read_npy, write_atomically
 
 __all__ = [
+    "DEGENERATE_FLAGS",
+    "FALLBACK_FLAGS",
     "SEQUENCE_FORMAT_NAME",
     "SEQUENCE_FORMAT_VERSION",
     "FittedSequence",
@@ -49,6 +57,19 @@ __all__ = [
 SEQUENCE_FORMAT_NAME = "shellpga-sequence"
 #: Version of the layout `save_sequence` writes; `load_sequence` reads only this one.
 SEQUENCE_FORMAT_VERSION = 1
+
+#: Codes of a frame's `flags` that make its answer a fallback: not what the solve set out to find.
+FALLBACK_FLAGS = {
+    "mean": "the projection fell back to the mean (alpha = 0, rho = 1)",
+    "not_converged": "the alternation stopped at max_rounds before it converged",
+    "retried": "the solve failed and the frame was fitted again (cold, or with a looser tolerance)",
+    "reference_restart": "the exact fit from the tracked step failed; fitted from the reference",
+}
+#: Codes of a frame's `flags` that say its fit looks wrong.
+DEGENERATE_FLAGS = {
+    "high_residual": "marker_rms far above the sequence's typical one",
+    "at_mean": "the fit is the mean (alpha = 0, rho = 1) although the markers are not at it",
+}
 
 RESOLUTIONS = ("coarse", "full")
 #: The per-frame arrays, with the shape of one frame's entry (None: the 2J model coordinates).
@@ -158,6 +179,18 @@ class FrameRecord:
     marker_rms: float
     fit_residual: float
     seconds: float
+    flags: tuple[str, ...] = ()
+    message: str = ""
+
+    @property
+    def fallback(self) -> bool:
+        """Whether the frame's answer fell back (a code of `FALLBACK_FLAGS`)."""
+        return any(f in FALLBACK_FLAGS for f in self.flags)
+
+    @property
+    def degenerate(self) -> bool:
+        """Whether the frame's fit looks wrong (a code of `DEGENERATE_FLAGS`)."""
+        return any(f in DEGENERATE_FLAGS for f in self.flags)
 
     def to_json(self) -> dict:
         return {
@@ -168,7 +201,30 @@ class FrameRecord:
             "marker_rms": self.marker_rms,
             "fit_residual": self.fit_residual,
             "seconds": self.seconds,
+            "fallback": self.fallback,
+            "degenerate": self.degenerate,
+            "flags": list(self.flags),
+            "message": self.message,
         }
+
+
+def _notes(flags, messages, frames: int) -> tuple[list[tuple[str, ...]], list[str]]:
+    """Per-frame flags and messages, checked (None: none for every frame)."""
+    flags = [()] * frames if flags is None else flags
+    messages = [""] * frames if messages is None else messages
+    if not isinstance(flags, list | tuple) or len(flags) != frames:
+        raise SequenceError(f"flags must be a list of {frames} lists of codes (one per frame)")
+    if not isinstance(messages, list | tuple) or len(messages) != frames:
+        raise SequenceError(f"messages must be a list of {frames} strings (one per frame)")
+    out = []
+    for k, f in enumerate(flags):
+        if not isinstance(f, list | tuple) or not all(isinstance(c, str) for c in f):
+            raise SequenceError(f"frame {k}: flags must be a list of strings, got {f!r}")
+        out.append(tuple(f))
+    for k, m in enumerate(messages):
+        if not isinstance(m, str):
+            raise SequenceError(f"frame {k}: message must be a string, got {m!r}")
+    return out, list(messages)
 
 
 @dataclass(eq=False)
@@ -183,6 +239,8 @@ class FittedSequence:
     alpha         (F, 2J) model coordinates; (0, 0) while empty and J is not yet known
     rho (F,), rigid (F, 4, 4), marker_rms (F,), fit_residual (F,), seconds (F,)
     options       the fit's options, a JSON object (stored as it comes back from JSON)
+    flags         per frame, a tuple of codes (`FALLBACK_FLAGS`, `DEGENERATE_FLAGS`; () when
+                  clean); messages: per frame, the same in words ("" when clean)
 
     Grow it with `append` (amortised O(1) per frame); the arrays are float64 and always finite.
     """
@@ -199,6 +257,8 @@ class FittedSequence:
     fit_residual: np.ndarray | None = None
     seconds: np.ndarray | None = None
     options: dict = field(default_factory=dict)
+    flags: list | None = None
+    messages: list | None = None
     # Capacity buffers behind the arrays (see `append`), and the views last handed out from them.
     _store: dict = field(default_factory=dict, init=False, repr=False)
     _issued: dict = field(default_factory=dict, init=False, repr=False)
@@ -243,6 +303,7 @@ class FittedSequence:
                 value = np.zeros((frames, *_PER_FRAME[name]))
             setattr(self, name, _per_frame(name, value, frames, width))
         _check_rigid(self.rigid)
+        self.flags, self.messages = _notes(self.flags, self.messages, frames)
 
     # --- size -----------------------------------------------------------------------------------
 
@@ -262,12 +323,15 @@ class FittedSequence:
 
     # --- growing --------------------------------------------------------------------------------
 
-    def append(self, alpha, rho, rigid, marker_rms, fit_residual, seconds) -> int:
+    def append(
+        self, alpha, rho, rigid, marker_rms, fit_residual, seconds, flags=(), message: str = ""
+    ) -> int:
         """Add one fitted frame; return its index.
 
         alpha (2J,) must match the earlier frames' J; rigid (4, 4) must be a rigid motion; all
-        values finite, marker_rms and seconds >= 0. Raises `SequenceError` otherwise, leaving the
-        sequence as it was.
+        values finite, marker_rms and seconds >= 0; `flags` (codes) and `message` say whether it
+        fell back or is degenerate (`FALLBACK_FLAGS`, `DEGENERATE_FLAGS`). Raises `SequenceError`
+        otherwise, leaving the sequence as it was.
         """
         F = self.frames
         lengths = {name: np.shape(getattr(self, name))[:1] for name in _PER_FRAME}
@@ -286,6 +350,7 @@ class FittedSequence:
         values |= {"fit_residual": fit_residual, "seconds": seconds}
         rows = {name: _row(name, value, width, F) for name, value in values.items()}
         _check_rigid(rows["rigid"][None], F)
+        (note,), (text,) = _notes([flags], [message], 1)
         for name, row in rows.items():
             current = getattr(self, name)
             buf = self._store.get(name)
@@ -302,6 +367,8 @@ class FittedSequence:
             view = buf[: F + 1]
             setattr(self, name, view)
             self._issued[name] = view
+        self.flags.append(note)
+        self.messages.append(text)
         return F
 
     # --- reading --------------------------------------------------------------------------------
@@ -321,6 +388,8 @@ class FittedSequence:
             marker_rms=float(self.marker_rms[k]),
             fit_residual=float(self.fit_residual[k]),
             seconds=float(self.seconds[k]),
+            flags=tuple(self.flags[k]),
+            message=self.messages[k],
         )
 
     def _header(self) -> dict:
@@ -379,6 +448,8 @@ def save_sequence(seq: FittedSequence, path: str | os.PathLike) -> None:
         **seq._header(),
         "frames": seq.frames,
         "width": int(seq.alpha.shape[1]),
+        "frame_flags": [list(f) for f in seq.flags],
+        "frame_messages": list(seq.messages),
         "arrays": {
             entry: {"shape": list(a.shape), "dtype": a.dtype.str, "sha256": _array_sha256(a)}
             for entry, a in arrays.items()
@@ -515,6 +586,8 @@ def load_sequence(path: str | os.PathLike) -> FittedSequence:
             gamma=meta["gamma"],
             resolution=meta["resolution"],
             options=meta["options"],
+            flags=meta.get("frame_flags"),
+            messages=meta.get("frame_messages"),
             **arrays,
         )
     except (MarkerError, SequenceError) as exc:

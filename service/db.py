@@ -16,7 +16,8 @@ Tables:
   fit_sessions  id, model_id, layout (JSON), gamma, level, options (JSON), state, frames (count),
                 created, updated   -- for the fits router
   fit_frames    (session_id, frame_index), alpha (JSON), rho, rigid (JSON 4x4), marker_rms,
-                fit_rms, fit_residual, rounds, seconds, created   -- one row per fitted frame
+                fit_rms, fit_residual, rounds, seconds, flags (JSON codes), message, created
+                -- one row per fitted frame
   meta          key, value: schema_version
 """
 
@@ -163,7 +164,14 @@ class FitFrameRow(Base):
     fit_residual: Mapped[float | None] = mapped_column(Float, nullable=True)
     rounds: Mapped[int | None] = mapped_column(Integer, nullable=True)
     seconds: Mapped[float] = mapped_column(Float)
+    # fallback / degenerate codes (core.sequence.FALLBACK_FLAGS, DEGENERATE_FLAGS) and their words
+    flags: Mapped[list[Any] | None] = mapped_column(JSON, nullable=True)
+    message: Mapped[str | None] = mapped_column(Text, nullable=True)
     created: Mapped[_dt.datetime] = mapped_column(default=utcnow)
+
+
+#: Columns added to existing tables since schema version 1 (`Database.create_all` adds them).
+ADDED_COLUMNS = {"fit_frames": {"flags": "JSON", "message": "TEXT"}}
 
 
 class MetaRow(Base):
@@ -199,6 +207,7 @@ class Database:
 
     def create_all(self) -> None:
         Base.metadata.create_all(self.engine)
+        self._add_columns()
         with self.session() as s:
             row = s.get(MetaRow, "schema_version")
             if row is None:
@@ -209,6 +218,18 @@ class Database:
                     f"the database {self.url} has schema version {row.value}; this release "
                     f"knows version {SCHEMA_VERSION} (upgrade shellpga)"
                 )
+
+    def _add_columns(self) -> None:
+        """A database made by an earlier release gets the columns added since (nullable)."""
+        from sqlalchemy import inspect
+
+        names = inspect(self.engine)
+        with self.engine.begin() as c:
+            for table, columns in ADDED_COLUMNS.items():
+                have = {col["name"] for col in names.get_columns(table)}
+                for column, kind in columns.items():
+                    if column not in have:
+                        c.execute(text(f"ALTER TABLE {table} ADD COLUMN {column} {kind}"))
 
     @contextmanager
     def session(self) -> Iterator[Session]:

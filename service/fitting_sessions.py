@@ -15,6 +15,7 @@ starts cold and the frame indices continue after the stored ones.
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 import threading
 import time
@@ -23,8 +24,9 @@ from dataclasses import dataclass, field
 import numpy as np
 from shellpga.core import FitOptions, Fitter, MarkerLayout
 from shellpga.core.errors import ShellPGAError
-from shellpga.core.fitting import check_markers
-from shellpga.core.sequence import FittedSequence
+from shellpga.core.fitting import FrameFit, check_markers
+from shellpga.core.rigid import rigid_alignment
+from shellpga.core.sequence import DEGENERATE_FLAGS, FALLBACK_FLAGS, FittedSequence
 from sqlalchemy import delete, select
 
 from .db import FitFrameRow, FitSessionRow, utcnow
@@ -38,6 +40,7 @@ log = logging.getLogger("shellpga.service.fits")
 
 def frame_result(row: FitFrameRow) -> dict:
     """The `api.schemas.FrameResult` fields of a stored frame."""
+    flags = list(row.flags or [])
     return {
         "frame": row.frame_index,
         "alpha": list(row.alpha),
@@ -49,7 +52,36 @@ def frame_result(row: FitFrameRow) -> dict:
         "tracked": row.rounds == 0,  # only a tracked frame runs no alternation round
         "seconds": row.seconds,
         "rigid": row.rigid,
+        "fallback": any(f in FALLBACK_FLAGS for f in flags),
+        "degenerate": any(f in DEGENERATE_FLAGS for f in flags),
+        "flags": flags,
+        "message": row.message or "",
     }
+
+
+def forced_mean(fitter: Fitter, x: np.ndarray, f: FrameFit) -> FrameFit:
+    """TEST ONLY (`Settings.test_fallback_frames`): frame `f` as if its projection had fallen
+    back to the mean: alpha 0, rho 1, the mean placed rigidly onto the markers, flagged "mean"
+    (and assessed by the fitter, as any frame)."""
+    present = np.all(np.isfinite(x), axis=1)
+    points = (fitter.B_fine @ fitter.space.model.mean)[present]
+    R, b = rigid_alignment(points, x[present])
+    rigid = np.eye(4)
+    rigid[:3, :3], rigid[:3, 3] = R, b
+    rms = float(np.sqrt(np.mean(np.sum((points @ R.T + b - x[present]) ** 2, axis=1))))
+    mean = dataclasses.replace(
+        f,
+        alpha=np.zeros_like(np.asarray(f.alpha, dtype=float)),
+        rho=1.0,
+        rigid=rigid,
+        marker_rms=rms,
+        fit_rms=rms,
+        tracked=False,
+        flags=(),
+        message="",
+    )
+    why = "the projection fell back to the mean (forced by the test-only test_fallback_frames)"
+    return fitter.assess(mean.noted([("mean", why)]))
 
 
 def session_info(row: FitSessionRow) -> dict:
@@ -207,7 +239,16 @@ class FitSessions:
             },
         )
         for f in self.frames(session_id):
-            seq.append(f.alpha, f.rho, f.rigid, f.marker_rms, f.fit_residual or 0.0, f.seconds)
+            seq.append(
+                f.alpha,
+                f.rho,
+                f.rigid,
+                f.marker_rms,
+                f.fit_residual or 0.0,
+                f.seconds,
+                tuple(f.flags or ()),
+                f.message or "",
+            )
         return row, seq
 
     # --- fitting --------------------------------------------------------------------------------
@@ -269,7 +310,9 @@ class FitSessions:
                         raise type(exc)(f"frame {i}: {exc}") from None
             next_index = row.frames
             results = []
-            delay = self.services.settings.test_fit_delay_seconds
+            settings = self.services.settings
+            delay = settings.test_fit_delay_seconds  # both test only
+            forced = {int(k) for k in settings.test_fallback_frames.split(",") if k.strip()}
             for i, x in enumerate(frames):
                 if delay:  # test only (Settings.test_fit_delay_seconds): a slow solve
                     time.sleep(delay)
@@ -286,6 +329,10 @@ class FitSessions:
                     fitter.reset()
                     raise
                 k = next_index + i
+                if k in forced:
+                    f = forced_mean(fitter, x, f)
+                if f.flags:
+                    log.warning("fit session %s: frame %d: %s", session_id, k, f.message)
                 frame_row = FitFrameRow(
                     session_id=session_id,
                     frame_index=k,
@@ -297,6 +344,8 @@ class FitSessions:
                     fit_residual=float(f.fit_residual),
                     rounds=int(f.rounds),
                     seconds=float(f.seconds),
+                    flags=list(f.flags),
+                    message=f.message,
                 )
                 with self.services.db.session() as s:
                     s.add(frame_row)

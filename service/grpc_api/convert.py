@@ -86,6 +86,10 @@ def frame_reply(result: dict, vertices: np.ndarray | None = None) -> pb.FitReply
         seconds=float(result["seconds"]),
         rigid=_flat(result["rigid"]),
         fit_rms=float(result.get("fit_rms") or 0.0),
+        fallback=bool(result.get("fallback", False)),
+        degenerate=bool(result.get("degenerate", False)),
+        flags=list(result.get("flags") or ()),
+        message=str(result.get("message") or ""),
     )
     if vertices is not None:
         fit.vertices.extend(_flat(vertices))

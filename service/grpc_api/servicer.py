@@ -11,7 +11,11 @@ after the previous frame's reply was handed to gRPC, and gRPC requests one messa
 from the transport, so a fast sender is held by HTTP/2 flow control, never by a growing queue.
 A frame that cannot be fitted ends the stream with its status (the frames before it stay
 stored; resume the session to go on). A client that goes away leaves every frame fitted so far
-stored (each is committed as it is computed).
+stored (each is committed as it is computed); frames it sent that were not yet fitted are not
+fitted (the handler checks the call is active before each), and the end is logged. HTTP/2
+keepalive pings are answered by gRPC's own threads, so a long solve in the handler thread does
+not starve them (a handler never runs on an event loop). Each reply carries the frame's
+`fallback`, `degenerate`, `flags` and `message` (see FrameFit in the proto).
 """
 
 from __future__ import annotations
@@ -19,6 +23,7 @@ from __future__ import annotations
 import logging
 from collections.abc import Iterator
 
+import grpc
 from shellpga.api.grpc_stubs import shellpga_pb2 as pb
 from shellpga.api.grpc_stubs import shellpga_pb2_grpc as pb_grpc
 from shellpga.api.schemas import Scope
@@ -107,9 +112,29 @@ class ShellPGAServicer(pb_grpc.ShellPGAServicer):
         sessions = sessions_of(self.services)
         metrics = self.services.metrics
         metrics.fit_sessions_open.inc()
+        answered = 0
+
+        def ended():  # gRPC's callback when the call ends, for whatever reason
+            if context.code() not in (None, grpc.StatusCode.OK) or not context.is_active():
+                log.info(
+                    "gRPC FitStream %s ended (%s) after %d frame(s) answered",
+                    session_id,
+                    context.code() or "the client cancelled or went away",
+                    answered,
+                )
+
+        context.add_callback(ended)
         try:
             yield pb.FitReply(session_id=session_id)
             for request in request_iterator:  # one at a time: the back-pressure
+                if not context.is_active():  # the client went away: no fit for nobody
+                    log.info(
+                        "gRPC FitStream %s: the client went away; the frames it sent after %d "
+                        "answered are not fitted",
+                        session_id,
+                        answered,
+                    )
+                    return
                 if request.WhichOneof("request") != "frame":
                     raise InvalidInput(
                         "after the first request every FitStream request is one `frame`"
@@ -126,5 +151,6 @@ class ShellPGAServicer(pb_grpc.ShellPGAServicer):
                         entry, result["alpha"], result["rho"], result["rigid"], "full"
                     )
                 yield convert.frame_reply(result, vertices)
+                answered += 1
         finally:
             metrics.fit_sessions_open.dec()

@@ -368,14 +368,7 @@ def get_sequence(
             headers={"Content-Disposition": f'attachment; filename="fit-{session_id}.npz"'},
         )
     frames = [
-        {
-            "frame": k,
-            "alpha": seq.alpha[k].tolist(),
-            "rho": float(seq.rho[k]),
-            "marker_rms": float(seq.marker_rms[k]),
-            "fit_residual": float(seq.fit_residual[k]),
-            "rigid": seq.rigid[k].tolist(),
-        }
+        {key: v for key, v in seq.frame(k).to_json().items() if key != "seconds"}
         for k in range(seq.frames)
     ]
     info = session_info(row)

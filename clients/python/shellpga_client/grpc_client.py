@@ -54,6 +54,10 @@ def frame_fit(m: pb.FrameFit) -> FrameFit:
         rigid=np.asarray(m.rigid, dtype=np.float64).reshape(4, 4),
         fit_rms=float(m.fit_rms),
         vertices=vertices,
+        fallback=bool(m.fallback),
+        degenerate=bool(m.degenerate),
+        flags=tuple(m.flags),
+        message=m.message,
     )
 
 

@@ -17,6 +17,12 @@ from .meshes import Mesh
 TERMINAL_JOB_STATES = frozenset({"succeeded", "failed", "cancelled"})
 
 
+#: The codes of a frame's `flags` that make it a fallback, and those that make it degenerate
+#: (the server's `shellpga.core.sequence.FALLBACK_FLAGS` and `DEGENERATE_FLAGS`).
+FALLBACK_FLAGS = frozenset({"mean", "not_converged", "retried", "reference_restart"})
+DEGENERATE_FLAGS = frozenset({"high_residual", "at_mean"})
+
+
 def _f64(x, shape: tuple[int, ...] | None = None) -> np.ndarray:
     a = np.asarray(x if x is not None else [], dtype=np.float64)
     return a.reshape(shape) if shape is not None else a
@@ -247,7 +253,13 @@ class FitSession:
 @dataclass(frozen=True)
 class FrameFit:
     """One fitted frame: its index in the session, (alpha, rho), the marker RMS, `rigid` (4, 4)
-    placing the reconstruction onto the markers; `vertices` (M, 3) when asked for (gRPC)."""
+    placing the reconstruction onto the markers; `vertices` (M, 3) when asked for (gRPC).
+
+    `fallback`: the answer is not the solve's own (its projection fell back to the mean, the
+    alternation stopped before converging, or the frame needed a retry); `degenerate`: the fit
+    looks wrong (a marker RMS far above the session's typical one, or the mean although the
+    markers are not at it). `flags` names each reason by its code, `message` says it in words;
+    check them before trusting a frame."""
 
     frame: int
     alpha: np.ndarray
@@ -260,6 +272,10 @@ class FrameFit:
     fit_rms: float | None = None
     vertices: np.ndarray | None = None
     tracked: bool = False
+    fallback: bool = False
+    degenerate: bool = False
+    flags: tuple[str, ...] = ()
+    message: str = ""
 
     @classmethod
     def from_json(cls, b: dict) -> FrameFit:
@@ -275,13 +291,19 @@ class FrameFit:
             _f64(b["rigid"], (4, 4)),
             _opt_float(b.get("fit_rms")),
             tracked=bool(b.get("tracked", False)),
+            fallback=bool(b.get("fallback", False)),
+            degenerate=bool(b.get("degenerate", False)),
+            flags=tuple(b.get("flags") or ()),
+            message=str(b.get("message") or ""),
         )
 
 
 @dataclass(frozen=True)
 class Sequence:
     """A session's compressed sequence: per frame alpha (F, 2J), rho (F,), marker_rms (F,),
-    fit_residual (F,), rigid (F, 4, 4)."""
+    fit_residual (F,), rigid (F, 4, 4); `flags` (a tuple of codes per frame) and `messages`
+    say which frames fell back or are degenerate (`fallback`, `degenerate`: (F,) booleans), as
+    `FrameFit` does."""
 
     session_id: str | None
     model_id: str
@@ -293,10 +315,25 @@ class Sequence:
     fit_residual: np.ndarray
     rigid: np.ndarray
     meta: dict = field(repr=False, compare=False, default_factory=dict)
+    flags: tuple[tuple[str, ...], ...] = ()
+    messages: tuple[str, ...] = ()
 
     @property
     def frames(self) -> int:
         return int(self.rho.shape[0])
+
+    def _flags(self, k: int) -> tuple[str, ...]:
+        return self.flags[k] if k < len(self.flags) else ()
+
+    @property
+    def fallback(self) -> np.ndarray:
+        """(F,) whether each frame's answer fell back (see `FrameFit.fallback`)."""
+        return np.array([bool(set(self._flags(k)) & FALLBACK_FLAGS) for k in range(self.frames)])
+
+    @property
+    def degenerate(self) -> np.ndarray:
+        """(F,) whether each frame's fit looks degenerate (see `FrameFit.degenerate`)."""
+        return np.array([bool(set(self._flags(k)) & DEGENERATE_FLAGS) for k in range(self.frames)])
 
     @classmethod
     def from_json(cls, b: dict) -> Sequence:
@@ -313,6 +350,8 @@ class Sequence:
             _f64([np.nan if f.get("fit_residual") is None else f["fit_residual"] for f in fr]),
             _f64([f["rigid"] for f in fr]).reshape(len(fr), 4, 4),
             b,
+            tuple(tuple(f.get("flags") or ()) for f in fr),
+            tuple(str(f.get("message") or "") for f in fr),
         )
 
     @classmethod
@@ -336,6 +375,8 @@ class Sequence:
             arrays["fit_residual"],
             arrays["rigid"],
             meta,
+            tuple(tuple(f) for f in meta.get("frame_flags") or ()),
+            tuple(str(m) for m in meta.get("frame_messages") or ()),
         )
 
 

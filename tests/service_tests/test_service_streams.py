@@ -1,0 +1,178 @@
+"""Fit streams that must not die, against a real server whose fits are slowed on purpose.
+
+The server of this module runs with the test-only settings `SHELLPGA_TEST_FIT_DELAY_SECONDS`
+(every frame's fit first sleeps) and `SHELLPGA_TEST_FALLBACK_FRAMES` (frame 3 of every session is
+replaced by the mean and flagged as a projection that fell back to it), and with a WebSocket
+keepalive of 0.5 s / 1 s (uvicorn's `--ws-ping-interval`, `--ws-ping-timeout`); the client pings
+as often. A server that stopped reading the socket while a frame is fitted (so that neither side's
+pings are answered) fails these streams within a second or two.
+
+Streams go through the Python client's own calls (`stream_websocket(window=...)`,
+`stream_grpc`), as the defects of issue 22 were found.
+"""
+
+from __future__ import annotations
+
+import json
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+from websockets.sync.client import connect
+
+from .helpers import REPO
+from .test_service_fits import layout_ids, motion, new_session, ws_url
+
+CLIENT_SRC = REPO / "clients" / "python"
+if str(CLIENT_SRC) not in sys.path:
+    sys.path.insert(0, str(CLIENT_SRC))
+
+DELAY = 1.5  # seconds every fit sleeps first (more than the 1 s keepalive timeout)
+FORCED = 3  # the frame index forced to fall back
+PING = ("--ws-ping-interval", "0.5", "--ws-ping-timeout", "1")
+
+
+@pytest.fixture(scope="module")
+def slow(make_server, model_file):
+    """(server, model id): the slowed server, with the session model uploaded."""
+    srv = make_server(
+        "slowfits",
+        args=PING,
+        SHELLPGA_TEST_FIT_DELAY_SECONDS=DELAY,
+        SHELLPGA_TEST_FALLBACK_FRAMES=str(FORCED),
+    )
+    up = srv.client.post("/v1/models/upload", files={"file": ("tubes.spga", model_file)})
+    assert up.status_code == 201, up.text
+    mid = up.json()["id"]
+    # a first fit compiles this process's kernels (a minute on a busy machine): not in a test
+    ids = layout_ids(seed=2)
+    for extra in ({}, {"tracking_radius": 0.01}):
+        sid = new_session(srv.client, mid, ids, **extra)["id"]
+        frames = motion(2, ids, seed=2).tolist()
+        r = srv.client.post(f"/v1/fits/{sid}/frames", json={"frames": frames}, timeout=600)
+        assert r.status_code == 200, r.text
+    return srv, mid
+
+
+@pytest.fixture(scope="module")
+def py_client(slow):
+    from shellpga_client import Client
+
+    srv, _ = slow
+    with Client(srv.url, grpc_target=srv.grpc_target, timeout=120.0) as c:
+        yield c
+
+
+def check_flags(fits, forced=FORCED):
+    """Frame `forced` says it fell back to the mean (and is degenerate); no other frame does."""
+    for f in fits:
+        if f.frame == forced:
+            assert f.fallback and "mean" in f.flags, f
+            assert f.degenerate and "at_mean" in f.flags, f
+            assert "mean" in f.message, f.message
+            assert np.all(f.alpha == 0) and f.rho == 1.0
+        else:
+            assert not f.fallback and "mean" not in f.flags, (f.frame, f.flags, f.message)
+
+
+def test_websocket_window_with_a_slow_fit(slow, py_client):
+    srv, mid = slow
+    ids = layout_ids(seed=3)
+    session = new_session(srv.client, mid, ids, tracking_radius=0.01)
+    frames = motion(6, ids, seed=3)
+    start = time.monotonic()
+    fits = py_client.stream_websocket(
+        session["id"], frames, window=4, ping_interval=0.5, ping_timeout=1.0, reply_timeout=300
+    ).collect()
+    assert [f.frame for f in fits] == list(range(6))
+    assert time.monotonic() - start >= 6 * DELAY  # the fits were slow: pings had to flow
+    check_flags(fits)
+    assert "keepalive" not in srv.log()
+
+
+def test_websocket_every_frame_in_flight(slow, py_client):
+    """The whole recording at once (window 10): every frame answered, in order."""
+    srv, mid = slow
+    ids = layout_ids(seed=4)
+    session = new_session(srv.client, mid, ids)
+    frames = motion(5, ids, seed=4)
+    fits = py_client.stream_websocket(
+        session["id"], frames, window=10, ping_interval=0.5, ping_timeout=1.0, reply_timeout=300
+    ).collect()
+    assert [f.frame for f in fits] == list(range(5))
+    check_flags(fits)
+
+
+def test_grpc_stream_with_a_slow_fit(slow, py_client):
+    srv, mid = slow
+    ids = layout_ids(seed=5)
+    frames = motion(5, ids, seed=5)
+    stream = py_client.stream_grpc(
+        frames, model=mid, vertex_ids=ids, gamma=1.0, tracking_radius=0.01
+    )
+    fits = stream.collect()
+    assert [f.frame for f in fits] == list(range(5))
+    check_flags(fits)
+    seq = srv.client.get(f"/v1/fits/{stream.session_id}/sequence").json()
+    assert [f["fallback"] for f in seq["frames"]] == [k == FORCED for k in range(5)]
+
+
+def test_the_stored_sequence_flags_the_fallback(slow, py_client):
+    from shellpga.core import load_sequence
+
+    srv, mid = slow
+    ids = layout_ids(seed=6)
+    session = new_session(srv.client, mid, ids)
+    sid = session["id"]
+    frames = motion(4, ids, seed=6)
+    r = srv.client.post(f"/v1/fits/{sid}/frames", json={"frames": frames.tolist()})
+    assert r.status_code == 200, r.text
+    replies = r.json()["frames"]
+    assert [f["fallback"] for f in replies] == [False, False, False, True]
+    seq = srv.client.get(f"/v1/fits/{sid}/sequence").json()
+    got = seq["frames"][FORCED]
+    assert got["fallback"] and got["degenerate"], got
+    assert {"mean", "at_mean"} <= set(got["flags"]) and "mean" in got["message"]
+    assert not any(f["fallback"] or f["degenerate"] for f in seq["frames"][:FORCED])
+    one = srv.client.get(f"/v1/fits/{sid}").json()
+    assert one["frames"] == 4
+    r = srv.client.get(f"/v1/fits/{sid}/sequence?format=npz")
+    with tempfile.TemporaryDirectory() as d:
+        (Path(d) / "s.npz").write_bytes(r.content)
+        stored = load_sequence(Path(d) / "s.npz")
+    record = stored.frame(FORCED)
+    assert record.fallback and record.degenerate and "mean" in record.flags
+    assert record.message == got["message"]
+    assert stored.frame(0).flags == () and not stored.frame(0).fallback
+    # the client's Sequence too
+    s = py_client.sequence(sid)
+    assert list(s.fallback) == [False, False, False, True]
+
+
+def test_a_disconnect_is_logged_and_stops_the_fits(slow):
+    srv, mid = slow
+    ids = layout_ids(seed=7)
+    session = new_session(srv.client, mid, ids)
+    sid = session["id"]
+    frames = motion(6, ids, seed=7)
+    with connect(ws_url(srv, sid), open_timeout=30) as ws:
+        for x in frames:
+            ws.send(json.dumps({"markers": x.tolist()}))
+        first = json.loads(ws.recv(timeout=60))
+        assert first["frame"] == 0
+        ws.close(code=4000, reason="client gone")
+    time.sleep(3 * DELAY)
+    deadline = time.monotonic() + 30
+    while "client gone" not in srv.log() and time.monotonic() < deadline:
+        time.sleep(0.2)
+    log = srv.log()
+    line = next(ln for ln in log.splitlines() if "client gone" in ln)
+    assert sid in line and "4000" in line, line
+    # the frame being fitted when the client left may be stored; no later one is
+    n = srv.client.get(f"/v1/fits/{sid}").json()["frames"]
+    assert 1 <= n <= 2, n
+    time.sleep(2 * DELAY)
+    assert srv.client.get(f"/v1/fits/{sid}").json()["frames"] == n
