@@ -119,9 +119,44 @@ def test_to_json():
     assert out["layout"] == seq.layout.to_json() and out["gamma"] == 0.1
     assert [f["frame"] for f in out["frames"]] == [0, 1, 2]
     f1 = out["frames"][1]
-    assert set(f1) == {"frame", "alpha", "rho", "rigid", "marker_rms", "fit_residual", "seconds"}
+    assert set(f1) == {
+        "frame",
+        "alpha",
+        "rho",
+        "rigid",
+        "marker_rms",
+        "fit_residual",
+        "seconds",
+        "fallback",
+        "degenerate",
+        "flags",
+        "message",
+    }
     assert f1["alpha"] == seq.alpha[1].tolist() and f1["rigid"] == seq.rigid[1].tolist()
     assert f1["marker_rms"] == seq.marker_rms[1] and f1["seconds"] == seq.seconds[1]
+    assert f1["flags"] == [] and f1["message"] == "" and not f1["fallback"]
+
+
+def test_frame_flags_round_trip(tmp_path):
+    """A frame that fell back (or is degenerate) says so, in memory and in the file."""
+    from shellpga.core.sequence import DEGENERATE_FLAGS, FALLBACK_FLAGS
+
+    seq = grown(2)
+    row = seq.frame(1)
+    k = seq.append(
+        row.alpha, 1.0, row.rigid, 0.5, 0.9, 1.0, ("mean", "at_mean"), "fell back to the mean"
+    )
+    assert "mean" in FALLBACK_FLAGS and "at_mean" in DEGENERATE_FLAGS
+    r = seq.frame(k)
+    assert r.flags == ("mean", "at_mean") and r.fallback and r.degenerate
+    assert not seq.frame(0).fallback and seq.frame(0).flags == ()
+    save_sequence(seq, tmp_path / "s.npz")
+    back = load_sequence(tmp_path / "s.npz")
+    assert back.flags == seq.flags and back.messages == seq.messages
+    assert back.frame(k).message == "fell back to the mean"
+    with pytest.raises(SequenceError, match="flags"):
+        seq.append(row.alpha, 1.0, row.rigid, 0.5, 0.9, 1.0, "mean")
+    assert seq.frames == k + 1  # left as it was
 
 
 @pytest.mark.parametrize(
