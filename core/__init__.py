@@ -36,6 +36,7 @@ from .errors import (
     SequenceVersionError,
     ShellPGAError,
     SolverError,
+    StorageFullError,
     TopologyMismatchError,
 )
 from .executor import Executor, LocalExecutor
@@ -103,6 +104,7 @@ __all__ = [
     "reference_length",
     "ShellPGAError",
     "SolverError",
+    "StorageFullError",
     "Topology",
     "TopologyMismatchError",
     "align_rigidly",

@@ -4,6 +4,9 @@ Every error names the problem in its message; callers (CLI, service) map the cla
 an HTTP status without parsing text.
 """
 
+import errno as _errno
+import os as _os
+
 
 class ShellPGAError(Exception):
     """Base class of every error raised by shellpga.core."""
@@ -103,3 +106,20 @@ class SequenceFileError(SequenceError):
 
 class SequenceVersionError(SequenceFileError):
     """A sequence file was written in a format version this release does not read."""
+
+
+class StorageFullError(ShellPGAError, OSError):
+    """A file could not be written: no space left on its device (ENOSPC) or the disk quota is
+    exhausted (EDQUOT). Raised by the atomic writer (`safe_files.write_atomically`) after it has
+    removed its temporary file: the previous file at `path`, if any, is unchanged. An OSError too
+    (`errno`, `strerror`, `filename` are set), so handlers of OS errors still see it."""
+
+    def __init__(self, message: str, path=None, errno: int = _errno.ENOSPC):
+        super().__init__(message)
+        self.errno = errno
+        self.strerror = _os.strerror(errno)
+        self.filename = None if path is None else _os.fspath(path)
+        self.path = self.filename
+
+    def __str__(self) -> str:
+        return str(self.args[0]) if self.args else "no space left on the device"

@@ -225,7 +225,8 @@ def save_model(model: ShapeModel, path: str | os.PathLike) -> str:
     An existing file at `path` is replaced only once the new one is complete and synced; if the
     save fails, it is left as it was. Raises `ModelFileError` for a model that cannot be stored
     (object arrays, non-JSON metadata, prolongation keys that are not plain names), `OSError` for
-    I/O failures.
+    I/O failures: `StorageFullError` (an OSError) for a full disk, the old file kept and no
+    temporary file left.
     """
     path = Path(path)
     fields, arrays = _prepare(model)

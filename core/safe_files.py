@@ -1,10 +1,11 @@
 """Writing files so that a reader sees the old one or the new one, never a part; reading `.npy`
 entries without trusting their headers. Shared by the model file, the sequence file and the
-service's stores.
+service's stores. A full disk (ENOSPC, EDQUOT) is reported as `errors.StorageFullError`.
 """
 
 from __future__ import annotations
 
+import errno
 import io
 import math
 import os
@@ -13,6 +14,29 @@ from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
+
+from .errors import StorageFullError
+
+#: The errno values of a full disk: no space left, or the user's quota exhausted.
+STORAGE_FULL_ERRNOS = frozenset(
+    code for code in (errno.ENOSPC, getattr(errno, "EDQUOT", None)) if code is not None
+)
+
+
+def is_storage_full(exc: BaseException) -> bool:
+    """Whether `exc` is an OSError of a full disk (ENOSPC or EDQUOT)."""
+    return isinstance(exc, OSError) and exc.errno in STORAGE_FULL_ERRNOS
+
+
+def storage_full_error(exc: OSError, path: str | os.PathLike) -> StorageFullError:
+    """The StorageFullError of `exc` (a full disk) raised while `path` was written."""
+    path = Path(path)
+    return StorageFullError(
+        f"cannot write {path.name} in {path.parent}: {os.strerror(exc.errno)}; "
+        "nothing was changed (free space and try again)",
+        path,
+        exc.errno,
+    )
 
 
 def fsync_directory(directory: str | os.PathLike) -> None:
@@ -32,8 +56,18 @@ def fsync_directory(directory: str | os.PathLike) -> None:
 def write_atomically(path: str | os.PathLike, write: Callable, mode: int = 0o644) -> None:
     """Call write(f) on a temporary file beside `path` (opened 'w+b'), then fsync it, give it
     `mode` (mkstemp creates 0600; files are meant to be readable by a service account), rename it
-    over `path` and fsync the directory. On any error the temporary file is removed."""
+    over `path` and fsync the directory. On any error the temporary file is removed and `path` is
+    left as it was; a full disk (ENOSPC, EDQUOT, at any step) raises StorageFullError."""
     path = Path(path)
+    try:
+        _write_atomically(path, write, mode)
+    except OSError as exc:
+        if is_storage_full(exc) and not isinstance(exc, StorageFullError):
+            raise storage_full_error(exc, path) from exc
+        raise
+
+
+def _write_atomically(path: Path, write: Callable, mode: int) -> None:
     fd, tmp_name = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
     try:
         with os.fdopen(fd, "w+b") as f:

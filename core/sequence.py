@@ -362,7 +362,8 @@ def save_sequence(seq: FittedSequence, path: str | os.PathLike) -> None:
     """Write `seq` to `path` (conventionally `*.npz`) atomically.
 
     The file is written beside `path` under a temporary name, synced, then renamed over `path`:
-    a reader sees the old file or the new one, never a part. Raises `OSError` for I/O failures.
+    a reader sees the old file or the new one, never a part. Raises `OSError` for I/O failures:
+    `StorageFullError` (an OSError) for a full disk, the old file kept and no temporary file left.
     """
     if not isinstance(seq, FittedSequence):
         raise TypeError(f"expected a FittedSequence, got {type(seq).__name__}")

@@ -4,13 +4,18 @@ Each response body is an `api.schemas.Problem`: `detail` names the problem, `cod
 What core rejects (`shellpga.core.errors`) is the client's input: MeshError, ParameterError,
 MarkerError, SequenceError, ModelFileError -> 422, SolverError -> 422 ("solver error: ..."; the
 input made the solve fail), MeshTooLargeError (a .gz past the decompression limit) -> 413. Unknown
-ids -> 404, malformed ids -> 422, oversized bodies -> 413.
+ids -> 404, malformed ids -> 422, oversized bodies -> 413. A full disk (core's StorageFullError:
+the atomic writer's, or the store's while an upload is spooled to tmp/) -> 507
+insufficient_storage (an OSError of ENOSPC/EDQUOT met elsewhere too, logged as a bug): nothing was written, the previous files are unchanged, the server goes
+on serving; the detail names the file but not the server's paths.
 Anything else is a bug: 500 with a fixed message, the traceback goes to the server log only.
 """
 
 from __future__ import annotations
 
+import errno
 import logging
+import os
 
 from fastapi import FastAPI, Request
 from fastapi.exceptions import RequestValidationError
@@ -26,7 +31,9 @@ from shellpga.core.errors import (
     SequenceError,
     ShellPGAError,
     SolverError,
+    StorageFullError,
 )
+from shellpga.core.safe_files import is_storage_full
 from starlette.exceptions import HTTPException as StarletteHTTPException
 from starlette.routing import Match
 
@@ -88,12 +95,17 @@ class NotReady(ServiceError):
     status, code = 503, "not_ready"
 
 
+class InsufficientStorage(ServiceError):
+    status, code = 507, "insufficient_storage"
+
+
 class InsecureConfiguration(Exception):
     """The server would be reachable from other machines without API keys: it refuses to start."""
 
 
 #: core's error classes, most specific first: (class, status, code).
 CORE_ERRORS: tuple[tuple[type[ShellPGAError], int, str], ...] = (
+    (StorageFullError, 507, "insufficient_storage"),
     (MeshTooLargeError, 413, "payload_too_large"),
     (SolverError, 422, "solver_error"),
     (ModelVersionError, 422, "model_version_error"),
@@ -117,6 +129,7 @@ _HTTP_CODES = {
     415: "unsupported_media_type",
     422: "validation_error",
     503: "not_ready",
+    507: "insufficient_storage",
 }
 
 
@@ -125,10 +138,23 @@ def problem(status: int, detail: str, code: str, errors=None, headers=None) -> J
     return JSONResponse(body, status_code=status, headers=headers)
 
 
+def storage_full_detail(exc: OSError) -> str:
+    """The 507 detail of a full disk: the file's name, not where the server keeps it."""
+    name = os.path.basename(os.fspath(exc.filename)) if exc.filename else None
+    reason = exc.strerror or os.strerror(exc.errno or errno.ENOSPC)
+    return (
+        f"insufficient storage: the server's disk is full ({reason}); "
+        f"{name or 'the file'} was not written and nothing was changed; try again once space "
+        "is freed"
+    )
+
+
 def core_error_status(exc: ShellPGAError) -> tuple[int, str, str]:
     """(status, code, detail) of an error raised by shellpga.core."""
     for cls, status, code in CORE_ERRORS:
         if isinstance(exc, cls):
+            if cls is StorageFullError:
+                return status, code, storage_full_detail(exc)
             detail = str(exc) or type(exc).__name__
             if cls is SolverError:
                 detail = f"solver error: {detail}"
@@ -209,6 +235,8 @@ def install(app: FastAPI) -> None:
     @app.exception_handler(Exception)
     async def _internal(request: Request, exc: Exception):
         # Starlette re-raises after this response is sent, and uvicorn logs the traceback.
+        if is_storage_full(exc):  # a full disk met outside the store's writers: still a 507
+            return problem(507, storage_full_detail(exc), "insufficient_storage")
         return problem(
             500, "internal server error (the server log has the details)", "internal_error"
         )
@@ -227,5 +255,6 @@ def problem_responses(*statuses: int) -> dict:
         422: "Invalid input: a malformed id, parameter or body (JSON that cannot be parsed "
         "included); the message names the problem",
         503: "Not ready",
+        507: "Insufficient storage: the server's disk is full; nothing was written",
     }
     return {s: {"model": Problem, "description": words.get(s, "Error")} for s in statuses}

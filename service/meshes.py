@@ -34,6 +34,7 @@ from shellpga.core.errors import MeshFormatError, MeshTooLargeError
 from shellpga.core.safe_files import read_npy
 
 from .errors import InvalidInput, NotAcceptable, PayloadTooLarge
+from .store import spool_upload
 
 MEDIA_TYPES: dict[MeshFormat, str] = {
     MeshFormat.ply: "application/ply",
@@ -223,9 +224,7 @@ def read_mesh_uploads(uploads, tmp_dir: Path, *, max_meshes: int, max_bytes: int
         d = tmp_dir / str(i)
         d.mkdir()
         path = d / name
-        with open(path, "wb") as out:
-            while chunk := f.read(1 << 20):
-                out.write(chunk)
+        spool_upload(f, path)
         paths.append(path)
     try:
         shapes, topology = load_mesh_set(paths, max_decompressed_bytes=max_bytes)

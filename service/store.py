@@ -8,7 +8,8 @@
 
 Every write is atomic (`shellpga.core.safe_files.write_atomically`: a temporary file in the
 target directory, fsync, rename, fsync of the directory); a crash leaves either the old state or
-the new, never a partial file. Datasets are read back entry by entry through `read_npy` (headers
+the new, never a partial file; a full disk raises `StorageFullError` (the service's 507) with the
+previous files unchanged and no temporary file left. Datasets are read back entry by entry through `read_npy` (headers
 checked against the bytes, nothing unpickled). Names are built only from validated ids (hex
 digits), never from client text, so no path can leave the store.
 """
@@ -23,10 +24,17 @@ import tempfile
 import uuid
 import zipfile
 from pathlib import Path
+from typing import BinaryIO
 
 import numpy as np
 from shellpga.core import ShapeModel, load_model, model_digest, save_model
-from shellpga.core.safe_files import fsync_directory, read_npy, write_atomically
+from shellpga.core.safe_files import (
+    fsync_directory,
+    is_storage_full,
+    read_npy,
+    storage_full_error,
+    write_atomically,
+)
 
 _DIGEST = re.compile(r"[0-9a-f]{64}")
 _ID = re.compile(r"[0-9a-f]{32}")
@@ -34,6 +42,19 @@ _ID = re.compile(r"[0-9a-f]{32}")
 
 class DataDirInUse(RuntimeError):
     """The data directory is held by another server process."""
+
+
+def spool_upload(source: BinaryIO, path: Path) -> None:
+    """Copy an upload's stream to `path` (under the store's tmp/) in 1 MiB chunks. A full disk
+    raises StorageFullError; the caller removes its temporary directory either way."""
+    try:
+        with open(path, "wb") as out:
+            while chunk := source.read(1 << 20):
+                out.write(chunk)
+    except OSError as exc:
+        if is_storage_full(exc):
+            raise storage_full_error(exc, path) from exc
+        raise
 
 
 def new_id() -> str:
@@ -114,9 +135,14 @@ class Store:
         if path.exists():
             validated.unlink(missing_ok=True)
         else:
-            with open(validated, "rb") as f:
-                os.fsync(f.fileno())
-            os.replace(validated, path)
+            try:
+                with open(validated, "rb") as f:
+                    os.fsync(f.fileno())
+                os.replace(validated, path)
+            except OSError as exc:
+                if is_storage_full(exc):
+                    raise storage_full_error(exc, path) from exc
+                raise
             fsync_directory(self.models_dir)
         return path.stat().st_size
 

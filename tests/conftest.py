@@ -6,6 +6,7 @@ it); tests that need them skip with a clear reason when that folder is absent.
 
 from __future__ import annotations
 
+import errno
 import gzip
 import os
 
@@ -179,6 +180,95 @@ def write_gzip_bomb(path, expanded: int, head: bytes = BOMB_HEADER, fill: bytes 
         for _ in range(-(-expanded // piece)):
             f.write(member)
     return path
+
+
+# --- a full disk ---------------------------------------------------------------------------------
+
+
+class _FullFile:
+    """A file opened for writing on a disk that holds `room` more bytes: writes past it store
+    what fits, then raise OSError(ENOSPC), as a full filesystem does."""
+
+    def __init__(self, f, room: int):
+        self._f, self._room = f, room
+
+    def write(self, data):
+        size = len(data) if isinstance(data, str) else memoryview(data).nbytes
+        if size > self._room:
+            if self._room:
+                self._f.write(
+                    data[: self._room] if isinstance(data, str) else bytes(data)[: self._room]
+                )
+            self._room = 0
+            raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
+        self._room -= size
+        return self._f.write(data)
+
+    def __getattr__(self, name):
+        return getattr(self._f, name)
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self._f.close()
+
+    def __iter__(self):
+        return iter(self._f)
+
+
+@pytest.fixture
+def disk_full():
+    """disk_full(directory, room=4096): a context manager during which every file opened for
+    writing under `directory` (by `open` or `os.fdopen`: uploads spooled, the atomic writer's
+    temporary files) takes `room` bytes and then fails with OSError(ENOSPC). Files elsewhere, and
+    reads, are untouched."""
+    import builtins
+    import contextlib
+
+    @contextlib.contextmanager
+    def full(directory, room: int = 4096):
+        directory = Path(directory).resolve()
+        real_open, real_fdopen = builtins.open, os.fdopen
+
+        def under(path) -> bool:
+            try:
+                return Path(path).resolve().is_relative_to(directory)
+            except (TypeError, ValueError, OSError):
+                return False
+
+        def fd_under(fd) -> bool:
+            with contextlib.suppress(OSError):  # Linux: the descriptor's path
+                return under(os.readlink(f"/proc/self/fd/{fd}"))
+            st = os.fstat(fd)  # elsewhere: a file of that inode under `directory`
+            return any(
+                p.stat().st_ino == st.st_ino and p.stat().st_dev == st.st_dev
+                for p in directory.rglob("*")
+                if p.is_file()
+            )
+
+        def writing(mode) -> bool:
+            return any(c in str(mode) for c in "wax+")
+
+        def fake_open(file, mode="r", *args, **kwargs):
+            f = real_open(file, mode, *args, **kwargs)
+            if writing(mode) and not isinstance(file, int) and under(file):
+                return _FullFile(f, room)
+            return f
+
+        def fake_fdopen(fd, mode="r", *args, **kwargs):
+            f = real_fdopen(fd, mode, *args, **kwargs)
+            if writing(mode) and fd_under(fd):
+                return _FullFile(f, room)
+            return f
+
+        builtins.open, os.fdopen = fake_open, fake_fdopen
+        try:
+            yield directory
+        finally:
+            builtins.open, os.fdopen = real_open, real_fdopen
+
+    return full
 
 
 # --- parallel runs --------------------------------------------------------------------------------

@@ -385,6 +385,22 @@ def test_failed_save_keeps_existing_file(model, tmp_path, monkeypatch):
     assert_same_model(model, load_model(path))
 
 
+def test_a_full_disk_keeps_the_existing_model_file(model, tmp_path, disk_full):
+    """ENOSPC part-way through the zip: StorageFullError, the old file intact and loadable, no
+    temporary file left."""
+    from shellpga.core.errors import StorageFullError
+
+    path = tmp_path / "m.spga"
+    save_model(model, path)
+    before = path.read_bytes()
+    with disk_full(tmp_path, room=len(before) // 2):
+        with pytest.raises(StorageFullError, match="m.spga"):
+            save_model(make_model(seed=7), path)
+    assert path.read_bytes() == before
+    assert os.listdir(tmp_path) == ["m.spga"]
+    assert_same_model(model, load_model(path))
+
+
 def test_save_into_missing_directory(model, tmp_path):
     with pytest.raises(FileNotFoundError):
         save_model(model, tmp_path / "nowhere" / "m.spga")

@@ -378,3 +378,17 @@ def test_failed_save_leaves_the_old_file(tmp_path, monkeypatch):
     monkeypatch.undo()
     assert path.read_bytes() == before and sorted(os.listdir(tmp_path)) == ["walk.npz"]
     assert load_sequence(path).frames == 3
+
+
+def test_a_full_disk_keeps_the_old_sequence_file(tmp_path, disk_full):
+    """ENOSPC part-way through the file: StorageFullError, the old file intact, nothing left."""
+    from shellpga.core.errors import StorageFullError
+
+    path = tmp_path / "walk.npz"
+    save_sequence(grown(3), path)
+    before = path.read_bytes()
+    with disk_full(tmp_path, room=len(before) // 2):
+        with pytest.raises(StorageFullError, match="walk.npz"):
+            save_sequence(grown(7), path)
+    assert path.read_bytes() == before and sorted(os.listdir(tmp_path)) == ["walk.npz"]
+    assert load_sequence(path).frames == 3

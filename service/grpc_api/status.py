@@ -7,6 +7,8 @@ loopback peers) and turns what the method raises into a status with a message:
     ServiceError -> by its HTTP status (401 UNAUTHENTICATED, 403 PERMISSION_DENIED, 404 NOT_FOUND,
                     400/406/422 INVALID_ARGUMENT, 409 FAILED_PRECONDITION, 413
                     RESOURCE_EXHAUSTED, 503 UNAVAILABLE);
+    a full disk  -> RESOURCE_EXHAUSTED (REST's 507; core's StorageFullError or an OSError of
+                    ENOSPC/EDQUOT);
     core errors  -> by the HTTP status REST gives them (`errors.core_error_status`): the input's
                     problems and failed solves (REST's 422 "solver error: ...") INVALID_ARGUMENT;
     pydantic ValidationError -> INVALID_ARGUMENT naming the fields;
@@ -28,8 +30,9 @@ import grpc
 from pydantic import ValidationError
 from shellpga.api.schemas import Scope
 from shellpga.core.errors import ShellPGAError
+from shellpga.core.safe_files import is_storage_full
 
-from ..errors import NotReady, ServiceError, core_error_status
+from ..errors import NotReady, ServiceError, core_error_status, storage_full_detail
 from ..security import Principal, authorize, websocket_token
 
 log = logging.getLogger("shellpga.service.grpc")
@@ -48,6 +51,7 @@ _BY_HTTP: dict[int, grpc.StatusCode] = {
     413: grpc.StatusCode.RESOURCE_EXHAUSTED,
     422: grpc.StatusCode.INVALID_ARGUMENT,
     503: grpc.StatusCode.UNAVAILABLE,
+    507: grpc.StatusCode.RESOURCE_EXHAUSTED,
 }
 
 
@@ -71,6 +75,8 @@ def status_of(exc: BaseException) -> tuple[grpc.StatusCode, str, str]:
         return _BY_HTTP.get(exc.status, grpc.StatusCode.INTERNAL), exc.detail, exc.code
     if isinstance(exc, ValidationError):
         return grpc.StatusCode.INVALID_ARGUMENT, validation_detail(exc), "validation_error"
+    if is_storage_full(exc):
+        return grpc.StatusCode.RESOURCE_EXHAUSTED, storage_full_detail(exc), "insufficient_storage"
     return grpc.StatusCode.INTERNAL, INTERNAL_MESSAGE, "internal_error"
 
 

@@ -48,7 +48,7 @@ def get_dataset_row(services: Services, dataset_id: str) -> DatasetRow:
     status_code=201,
     response_model=DatasetInfo,
     dependencies=[Depends(require(Scope.admin))],
-    responses=problem_responses(401, 403, 413, 422),
+    responses=problem_responses(401, 403, 413, 422, 507),
     summary="Upload training meshes (one connectivity)",
     description="Multipart field `files`: one or more mesh files (PLY, OBJ, OFF, STL, optionally "
     ".gz; the format from the file name) sharing one connectivity, or a single .npz with "

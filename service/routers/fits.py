@@ -66,7 +66,7 @@ from ..jobs import JobContext
 from ..meshes import MESH_CONTENT, mesh_response, negotiate, safe_name
 from ..operations import frame_vertices, level_faces, open_session
 from ..security import require, require_websocket
-from ..store import new_id
+from ..store import new_id, spool_upload
 
 log = logging.getLogger("shellpga.service.fits")
 
@@ -356,7 +356,7 @@ def _load_recording(services: Services, session_id: str, path: Path, units: str)
     status_code=202,
     response_model=JobAccepted,
     dependencies=[Depends(require(Scope.fit))],
-    responses=problem_responses(401, 403, 404, 413, 422),
+    responses=problem_responses(401, 403, 404, 413, 422, 507),
     summary="Fit a recorded marker file (.c3d, .csv, .npy) as a background job",
     description="The file is read and checked at once (422 naming the problem); its frames are "
     "then fitted by a job (kind fit_file), appended to the session; follow the job's progress. "
@@ -381,9 +381,7 @@ def post_recording(
     tmp = Path(tempfile.mkdtemp(dir=services.store.tmp_dir))
     try:
         probe = tmp / f"{Path(name).stem[:60] or 'recording'}{suffix}"
-        with open(probe, "wb") as out:
-            while chunk := file.file.read(1 << 20):
-                out.write(chunk)
+        spool_upload(file.file, probe)
         frames = _load_recording(services, session_id, probe, units)
         limit = services.settings.max_batch_frames
         if frames.shape[0] > limit:
@@ -415,7 +413,7 @@ def post_recording(
     dependencies=[Depends(require(Scope.read))],
     responses={
         200: {"content": {SEQUENCE_MEDIA_TYPE: {}}, "description": "JSON, or the .npz file"},
-        **problem_responses(401, 403, 404, 422),
+        **problem_responses(401, 403, 404, 422, 507),
     },
     summary="The session's compressed sequence (JSON, or ?format=npz)",
 )

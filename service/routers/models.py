@@ -36,6 +36,7 @@ from ..operations import model_entry as _entry
 from ..operations import model_row as _row
 from ..operations import model_rows
 from ..security import require
+from ..store import spool_upload
 from .datasets import get_dataset_row
 
 router = APIRouter(prefix="/v1/models", tags=["models"])
@@ -84,7 +85,7 @@ def list_models(services: Services = Depends(get_services)) -> ModelList:
     status_code=201,
     response_model=ModelInfo,
     dependencies=[Depends(require(Scope.admin))],
-    responses=problem_responses(401, 403, 413, 422),
+    responses=problem_responses(401, 403, 413, 422, 507),
     summary="Upload a model file (.spga)",
     description="The file is read back completely (`shellpga.core.load_model`: format version, "
     "every checksum) before it is stored; its id is its content digest, so uploading a model "
@@ -98,9 +99,7 @@ def upload_model(
     tmp = services.store.temp_dir()
     try:
         path = tmp / "upload.spga"
-        with open(path, "wb") as out:
-            while chunk := file.file.read(1 << 20):
-                out.write(chunk)
+        spool_upload(file.file, path)
         try:
             model = load_model(path)
             ModelSpace(model)  # J >= 1: usable for projection and fitting

@@ -117,7 +117,7 @@ async def _read_shape(request: Request, services: Services, entry: Entry):
     "/{model_id}/project",
     response_model=ProjectionResult,
     dependencies=[Depends(require(Scope.fit))],
-    responses=problem_responses(400, 401, 403, 404, 409, 413, 422),
+    responses=problem_responses(400, 401, 403, 404, 409, 413, 422, 507),
     openapi_extra=_PROJECT_BODY,
     summary="Project a mesh onto the model: (alpha, rho) and the residual",
     description="The mesh (at the model's input resolution, its connectivity) as the multipart "
