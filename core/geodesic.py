@@ -115,6 +115,7 @@ def geodesic(
     init="rotation",
     options: NewtonOptions = NewtonOptions(max_iter=GEODESIC_MAX_ITER),
     callback=None,
+    cascade: bool = False,
 ) -> Geodesic:
     """The discrete K-geodesic from a to b: minimiser of E over s_1..s_{K-1} (eqs. 7, 23).
 
@@ -123,11 +124,22 @@ def geodesic(
     the Euler-Lagrange residual (eq. 23). init: 'rotation' (default; per-face rotation blending),
     'linear' (vertex blend after rigid alignment), 'nric' (edge lengths and dihedral angles
     blended, shapes reconstructed) or an array of the K-1 inner shapes.
+    cascade (even K >= 4): start from the K/2-geodesic (solved the same way, from `init`) with
+    the midpoints of its segments added; the report is the final level's.
     """
     K = _check_K(K)
     topo = energy.topology
     a = check_vertices(a, topo, name="start shape")
     b = check_vertices(b, topo, name="end shape")
+    if cascade and K >= 4 and K % 2 == 0:
+        # The K/2-geodesic (itself by the cascade), its nodes kept and the midpoints between
+        # them solved as elastic averages: a start on the K-geodesic's own path.
+        half = geodesic(energy, a, b, K // 2, init, options, cascade=True)
+        nodes = np.empty((K + 1,) + a.shape)
+        nodes[0::2] = half.nodes
+        for k in range(K // 2):
+            nodes[2 * k + 1] = weighted_midpoint(energy, half.nodes[k], half.nodes[k + 1], 0.5)
+        init = nodes[1:-1]
     nodes = initial_path(energy, a, b, K, init)
     if K == 1:
         return Geodesic(energy, nodes, NewtonReport(converged=True))
