@@ -395,3 +395,15 @@ def test_cat_pair_converges_at_defaults():
     g = geodesic(W, shapes[0], shapes[1], K=2)
     assert g.residual * W.length_scale < 1e-8
     assert g.path_energy < path_energy(W, initial_path(W, shapes[0], shapes[1], 2, "rotation"))
+
+
+def test_cascade_in_K_reaches_the_same_geodesic(tubes, tube_geodesic):
+    """K = 4 from the K = 2 geodesic and its midpoints: the geodesic of the direct solve."""
+    energy, a, b = tubes
+    g = geodesic(energy, a, b, K=4, options=NewtonOptions(tol=1e-10), cascade=True)
+    assert g.residual < 1e-10
+    assert g.path_energy == pytest.approx(tube_geodesic.path_energy, rel=1e-9)
+    from shellpga.core import align_rigidly
+
+    for node, ref in zip(g.nodes, tube_geodesic.nodes, strict=True):  # each up to a rigid motion
+        assert np.abs(align_rigidly(node, ref) - ref).max() < 1e-6 * np.ptp(a)
