@@ -179,7 +179,10 @@ class BuildRequest(BaseModel):
 
     model_config = ConfigDict(extra="forbid")
 
-    dataset_id: str = Field(description="the dataset to build from (at least 2 meshes)")
+    dataset_id: str = Field(
+        description="the dataset to build from (at least 2 meshes): its id, or the name of "
+        "exactly one dataset"
+    )
     K: int = Field(default=4, ge=1, le=64, description="geodesic steps per arm of the mean")
     J: int | None = Field(
         default=None, ge=1, description="principal variations, 1..n-1 (default min(10, n-1))"

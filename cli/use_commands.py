@@ -6,6 +6,9 @@ project       a mesh at the model's input resolution -> its model coordinates (a
 edit          handle vertices and their targets (a JSON file) -> the mesh nearest the model that
               meets them, with its (alpha, rho)
 fit           marker frames (.npy, .csv, .c3d) -> a compressed sequence file (.npz), frame by frame
+markers       meshes and a marker layout -> marker frames (.npy, .csv, or the JSON body of a REST
+              batch), the markers taken from the meshes' vertices: input for `fit` with no
+              motion capture at hand
 reconstruct   a frame of a sequence, or (alpha, rho) given directly, back as a mesh
 
 Lengths: a model lives in whatever units its meshes were in. Marker coordinates must be in the
@@ -95,6 +98,80 @@ def _prepare_output_folder(path) -> Path:
     if p.is_dir():
         raise ShellPGAError(f"{p}: is a folder, not a file name")
     return p
+
+
+# --- markers ------------------------------------------------------------------------------------
+
+MARKER_OUTPUTS = (".npy", ".csv", ".json")
+
+
+def _marker_output(path) -> Path:
+    from shellpga.core.errors import ParameterError
+
+    p = Path(path)
+    if p.suffix.lower() not in MARKER_OUTPUTS:
+        raise ParameterError(
+            f"{p.name}: unknown marker file format; use one of {', '.join(MARKER_OUTPUTS)}"
+        )
+    return p
+
+
+def _write_marker_frames(path: Path, frames, names) -> None:
+    """.npy (F, L, 3); .csv one row per frame with a `<name>_x, _y, _z` header (what
+    `load_marker_frames` reads); .json {"frames": [...]}, the body of POST /v1/fits/{id}/frames."""
+    import json
+
+    import numpy as np
+
+    kind = path.suffix.lower()
+    if kind == ".npy":
+        with path.open("wb") as f:
+            np.save(f, frames)
+    elif kind == ".csv":
+        header = ",".join(f"{n}_{a}" for n in names for a in "xyz")
+        rows = [",".join(repr(float(v)) for v in frame.ravel()) for frame in frames]
+        path.write_text("\n".join([header, *rows]) + "\n", encoding="utf-8")
+    else:
+        path.write_text(json.dumps({"frames": frames.tolist()}), encoding="utf-8")
+
+
+def cmd_markers(args) -> dict:
+    import numpy as np
+    from shellpga.core import MarkerLayout, load_mesh_set
+    from shellpga.core.errors import ParameterError, ShellPGAError
+
+    from . import mesh_limit
+    from .model_commands import mesh_paths
+
+    if not (args.noise >= 0 and np.isfinite(args.noise)):
+        raise ParameterError(f"--noise must be a finite number >= 0, got {args.noise}")
+    if args.steps < 1:
+        raise ParameterError(f"--steps must be an integer >= 1, got {args.steps}")
+    output = _marker_output(args.output)
+    layout = MarkerLayout.from_json(args.layout)
+    paths = mesh_paths(args.meshes)
+    shapes, topology = load_mesh_set(paths, max_decompressed_bytes=mesh_limit())
+    frames = layout.positions(shapes, topology.faces)  # (n, L, 3); validates the layout
+    if args.steps > 1 and len(frames) > 1:
+        t = np.arange(args.steps)[:, None, None] / args.steps
+        between = [a + t * (b - a) for a, b in zip(frames[:-1], frames[1:], strict=True)]
+        frames = np.concatenate([*between, frames[-1:]])
+    if args.noise > 0:
+        rng = np.random.default_rng(args.seed)
+        frames = frames + rng.normal(scale=args.noise, size=frames.shape)
+    names = layout.names or tuple(f"M{l}" for l in range(layout.L))
+    _prepare_output_folder(output)
+    try:
+        _write_marker_frames(output, np.ascontiguousarray(frames, dtype=np.float64), names)
+    except OSError as exc:
+        raise ShellPGAError(f"{output}: cannot write ({exc.strerror or exc})") from exc
+    return {
+        "frames": int(frames.shape[0]),
+        "markers": int(layout.L),
+        "meshes": len(paths),
+        "noise": float(args.noise),
+        "output": str(output),
+    }
 
 
 # --- project ------------------------------------------------------------------------------------
@@ -461,7 +538,7 @@ def cmd_reconstruct(args) -> dict:
 
 
 def add_commands(sub) -> None:
-    """Register project, edit, fit and reconstruct on the `shellpga` sub-parser collection."""
+    """Register project, edit, fit, markers and reconstruct on the `shellpga` sub-parser collection."""
     p = sub.add_parser(
         "project",
         help="project a mesh onto a model: its coordinates (alpha, rho) and residual",
@@ -593,6 +670,51 @@ def add_commands(sub) -> None:
         help="a NaN (or empty) sample is an error; by default it is a gap, left out of its frame",
     )
     p.set_defaults(run=cmd_fit)
+
+    p = sub.add_parser(
+        "markers",
+        help="marker frames taken from meshes' vertices, for `fit` (no motion capture needed)",
+        description="Writes one marker frame per mesh: the positions a marker layout picks on "
+        "each mesh (vertices, or barycentric points of faces), in the meshes' frame and units, "
+        "optionally with linearly interpolated frames between consecutive meshes and Gaussian "
+        "noise. The meshes share one connectivity, the model's input connectivity for a fit "
+        "(e.g. a dataset's meshes: GET /v1/datasets/{id}/meshes/{i}).",
+        epilog="Output by suffix: .npy (frames, L, 3), what `shellpga fit` and POST "
+        "/v1/fits/{id}/recording read; .csv one row per frame under a '<name>_x,<name>_y,"
+        '<name>_z\' header (names from the layout, else M0, M1, ...); .json {"frames": [...]}, '
+        "the body of POST /v1/fits/{id}/frames.",
+    )
+    p.add_argument(
+        "meshes", nargs="+", help="mesh files of one connectivity, or folders of them (in order)"
+    )
+    p.add_argument(
+        "--layout",
+        required=True,
+        metavar="LAYOUT",
+        help='marker layout JSON (as for `fit --markers`): {"vertex_ids": [...]} or '
+        '{"face_ids": [...], "barycentric": [...]}, optionally "names"',
+    )
+    p.add_argument(
+        "-o", "--output", required=True, help="marker file to write (.npy, .csv or .json)"
+    )
+    p.add_argument(
+        "--steps",
+        type=int,
+        default=1,
+        metavar="N",
+        help="N frames from each mesh to the next (N - 1 of them linearly interpolated marker "
+        "positions; default 1: one frame per mesh)",
+    )
+    p.add_argument(
+        "--noise",
+        type=float,
+        default=0.0,
+        metavar="S",
+        help="add Gaussian noise of standard deviation S (the meshes' units) to every coordinate "
+        "(default 0)",
+    )
+    p.add_argument("--seed", type=int, default=0, help="seed of the noise (default 0)")
+    p.set_defaults(run=cmd_markers)
 
     p = sub.add_parser(
         "reconstruct",

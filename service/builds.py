@@ -68,6 +68,7 @@ def build_options(params: dict) -> BuildOptions:
 def validate_build(request: BuildRequest, dataset: DatasetRow) -> dict:
     """The job parameters of a build request on `dataset`; ParameterError names what is wrong."""
     params = request.model_dump()
+    params["dataset_id"] = dataset.id  # the request may name it
     params["name"] = params.get("name") or dataset.name
     build_options(params)  # BuildOptions checks K, J, variance, coarse_vertices, Newton options
     if dataset.n < 2:

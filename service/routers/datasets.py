@@ -12,7 +12,7 @@ from sqlalchemy import select
 from ..db import DatasetRow, utcnow
 from ..deps import Services, get_services
 from ..errors import Conflict, NotFound, problem_responses
-from ..ids import DatasetId, check_id
+from ..ids import DatasetRef, check_name, is_id
 from ..meshes import MESH_CONTENT, mesh_response, negotiate, read_mesh_uploads
 from ..security import require
 from ..store import new_id
@@ -34,13 +34,24 @@ def dataset_info(row: DatasetRow) -> DatasetInfo:
     )
 
 
-def get_dataset_row(services: Services, dataset_id: str) -> DatasetRow:
-    check_id(dataset_id, "dataset")
+def get_dataset_row(services: Services, ref: str) -> DatasetRow:
+    """The row of a dataset id, or of the name of exactly one dataset (NotFound, Conflict when
+    several datasets have that name, InvalidId for anything else)."""
+    check_name(ref, "dataset")
     with services.db.session() as s:
-        row = s.get(DatasetRow, dataset_id)
-    if row is None:
-        raise NotFound(f"no dataset with id {dataset_id}")
-    return row
+        if is_id(ref):
+            row = s.get(DatasetRow, ref)
+            if row is None:
+                raise NotFound(f"no dataset with id {ref}")
+            return row
+        rows = s.scalars(select(DatasetRow).where(DatasetRow.name == ref)).all()
+    if not rows:
+        raise NotFound(f"no dataset with id or name {ref!r}")
+    if len(rows) > 1:
+        raise Conflict(
+            f"{len(rows)} datasets are named {ref!r}; use the id (GET /v1/datasets lists them)"
+        )
+    return rows[0]
 
 
 @router.post(
@@ -112,10 +123,10 @@ def list_datasets(services: Services = Depends(get_services)) -> DatasetList:
     "/{dataset_id}",
     response_model=DatasetInfo,
     dependencies=[Depends(require(Scope.read))],
-    responses=problem_responses(401, 403, 404, 422),
-    summary="A dataset's metadata",
+    responses=problem_responses(401, 403, 404, 409, 422),
+    summary="A dataset's metadata (by id or unique name)",
 )
-def get_dataset(dataset_id: DatasetId, services: Services = Depends(get_services)) -> DatasetInfo:
+def get_dataset(dataset_id: DatasetRef, services: Services = Depends(get_services)) -> DatasetInfo:
     return dataset_info(get_dataset_row(services, dataset_id))
 
 
@@ -123,11 +134,11 @@ def get_dataset(dataset_id: DatasetId, services: Services = Depends(get_services
     "/{dataset_id}/meshes/{index}",
     dependencies=[Depends(require(Scope.read))],
     response_class=Response,
-    responses={200: MESH_CONTENT, **problem_responses(401, 403, 404, 406, 422)},
-    summary="One mesh of a dataset",
+    responses={200: MESH_CONTENT, **problem_responses(401, 403, 404, 406, 409, 422)},
+    summary="One mesh of a dataset (by id or unique name; index from 0)",
 )
 def get_dataset_mesh(
-    dataset_id: DatasetId,
+    dataset_id: DatasetRef,
     index: int,
     format: Annotated[MeshFormat | None, Query(description="default: by Accept, else ply")] = None,
     accept: Annotated[str | None, Header()] = None,
@@ -135,9 +146,9 @@ def get_dataset_mesh(
 ) -> Response:
     row = get_dataset_row(services, dataset_id)
     if not 0 <= index < row.n:
-        raise NotFound(f"dataset {dataset_id} has meshes 0..{row.n - 1}, not {index}")
+        raise NotFound(f"dataset {row.id} has meshes 0..{row.n - 1}, not {index}")
     fmt = negotiate(format, accept)
-    shapes, faces = services.store.load_dataset(dataset_id)
+    shapes, faces = services.store.load_dataset(row.id)
     return mesh_response(shapes[index], faces, fmt, f"{row.name}-{index}")
 
 
@@ -149,8 +160,8 @@ def get_dataset_mesh(
     responses=problem_responses(401, 403, 404, 409, 422),
     summary="Delete a dataset (models built from it stay)",
 )
-def delete_dataset(dataset_id: DatasetId, services: Services = Depends(get_services)) -> Response:
-    get_dataset_row(services, dataset_id)
+def delete_dataset(dataset_id: DatasetRef, services: Services = Depends(get_services)) -> Response:
+    dataset_id = get_dataset_row(services, dataset_id).id
     active = services.jobs.active(dataset_id=dataset_id)
     if active:
         raise Conflict(

@@ -171,12 +171,14 @@ def test_oversized_upload_is_413(client):
     "ref, status",
     [
         ("0" * 32, 404),
-        ("abc", 422),
-        ("ABCDEF0123456789ABCDEF0123456789", 422),
+        ("abc", 404),  # a name no dataset has
+        ("ABCDEF0123456789ABCDEF0123456789", 404),  # not an id (upper case), so a name
         ("%2e%2e", 422),
         ("..%2F..%2Fetc%2Fpasswd", 404),
         ("..%5C..%5Cwindows", 422),
-        ("0" * 31 + "g", 422),
+        ("0" * 31 + "g", 404),
+        ("-x", 422),  # a name starts with a letter or digit
+        ("a" * 65, 422),
     ],
 )
 def test_unknown_and_malformed_dataset_ids(client, ref, status):
@@ -186,6 +188,33 @@ def test_unknown_and_malformed_dataset_ids(client, ref, status):
         assert r.json()["detail"]
     r = client.get(f"/v1/datasets/{ref}/meshes/0")
     assert r.status_code in (404, 422)
+
+
+def test_dataset_by_name(client):
+    """A dataset's unique name stands for its id (as a model's does): metadata, meshes, builds
+    (the request's dataset_id), delete; a name two datasets share is a 409 naming the count."""
+    shapes, faces = tube_shapes()
+    r = client.post("/v1/datasets", files=tube_files()[:3], data={"name": "named-once"})
+    assert r.status_code == 201, r.text
+    body = r.json()
+    assert client.get("/v1/datasets/named-once").json() == body
+    r = client.get("/v1/datasets/named-once/meshes/2?format=json")
+    assert r.status_code == 200, r.text
+    np.testing.assert_array_equal(np.asarray(r.json()["vertices"]), shapes[2])
+    # POST /v1/models resolves the name before its checks: J > n - 1 is the complaint, not the id
+    r = client.post("/v1/models", json={"dataset_id": "named-once", "K": 2, "J": 5})
+    assert_problem(r, 422, "J must be")
+    assert_problem(client.post("/v1/models", json={"dataset_id": "named-never"}), 404, "named")
+    for _ in range(2):
+        r = client.post("/v1/datasets", files=tube_files()[:2], data={"name": "named-twice"})
+        assert r.status_code == 201, r.text
+    assert_problem(client.get("/v1/datasets/named-twice/meshes/0"), 409, "2 datasets")
+    assert_problem(client.delete("/v1/datasets/named-twice"), 409, "use the id")
+    assert client.delete("/v1/datasets/named-once").status_code == 204
+    assert_problem(client.get(f"/v1/datasets/{body['id']}"), 404, body["id"])
+    for d in client.get("/v1/datasets").json()["datasets"]:
+        if d["name"] == "named-twice":
+            assert client.delete(f"/v1/datasets/{d['id']}").status_code == 204
 
 
 def test_dataset_mesh_index_and_format(client, dataset):

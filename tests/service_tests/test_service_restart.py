@@ -46,6 +46,9 @@ def test_restarts_lose_nothing(make_server, model_file):
     assert r.status_code == 404 and "still being built" in r.json()["detail"]
     datasets = c.get("/v1/datasets").json()["datasets"]
     assert [d["name"] for d in datasets] == ["demo-tubes"]
+    # its tubes come back by the dataset's name while the model builds (README's first examples)
+    r = c.get("/v1/datasets/demo-tubes/meshes/3", params={"format": "json"})
+    assert r.status_code == 200 and len(r.json()["vertices"]) == datasets[0]["vertices"], r.text
 
     # data that must survive
     ds = c.post("/v1/datasets", files=tube_files()[:3], data={"name": "kept"}).json()
