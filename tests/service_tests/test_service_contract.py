@@ -22,15 +22,16 @@ VALID = {
 }
 ID_PATTERN = "^(?:[0-9a-f]{32})$"
 MODEL_PATTERN = "^(?:[0-9a-f]{64}|[A-Za-z0-9][A-Za-z0-9._-]{0,63})$"
+DATASET_PATTERN = "^(?:[0-9a-f]{32}|[A-Za-z0-9][A-Za-z0-9._-]{0,63})$"  # an id or a name
 PATTERNS = {
-    "dataset_id": ID_PATTERN,
+    "dataset_id": DATASET_PATTERN,
     "job_id": ID_PATTERN,
     "session_id": ID_PATTERN,
     "model_id": MODEL_PATTERN,
 }
 #: Values outside the patterns (each must be refused with the documented 422).
 INVALID = {
-    "dataset_id": ["abc", "ABCDEF0123456789ABCDEF0123456789", "0" * 31 + "g", "0" * 33],
+    "dataset_id": ["a" * 65, "-leading-dash", "has space", "%2e%2e"],
     "job_id": ["abc", "0" * 31 + "G", "%2e%2e"],
     "session_id": ["0" * 32 + "0", "x" * 32],
     "model_id": ["a" * 65, "-leading-dash", "has space", "%2e%2e"],
