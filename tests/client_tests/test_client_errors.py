@@ -134,6 +134,16 @@ def test_unreachable_server():
         assert e.value.grpc_status == "UNAVAILABLE"
 
 
+def test_default_grpc_target(monkeypatch):
+    """The gRPC target: the argument, else $SHELLPGA_GRPC_TARGET, else the REST host on 50051."""
+    monkeypatch.delenv("SHELLPGA_GRPC_TARGET", raising=False)
+    assert Client("http://10.1.2.3:8000").grpc_target == "10.1.2.3:50051"
+    assert Client("http://[::1]:8000").grpc_target == "[::1]:50051"
+    monkeypatch.setenv("SHELLPGA_GRPC_TARGET", "grpc.example:443")
+    assert Client("http://10.1.2.3:8000").grpc_target == "grpc.example:443"
+    assert Client("http://10.1.2.3:8000", grpc_target="h:1").grpc_target == "h:1"
+
+
 @pytest.fixture(scope="module")
 def keyed(tmp_path_factory, client, model):
     """A server that requires keys, holding the session model (uploaded with the admin key)."""

@@ -4,6 +4,7 @@ subclass carrying the server's message (see `errors.py`)."""
 
 from __future__ import annotations
 
+import os
 import time
 from collections.abc import Iterable
 from pathlib import Path
@@ -35,9 +36,16 @@ DEFAULT_URL = "http://127.0.0.1:8000"
 EVENTS_READ_TIMEOUT = 60.0
 
 
+#: The environment variable that names the default gRPC target ("host:port") of every client.
+GRPC_TARGET_ENV = "SHELLPGA_GRPC_TARGET"
+
+
 def default_grpc_target(base_url: str) -> str:
-    """The server's host with the default gRPC port (50051)."""
+    """$SHELLPGA_GRPC_TARGET when set, else the server's host with the default gRPC port (50051)."""
     from .grpc_client import DEFAULT_GRPC_PORT
+
+    if os.environ.get(GRPC_TARGET_ENV):
+        return os.environ[GRPC_TARGET_ENV]
 
     host = urlsplit(base_url).hostname or "127.0.0.1"
     host = f"[{host}]" if ":" in host else host
@@ -63,8 +71,8 @@ def transport_error(exc: httpx.HTTPError) -> ShellPGAError:
 
 class Client:
     """A shellpga server at `base_url`; `api_key` is sent as `Authorization: Bearer <key>`
-    (REST, WebSocket) and as gRPC metadata; `grpc_target` ("host:port") defaults to the server's
-    host on port 50051. Use as a context manager, or `close()`."""
+    (REST, WebSocket) and as gRPC metadata; `grpc_target` ("host:port") defaults to
+    $SHELLPGA_GRPC_TARGET, else the server's host on port 50051. Use as a context manager, or `close()`."""
 
     def __init__(
         self,
