@@ -159,6 +159,17 @@ class Client:
     def dataset_mesh(self, dataset, i: int, as_trimesh: bool = False):
         return to_trimesh_if(self._send(calls.dataset_mesh(dataset, i)), as_trimesh)
 
+    def download_dataset_mesh(
+        self, dataset, i: int, path: PathLike, format: str | None = None
+    ) -> Path:
+        """A dataset's i-th mesh as a mesh file (format from the suffix unless given: ply, obj,
+        off, stl, glb); e.g. the demo's tubes: `download_dataset_mesh("demo-tubes", 3, "t.ply")`."""
+        p = Path(path)
+        fmt = format or p.suffix.lstrip(".").lower() or "ply"
+        url = f"/v1/datasets/{calls.ref(dataset)}/meshes/{int(i)}"
+        p.write_bytes(self._send(calls.mesh_file(url, fmt)))
+        return p
+
     def delete_dataset(self, dataset) -> None:
         self._send(calls.delete_dataset(dataset))
 
