@@ -15,7 +15,9 @@ the job with an `ExecutorError` saying so.
 
 Demo. With `Settings.demo` on, the first start stores a dataset of five generated tubes
 (`shellpga.core.demo_shapes`, no third-party meshes) and queues a build of it (K = 2, J = 2, 120
-coarse vertices; ~20-30 s on two cores), named "demo-tubes": the server answers at once and
+coarse vertices; the first time mostly JAX compilation, minutes on a loaded two-core machine, 517 s
+at load 9 with a cold cache on 2026-12-21; about a second in a process with the kernels
+compiled), named "demo-tubes": the server answers at once and
 `GET /v1/jobs` shows the build. It is built once: a later start queues it again only when no demo
 model exists and no demo job is queued, running or succeeded (so a deleted demo stays deleted).
 """

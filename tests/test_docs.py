@@ -57,7 +57,7 @@ def test_client_readme_edit_is_a_deformation_not_a_rigid_motion():
 
     text = (ROOT / "clients/python/README.md").read_text()
     assert f"ids = {HELD + LIFTED}" in text
-    assert "targets = tube.vertices[ids] + [[0, 0, 0]] * 3 + [[0, 0, 0.5]] * 3" in text
+    assert "targets = tube.vertices[ids] + np.array([[0, 0, 0]] * 3 + [[0, 0, 0.5]] * 3)" in text
     assert 'c.edit("demo-tubes", ids, targets)' in text
 
 

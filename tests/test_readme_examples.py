@@ -87,7 +87,7 @@ PYTHON_RUNNER = r"""
 import sys, traceback
 ns = {"__name__": "__main__"}
 for path in sys.argv[1:]:
-    name = path.rsplit("/", 1)[-1][:-3]
+    name = path.rsplit("/", 1)[-1][4:-3]  # _NN_NAME.py
     print(f"::: example {name}", file=sys.stderr, flush=True)
     code = open(path, encoding="utf-8").read()
     try:
