@@ -233,11 +233,15 @@ def _run_document(doc: Path, work: Path, server: DemoServer) -> tuple[float, lis
     with open(out, "wb") as o, open(err, "wb") as e:
         proc = subprocess.Popen(["bash", script.name], cwd=work, env=env, stdout=o, stderr=e)
         try:
-            while proc.poll() is None:  # the server watched meanwhile: a failed demo ends it
+            while True:  # the server watched meanwhile: a failed demo build ends it
+                try:
+                    proc.wait(timeout=3)
+                    break
+                except subprocess.TimeoutExpired:
+                    pass
                 if time.monotonic() - start > RUN_TIMEOUT:
                     raise AssertionError(f"{label(doc)}: examples ran over {RUN_TIMEOUT:.0f} s")
                 server.readiness()
-                time.sleep(3)
         finally:
             if proc.poll() is None:
                 proc.kill()
@@ -271,3 +275,69 @@ def test_readme_examples_run_against_a_demo_server(tmp_path):
         assert server.proc.poll() is None, server.tail()
     finally:
         server.stop()
+
+
+class _NoServer:
+    """What `_run_document` needs of a server, for documents that call none but a plain HTTP
+    server on `port` (the harness's own checks)."""
+
+    def __init__(self, port: int):
+        self.port, self.grpc_port = port, free_port()
+
+    def readiness(self):
+        return 200, []
+
+    def tail(self) -> str:
+        return ""
+
+
+@pytest.fixture
+def http_404(tmp_path):
+    """A plain HTTP server on a free port that answers 404 to everything but /ok."""
+    (tmp_path / "www").mkdir()
+    (tmp_path / "www" / "ok").write_text("fine")
+    port = free_port()
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "http.server", str(port), "--bind", "127.0.0.1"],
+        cwd=tmp_path / "www",
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+    )
+    for _ in range(100):
+        try:
+            httpx.get(f"http://127.0.0.1:{port}/ok", timeout=1)
+            break
+        except httpx.HTTPError:
+            time.sleep(0.1)
+    yield port
+    proc.terminate()
+    proc.wait()
+
+
+@pytest.mark.parametrize(
+    "broken, lang",
+    [
+        ("curl -s localhost:8000/missing", "bash"),  # an HTTP error, even without -f
+        ("ls no-such-file | cat", "bash"),  # a failure inside a pipe
+        ("raise SystemExit(x)", "python"),  # x: a name no earlier block defined
+    ],
+)
+def test_a_broken_example_fails_and_is_named(tmp_path, http_404, broken, lang):
+    """The harness on a small document: shell state carries over, Python blocks share a
+    namespace, addresses are rewritten, and a broken example fails the test, named."""
+    doc = tmp_path / "DOC.md"
+    doc.write_text(
+        "<!-- example: one -->\n```bash\nN=3\ncurl -s localhost:8000/ok > got.txt\n```\n\n"
+        '<!-- example: two -->\n```python\ny = int(open("got.txt").read() == "fine")\n```\n\n'
+        "<!-- example: three -->\n```python\nassert y == 1\n```\n\n"
+        '<!-- example: four -->\n```bash\ntest "$N" = 3\n```\n\n'
+        f"<!-- example: five -->\n```{lang}\n{broken}\n```\n",
+        encoding="utf-8",
+    )
+    with pytest.raises(pytest.fail.Exception) as e:
+        _run_document(doc, tmp_path / "work", _NoServer(http_404))
+    assert "example 'five' failed" in str(e.value), str(e.value)
+    assert (tmp_path / "work" / "got.txt").read_text() == "fine"
+    doc.write_text(doc.read_text().split("<!-- example: five")[0], encoding="utf-8")
+    shutil.rmtree(tmp_path / "work")
+    _run_document(doc, tmp_path / "work", _NoServer(http_404))  # the rest passes
