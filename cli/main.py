@@ -1,6 +1,6 @@
 """The `shellpga` command line: shell energies, geodesics and interpolation between meshes, a
 self-contained demo, PGA shape models (build, info, export, mean), their use (project, edit, fit,
-reconstruct) and the HTTP/gRPC service (serve)."""
+reconstruct), marker frames taken from meshes (markers) and the HTTP/gRPC service (serve)."""
 
 from __future__ import annotations
 
