@@ -76,7 +76,7 @@ CURL_WRAPPER = r"""
 curl() {  # the examples' curl, failing on any HTTP error (those without -f keep the body shown)
   local a
   for a in "$@"; do
-    case "$a" in --fail|--fail-with-body|-[a-zA-Z]*f*) command curl "$@"; return;; esac
+    case "$a" in --fail|--fail-with-body|-f*|-[a-zA-Z]*f*) command curl "$@"; return;; esac
   done
   command curl --fail-with-body "$@"
 }
@@ -318,6 +318,7 @@ def http_404(tmp_path):
     "broken, lang",
     [
         ("curl -s localhost:8000/missing", "bash"),  # an HTTP error, even without -f
+        ("curl -f -o x localhost:8000/missing", "bash"),  # with -f alone
         ("ls no-such-file | cat", "bash"),  # a failure inside a pipe
         ("raise SystemExit(x)", "python"),  # x: a name no earlier block defined
     ],
