@@ -15,7 +15,9 @@ the job with an `ExecutorError` saying so.
 
 Demo. With `Settings.demo` on, the first start stores a dataset of five generated tubes
 (`shellpga.core.demo_shapes`, no third-party meshes) and queues a build of it (K = 2, J = 2, 120
-coarse vertices; ~20-30 s on two cores), named "demo-tubes": the server answers at once and
+coarse vertices; the first time mostly JAX compilation, minutes on a loaded two-core machine, 517 s
+at load 9 with a cold cache on 2026-12-21; about a second in a process with the kernels
+compiled), named "demo-tubes": the server answers at once and
 `GET /v1/jobs` shows the build. It is built once: a later start queues it again only when no demo
 model exists and no demo job is queued, running or succeeded (so a deleted demo stays deleted).
 """
@@ -68,6 +70,7 @@ def build_options(params: dict) -> BuildOptions:
 def validate_build(request: BuildRequest, dataset: DatasetRow) -> dict:
     """The job parameters of a build request on `dataset`; ParameterError names what is wrong."""
     params = request.model_dump()
+    params["dataset_id"] = dataset.id  # the request may name it
     params["name"] = params.get("name") or dataset.name
     build_options(params)  # BuildOptions checks K, J, variance, coarse_vertices, Newton options
     if dataset.n < 2:
