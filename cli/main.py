@@ -201,11 +201,11 @@ def _add_energy_params(p):
     p.add_argument(
         "--length-scale",
         type=_length_scale_arg,
-        default="auto",
+        default=1.0,
         metavar="L",
-        help="the energy's unit of length: 'auto' (default; sqrt of the first mesh's area, so "
-        "results do not depend on the meshes' units) or a length in mesh units (1: the meshes' "
-        "own units, GOAST's convention)",
+        help="the energy's unit of length: a length in mesh units (default 1: the meshes' own "
+        "units, GOAST's convention) or 'auto' (sqrt of the first mesh's area, so that results "
+        "do not depend on the meshes' units)",
     )
 
 

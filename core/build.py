@@ -50,8 +50,9 @@ class BuildOptions:
        capturing that fraction of the variance; both None: min(10, n - 1).
     coarse_vertices: target vertex count of the groupwise decimation; None or >= M: no decimation.
     mu, lam, eta: the shell energy's parameters.
-    length_scale: the energy's unit of length (`ShellEnergy`); None: `reference_length` of the
-       first shape, so that the model does not depend on the meshes' units.
+    length_scale: the energy's unit of length (`ShellEnergy`), 1 (the meshes' own units) by
+       default; None: `reference_length` of the first shape, so that the model does not depend
+       on the meshes' units.
     fine_relaxation: relax the prolonged mean and variations at the input resolution.
     modes_by: the inner product of the arm nodes whose Gram matrix orders the modes
        (`pga.MODE_METRICS`): 'energy', eq. 11 (the paper's), or 'vertex', the lumped-mass L2
@@ -65,7 +66,7 @@ class BuildOptions:
     mu: float = DEFAULT_MU
     lam: float = DEFAULT_LAM
     eta: float = DEFAULT_ETA
-    length_scale: float | None = None
+    length_scale: float | None = 1.0
     # A cap, not a target: an elastic average of many distant poses (48 horse frames) takes ~90
     # mostly regularised Newton steps from the medoid.
     newton: NewtonOptions = field(default_factory=lambda: NewtonOptions(max_iter=200))

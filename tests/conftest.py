@@ -132,8 +132,10 @@ MODEL_COARSE = 120
 
 @pytest.fixture(scope="session")
 def tube_model():
-    """A K = 2, J = 2 model of the five `MODEL_TUBES`, solved on 120 coarse vertices; its build
-    progress is recorded in stats["_progress"] (not saved)."""
+    """A K = 2, J = 2 model of the five `MODEL_TUBES`, solved on 120 coarse vertices, the energy
+    in the meshes' own units (length scale 1, which the projection and fitting tests' tolerances
+    were set in; builds at the default unit are tested in test_model_building and over the
+    service); its build progress is recorded in stats["_progress"] (not saved)."""
     from shellpga.core import BuildOptions, build_model
 
     energy, shapes = tube_family(*MODEL_TUBES)
@@ -141,7 +143,7 @@ def tube_model():
     built = build_model(
         shapes,
         energy.topology.faces,
-        BuildOptions(K=2, J=2, coarse_vertices=MODEL_COARSE, name="tubes"),
+        BuildOptions(K=2, J=2, coarse_vertices=MODEL_COARSE, name="tubes", length_scale=1.0),
         progress=lambda stage, fraction: stages.append((stage, fraction)),
     )
     built.stats["_progress"] = stages

@@ -53,16 +53,16 @@ def test_energy_json_matches_the_cactus_test_vector(tmp_path):
 
 
 def test_energy_and_geodesic_do_not_depend_on_the_meshes_units(tube_files, tmp_path):
-    """The same pair in units 100 times smaller: the same energy and geodesic energy, the same
-    Newton iterations (the default length scale moves with the meshes); in the meshes' own units
-    (--length-scale 1) the energy changes with them."""
+    """The same pair in units 100 times smaller: with --length-scale auto the same energy and
+    geodesic energy, the same Newton iterations (the unit moves with the meshes); in the meshes'
+    own units (the default) the energy changes with them."""
     a, b = tube_files
     mesh_a, mesh_b = load_mesh(a), load_mesh(b)
     small = tmp_path / "a_small.ply", tmp_path / "b_small.ply"
     for mesh, path in zip((mesh_a, mesh_b), small, strict=True):
         save_mesh(path, 0.01 * mesh.vertices, mesh.faces)
     runs = [
-        json.loads(run_cli("geodesic", x, y, "--K", "2", "--json").stdout)
+        json.loads(run_cli("geodesic", x, y, "--K", "2", "--length-scale", "auto", "--json").stdout)
         for x, y in ((a, b), small)
     ]
     assert runs[1]["path_energy"] == pytest.approx(runs[0]["path_energy"], rel=1e-8)
@@ -70,7 +70,7 @@ def test_energy_and_geodesic_do_not_depend_on_the_meshes_units(tube_files, tmp_p
     energies = [
         json.loads(run_cli("energy", x, y, "--json", *extra).stdout)["energy"]
         for x, y in ((a, b), small)
-        for extra in ((), ("--length-scale", "1"))
+        for extra in (("--length-scale", "auto"), ())
     ]
     assert energies[2] == pytest.approx(energies[0], rel=1e-10)
     assert abs(energies[3] - energies[1]) > 0.1 * energies[1]

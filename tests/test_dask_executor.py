@@ -24,7 +24,7 @@ from shellpga.core import BuildOptions, build_model
 from shellpga.core.dask_executor import DaskExecutor, parse_spec
 from shellpga.core.errors import ExecutorError, ParameterError
 
-OPTIONS = BuildOptions(K=2, J=2, coarse_vertices=MODEL_COARSE, name="tubes")
+OPTIONS = BuildOptions(K=2, J=2, coarse_vertices=MODEL_COARSE, name="tubes", length_scale=1.0)
 ARRAYS = ("mean", "arms", "gram", "eigenvalues", "variations", "reflections")
 
 

@@ -9,6 +9,7 @@ from conftest import MODEL_COARSE, MODEL_TUBES, tube_family
 from shellpga.core import (
     BuildOptions,
     ParameterError,
+    ShellEnergy,
     align_rigidly,
     build_model,
     euler_lagrange_residual,
@@ -125,9 +126,10 @@ def test_fine_relaxation_holds_the_kept_vertices(tubes):
         shapes, energy.topology.faces, BuildOptions(K=1, J=1, coarse_vertices=COARSE)
     )
     np.testing.assert_array_equal(relaxed.mean[relaxed.kept], plain.mean[plain.kept])
-    # the relaxed mean minimises sum_i w_i W[s_i, x] over the removed vertices: never above the
-    # detail-prolonged one
+    # the relaxed mean minimises sum_i w_i W[s_i, x] over the removed vertices (W with the
+    # model's unit of length): never above the detail-prolonged one
     w = relaxed.weights
+    energy = ShellEnergy(energy.topology, **relaxed.energy_params)
 
     def average_energy(x):
         return float(w @ energy.energy_batch(shapes, np.broadcast_to(x, shapes.shape)))
@@ -135,7 +137,7 @@ def test_fine_relaxation_holds_the_kept_vertices(tubes):
     assert average_energy(relaxed.mean) <= average_energy(plain.mean)
     removed = np.setdiff1d(np.arange(relaxed.vertices), relaxed.kept)
     g = energy.grad2_sum(shapes, relaxed.mean, w)[removed]
-    assert np.linalg.norm(g) <= 1e-8
+    assert energy.length_scale * np.linalg.norm(g) <= 1e-8
 
 
 def test_rigid_copies_refuse_variations(tubes):
@@ -190,13 +192,25 @@ def test_a_failed_build_names_its_stage_and_what_it_solved(tubes):
     assert info.value.report is not None
 
 
-def test_build_unit_of_length_is_recorded(tubes, model):
-    """The default unit is sqrt of the first shape's area; a given one is kept."""
+def test_build_unit_of_length(tubes, model):
+    """The default unit is the meshes' own; None is sqrt of the first shape's area, whatever
+    the shapes' scale; a given one is kept and recorded with the model."""
     from shellpga.core import reference_length
+    from shellpga.core.build import _energy_params
 
     energy, shapes = tubes
-    unit = reference_length(shapes[0], energy.topology.faces)
-    assert model.energy_params["length_scale"] == pytest.approx(unit, rel=1e-12)
+    topology = energy.topology
+    unit = reference_length(shapes[0], topology.faces)
+    auto = BuildOptions(length_scale=None)
+    assert _energy_params(BuildOptions(), shapes[0], topology)["length_scale"] == 1.0
+    assert _energy_params(auto, shapes[0], topology)["length_scale"] == unit
+    assert _energy_params(auto, 100 * shapes[0], topology)["length_scale"] == pytest.approx(
+        100 * unit, rel=1e-12
+    )
+    assert (
+        _energy_params(BuildOptions(length_scale=2.5), shapes[0], topology)["length_scale"] == 2.5
+    )
+    assert model.energy_params["length_scale"] == 1.0  # the session model's, given
     with pytest.raises(ParameterError, match="length_scale"):
         BuildOptions(length_scale=0.0)
 
