@@ -93,7 +93,7 @@ def test_bad_parameters(tubes):
 
 
 @pytest.mark.slow
-def test_cactus_path_energy_below_rotation_blend():
+def test_cactus_nric_path_energy_below_the_linear_blend():
     from shellpga.core import ShellEnergy, initial_path, load_mesh_set, path_energy
 
     folder = require_data("goast/cactus")
@@ -104,4 +104,8 @@ def test_cactus_path_energy_below_rotation_blend():
     nric_path = initial_path(energy, a, b, 4, "nric")
     assert np.all(np.isfinite(nric_path))
     nric = path_energy(energy, nric_path)
-    assert nric < 0.5 * rotation, (nric, rotation)
+    # With the bending change wrapped (the shorter way round) the rotation blend is no longer
+    # charged ~2 pi at the hinges it folds across the branch cut: path energies 0.239 (linear),
+    # 0.162 (rotation), 0.187 (NRIC); unwrapped they were 0.777, 0.679, 0.187.
+    linear = path_energy(energy, initial_path(energy, a, b, 4, "linear"))
+    assert nric < 0.8 * linear and nric < 1.25 * rotation, (nric, rotation, linear)
