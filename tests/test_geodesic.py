@@ -279,9 +279,8 @@ def test_cactus_geodesic_test_vector():
 @pytest.mark.slow
 def test_rotation_start_on_the_most_distant_cactus_pair():
     """The most distant cactus pair (2, 8: largest W[i, j] + W[j, i] among the 15 poses): the
-    rotation-aware start has less path energy than the vertex-linear blend (0.679 against 0.777;
-    the geodesic has 0.119) and Newton converges from it (39 iterations; from the linear blend its
-    line search stalls)."""
+    rotation-aware start has less path energy than the vertex-linear blend (0.162 against 0.239)
+    and Newton converges from it."""
     energy, shapes = _cactus(2, 8)
     a, b = shapes
     linear = path_energy(energy, initial_path(energy, a, b, 4, "linear"))
