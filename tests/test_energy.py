@@ -493,7 +493,10 @@ def test_parts_and_parameters(closed_case):
     assert scaled == pytest.approx(2.5 * c.W.energy(s, t), rel=1e-12)
     only_mu = ShellEnergy(topology, mu=2.0, lam=1.0, eta=0.0).energy(s, t)
     assert only_mu != pytest.approx(mem, rel=1e-6)  # mu enters
-    assert ShellEnergy(topology).params == {"mu": 1.0, "lam": 1.0, "eta": 1e-3}
+    assert ShellEnergy(topology).params == {"mu": 1.0, "lam": 1.0, "eta": 1e-3, "length_scale": 1.0}
+    # the unit of length: W_L[c s, c t] with L = c equals W[s, t], part by part
+    mem_c, bend_c = ShellEnergy(topology, length_scale=3.0).energy_parts(3.0 * s, 3.0 * t)
+    assert (mem_c, bend_c) == pytest.approx((mem, bend), rel=1e-12)
 
 
 # --- (f) invalid parameters ----------------------------------------------------------------------
