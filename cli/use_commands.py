@@ -647,8 +647,9 @@ def add_commands(sub) -> None:
         type=float,
         default=None,
         metavar="RADIUS",
-        help="solve a frame on the last exactly fitted frame's linearisation (a few ms instead "
-        "of seconds) while that moves the model shape by at most RADIUS times its bounding-box "
+        help="solve a frame on the last exactly fitted frame's linearisation (far cheaper than "
+        "an exact fit; figures in BENCHMARKS.md) while that moves the model shape by at most "
+        "RADIUS times its bounding-box "
         "diagonal, RMS (e.g. 0.01; coarse level only; default: every frame fitted exactly)",
     )
     p.add_argument(
