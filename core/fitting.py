@@ -59,7 +59,7 @@ from .newton import NewtonOptions
 from .polyhedron import alpha_from_coordinates
 from .projection import Projection, ProjectionOptions, apply_rigid, project, reconstruct
 from .rigid import rigid_alignment
-from .sequence import DEGENERATE_FLAGS, FALLBACK_FLAGS, FittedSequence
+from .sequence import FittedSequence, FrameFlagged
 from .tracking import FrameLinearisation
 
 #: A tracking fit's reference frame keeps |beta|_1 at most this (room for steps outwards).
@@ -119,7 +119,7 @@ class FitOptions:
 
 
 @dataclass
-class FrameFit:
+class FrameFit(FrameFlagged):
     """One fitted frame: alpha (2J), rho and rigid (4x4, model frame -> marker frame) name the
     reconstruction P[s]; mesh is that reconstruction at the input resolution, placed on the
     markers; marker_rms the RMS distance of its marker points to the markers; fit_rms the same
@@ -140,16 +140,6 @@ class FrameFit:
     tracked: bool = False
     flags: tuple[str, ...] = ()
     message: str = ""
-
-    @property
-    def fallback(self) -> bool:
-        """Whether the answer is not the solve's own (a code of `FALLBACK_FLAGS`)."""
-        return any(f in FALLBACK_FLAGS for f in self.flags)
-
-    @property
-    def degenerate(self) -> bool:
-        """Whether the fit looks wrong (a code of `DEGENERATE_FLAGS`)."""
-        return any(f in DEGENERATE_FLAGS for f in self.flags)
 
     def noted(self, notes) -> FrameFit:
         """This frame with more (code, words) notes added to `flags` and `message`."""

@@ -2,7 +2,7 @@ r"""The discrete Fréchet mean over a spider of K-geodesics (paper eq. 10, secti
 
     mean = argmin_m  sum_i w_i E[s^i_0, ..., s^i_K],   s^i_0 = s^i (input),  s^i_K = m,
 
-every arm oriented from its input to the mean (DESIGN.md), so the mean's Euler-Lagrange equation is
+every arm oriented from its input to the mean (docs/design.md, "Rigid gauge"), so the mean's Euler-Lagrange equation is
 eq. 25, sum_i w_i W_,2[s^i_{K-1}, m] = 0, and the mean update is an elastic average with the mean as
 the deformed argument. Solved by alternating relaxation (all n arms with the mean fixed, through the
 `Executor`; then the mean) and cascadic refinement in K: 1, 2, 4, ..., new nodes initialised as the

@@ -10,7 +10,7 @@ Hessian is sparse and positive definite at a strict minimum: a plain sparse Chol
 constraint rows. (Pinning whole vertices or rings is different: it removes real deformations.)
 
 At the end every free shape is moved rigidly (mass-weighted Procrustes) onto its reference, which
-makes the constraints of DESIGN.md hold exactly:
+makes the gauge constraints (docs/design.md, "Rigid gauge") hold exactly:
     sum_i m_i (x_i - x_ref_i) = 0,   sum_i m_i x_ref_i x (x_i - x_ref_i) = 0.
 """
 
@@ -86,5 +86,5 @@ def align_to_references(
     shapes: np.ndarray, references: np.ndarray, faces: np.ndarray
 ) -> np.ndarray:
     """Each shape rigidly moved onto its reference (mass-weighted Procrustes), so that the 6 linear
-    gauge constraints of DESIGN.md hold exactly."""
+    gauge constraints (module docstring) hold exactly."""
     return np.stack([align_rigidly(x, r, faces) for x, r in zip(shapes, references, strict=True)])

@@ -6,7 +6,7 @@ P[s] (paper section 5) in three steps, all on the model's coarse mesh:
   rescaling      P[s] = I(mean, q, 1 / rho)                                       (eq. 20)
 and (alpha, rho), 2J + 1 numbers, name the result: `reconstruct(alpha, rho)` = P[s].
 
-Where this departs from the paper, and why (DESIGN.md, "Known pitfall"):
+Where this departs from the paper, and why:
 - The scale. Eq. 17 takes rho = kappa min_j dist(mean, p_j) / dist(mean, s); on the cactus the
   weakest variations lie so close to the mean that 1/rho reached 73-239 and the rescaling folded
   triangles. Here rho starts at min(1, kappa max_j dist(mean, p_j) / dist(mean, s)), kappa = 1 by

@@ -1,7 +1,7 @@
 """Rigid motions: the 6 gauge constraints of a free shape, and best rigid alignment.
 
 W[s, t] is invariant under a rigid motion of either argument, so every free shape of a variational
-problem has 6 directions of zero energy. They are fixed, as in DESIGN.md, by linear constraints
+problem has 6 directions of zero energy. They are fixed, as docs/design.md says ("Rigid gauge"), by linear constraints
 against a reference x_ref with lumped masses m_i:
     sum_i m_i (x_i - x_ref_i) = 0                (translation, 3 rows)
     sum_i m_i x_ref_i x (x_i - x_ref_i) = 0      (infinitesimal rotation, 3 rows)

@@ -168,8 +168,25 @@ def _row(name: str, value, width: int, k: int) -> np.ndarray:
     return a
 
 
+class FrameFlagged:
+    """`fallback` and `degenerate` of a frame from its `flags` (codes of `FALLBACK_FLAGS` and
+    `DEGENERATE_FLAGS`): shared by a fit's frame and a stored frame."""
+
+    flags: tuple[str, ...]
+
+    @property
+    def fallback(self) -> bool:
+        """Whether the frame's answer is not the solve's own (a code of `FALLBACK_FLAGS`)."""
+        return any(f in FALLBACK_FLAGS for f in self.flags)
+
+    @property
+    def degenerate(self) -> bool:
+        """Whether the frame's fit looks wrong (a code of `DEGENERATE_FLAGS`)."""
+        return any(f in DEGENERATE_FLAGS for f in self.flags)
+
+
 @dataclass(frozen=True, eq=False)
-class FrameRecord:
+class FrameRecord(FrameFlagged):
     """One fitted frame, as `FittedSequence.frame` returns it."""
 
     frame: int
@@ -181,16 +198,6 @@ class FrameRecord:
     seconds: float
     flags: tuple[str, ...] = ()
     message: str = ""
-
-    @property
-    def fallback(self) -> bool:
-        """Whether the frame's answer fell back (a code of `FALLBACK_FLAGS`)."""
-        return any(f in FALLBACK_FLAGS for f in self.flags)
-
-    @property
-    def degenerate(self) -> bool:
-        """Whether the frame's fit looks wrong (a code of `DEGENERATE_FLAGS`)."""
-        return any(f in DEGENERATE_FLAGS for f in self.flags)
 
     def to_json(self) -> dict:
         return {

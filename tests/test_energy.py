@@ -19,7 +19,7 @@ from shellpga.core.mesh_io import load_mesh_set
 from shellpga.core.shell_energy import ShellEnergy
 from shellpga.core.topology import Topology
 
-# Test vectors (DESIGN.md; mu = lam = 1, eta = 1e-3; GOAST's value and an independent numpy one).
+# Test vectors (mu = lam = 1, eta = 1e-3; GOAST's value and an independent numpy one).
 W_01 = 3.3472197219e-2
 W_10 = 3.0557563454e-2
 W_05 = 2.2546596846e-3
