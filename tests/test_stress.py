@@ -13,8 +13,9 @@ is 20 minutes; raise it to watch longer), SHELLPGA_STRESS_CYCLE_TIMEOUT
 (seconds per cycle, default 60), SHELLPGA_STRESS_BUDGET (seconds for the child, default 150: on a
 slow machine it stops starting new cycles when that is spent, and the test needs at least
 SHELLPGA_STRESS_MIN_CYCLES, default 3, to pass; beside the other test worker on two cores a
-cycle took 20-35 s). The whole test is bounded by budget + one cycle timeout (3.5 minutes by
-default).
+cycle took 20-35 s). A cycle past its timeout counts as a stall only when the child has not been
+computing meanwhile (a hang waits; a compile on a loaded machine computes and gets more time).
+The whole test is bounded by budget + three cycle timeouts (5.5 minutes by default).
 """
 
 from __future__ import annotations
@@ -144,6 +145,19 @@ CHILD = textwrap.dedent(
 )
 
 
+#: The share of one core a child past its cycle limit must use to count as computing, not hung.
+BUSY_SHARE = 0.2
+
+
+def _cpu_seconds(pid: int) -> float:
+    """User + system CPU seconds of process `pid` (all its threads), from /proc; 0 where absent."""
+    try:
+        fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    except (OSError, IndexError):
+        return 0.0
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+
+
 def _reader(stream, lines: queue.Queue):
     for line in iter(stream.readline, ""):
         lines.put(line.rstrip("\n"))
@@ -154,8 +168,10 @@ def watch(argv, *, env, cwd, import_timeout, cycle_timeout, total_timeout) -> tu
     """Run the child `argv` and follow its heartbeat; fail (never hang) when it stalls.
 
     Returns (completed cycles, output lines). Fails the test when a cycle takes longer than
-    `cycle_timeout` (naming the cycle and the call it was in), when the whole run exceeds
-    `total_timeout`, or when the child exits non-zero or without its DONE line.
+    `cycle_timeout` without the child using at least `BUSY_SHARE` of a core in that time (a hang
+    waits; a compile slowed by a loaded machine computes and gets another `cycle_timeout`),
+    naming the cycle and the call it was in; when the whole run exceeds `total_timeout`; or when
+    the child exits non-zero or without its DONE line.
     """
     proc = subprocess.Popen(
         argv, cwd=cwd, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True
@@ -167,15 +183,28 @@ def watch(argv, *, env, cwd, import_timeout, cycle_timeout, total_timeout) -> tu
     hard_deadline = time.monotonic() + total_timeout
     deadline = time.monotonic() + import_timeout
     done = None
+    busy_marks = (time.monotonic(), _cpu_seconds(proc.pid))
+    extensions = 0
     try:
         while True:
             now = time.monotonic()
             wait = min(deadline, hard_deadline) - now
+            if wait <= 0 and now < hard_deadline:
+                # Past the cycle's limit: a hang waits (no CPU time), a slow compile on a loaded
+                # machine computes. Only the first is a stall; the second gets more time.
+                cpu = _cpu_seconds(proc.pid)
+                share = (cpu - busy_marks[1]) / max(now - busy_marks[0], 1e-9)
+                busy_marks = (now, cpu)
+                if share >= BUSY_SHARE:
+                    extensions += 1
+                    deadline = now + cycle_timeout
+                    continue
             if wait <= 0:
                 limit = "the whole-test bound" if now >= hard_deadline else "its time limit"
                 pytest.fail(
                     f"stalled: cycle {state['cycle']}, in call {state['call']!r}, exceeded {limit} "
-                    f"({cycle_timeout:.0f} s a cycle, {total_timeout:.0f} s in all); "
+                    f"({cycle_timeout:.0f} s a cycle, {total_timeout:.0f} s in all, "
+                    f"{extensions} extensions while it computed) without using the CPU; "
                     "last output:\n" + "\n".join(history[-15:])
                 )
             try:
@@ -188,6 +217,8 @@ def watch(argv, *, env, cwd, import_timeout, cycle_timeout, total_timeout) -> tu
             fields = line.split()
             tag = fields[0] if fields else ""
             words = dict(w.split("=", 1) for w in fields[1:] if "=" in w)
+            if tag in ("START", "IMPORTED"):
+                busy_marks = (time.monotonic(), _cpu_seconds(proc.pid))
             if tag == "START":
                 state = {"cycle": words.get("cycle", "?"), "call": "setup"}
                 deadline = time.monotonic() + cycle_timeout
@@ -223,7 +254,7 @@ def test_kernels_never_stall(tmp_path):
         cwd=Path(__file__).resolve().parents[1],
         import_timeout=IMPORT_TIMEOUT,
         cycle_timeout=CYCLE_TIMEOUT,
-        total_timeout=BUDGET + CYCLE_TIMEOUT,
+        total_timeout=BUDGET + 3 * CYCLE_TIMEOUT,
     )
     tail = "\n".join(history[-10:])
     assert done >= MIN_CYCLES, f"only {done} of {CYCLES} cycles within {BUDGET:.0f} s:\n{tail}"
@@ -262,6 +293,34 @@ def test_watchdog_reports_a_stall(tmp_path):
     assert time.monotonic() - started < 30
     message = str(info.value)
     assert "cycle 0" in message and "grad2 (run 1)" in message, message
+
+
+BUSY_CHILD = """
+import time
+print("IMPORTED", flush=True)
+print("START cycle=0", flush=True)
+print("CALL cycle=0 name=hessian_blocks22 run=0", flush=True)
+end = time.process_time() + 4.0
+while time.process_time() < end:
+    pass
+print("OK cycle=0 name=hessian_blocks22 run=0", flush=True)
+print("DONE cycles=1", flush=True)
+"""
+
+
+def test_watchdog_gives_a_computing_child_more_time(tmp_path):
+    """A call that computes past the cycle timeout (a compile on a loaded machine) is no stall."""
+    script = tmp_path / "busy.py"
+    script.write_text(BUSY_CHILD)
+    done, history = watch(
+        [sys.executable, str(script)],
+        env=dict(os.environ),
+        cwd=tmp_path,
+        import_timeout=30,
+        cycle_timeout=1.5,
+        total_timeout=60,
+    )
+    assert done == 1 and history[-1] == "DONE cycles=1"
 
 
 def test_watchdog_reports_a_crash(tmp_path):
