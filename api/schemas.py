@@ -197,12 +197,12 @@ class BuildRequest(BaseModel):
     lam: float = Field(default=1.0, gt=0, allow_inf_nan=False, description="membrane area weight")
     eta: float = Field(default=1e-3, ge=0, allow_inf_nan=False, description="bending weight")
     length_scale: float | None = Field(
-        default=1.0,
+        default=None,
         gt=0,
         allow_inf_nan=False,
-        description="the energy's unit of length in mesh units (default 1: the meshes' own "
-        "units); null: sqrt of the first mesh's area, so that the model does not depend on the "
-        "meshes' units",
+        description="the energy's unit of length in mesh units; null (the default): sqrt of the "
+        "meshes' mean area, so that the model does not depend on the meshes' units; 1: the "
+        "meshes' own units (GOAST's convention)",
     )
     fine_relaxation: bool = Field(default=False, description="relax at the input resolution")
     modes_by: Literal["energy", "vertex"] = Field(

@@ -19,16 +19,16 @@ EXIT_INPUT = 2  # bad input or parameters
 EXIT_SOLVER = 3  # a solve did not converge
 
 
-def length_scale_from_args(args, first, topology) -> float:
-    """--length-scale: a number, or 'auto': sqrt of the first shape's area."""
+def length_scale_from_args(args, shapes, topology) -> float:
+    """--length-scale: a number, or 'auto': sqrt of the mean area of `shapes` (n, M, 3)."""
     from shellpga.core import reference_length
 
     if args.length_scale == "auto":
-        return reference_length(first, topology.faces)
+        return reference_length(shapes, topology.faces)
     return float(args.length_scale)
 
 
-def _energy_from_args(args, topology, first):
+def _energy_from_args(args, topology, shapes):
     from shellpga.core import ShellEnergy
 
     return ShellEnergy(
@@ -36,7 +36,7 @@ def _energy_from_args(args, topology, first):
         mu=args.mu,
         lam=args.lam,
         eta=args.eta,
-        length_scale=length_scale_from_args(args, first, topology),
+        length_scale=length_scale_from_args(args, shapes, topology),
     )
 
 
@@ -77,7 +77,7 @@ def _solve_geodesic(energy, a, b, args, label: str):
 
 def cmd_energy(args) -> dict:
     a, b, topology = _load_pair(args)
-    energy = _energy_from_args(args, topology, a)
+    energy = _energy_from_args(args, topology, np.stack([a, b]))
     membrane, bending = energy.energy_parts(a, b)
     return {
         "energy": membrane + bending,
@@ -111,7 +111,7 @@ def _options(args):
 
 def cmd_geodesic(args) -> dict:
     a, b, topology = _load_pair(args)
-    energy = _energy_from_args(args, topology, a)
+    energy = _energy_from_args(args, topology, np.stack([a, b]))
     start = time.perf_counter()
     g = _solve_geodesic(energy, a, b, args, f"K={args.K} geodesic")
     seconds = time.perf_counter() - start
@@ -141,7 +141,7 @@ def cmd_interpolate(args) -> dict:
     from shellpga.core import save_mesh
 
     a, b, topology = _load_pair(args)
-    energy = _energy_from_args(args, topology, a)
+    energy = _energy_from_args(args, topology, np.stack([a, b]))
     start = time.perf_counter()
     g = _solve_geodesic(energy, a, b, args, f"K={args.K} geodesic")
     shape = g.at(args.t, _options(args))
@@ -163,7 +163,7 @@ def cmd_demo(args) -> dict:
 
     shapes, faces = demo_tubes(n=args.n)
     topology = Topology.from_faces(faces, shapes.shape[1])
-    energy = _energy_from_args(args, topology, shapes[0])
+    energy = _energy_from_args(args, topology, shapes)
     a, b = shapes[0], shapes[-1]
     start = time.perf_counter()
     g = _solve_geodesic(energy, a, b, args, f"demo: K={args.K} geodesic")
@@ -201,11 +201,11 @@ def _add_energy_params(p):
     p.add_argument(
         "--length-scale",
         type=_length_scale_arg,
-        default=1.0,
+        default="auto",
         metavar="L",
-        help="the energy's unit of length: a length in mesh units (default 1: the meshes' own "
-        "units, GOAST's convention) or 'auto' (sqrt of the first mesh's area, so that results "
-        "do not depend on the meshes' units)",
+        help="the energy's unit of length: 'auto' (the default: sqrt of the meshes' mean area, "
+        "so that results do not depend on the meshes' units) or a length in mesh units (1: the "
+        "meshes' own units, GOAST's convention)",
     )
 
 

@@ -235,6 +235,7 @@ def cmd_mean(args) -> dict:
         "energy": result.energy_value,
         "arm_residual": float(spider.arm_residuals.max()),
         "mean_residual": spider.mean_residual,
+        "length_scale": result.energy.length_scale,
         "seconds": time.perf_counter() - start,
         "stage_seconds": result.seconds,
     }

@@ -50,9 +50,9 @@ class BuildOptions:
        capturing that fraction of the variance; both None: min(10, n - 1).
     coarse_vertices: target vertex count of the groupwise decimation; None or >= M: no decimation.
     mu, lam, eta: the shell energy's parameters.
-    length_scale: the energy's unit of length (`ShellEnergy`), 1 (the meshes' own units) by
-       default; None: `reference_length` of the first shape, so that the model does not depend
-       on the meshes' units.
+    length_scale: the energy's unit of length (`ShellEnergy`); None (the default):
+       `reference_length` of the input shapes (sqrt of their mean area), so that the model does
+       not depend on the meshes' units; 1: the meshes' own units (GOAST's convention).
     fine_relaxation: relax the prolonged mean and variations at the input resolution.
     modes_by: the inner product of the arm nodes whose Gram matrix orders the modes
        (`pga.MODE_METRICS`): 'energy', eq. 11 (the paper's), or 'vertex', the lumped-mass L2
@@ -66,7 +66,7 @@ class BuildOptions:
     mu: float = DEFAULT_MU
     lam: float = DEFAULT_LAM
     eta: float = DEFAULT_ETA
-    length_scale: float | None = 1.0
+    length_scale: float | None = None
     # A cap, not a target: an elastic average of many distant poses (48 horse frames) takes ~90
     # mostly regularised Newton steps from the medoid.
     newton: NewtonOptions = field(default_factory=lambda: NewtonOptions(max_iter=200))
@@ -228,7 +228,7 @@ def _multiresolution_mean(shapes, topology, options, executor, progress) -> Mult
     )
     coarse = decimation.restrict(shapes)
     coarse_topology = decimation.topology()
-    energy = ShellEnergy(coarse_topology, **_energy_params(options, shapes[0], topology))
+    energy = ShellEnergy(coarse_topology, **_energy_params(options, shapes, topology))
     seconds["decimation"] = time.perf_counter() - t0
 
     t0 = time.perf_counter()
@@ -386,7 +386,7 @@ def build_model(
 def _relax_fine(shapes, topology, options, decimation, weights, mean, variations, reflections, ex):
     """Fine-level relaxation, kept vertices held: the mean as the elastic average of the inputs,
     every variation against the relaxed mean."""
-    fine = ShellEnergy(topology, **_energy_params(options, shapes[0], topology))
+    fine = ShellEnergy(topology, **_energy_params(options, shapes, topology))
     mean = relax_fine(
         fine, list(zip(weights, shapes, strict=True)), mean, decimation.kept, options.newton
     )
@@ -410,12 +410,12 @@ def stage_failure(stage: str, what: Callable[[], str]):
         raise type(exc)(f"build stage {stage}, {what()}: {exc}") from exc
 
 
-def _energy_params(options: BuildOptions, first, topology) -> dict:
+def _energy_params(options: BuildOptions, shapes, topology) -> dict:
     """The shell energy's parameters of a build: the options', the unit of length from the
-    first input shape where the options leave it open."""
+    input shapes (n, M, 3) where the options leave it open."""
     unit = options.length_scale
     if unit is None:
-        unit = reference_length(first, topology.faces)
+        unit = reference_length(shapes, topology.faces)
     return {"mu": options.mu, "lam": options.lam, "eta": options.eta, "length_scale": unit}
 
 

@@ -1,10 +1,10 @@
 """Newton's method for smooth energies of shapes, modulo rigid motions.
 
 Minimises f(x) over x in R^n with the gauge dofs of every free shape held fixed (`gauge.py`). Each
-step factorises the reduced Hessian by sparse Cholesky (the symbolic analysis once per solve, the
-pattern never changes), regularised by tau I until it is positive definite and the step descends,
-then backtracks (Armijo) and rejects non-finite energies, which is how a step that collapses a
-triangle is refused.
+step factorises the reduced Hessian, shifted by the trust region's lambda c I (`TrustRegion`), by
+sparse Cholesky (the symbolic analysis once per solve, the pattern never changes); a step is
+accepted when the energy falls by a share of the quadratic model's prediction, and a non-finite
+energy rejects it, which is how a step that collapses a triangle is refused.
 """
 
 from __future__ import annotations
@@ -36,6 +36,16 @@ class Objective(Protocol):
     def gradient(self, x: np.ndarray) -> np.ndarray: ...
 
     def hessian(self, x: np.ndarray) -> sp.spmatrix: ...
+
+
+#: A step is taken when the energy falls by at least this share of the model's prediction.
+ACCEPT_RATIO = 1e-4
+#: The factor by which the trust region's shift grows after a poor step and shrinks after a good one.
+SHIFT_FACTOR = 4.0
+#: The smallest non-zero shift, relative to the mean absolute diagonal of H.
+_MIN_SHIFT = 1e-8
+#: Trial steps per Newton iteration before the trust region gives up (the shift grows 4^40-fold).
+MAX_TRIALS = 40
 
 
 @dataclass
@@ -116,7 +126,7 @@ def newton_minimize(
     g_full = objective.gradient(x)
     g = _free(g_full, fixed)
     rep.initial_gradient_norm = float(np.linalg.norm(g_full))
-    shift, trusted, system, H = _MIN_SHIFT, True, None, None
+    region, system, H = TrustRegion(), None, None
     while True:
         # Converged on the whole gradient: its gauge components vanish with the free ones (the
         # energy is rigid-invariant) but can lag them where the gauge dofs are poorly conditioned.
@@ -143,8 +153,8 @@ def newton_minimize(
         if system is None:
             system = ReducedSystem(H, fixed, options.backend, shared=True)
         accepted = False
-        for _ in range(_MAX_TRIALS):
-            dx, used = _shifted_step(system, H, g, 0.0 if trusted else shift, shift, rep)
+        for _ in range(MAX_TRIALS):
+            dx, used = _shifted_step(system, H, g, region, rep)
             t0 = time.perf_counter()
             x_new = x + dx
             f_new = objective.value(x_new)
@@ -157,22 +167,14 @@ def newton_minimize(
                 if np.linalg.norm(objective.gradient(x_new)) < 0.5 * gnorm:
                     ratio = 1.0
             rep.seconds_line_search += time.perf_counter() - t0
-            base = used if used > 0 else shift
-            trusted = ratio >= 0.75
-            if trusted:
-                shift = max(base / SHIFT_FACTOR, _MIN_SHIFT)
-            elif ratio < 0.25:
-                shift = max(SHIFT_FACTOR * base, _MIN_SHIFT)
-                rep.regularisations += 1
-            else:
-                shift = max(base, _MIN_SHIFT)
-            if ratio >= ACCEPT_RATIO:
-                accepted = True
+            accepted = region.update(ratio, used)
+            rep.regularisations += int(ratio < 0.25)
+            if accepted:
                 break
         if not accepted:
             rep.message = (
                 f"trust region collapsed at iteration {rep.iterations} (|grad| = {gnorm:.3e}): "
-                f"no step of {_MAX_TRIALS} tried decreased the energy"
+                f"no step of {MAX_TRIALS} tried decreased the energy"
             )
             break
         x, f = x_new, f_new
@@ -186,14 +188,36 @@ def newton_minimize(
     return x, rep
 
 
-#: A step is taken when the energy falls by at least this share of the model's prediction.
-ACCEPT_RATIO = 1e-4
-#: The factor by which the trust region's shift grows after a poor step and shrinks after a good one.
-SHIFT_FACTOR = 4.0
-#: The smallest non-zero shift, relative to the mean absolute diagonal of H.
-_MIN_SHIFT = 1e-8
-#: Trial steps per Newton iteration before the trust region gives up (the shift grows 4^40-fold).
-_MAX_TRIALS = 40
+@dataclass
+class TrustRegion:
+    """The shift lambda of the trust-region step (H + lambda c I) d = -g, set by the ratio of
+    actual to predicted decrease: after a step the model predicted well (ratio >= 3/4) the next
+    is tried as an exact Newton step (lambda = 0) and lambda shrinks by `SHIFT_FACTOR`; after a
+    poor one (ratio < 1/4) it grows by that factor; in between it stays."""
+
+    shift: float = _MIN_SHIFT
+    trusted: bool = True
+
+    def trial_shift(self) -> float:
+        """The shift to try next: 0 after a trusted step, else the region's."""
+        return 0.0 if self.trusted else self.shift
+
+    def raised(self, shift: float) -> float:
+        """The next shift to try where `shift` gave no positive definite system or no descent."""
+        return max(SHIFT_FACTOR * shift, self.shift, _MIN_SHIFT)
+
+    def update(self, ratio: float, used: float) -> bool:
+        """Adapt to a step taken at shift `used` whose decrease was `ratio` of the model's
+        prediction; returns whether the step is accepted (ratio >= `ACCEPT_RATIO`)."""
+        base = used if used > 0 else self.shift
+        self.trusted = ratio >= 0.75
+        if self.trusted:
+            self.shift = max(base / SHIFT_FACTOR, _MIN_SHIFT)
+        elif ratio < 0.25:
+            self.shift = max(SHIFT_FACTOR * base, _MIN_SHIFT)
+        else:
+            self.shift = max(base, _MIN_SHIFT)
+        return ratio >= ACCEPT_RATIO
 
 
 def length_scale_of(objective) -> float:
@@ -312,17 +336,18 @@ def _pattern_solver(H: sp.csr_matrix, backend: str | None) -> SPDSolver:
     return solver
 
 
-def _shifted_step(system: ReducedSystem, H, g, shift, floor, rep):
-    """The step of (H + shift c I) d = -g on the reduced system; where the matrix is not positive
-    definite (its Cholesky fails) or d does not descend, the shift rises to `floor` (the trust
-    region's current shift), then by `SHIFT_FACTOR` at a time. Returns (d, the shift used)."""
-    for _ in range(_MAX_TRIALS):
+def _shifted_step(system: ReducedSystem, H, g, region: TrustRegion, rep):
+    """The step of (H + shift c I) d = -g on the reduced system at the region's trial shift;
+    where the matrix is not positive definite (its Cholesky fails) or d does not descend, the
+    shift rises to the region's, then by `SHIFT_FACTOR` at a time. Returns (d, the shift used)."""
+    shift = region.trial_shift()
+    for _ in range(MAX_TRIALS):
         t0 = time.perf_counter()
         try:
             factor = system.solver.factorize(system.matrix(H, shift))
         except FactorizationError:
             rep.seconds_factorisation += time.perf_counter() - t0
-            shift = max(SHIFT_FACTOR * shift, floor, _MIN_SHIFT)
+            shift = region.raised(shift)
             rep.regularisations += 1
             continue
         rep.seconds_factorisation += time.perf_counter() - t0
@@ -332,6 +357,6 @@ def _shifted_step(system: ReducedSystem, H, g, shift, floor, rep):
         rep.seconds_solve += time.perf_counter() - t0
         if np.all(np.isfinite(dx)) and g @ dx < 0:
             return dx, shift
-        shift = max(SHIFT_FACTOR * shift, floor, _MIN_SHIFT)
+        shift = region.raised(shift)
         rep.regularisations += 1
     raise ConvergenceError("no descent direction found even with strong regularisation", rep)

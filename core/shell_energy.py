@@ -342,16 +342,20 @@ class ShellEnergy:
 
 
 def reference_length(x: np.ndarray, faces: np.ndarray) -> float:
-    """sqrt(total area) of the shape x (M, 3) on `faces` (F, 3): a length unit that moves with the
-    shape under scaling and stays fixed under rigid motions and bending (isometries), so every
-    pose of one object gets the same unit. Raises ParameterError for a shape with no area."""
+    """sqrt(total area) of the shape x (M, 3) on `faces` (F, 3), or sqrt of the mean total area
+    of the shapes x (n, M, 3): a length unit that moves with the shapes under scaling and stays
+    fixed under rigid motions and bending (isometries), so every pose of one object gets about
+    the same unit, and the unit of a set does not depend on its order. Raises ParameterError for
+    a shape with no area."""
     x = np.asarray(x, dtype=np.float64)
-    tri = x[np.asarray(faces)]
-    area = 0.5 * np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=1)
-    total = float(np.sum(area))
-    if not (np.isfinite(total) and total > 0):
-        raise ParameterError(f"the shape has no finite positive area (got {total})")
-    return float(np.sqrt(total))
+    stack = x.reshape((-1,) + x.shape[-2:])
+    tri = stack[:, np.asarray(faces)]
+    cross = np.cross(tri[..., 1, :] - tri[..., 0, :], tri[..., 2, :] - tri[..., 0, :])
+    totals = 0.5 * np.sum(np.linalg.norm(cross, axis=-1), axis=-1)
+    if not np.all(np.isfinite(totals) & (totals > 0)):
+        bad = int(np.flatnonzero(~(np.isfinite(totals) & (totals > 0)))[0])
+        raise ParameterError(f"shape {bad} has no finite positive area (got {totals[bad]})")
+    return float(np.sqrt(np.mean(totals)))
 
 
 # --- one instance per process and topology (executor workers) ------------------------------------

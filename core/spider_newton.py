@@ -23,7 +23,15 @@ from .deformation_energy import DeformationEnergy, grad2_sum, hessian22_sum_bloc
 from .errors import ConvergenceError, FactorizationError, ParameterError
 from .executor import Executor, LocalExecutor
 from .gauge import align_to_references, gauge_dofs, stacked_gauge_dofs
-from .newton import NewtonOptions, ReducedSystem, length_scale_of, newton_minimize
+from .newton import (
+    ACCEPT_RATIO,
+    MAX_TRIALS,
+    NewtonOptions,
+    ReducedSystem,
+    TrustRegion,
+    length_scale_of,
+    newton_minimize,
+)
 from .path_energy import PathObjective, euler_lagrange_residual, path_energy, tridiagonal_layout
 from .spider import Spider, mean_update, relax_arms, spider_residuals, spider_value
 
@@ -212,6 +220,87 @@ class SchurNewtonReport:
     message: str = ""
 
 
+class _ShiftedBlocks:
+    """Factors of every arm block A_i + lambda c_i I and of the mean block H + lambda c I at one
+    trust-region shift lambda (c: a block's mean absolute diagonal), each on its fixed pattern."""
+
+    def __init__(self, arm_fixed, mean_fixed, backend):
+        self.arm_fixed, self.mean_fixed, self.backend = arm_fixed, mean_fixed, backend
+        self.arm_systems, self.mean_system = None, None
+        self.arm_factors, self.mean_factor, self.mean_shift = [], None, 0.0
+
+    def factorize(self, arm_hessians, H_mean, shift: float) -> None:
+        """Raises FactorizationError where a shifted block is not positive definite."""
+        if self.arm_systems is None:
+            self.arm_systems = [
+                ReducedSystem(H, fixed, self.backend)
+                for H, fixed in zip(arm_hessians, self.arm_fixed, strict=True)
+            ]
+            self.mean_system = ReducedSystem(H_mean, self.mean_fixed, self.backend)
+        self.arm_factors = [
+            system.solver.factorize(system.matrix(H, shift))
+            for system, H in zip(self.arm_systems, arm_hessians, strict=True)
+        ]
+        self.mean_factor = self.mean_system.solver.factorize(self.mean_system.matrix(H_mean, shift))
+        diagonal = H_mean.data[self.mean_system.diagonal]
+        self.mean_shift = shift * (float(np.mean(np.abs(diagonal))) or 1.0)
+
+    def solve_arm(self, i, b):
+        fixed = self.arm_fixed[i]
+        b = np.array(b, dtype=np.float64)
+        b[fixed] = 0.0
+        x = self.arm_factors[i].solve(b)
+        x[fixed] = 0.0
+        return x
+
+    def solve_mean(self, b):
+        b = np.array(b, dtype=np.float64)
+        b[self.mean_fixed] = 0.0
+        x = self.mean_factor.solve(b)
+        x[self.mean_fixed] = 0.0
+        return x
+
+
+def _schur_step(blocks, H_mean, couplings, g_arm, g_mean, last, size, rtol, rep):
+    """The step of the shifted coupled system by the Schur complement of the mean block, PCG
+    preconditioned by the shifted mean block. Returns (dx per arm, dm), or None where CG meets
+    negative curvature (the shifted system is not positive definite)."""
+
+    def lift(C, v):
+        y = np.zeros(size)
+        y[last] = C @ v
+        return y
+
+    u = [blocks.solve_arm(i, g) for i, g in enumerate(g_arm)]  # A_i^{-1} g_i
+    rhs = -g_mean + sum(C.T @ ui[last] for C, ui in zip(couplings, u, strict=True))
+    rhs[blocks.mean_fixed] = 0.0
+
+    def apply(v):
+        out = H_mean @ v + blocks.mean_shift * v
+        for i, C in enumerate(couplings):
+            out -= C.T @ blocks.solve_arm(i, lift(C, v))[last]
+        out[blocks.mean_fixed] = 0.0
+        return out
+
+    dm, its, negative = _pcg(apply, blocks.solve_mean, rhs, rtol, 200)
+    rep.cg_iterations.append(its)
+    if negative:
+        return None
+    dx = [
+        -(ui + blocks.solve_arm(i, lift(C, dm)))
+        for i, (ui, C) in enumerate(zip(u, couplings, strict=True))
+    ]
+    return dx, dm
+
+
+def _model_curvature(arm_hessians, H_mean, couplings, dx, dm, last) -> float:
+    """d . H d of the unshifted coupled Hessian for the step d = (dx, dm)."""
+    curvature = float(dm @ (H_mean @ dm))
+    for A, C, d in zip(arm_hessians, couplings, dx, strict=True):
+        curvature += float(d @ (A @ d)) + 2.0 * float(d[last] @ (C @ dm))
+    return curvature
+
+
 def schur_newton(
     energy: DeformationEnergy,
     spider: Spider,
@@ -233,12 +322,13 @@ def schur_newton(
         dx_i = -A_i^{-1} (g_i + C_i dm).
 
     One sparse Cholesky per arm (its own small pattern) and one for H: no factorisation of the
-    coupled matrix, whose mean block fills in densely. Every block is regularised by tau I until
-    it is positive definite (the mean block also when CG meets negative curvature); the step is
-    an Armijo backtracking line search on the functional. Gauge: 6 dofs of every inner node and
-    of the mean are held (`gauge.py`); at the end every free shape is aligned rigidly onto its
-    start. Stops when every arm's (eq. 23) and the mean's (eq. 25) residual is <= tol
-    (default options.tol).
+    coupled matrix, whose mean block fills in densely. Globalised by the trust region of
+    `newton_minimize` (`TrustRegion`): every block is shifted by lambda c I (c its mean absolute
+    diagonal); lambda rises where a shifted block is not positive definite or CG meets negative
+    curvature, and a step is accepted when the functional falls by a share of the quadratic
+    model's prediction. Gauge: 6 dofs of every inner node and of the mean are held
+    (`gauge.py`); at the end every free shape is aligned rigidly onto its start. Stops when every
+    arm's (eq. 23) and the mean's (eq. 25) residual is <= tol (default options.tol).
     """
     t_start = time.perf_counter()
     tol = (options.tol if tol is None else float(tol)) / length_scale_of(spider.energy)
@@ -254,8 +344,10 @@ def schur_newton(
     size = (K - 1) * dim
     last = slice((K - 2) * dim, size)
     inner_ref, mean_ref = arms[:, 1:-1].copy(), arms[0, -1].copy()
-    arm_blocks = [_Regularised(stacked_gauge_dofs(a), options.backend) for a in inner_ref]
-    mean_block = _Regularised(gauge_dofs(mean_ref), options.backend)
+    blocks = _ShiftedBlocks(
+        [stacked_gauge_dofs(a) for a in inner_ref], gauge_dofs(mean_ref), options.backend
+    )
+    region = TrustRegion()
     pattern = energy.pattern
 
     f = spider_value(energy, arms, weights)
@@ -276,11 +368,12 @@ def schur_newton(
             break
         # gradient of the functional in the free dofs
         g_arm = [w * K * e.ravel() for w, e in zip(weights, el, strict=True)]
-        for g, blk in zip(g_arm, arm_blocks, strict=True):
-            g[blk.fixed] = 0.0
+        for g, fixed in zip(g_arm, blocks.arm_fixed, strict=True):
+            g[fixed] = 0.0
         g_mean = K * gm.ravel()
-        g_mean[mean_block.fixed] = 0.0
+        g_mean[blocks.mean_fixed] = 0.0
         gnorm = float(np.sqrt(sum(g @ g for g in g_arm) + g_mean @ g_mean))
+        residual_norm = float(np.sqrt(np.sum(el**2) + np.sum(gm**2)))
 
         t0 = time.perf_counter()
         lin = executor.map(
@@ -288,81 +381,71 @@ def schur_newton(
         )
         H_mean = pattern.to_csr(hessian22_sum_blocks(energy, arms[:, -2], arms[0, -1], K * weights))
         rep.seconds_linearisation += time.perf_counter() - t0
-        t0 = time.perf_counter()
-        for blk, (H, _) in zip(arm_blocks, lin, strict=True):
-            blk.factorize(H)
-        mean_block.factorize(H_mean)
-        rep.seconds_factorisation += time.perf_counter() - t0
-        couplings = [C for _, C in lin]
-
-        def lift(C, v):
-            y = np.zeros(size)
-            y[last] = C @ v
-            return y
-
-        t0 = time.perf_counter()
-        u = [blk.solve(g) for blk, g in zip(arm_blocks, g_arm, strict=True)]  # A_i^{-1} g_i
-        rhs = -g_mean + sum(C.T @ ui[last] for C, ui in zip(couplings, u, strict=True))
-        rhs[mean_block.fixed] = 0.0
+        arm_hessians, couplings = [H for H, _ in lin], [C for _, C in lin]
         # forcing term of the inexact Newton step
         rtol = min(1e-2, max(1e-10, gnorm))
-        while True:
-            shift = mean_block.scale()
-
-            def apply(v, shift=shift, H_mean=H_mean, couplings=couplings):
-                out = H_mean @ v + shift * v
-                for C, blk in zip(couplings, arm_blocks, strict=True):
-                    out -= C.T @ blk.solve(lift(C, v))[last]
-                out[mean_block.fixed] = 0.0
-                return out
-
-            dm, its, negative = _pcg(apply, mean_block.solve, rhs, rtol, 200)
-            rep.cg_iterations.append(its)
-            if not negative:
-                break
-            mean_block.raise_tau()
-            rep.regularisations += 1
-        dx = [
-            -(ui + blk.solve(lift(C, dm)))
-            for ui, blk, C in zip(u, arm_blocks, couplings, strict=True)
-        ]
-        rep.seconds_cg += time.perf_counter() - t0
-        slope = float(sum(g @ d for g, d in zip(g_arm, dx, strict=True)) + g_mean @ dm)
-
-        t0 = time.perf_counter()
-        step_inner = np.stack(dx).reshape(inner_ref.shape)
-        step_mean = dm.reshape(mean_ref.shape)
-        step, accepted = 1.0, False
-        while slope < 0 and step >= options.min_step:
+        accepted = False
+        for _ in range(MAX_TRIALS):
+            shift, step = region.trial_shift(), None
+            for _ in range(MAX_TRIALS):
+                t0 = time.perf_counter()
+                try:
+                    blocks.factorize(arm_hessians, H_mean, shift)
+                except FactorizationError:
+                    rep.seconds_factorisation += time.perf_counter() - t0
+                    shift = region.raised(shift)
+                    rep.regularisations += 1
+                    continue
+                rep.seconds_factorisation += time.perf_counter() - t0
+                t0 = time.perf_counter()
+                step = _schur_step(blocks, H_mean, couplings, g_arm, g_mean, last, size, rtol, rep)
+                rep.seconds_cg += time.perf_counter() - t0
+                slope = (
+                    None
+                    if step is None
+                    else float(sum(g @ d for g, d in zip(g_arm, step[0], strict=True)))
+                    + float(g_mean @ step[1])
+                )
+                if slope is not None and np.isfinite(slope) and slope < 0:
+                    break
+                step = None
+                shift = region.raised(shift)
+                rep.regularisations += 1
+            if step is None:
+                raise ConvergenceError(
+                    "Fréchet mean: no descent direction found even with strong regularisation"
+                )
+            dx, dm = step
+            t0 = time.perf_counter()
+            predicted = -(
+                slope + 0.5 * _model_curvature(arm_hessians, H_mean, couplings, dx, dm, last)
+            )
             trial = arms.copy()
-            trial[:, 1:-1] += step * step_inner
-            trial[:, -1] += step * step_mean
+            trial[:, 1:-1] += np.stack(dx).reshape(inner_ref.shape)
+            trial[:, -1] += dm.reshape(mean_ref.shape)
             f_new = spider_value(energy, trial, weights)
-            if np.isfinite(f_new) and f_new <= f + options.armijo * step * slope:
+            finite = bool(np.isfinite(f_new))
+            ratio = (f - f_new) / predicted if finite and predicted > 0 else -np.inf
+            if finite and ratio < ACCEPT_RATIO and abs(f_new - f) <= 1e-12 * max(abs(f), 1e-300):
+                # at round-off in the functional: judge the step by the residuals
+                el_new, gm_new = spider_residuals(energy, trial, weights)
+                if np.sqrt(np.sum(el_new**2) + np.sum(gm_new**2)) < 0.5 * residual_norm:
+                    ratio = 1.0
+            rep.seconds_line_search += time.perf_counter() - t0
+            rep.regularisations += int(ratio < 0.25)
+            if region.update(ratio, shift):
                 accepted = True
                 break
-            if np.isfinite(f_new) and abs(f_new - f) <= 1e-14 * max(abs(f), 1e-300):
-                el_new, gm_new = spider_residuals(energy, trial, weights)
-                if np.sqrt(np.sum(el_new**2) + np.sum(gm_new**2)) < np.sqrt(
-                    np.sum(el**2) + np.sum(gm**2)
-                ):
-                    accepted = True
-                    break
-            step *= 0.5
-        rep.seconds_line_search += time.perf_counter() - t0
         if not accepted:
             rep.message = (
-                f"line search stalled at iteration {rep.iterations} (slope {slope:.3e}, "
-                f"arm residual {rep.arm_residual:.3e}, mean residual {rep.mean_residual:.3e})"
+                f"trust region collapsed at iteration {rep.iterations} (arm residual "
+                f"{rep.arm_residual:.3e}, mean residual {rep.mean_residual:.3e}): no step of "
+                f"{MAX_TRIALS} tried decreased the functional"
             )
             break
         arms, f = trial, f_new
         el, gm = spider_residuals(energy, arms, weights)
         rep.iterations += 1
-        for blk in arm_blocks:
-            blk.relax()
-        mean_block.relax()
-    rep.regularisations += sum(b.regularisations for b in arm_blocks) + mean_block.regularisations
     moved = align_to_references(
         np.concatenate([arms[:, 1:-1].reshape((-1, M, 3)), arms[0, -1][None]]),
         np.concatenate([inner_ref.reshape((-1, M, 3)), mean_ref[None]]),

@@ -12,7 +12,7 @@ import sys
 import numpy as np
 import pytest
 from conftest import MODEL_TUBES, require_data, tube_family
-from shellpga.core import load_mesh, save_mesh
+from shellpga.core import ShellEnergy, load_mesh, reference_length, save_mesh
 from shellpga.core.demo_shapes import tube_faces, tube_vertices
 
 
@@ -53,16 +53,16 @@ def test_energy_json_matches_the_cactus_test_vector(tmp_path):
 
 
 def test_energy_and_geodesic_do_not_depend_on_the_meshes_units(tube_files, tmp_path):
-    """The same pair in units 100 times smaller: with --length-scale auto the same energy and
+    """The same pair in units 100 times smaller: at the default unit (auto) the same energy and
     geodesic energy, the same Newton iterations (the unit moves with the meshes); in the meshes'
-    own units (the default) the energy changes with them."""
+    own units (--length-scale 1) the energy changes with them."""
     a, b = tube_files
     mesh_a, mesh_b = load_mesh(a), load_mesh(b)
     small = tmp_path / "a_small.ply", tmp_path / "b_small.ply"
     for mesh, path in zip((mesh_a, mesh_b), small, strict=True):
         save_mesh(path, 0.01 * mesh.vertices, mesh.faces)
     runs = [
-        json.loads(run_cli("geodesic", x, y, "--K", "2", "--length-scale", "auto", "--json").stdout)
+        json.loads(run_cli("geodesic", x, y, "--K", "2", "--json").stdout)
         for x, y in ((a, b), small)
     ]
     assert runs[1]["path_energy"] == pytest.approx(runs[0]["path_energy"], rel=1e-8)
@@ -70,7 +70,7 @@ def test_energy_and_geodesic_do_not_depend_on_the_meshes_units(tube_files, tmp_p
     energies = [
         json.loads(run_cli("energy", x, y, "--json", *extra).stdout)["energy"]
         for x, y in ((a, b), small)
-        for extra in (("--length-scale", "auto"), ())
+        for extra in ((), ("--length-scale", "1"))
     ]
     assert energies[2] == pytest.approx(energies[0], rel=1e-10)
     assert abs(energies[3] - energies[1]) > 0.1 * energies[1]
@@ -242,8 +242,12 @@ def test_mean_energy_is_the_spider_functional(tube_folder, tmp_path):
     out = json.loads(run_cli("mean", d, "--K", 1, "-o", tmp_path / "m.ply", "--json").stdout)
     mean = load_mesh(tmp_path / "m.ply").vertices
     assert (out["n"], out["vertices"], out["coarse_vertices"], out["K"]) == (5, 192, 192, 1)
+    # the default unit: sqrt of the shapes' mean area
+    unit = reference_length(shapes, energy.topology.faces)
+    assert out["length_scale"] == pytest.approx(unit, rel=1e-14)
     # K = 1: sum_i W[s_i, mean], unit weights
-    assert out["energy"] == pytest.approx(sum(energy.energy(s, mean) for s in shapes), rel=1e-10)
+    W = ShellEnergy(energy.topology, length_scale=unit)
+    assert out["energy"] == pytest.approx(sum(W.energy(s, mean) for s in shapes), rel=1e-10)
     proc = run_cli("mean", d / "tube1.ply", check=False)
     assert proc.returncode == 2 and "at least 2 shapes" in proc.stderr
 

@@ -360,3 +360,22 @@ def test_reduced_newton_on_the_mean_meets_the_stopping_rule(tubes, spider4):
     assert np.abs(align_rigidly(spider.mean, spider4.mean) - spider4.mean).max() < 1e-8
     values = [v for _, v, _ in spider.history]
     assert np.all(np.diff(values) <= 1e-15)
+
+
+def test_schur_newton_descends_at_every_step(tubes, spider4):
+    """The trust-region Schur-complement Newton from a mean pushed far off (arms not relaxed to
+    it): the functional falls at every accepted step and it reaches the default solve's mean."""
+    from shellpga.core.spider import Spider
+    from shellpga.core.spider_newton import schur_newton
+
+    energy, shapes = tubes
+    start = Spider(energy, spider4.weights, spider4.arms.copy())
+    push = 0.05 * np.sin(np.arange(start.mean.size)).reshape(start.mean.shape)
+    start.arms[:, -1] += push * np.ptp(spider4.mean, axis=0)
+    before = start.functional
+    spider, report = schur_newton(energy, start, max_iter=60)
+    assert report.converged, report.message
+    values = [before] + [v for _, v, _ in spider.history]
+    assert np.all(np.diff(values) <= 1e-12 * abs(values[0]))
+    assert spider.arm_residuals.max() <= 1e-8 and spider.mean_residual <= 1e-8
+    assert np.abs(align_rigidly(spider.mean, spider4.mean) - spider4.mean).max() < 1e-7

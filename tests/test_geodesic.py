@@ -278,11 +278,16 @@ def test_cactus_geodesic_test_vector():
 
 @pytest.mark.slow
 def test_rotation_start_on_the_most_distant_cactus_pair():
-    """The most distant cactus pair (2, 8: largest W[i, j] + W[j, i] among the 15 poses): the
-    rotation-aware start has less path energy than the vertex-linear blend (0.162 against 0.239)
-    and Newton converges from it."""
-    energy, shapes = _cactus(2, 8)
+    """The most distant cactus pair (2, 8: largest W[i, j] + W[j, i] among the 15 poses), at the
+    default unit of the CLI and of builds (sqrt of the pair's mean area): the rotation-aware
+    start has less path energy than the vertex-linear blend (0.197 against 0.277) and Newton
+    converges from it (28 steps; in the meshes' own units, L = 1, it takes about 300)."""
+    from shellpga.core import reference_length
+
+    in_mesh_units, shapes = _cactus(2, 8)
     a, b = shapes
+    topology = in_mesh_units.topology
+    energy = ShellEnergy(topology, length_scale=reference_length(shapes, topology.faces))
     linear = path_energy(energy, initial_path(energy, a, b, 4, "linear"))
     rotation = path_energy(energy, initial_path(energy, a, b, 4, "rotation"))
     assert rotation < 0.9 * linear

@@ -193,23 +193,26 @@ def test_a_failed_build_names_its_stage_and_what_it_solved(tubes):
 
 
 def test_build_unit_of_length(tubes, model):
-    """The default unit is the meshes' own; None is sqrt of the first shape's area, whatever
-    the shapes' scale; a given one is kept and recorded with the model."""
+    """The default unit (None) is sqrt of the shapes' mean area, whatever their scale and order;
+    a given one is kept and recorded with the model."""
     from shellpga.core import reference_length
     from shellpga.core.build import _energy_params
 
     energy, shapes = tubes
     topology = energy.topology
-    unit = reference_length(shapes[0], topology.faces)
-    auto = BuildOptions(length_scale=None)
-    assert _energy_params(BuildOptions(), shapes[0], topology)["length_scale"] == 1.0
-    assert _energy_params(auto, shapes[0], topology)["length_scale"] == unit
-    assert _energy_params(auto, 100 * shapes[0], topology)["length_scale"] == pytest.approx(
+    areas = [reference_length(x, topology.faces) ** 2 for x in shapes]
+    unit = float(np.sqrt(np.mean(areas)))
+    assert reference_length(shapes, topology.faces) == pytest.approx(unit, rel=1e-14)
+    auto = BuildOptions()
+    assert auto.length_scale is None
+    assert _energy_params(auto, shapes, topology)["length_scale"] == pytest.approx(unit, rel=1e-14)
+    assert _energy_params(auto, shapes[::-1], topology)["length_scale"] == pytest.approx(
+        unit, rel=1e-14
+    )
+    assert _energy_params(auto, 100 * shapes, topology)["length_scale"] == pytest.approx(
         100 * unit, rel=1e-12
     )
-    assert (
-        _energy_params(BuildOptions(length_scale=2.5), shapes[0], topology)["length_scale"] == 2.5
-    )
+    assert _energy_params(BuildOptions(length_scale=2.5), shapes, topology)["length_scale"] == 2.5
     assert model.energy_params["length_scale"] == 1.0  # the session model's, given
     with pytest.raises(ParameterError, match="length_scale"):
         BuildOptions(length_scale=0.0)

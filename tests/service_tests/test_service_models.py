@@ -10,7 +10,7 @@ import zipfile
 import numpy as np
 import pytest
 import trimesh
-from shellpga.core import load_mesh, model_digest
+from shellpga.core import load_mesh, model_digest, reference_length
 from shellpga.core.model import FORMAT_VERSION
 
 from .helpers import BUILD, assert_problem, npz_bytes, tube_shapes
@@ -70,8 +70,11 @@ def test_model_metadata(client, built, model):
     assert (info["K"], info["J"]) == (BUILD["K"], BUILD["J"])
     np.testing.assert_allclose(info["eigenvalues"], model.eigenvalues, rtol=0, atol=0)
     assert len(info["compactness"]) == 5 and info["compactness"][-1] == pytest.approx(1.0)
-    # the unit of length: the meshes' own (the default), as the model records it
-    assert info["energy_params"] == {"mu": 1.0, "lam": 1.0, "eta": 1e-3, "length_scale": 1.0}
+    # the unit of length: sqrt of the meshes' mean area (the default), as the model records it
+    unit = reference_length(shapes, faces)
+    assert info["energy_params"] == pytest.approx(
+        {"mu": 1.0, "lam": 1.0, "eta": 1e-3, "length_scale": unit}, rel=1e-14
+    )
     assert info["parameters"]["coarse_vertices_target"] == BUILD["coarse_vertices"]
     assert info["parameters"]["modes_by"] == "energy"
     assert set(info["stats"]["seconds"]) >= set(STAGES) | {"total"}
