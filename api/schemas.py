@@ -97,6 +97,14 @@ class DemoStatus(_Out):
     job_id: str | None = None
 
 
+class QuarantinedModel(_Out):
+    """A model file the server found damaged in its store and moved aside."""
+
+    id: str = Field(description="the file's model id (its name)")
+    file: str = Field(description="where the file is now, on the server")
+    reason: str = Field(description="why it could not be loaded")
+
+
 class Readiness(_Out):
     """The body of `GET /readyz` when it answers 200: every route answers. `status` says
     whether everything configured is there too."""
@@ -105,14 +113,20 @@ class Readiness(_Out):
         description="ready: nothing pending; degraded: every route answers, but something "
         "configured is missing (listed in `degraded`), e.g. the demo model while it is built"
     )
-    degraded: list[Literal["demo_building", "demo_failed"]] = Field(
+    degraded: list[Literal["demo_building", "demo_failed", "models_quarantined"]] = Field(
         default_factory=list,
         description="why status is degraded: demo_building (the demo model is queued or being "
         "built; /v1/models/demo-tubes answers 404 until it is ready), demo_failed (its build "
-        "failed or was cancelled: GET /v1/jobs/{demo.job_id} says why)",
+        "failed or was cancelled: GET /v1/jobs/{demo.job_id} says why), models_quarantined "
+        "(model files in the store could not be loaded at start: listed in `quarantined`)",
     )
     version: str
     models: int = Field(description="models loaded in memory")
+    quarantined: list[QuarantinedModel] = Field(
+        default_factory=list,
+        description="model files moved aside (models/damaged/ in the data folder) because they "
+        "could not be loaded; reported until an operator removes them",
+    )
     jobs: dict[str, int] = Field(description="jobs by state")
     demo: DemoStatus
     auth: bool = Field(description="whether API keys are required")

@@ -4,7 +4,8 @@
   the registry; storing the same model twice changes nothing (same digest, first row kept).
 - `load_models` runs at start: every row whose file is present and intact is loaded; a row
   without its file is dropped; a file without a row (a crash between writing it and recording
-  it) is adopted as source "recovered"; a damaged file is moved aside to models/damaged/.
+  it) is adopted as source "recovered"; a damaged file is moved aside to models/damaged/, and
+  `/readyz` reports every file there (status degraded) until an operator removes it.
 - `delete_model` removes the file first, then the row, so a crash in between cannot bring a
   deleted model back at the next start.
 """
@@ -134,7 +135,8 @@ def register_model(services, model: ShapeModel, *, source: str, dataset_id=None,
     )
 
 
-def _quarantine(services, digest: str, reason: str) -> None:
+def _quarantine(services, digest: str, reason: str) -> str:
+    """Move a damaged model file to models/damaged/; returns the reason, logged."""
     path = services.store.model_path(digest)
     damaged = services.store.models_dir / "damaged"
     damaged.mkdir(exist_ok=True)
@@ -143,11 +145,29 @@ def _quarantine(services, digest: str, reason: str) -> None:
     except FileNotFoundError:
         pass
     log.error("model %s: %s; file moved to %s", digest, reason, damaged)
+    return reason
+
+
+#: The reason given for a file found in models/damaged/ that an earlier start moved there.
+EARLIER_QUARANTINE = "moved aside at an earlier start"
+
+
+def quarantined_models(store, reasons: dict[str, str]) -> list[dict]:
+    """Every file in models/damaged/ as {"id", "file", "reason"} (`reasons` by id: this start's),
+    sorted by id: what `/readyz` reports until an operator removes them."""
+    damaged = store.models_dir / "damaged"
+    files = sorted(damaged.glob("*.spga")) if damaged.is_dir() else []
+    return [
+        {"id": f.stem, "file": str(f), "reason": reasons.get(f.stem, EARLIER_QUARANTINE)}
+        for f in files
+    ]
 
 
 def load_models(services) -> dict[str, int]:
-    """Fill the registry from the store and the models table (see the module docstring)."""
+    """Fill the registry from the store and the models table (see the module docstring); sets
+    `services.quarantined` (`quarantined_models`)."""
     summary = {"loaded": 0, "dropped": 0, "recovered": 0, "damaged": 0}
+    reasons: dict[str, str] = {}
     on_disk = set(services.store.model_digests())
     with services.db.session() as s:
         rows = {r.id: r for r in s.scalars(select(ModelRow))}
@@ -166,7 +186,7 @@ def load_models(services) -> dict[str, int]:
                 raise ShellPGAError("its content digest does not match its file name")
             ModelSpace(model)  # usable (J >= 1)
         except (ShellPGAError, OSError) as exc:
-            _quarantine(services, digest, f"cannot be loaded ({exc})")
+            reasons[digest] = _quarantine(services, digest, f"cannot be loaded ({exc})")
             with services.db.session() as s:
                 row = s.get(ModelRow, digest)
                 if row is not None:
@@ -182,6 +202,7 @@ def load_models(services) -> dict[str, int]:
             record_model(services, model, digest, size, source="recovered")
             summary["recovered"] += 1
     services.metrics.models_loaded.set(len(services.registry))
+    services.quarantined = quarantined_models(services.store, reasons)
     log.info("models at start: %s", summary)
     return summary
 

@@ -14,7 +14,7 @@ The getters take an `HTTPConnection`, so they work in WebSocket routes too.
 from __future__ import annotations
 
 from collections.abc import Iterator
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Any
 
 from fastapi import Depends
@@ -42,6 +42,7 @@ class Services:
     ready: bool = False
     grpc_port: int | None = None  # the port gRPC listens on (None: off or not started)
     cluster: Any = None  # builds.ClusterLink of the build jobs (closed at shutdown)
+    quarantined: list = field(default_factory=list)  # catalog.quarantined_models, set at start
 
 
 def get_services(conn: HTTPConnection) -> Services:

@@ -3,7 +3,7 @@
 `/readyz` answers 503 (code not_ready) until start-up is done (store, database, models loaded,
 jobs recovered) and while the database is unreachable; then 200, with `status` "ready" when
 nothing is pending, or "degraded" with the reasons in `degraded` (the demo model still being
-built, or its build failed): every route answers, so a load balancer may send traffic on the 200,
+built, or its build failed; model files quarantined at start, listed in `quarantined`): every route answers, so a load balancer may send traffic on the 200,
 and a person or script that needs the demo model waits for "ready" (or asks `?strict=true`, which
 answers 503 while degraded).
 """
@@ -44,12 +44,14 @@ def healthz() -> Health:
 DEGRADED_DETAIL = {
     "demo_building": "the demo model is being built",
     "demo_failed": "the demo model's build failed",
+    "models_quarantined": "model files in the store could not be loaded and were moved aside",
 }
 
 
-def degraded_reasons(demo: dict) -> list[str]:
-    """The `Readiness.degraded` codes of a `demo_status`."""
-    return {"building": ["demo_building"], "failed": ["demo_failed"]}.get(demo["state"], [])
+def degraded_reasons(demo: dict, quarantined: list) -> list[str]:
+    """The `Readiness.degraded` codes of a `demo_status` and the quarantined model files."""
+    reasons = {"building": ["demo_building"], "failed": ["demo_failed"]}.get(demo["state"], [])
+    return reasons + (["models_quarantined"] if quarantined else [])
 
 
 @router.get(
@@ -60,7 +62,7 @@ def degraded_reasons(demo: dict) -> list[str]:
     description="503 (code not_ready) until start-up is done and while the database is "
     "unreachable. 200 once every route answers: `status` is `ready` when nothing is pending, "
     "`degraded` while something configured is missing (`degraded`: `demo_building`, "
-    "`demo_failed`). With `strict=true`, degraded answers 503 too (wait for the demo model).",
+    "`demo_failed`, `models_quarantined`). With `strict=true`, degraded answers 503 too (wait for the demo model).",
 )
 def readyz(
     strict: Annotated[
@@ -78,7 +80,7 @@ def readyz(
     for (_, state), n in services.jobs.counts().items():
         jobs[state] = jobs.get(state, 0) + n
     demo = demo_status(services)
-    degraded = degraded_reasons(demo)
+    degraded = degraded_reasons(demo, services.quarantined)
     if strict and degraded:
         reasons = "; ".join(DEGRADED_DETAIL[d] for d in degraded)
         return JSONResponse({"detail": f"degraded: {reasons}", "code": "not_ready"}, 503)
@@ -90,6 +92,7 @@ def readyz(
         jobs=jobs,
         demo=demo,
         auth=services.keys.enabled,
+        quarantined=services.quarantined,
     )
 
 

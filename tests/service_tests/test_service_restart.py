@@ -1,6 +1,7 @@
 """Restarts: a server killed (SIGKILL) in the middle of the demo build comes back with every
 stored dataset and model, and the interrupted job is resumed, not left "running"; a clean stop
-(SIGTERM) re-queues what it interrupts; the demo is built once."""
+(SIGTERM) re-queues what it interrupts; the demo is built once; a damaged model file in the
+store is quarantined at start and reported by /readyz, the other models served."""
 
 from __future__ import annotations
 
@@ -86,9 +87,19 @@ def test_restarts_lose_nothing(make_server, model_file):
     state, stage, attempts = _db_job(srv, other)
     assert (state, attempts) == ("queued", 0) and "shutdown" in stage
 
+    # a truncated model file left in the store: quarantined at the next start, the rest served
+    damaged = "e" * 64
+    (srv.data_dir / "models" / f"{damaged}.spga").write_bytes(model_file[: len(model_file) // 2])
+
     # next start: the build is resumed (then cancelled here, to save time); no second demo
     srv.start()
     c = srv.client
+    ready = c.get("/readyz").json()
+    assert ready["status"] == "degraded" and "models_quarantined" in ready["degraded"], ready
+    [entry] = ready["quarantined"]
+    assert entry["id"] == damaged and "cannot be loaded" in entry["reason"], entry
+    assert entry["file"].endswith(f"models/damaged/{damaged}.spga")
+    assert c.get(f"/v1/models/{damaged}").status_code == 404
     info = wait_job(c, other, states={"running"}, timeout=30)
     assert info["attempts"] == 1
     assert c.delete(f"/v1/jobs/{other}").status_code in (200, 202)
@@ -97,4 +108,5 @@ def test_restarts_lose_nothing(make_server, model_file):
     assert [j["id"] for j in jobs if j["source"] == "demo"] == [demo_job]
     ids = {m["id"] for m in c.get("/v1/models").json()["models"]}
     assert ids == {up["id"], final["model_id"]}
+    assert c.get(f"/v1/models/{up['id']}/mean").status_code == 200
     assert {d["id"] for d in c.get("/v1/datasets").json()["datasets"]} >= {ds["id"]}

@@ -262,7 +262,12 @@ def test_one_server_per_data_directory(tmp_path):
 def test_catalog_reconciles_store_and_rows(tmp_path):
     from types import SimpleNamespace
 
-    from shellpga.service.catalog import load_models, model_info, register_model
+    from shellpga.service.catalog import (
+        EARLIER_QUARANTINE,
+        load_models,
+        model_info,
+        register_model,
+    )
     from shellpga.service.db import ModelRow
     from shellpga.service.registry import ModelRegistry
     from shellpga.service.store import Store
@@ -290,6 +295,13 @@ def test_catalog_reconciles_store_and_rows(tmp_path):
         assert db.get(ModelRow, orphan).source == "recovered"
         assert db.get(ModelRow, lost.id) is None
     assert (fresh.store.models_dir / "damaged" / f"{'d' * 64}.spga").exists()
+    [entry] = fresh.quarantined
+    assert entry["id"] == "d" * 64 and "cannot be loaded" in entry["reason"]
+    # a later start still reports it (as moved aside before) until an operator removes it
+    again = services()
+    load_models(again)
+    assert [q["id"] for q in again.quarantined] == ["d" * 64]
+    assert again.quarantined[0]["reason"] == EARLIER_QUARANTINE
 
 
 def test_websocket_scopes():
