@@ -193,7 +193,8 @@ class TrustRegion:
     """The shift lambda of the trust-region step (H + lambda c I) d = -g, set by the ratio of
     actual to predicted decrease: after a step the model predicted well (ratio >= 3/4) the next
     is tried as an exact Newton step (lambda = 0) and lambda shrinks by `SHIFT_FACTOR`; after a
-    poor one (ratio < 1/4) it grows by that factor; in between it stays."""
+    poor shifted step (ratio < 1/4) it grows by that factor; in between, and after a poor exact
+    step, it stays (the next trial is at the shrunk lambda)."""
 
     shift: float = _MIN_SHIFT
     trusted: bool = True
@@ -209,13 +210,16 @@ class TrustRegion:
     def update(self, ratio: float, used: float) -> bool:
         """Adapt to a step taken at shift `used` whose decrease was `ratio` of the model's
         prediction; returns whether the step is accepted (ratio >= `ACCEPT_RATIO`)."""
-        base = used if used > 0 else self.shift
+        exact = used == 0
+        base = used if not exact else self.shift
         self.trusted = ratio >= 0.75
         if self.trusted:
             self.shift = max(base / SHIFT_FACTOR, _MIN_SHIFT)
-        elif ratio < 0.25:
+        elif ratio < 0.25 and not exact:
             self.shift = max(SHIFT_FACTOR * base, _MIN_SHIFT)
         else:
+            # a poor exact step says nothing against the region's (already shrunk) shift: try
+            # that next, so that lambda keeps shrinking while shifted steps predict well
             self.shift = max(base, _MIN_SHIFT)
         return ratio >= ACCEPT_RATIO
 

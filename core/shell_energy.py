@@ -186,8 +186,8 @@ class ShellEnergy:
         return shell_energy_for, (
             t.faces,
             t.n_vertices,
-            self._mu,
-            self._lam,
+            self.mu,
+            self.lam,
             self.eta,
             self.length_scale,
         )
@@ -360,7 +360,7 @@ def reference_length(x: np.ndarray, faces: np.ndarray) -> float:
 
 # --- one instance per process and topology (executor workers) ------------------------------------
 
-#: ShellEnergy instances of this process by (faces digest, vertex count, mu, lam, eta).
+#: ShellEnergy instances of this process by (faces digest, vertex count, mu, lam, eta, unit).
 _INSTANCES: dict[tuple, ShellEnergy] = {}
 _INSTANCES_LOCK = threading.Lock()
 _MAX_INSTANCES = 8

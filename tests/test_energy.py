@@ -499,6 +499,18 @@ def test_parts_and_parameters(closed_case):
     assert (mem_c, bend_c) == pytest.approx((mem, bend), rel=1e-12)
 
 
+def test_an_energy_pickled_for_a_worker_is_the_same_energy(closed_case):
+    """What an executor task carries to a worker process (`ShellEnergy.__reduce__`): the same
+    parameters, unit of length included, and the same values."""
+    import pickle
+
+    c = closed_case
+    W = ShellEnergy(c.topology, mu=2.0, lam=0.5, eta=4e-3, length_scale=3.0)
+    copy = pickle.loads(pickle.dumps(W))
+    assert copy.params == W.params
+    assert copy.energy(c.s, c.t) == W.energy(c.s, c.t)
+
+
 # --- (f) invalid parameters ----------------------------------------------------------------------
 
 

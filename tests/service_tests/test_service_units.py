@@ -360,6 +360,7 @@ def test_readiness_tells_starting_degraded_and_ready_apart(tmp_path):
         registry=[],
         keys=SimpleNamespace(enabled=False),
         settings=SimpleNamespace(demo=True),
+        quarantined=[],
     )
     app = FastAPI()
     app.include_router(health.router)
@@ -418,3 +419,12 @@ def test_readiness_tells_starting_degraded_and_ready_apart(tmp_path):
     services.settings.demo = False
     code, body = get()
     assert (code, body["status"], body["demo"]["state"]) == (200, "ready", "off")
+
+    # a model file quarantined at start: degraded, listed, and strict says why
+    damaged = {"id": "f" * 64, "file": "/data/models/damaged/x.spga", "reason": "cannot be loaded"}
+    services.quarantined = [damaged]
+    code, body = get()
+    assert (code, body["status"], body["degraded"]) == (200, "degraded", ["models_quarantined"])
+    assert body["quarantined"] == [damaged]
+    code, body = get(strict=True)
+    assert code == 503 and "moved aside" in body["detail"]
