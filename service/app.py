@@ -28,7 +28,7 @@ from pathlib import Path
 from fastapi import FastAPI
 from starlette.concurrency import run_in_threadpool
 
-from . import errors
+from . import errors, log_redaction
 from .builds import ensure_demo
 from .catalog import load_models
 from .db import Database
@@ -176,6 +176,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     )
     app.state.services = services
     errors.install(app)
+    log_redaction.install()
     for module in modules:
         app.include_router(module.router)
     app.add_middleware(BodyLimitMiddleware, max_bytes=settings.max_upload_bytes)

@@ -117,6 +117,7 @@ def require(scope: Scope):
         return authorize(request.app.state.services, token, client, scope)
 
     dependency.__name__ = f"require_{scope.value}"
+    dependency.scope = scope  # read back from the route table by the tests
     return dependency
 
 
@@ -136,6 +137,7 @@ def require_websocket(scope: Scope):
             ) from None
 
     dependency.__name__ = f"require_websocket_{scope.value}"
+    dependency.scope = scope
     return dependency
 
 

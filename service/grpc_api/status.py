@@ -130,6 +130,7 @@ def rpc(scope: Scope) -> Callable:
                         return
                     _abort(context, exc)
 
+            streaming.scope = scope  # read back by the tests, per RPC
             return streaming
 
         @functools.wraps(method)
@@ -142,6 +143,7 @@ def rpc(scope: Scope) -> Callable:
                     return None
                 _abort(context, exc)
 
+        unary.scope = scope
         return unary
 
     return wrap

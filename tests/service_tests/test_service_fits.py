@@ -545,3 +545,8 @@ def test_api_keys(make_server, model_file):
     replies = stream(srv, sid, frames, token="fitter-key-1")
     assert [r["frame"] for r in replies] == [0, 1]
     assert c.get("/healthz").status_code == 200
+    # no key reaches the log, though the stream's travelled in its URL (?token=)
+    log = srv.log()
+    assert "stream?token=<redacted>" in log
+    for key in (*keys, "wrong-key-123"):
+        assert key not in log, key

@@ -428,3 +428,24 @@ def test_readiness_tells_starting_degraded_and_ready_apart(tmp_path):
     assert body["quarantined"] == [damaged]
     code, body = get(strict=True)
     assert code == 503 and "moved aside" in body["detail"]
+
+
+def test_log_redaction_hides_tokens_in_paths():
+    import logging
+
+    from shellpga.service.log_redaction import RedactTokens, redact_tokens
+
+    assert redact_tokens("/v1/fits/a/stream?token=k1") == "/v1/fits/a/stream?token=<redacted>"
+    assert redact_tokens("/x?a=1&token=k2&b=2") == "/x?a=1&token=<redacted>&b=2"
+    assert redact_tokens("/v1/models?limit=3") == "/v1/models?limit=3"
+    record = logging.LogRecord(
+        "uvicorn.error",
+        logging.INFO,
+        __file__,
+        1,
+        '%s - "WebSocket %s" [accepted]',
+        (("127.0.0.1", 5), "/v1/fits/s/stream?token=secret-key"),
+        None,
+    )
+    assert RedactTokens().filter(record)
+    assert "secret-key" not in record.getMessage() and "<redacted>" in record.getMessage()
