@@ -15,7 +15,8 @@ slow machine it stops starting new cycles when that is spent, and the test needs
 SHELLPGA_STRESS_MIN_CYCLES, default 3, to pass; beside the other test worker on two cores a
 cycle took 20-35 s). A cycle past its timeout counts as a stall only when the child has not been
 computing meanwhile (a hang waits; a compile on a loaded machine computes and gets more time).
-The whole test is bounded by budget + three cycle timeouts (5.5 minutes by default).
+The whole test is bounded by budget + three cycle timeouts (5.5 minutes by default), and a
+child still computing then by three times that (a memory-starved machine at the suite's end).
 """
 
 from __future__ import annotations
@@ -147,6 +148,8 @@ CHILD = textwrap.dedent(
 
 #: The share of one core a child past its cycle limit must use to count as computing, not hung.
 BUSY_SHARE = 0.2
+#: A computing child is given more time up to this multiple of the whole-test bound.
+ABSOLUTE_BOUND_FACTOR = 3.0
 
 
 def _cpu_seconds(pid: int) -> float:
@@ -170,8 +173,9 @@ def watch(argv, *, env, cwd, import_timeout, cycle_timeout, total_timeout) -> tu
     Returns (completed cycles, output lines). Fails the test when a cycle takes longer than
     `cycle_timeout` without the child using at least `BUSY_SHARE` of a core in that time (a hang
     waits; a compile slowed by a loaded machine computes and gets another `cycle_timeout`),
-    naming the cycle and the call it was in; when the whole run exceeds `total_timeout`; or when
-    the child exits non-zero or without its DONE line.
+    naming the cycle and the call it was in; when the whole run exceeds `total_timeout` without
+    the child computing, or `ABSOLUTE_BOUND_FACTOR` times it in any case; or when the child
+    exits non-zero or without its DONE line.
     """
     proc = subprocess.Popen(
         argv, cwd=cwd, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True
@@ -185,26 +189,36 @@ def watch(argv, *, env, cwd, import_timeout, cycle_timeout, total_timeout) -> tu
     done = None
     busy_marks = (time.monotonic(), _cpu_seconds(proc.pid))
     extensions = 0
+    # A child that keeps computing is given more time, up to this, so a session never hangs.
+    absolute_deadline = time.monotonic() + ABSOLUTE_BOUND_FACTOR * total_timeout
     try:
         while True:
             now = time.monotonic()
             wait = min(deadline, hard_deadline) - now
-            if wait <= 0 and now < hard_deadline:
-                # Past the cycle's limit: a hang waits (no CPU time), a slow compile on a loaded
-                # machine computes. Only the first is a stall; the second gets more time.
+            computing = False
+            if wait <= 0 and now < absolute_deadline:
+                # Past a limit: a hang waits (no CPU time), a slow compile on a loaded (or
+                # memory-starved) machine computes. Only the first is a stall.
                 cpu = _cpu_seconds(proc.pid)
                 share = (cpu - busy_marks[1]) / max(now - busy_marks[0], 1e-9)
                 busy_marks = (now, cpu)
-                if share >= BUSY_SHARE:
+                computing = share >= BUSY_SHARE
+                if computing:
                     extensions += 1
-                    deadline = now + cycle_timeout
+                    deadline = max(deadline, now + cycle_timeout)
+                    hard_deadline = max(hard_deadline, now + cycle_timeout)
                     continue
             if wait <= 0:
                 limit = "the whole-test bound" if now >= hard_deadline else "its time limit"
+                why = (
+                    f"still computing at the absolute bound ({ABSOLUTE_BOUND_FACTOR * total_timeout:.0f} s)"
+                    if now >= absolute_deadline
+                    else "without using the CPU"
+                )
                 pytest.fail(
                     f"stalled: cycle {state['cycle']}, in call {state['call']!r}, exceeded {limit} "
                     f"({cycle_timeout:.0f} s a cycle, {total_timeout:.0f} s in all, "
-                    f"{extensions} extensions while it computed) without using the CPU; "
+                    f"{extensions} extensions while it computed), {why}; "
                     "last output:\n" + "\n".join(history[-15:])
                 )
             try:
