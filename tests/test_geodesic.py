@@ -281,7 +281,7 @@ def test_rotation_start_on_the_most_distant_cactus_pair():
     """The most distant cactus pair (2, 8: largest W[i, j] + W[j, i] among the 15 poses), at the
     default unit of the CLI and of builds (sqrt of the pair's mean area): the rotation-aware
     start has less path energy than the vertex-linear blend (0.197 against 0.277) and Newton
-    converges from it (28 steps; in the meshes' own units, L = 1, it takes about 300)."""
+    converges from it (25 steps; in the meshes' own units, L = 1, it takes about 300)."""
     from shellpga.core import reference_length
 
     in_mesh_units, shapes = _cactus(2, 8)
