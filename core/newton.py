@@ -307,6 +307,14 @@ class ReducedSystem:
             _pattern_solver(H, backend) if shared else SPDSolver(H, backend, check_symmetric=False)
         )
 
+    def solve(self, factor, b: np.ndarray) -> np.ndarray:
+        """`factor`'s solution for b with the fixed dofs held: zero in b and in the result."""
+        b = np.array(b, dtype=np.float64)
+        b[self.fixed] = 0.0
+        x = factor.solve(b)
+        x[self.fixed] = 0.0
+        return x
+
     def matrix(self, H: sp.csr_matrix, tau: float) -> sp.csr_matrix:
         data = np.array(H.data, dtype=np.float64)
         scale = float(np.mean(np.abs(data[self.diagonal]))) or 1.0
@@ -340,24 +348,36 @@ def _pattern_solver(H: sp.csr_matrix, backend: str | None) -> SPDSolver:
     return solver
 
 
+def factorize_shifted(factorize: Callable, shift: float, region: TrustRegion, rep):
+    """`factorize(shift)`, the shift raised (`TrustRegion.raised`) while it fails with
+    FactorizationError (the shifted matrix not positive definite). Returns (its result, the
+    shift used); counts the time in rep.seconds_factorisation and each raise in
+    rep.regularisations."""
+    for _ in range(MAX_TRIALS):
+        t0 = time.perf_counter()
+        try:
+            factor = factorize(shift)
+        except FactorizationError:
+            shift = region.raised(shift)
+            rep.regularisations += 1
+            continue
+        finally:
+            rep.seconds_factorisation += time.perf_counter() - t0
+        return factor, shift
+    raise ConvergenceError("no positive definite shift found even with strong regularisation", rep)
+
+
 def _shifted_step(system: ReducedSystem, H, g, region: TrustRegion, rep):
     """The step of (H + shift c I) d = -g on the reduced system at the region's trial shift;
     where the matrix is not positive definite (its Cholesky fails) or d does not descend, the
     shift rises to the region's, then by `SHIFT_FACTOR` at a time. Returns (d, the shift used)."""
     shift = region.trial_shift()
     for _ in range(MAX_TRIALS):
+        factor, shift = factorize_shifted(
+            lambda s: system.solver.factorize(system.matrix(H, s)), shift, region, rep
+        )
         t0 = time.perf_counter()
-        try:
-            factor = system.solver.factorize(system.matrix(H, shift))
-        except FactorizationError:
-            rep.seconds_factorisation += time.perf_counter() - t0
-            shift = region.raised(shift)
-            rep.regularisations += 1
-            continue
-        rep.seconds_factorisation += time.perf_counter() - t0
-        t0 = time.perf_counter()
-        dx = factor.solve(-g)
-        dx[system.fixed] = 0.0
+        dx = system.solve(factor, -g)
         rep.seconds_solve += time.perf_counter() - t0
         if np.all(np.isfinite(dx)) and g @ dx < 0:
             return dx, shift

@@ -29,6 +29,7 @@ from .newton import (
     NewtonOptions,
     ReducedSystem,
     TrustRegion,
+    factorize_shifted,
     length_scale_of,
     newton_minimize,
 )
@@ -165,11 +166,7 @@ class _Regularised:
         return self.tau * (float(np.mean(np.abs(data))) or 1.0)
 
     def solve(self, b):
-        b = np.array(b, dtype=np.float64)
-        b[self.fixed] = 0.0
-        x = self.factor.solve(b)
-        x[self.fixed] = 0.0
-        return x
+        return self.system.solve(self.factor, b)
 
     def relax(self):
         self.tau = self.tau / 10.0 if self.tau > 1e-12 else 0.0
@@ -246,19 +243,10 @@ class _ShiftedBlocks:
         self.mean_shift = shift * (float(np.mean(np.abs(diagonal))) or 1.0)
 
     def solve_arm(self, i, b):
-        fixed = self.arm_fixed[i]
-        b = np.array(b, dtype=np.float64)
-        b[fixed] = 0.0
-        x = self.arm_factors[i].solve(b)
-        x[fixed] = 0.0
-        return x
+        return self.arm_systems[i].solve(self.arm_factors[i], b)
 
     def solve_mean(self, b):
-        b = np.array(b, dtype=np.float64)
-        b[self.mean_fixed] = 0.0
-        x = self.mean_factor.solve(b)
-        x[self.mean_fixed] = 0.0
-        return x
+        return self.mean_system.solve(self.mean_factor, b)
 
 
 def _schur_step(blocks, H_mean, couplings, g_arm, g_mean, last, size, rtol, rep):
@@ -388,15 +376,9 @@ def schur_newton(
         for _ in range(MAX_TRIALS):
             shift, step = region.trial_shift(), None
             for _ in range(MAX_TRIALS):
-                t0 = time.perf_counter()
-                try:
-                    blocks.factorize(arm_hessians, H_mean, shift)
-                except FactorizationError:
-                    rep.seconds_factorisation += time.perf_counter() - t0
-                    shift = region.raised(shift)
-                    rep.regularisations += 1
-                    continue
-                rep.seconds_factorisation += time.perf_counter() - t0
+                _, shift = factorize_shifted(
+                    partial(blocks.factorize, arm_hessians, H_mean), shift, region, rep
+                )
                 t0 = time.perf_counter()
                 step = _schur_step(blocks, H_mean, couplings, g_arm, g_mean, last, size, rtol, rep)
                 rep.seconds_cg += time.perf_counter() - t0
