@@ -315,10 +315,13 @@ def _work_unit(item, session_files: set[Path]) -> tuple[str, bool]:
     return path.stem, False
 
 
-def _rank(group: str, alone: bool) -> int:
-    """Where a work unit goes in the queue: the session-server service tests (the longest unit),
-    the slow cases of their own, the client tests (their server then finds the tube model's
-    kernels compiled by the session server), then files in their order."""
+def _rank(group: str, alone: bool, early: bool = False) -> int:
+    """Where a work unit goes in the queue: the cases marked `early` (they measure the machine,
+    so they run before the suite fills its memory), the session-server service tests (the
+    longest unit), the slow cases of their own, the client tests (their server then finds the
+    tube model's kernels compiled by the session server), then files in their order."""
+    if early:
+        return -1
     if group == "service_session":
         return 0
     if alone:
@@ -339,6 +342,6 @@ def pytest_collection_modifyitems(config, items):
     for item in items:
         group, alone = _work_unit(item, session_files)
         item.add_marker(pytest.mark.xdist_group(group))
-        rank[id(item)] = _rank(group, alone)
+        rank[id(item)] = _rank(group, alone, item.get_closest_marker("early") is not None)
     if hasattr(config, "workerinput"):
         items.sort(key=lambda it: rank[id(it)])  # stable: file order within a rank

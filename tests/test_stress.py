@@ -13,8 +13,11 @@ is 20 minutes; raise it to watch longer), SHELLPGA_STRESS_CYCLE_TIMEOUT
 (seconds per cycle, default 60), SHELLPGA_STRESS_BUDGET (seconds for the child, default 150: on a
 slow machine it stops starting new cycles when that is spent, and the test needs at least
 SHELLPGA_STRESS_MIN_CYCLES, default 3, to pass; beside the other test worker on two cores a
-cycle took 20-35 s). A cycle past its timeout counts as a stall only when the child has not been
-computing meanwhile (a hang waits; a compile on a loaded machine computes and gets more time).
+cycle took 20-35 s). A cycle past its timeout counts as a stall only when the child has neither
+computed nor paged meanwhile (a hang waits; a compile on a loaded or memory-starved machine
+computes or faults its pages back in, and gets more time); the failure then shows the child's
+state, the machine's free memory and the child's Python stacks. The test starts first in a
+parallel run (mark `early`), before the suite's servers and workers fill the memory.
 The whole test is bounded by budget + three cycle timeouts (5.5 minutes by default), and a
 child still computing then by three times that (a memory-starved machine at the suite's end).
 """
@@ -23,6 +26,7 @@ from __future__ import annotations
 
 import os
 import queue
+import signal
 import subprocess
 import sys
 import textwrap
@@ -51,6 +55,9 @@ CHILD = textwrap.dedent(
         print(*words, f"t={time.perf_counter() - T0:.2f}", flush=True)
 
 
+    import faulthandler, signal
+
+    faulthandler.register(signal.SIGUSR1, all_threads=True)  # the watchdog asks for stacks so
     beat("IMPORT")
     import numpy as np
     import jax
@@ -152,13 +159,59 @@ BUSY_SHARE = 0.2
 ABSOLUTE_BOUND_FACTOR = 3.0
 
 
-def _cpu_seconds(pid: int) -> float:
-    """User + system CPU seconds of process `pid` (all its threads), from /proc; 0 where absent."""
+#: Major page faults in a window past the cycle limit that count as progress: a process whose
+#: code and data are evicted on a machine out of memory faults them back in (and uses little
+#: CPU); a hung one neither computes nor faults.
+BUSY_MAJOR_FAULTS = 50
+
+
+def _usage(pid: int) -> tuple[float, int]:
+    """(user + system CPU seconds, major page faults) of process `pid` (all its threads), from
+    /proc; zeros where absent."""
     try:
         fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
     except (OSError, IndexError):
-        return 0.0
-    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+        return 0.0, 0
+    # Fields after the command: state is 0, majflt 9, utime 11, stime 12.
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK"), int(fields[9])
+
+
+def _machine_state(pid: int) -> str:
+    """The child's scheduler state and resident size, and the machine's available memory."""
+    words = []
+    try:
+        status = dict(
+            line.split(":", 1) for line in Path(f"/proc/{pid}/status").read_text().splitlines()
+        )
+        words += [f"state {status['State'].strip()}", f"resident {status['VmRSS'].strip()}"]
+    except (OSError, KeyError, ValueError):
+        words.append("no process state")
+    try:
+        meminfo = dict(
+            line.split(":", 1) for line in Path("/proc/meminfo").read_text().splitlines()
+        )
+        words.append(f"machine's available memory {meminfo['MemAvailable'].strip()}")
+    except (OSError, KeyError, ValueError):
+        pass
+    return ", ".join(words)
+
+
+def _stacks(proc, lines: queue.Queue, seconds: float = 3.0) -> list[str]:
+    """The child's Python stacks (its faulthandler answers SIGUSR1), as output lines."""
+    try:
+        proc.send_signal(signal.SIGUSR1)
+    except OSError:
+        return []
+    out, end = [], time.monotonic() + seconds
+    while (left := end - time.monotonic()) > 0:
+        try:
+            line = lines.get(timeout=left)
+        except queue.Empty:
+            break
+        if line is None:
+            break
+        out.append(line)
+    return out
 
 
 def _reader(stream, lines: queue.Queue):
@@ -171,11 +224,12 @@ def watch(argv, *, env, cwd, import_timeout, cycle_timeout, total_timeout) -> tu
     """Run the child `argv` and follow its heartbeat; fail (never hang) when it stalls.
 
     Returns (completed cycles, output lines). Fails the test when a cycle takes longer than
-    `cycle_timeout` without the child using at least `BUSY_SHARE` of a core in that time (a hang
-    waits; a compile slowed by a loaded machine computes and gets another `cycle_timeout`),
-    naming the cycle and the call it was in; when the whole run exceeds `total_timeout` without
-    the child computing, or `ABSOLUTE_BOUND_FACTOR` times it in any case; or when the child
-    exits non-zero or without its DONE line.
+    `cycle_timeout` without the child making progress in that time: using at least `BUSY_SHARE`
+    of a core or faulting in `BUSY_MAJOR_FAULTS` pages (a hang waits; a compile slowed by a
+    loaded or memory-starved machine computes or pages and gets another `cycle_timeout`),
+    naming the cycle and the call it was in, with the child's state and Python stacks; when the
+    whole run exceeds `total_timeout` without progress, or `ABSOLUTE_BOUND_FACTOR` times it in
+    any case; or when the child exits non-zero or without its DONE line.
     """
     proc = subprocess.Popen(
         argv, cwd=cwd, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True
@@ -187,7 +241,7 @@ def watch(argv, *, env, cwd, import_timeout, cycle_timeout, total_timeout) -> tu
     hard_deadline = time.monotonic() + total_timeout
     deadline = time.monotonic() + import_timeout
     done = None
-    busy_marks = (time.monotonic(), _cpu_seconds(proc.pid))
+    busy_marks = (time.monotonic(), *_usage(proc.pid))
     extensions = 0
     # A child that keeps computing is given more time, up to this, so a session never hangs.
     absolute_deadline = time.monotonic() + ABSOLUTE_BOUND_FACTOR * total_timeout
@@ -199,10 +253,11 @@ def watch(argv, *, env, cwd, import_timeout, cycle_timeout, total_timeout) -> tu
             if wait <= 0 and now < absolute_deadline:
                 # Past a limit: a hang waits (no CPU time), a slow compile on a loaded (or
                 # memory-starved) machine computes. Only the first is a stall.
-                cpu = _cpu_seconds(proc.pid)
+                cpu, faults = _usage(proc.pid)
                 share = (cpu - busy_marks[1]) / max(now - busy_marks[0], 1e-9)
-                busy_marks = (now, cpu)
-                computing = share >= BUSY_SHARE
+                paging = faults - busy_marks[2] >= BUSY_MAJOR_FAULTS
+                busy_marks = (now, cpu, faults)
+                computing = share >= BUSY_SHARE or paging
                 if computing:
                     extensions += 1
                     deadline = max(deadline, now + cycle_timeout)
@@ -213,13 +268,18 @@ def watch(argv, *, env, cwd, import_timeout, cycle_timeout, total_timeout) -> tu
                 why = (
                     f"still computing at the absolute bound ({ABSOLUTE_BOUND_FACTOR * total_timeout:.0f} s)"
                     if now >= absolute_deadline
-                    else "without using the CPU"
+                    else f"without using the CPU ({share:.0%} of a core) or paging"
                 )
+                state_now = _machine_state(proc.pid)
+                stacks = _stacks(proc, lines)
                 pytest.fail(
                     f"stalled: cycle {state['cycle']}, in call {state['call']!r}, exceeded {limit} "
                     f"({cycle_timeout:.0f} s a cycle, {total_timeout:.0f} s in all, "
-                    f"{extensions} extensions while it computed), {why}; "
-                    "last output:\n" + "\n".join(history[-15:])
+                    f"{extensions} extensions while it computed), {why}; {state_now}; "
+                    "last output:\n"
+                    + "\n".join(history[-15:])
+                    + "\nPython stacks:\n"
+                    + "\n".join(stacks)
                 )
             try:
                 line = lines.get(timeout=wait)
@@ -232,7 +292,7 @@ def watch(argv, *, env, cwd, import_timeout, cycle_timeout, total_timeout) -> tu
             tag = fields[0] if fields else ""
             words = dict(w.split("=", 1) for w in fields[1:] if "=" in w)
             if tag in ("START", "IMPORTED"):
-                busy_marks = (time.monotonic(), _cpu_seconds(proc.pid))
+                busy_marks = (time.monotonic(), *_usage(proc.pid))
             if tag == "START":
                 state = {"cycle": words.get("cycle", "?"), "call": "setup"}
                 deadline = time.monotonic() + cycle_timeout
@@ -257,6 +317,7 @@ def watch(argv, *, env, cwd, import_timeout, cycle_timeout, total_timeout) -> tu
 
 
 @pytest.mark.slow
+@pytest.mark.early  # a stall is told from a slow machine best while memory is free
 def test_kernels_never_stall(tmp_path):
     script = tmp_path / "stress_child.py"
     script.write_text(CHILD)
@@ -280,7 +341,8 @@ def test_kernels_never_stall(tmp_path):
 
 
 STALLING_CHILD = """
-import time
+import faulthandler, signal, time
+faulthandler.register(signal.SIGUSR1, all_threads=True)
 print("IMPORTED", flush=True)
 print("START cycle=0", flush=True)
 print("CALL cycle=0 name=energy run=0", flush=True)
@@ -307,6 +369,8 @@ def test_watchdog_reports_a_stall(tmp_path):
     assert time.monotonic() - started < 30
     message = str(info.value)
     assert "cycle 0" in message and "grad2 (run 1)" in message, message
+    assert "without using the CPU" in message and "state S" in message, message
+    assert "Python stacks:" in message and 'File "' in message.split("Python stacks:")[1], message
 
 
 BUSY_CHILD = """
