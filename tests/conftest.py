@@ -290,14 +290,12 @@ def _shares_costly_fixtures(item) -> bool:
 
 
 def _uses_session_server(item) -> bool:
-    """Whether the test uses a session fixture of service_tests/conftest.py other than the server
-    factory: the session server, its dataset or its model (those tests run on one worker)."""
+    """Whether the test uses a session fixture of service_tests/conftest.py: the session server,
+    its dataset or its model (those tests run on one worker)."""
     defs = getattr(getattr(item, "_fixtureinfo", None), "name2fixturedefs", {})
     return any(
-        fixtures[-1].scope == "session"
-        and fixtures[-1].baseid.endswith("service_tests")
-        and name != "make_server"
-        for name, fixtures in defs.items()
+        fixtures[-1].scope == "session" and fixtures[-1].baseid.endswith("service_tests")
+        for fixtures in defs.values()
     )
 
 

@@ -3,6 +3,7 @@ its model built as a job while its progress is watched by polling and by Server-
 
 from __future__ import annotations
 
+import contextlib
 import threading
 import time
 from pathlib import Path
@@ -13,10 +14,10 @@ import pytest
 from .helpers import BUILD, UPLOAD_LIMIT, Server, read_events, tube_files
 
 
-@pytest.fixture(scope="session")
-def make_server(tmp_path_factory):
-    """make_server(name, **env) -> a started Server on a fresh data directory (`args`: more
-    uvicorn options); all are stopped at the end of the session."""
+@contextlib.contextmanager
+def server_factory(tmp_path_factory):
+    """A factory make(name, data_dir=None, args=(), **env) -> a started Server on a fresh data
+    directory (`args`: more uvicorn options); every server it made is stopped on exit."""
     servers: list[Server] = []
 
     def make(name: str = "server", data_dir: Path | None = None, args: tuple = (), **env) -> Server:
@@ -26,14 +27,27 @@ def make_server(tmp_path_factory):
         servers.append(server)
         return server.start()
 
-    yield make
-    for s in servers:
-        s.stop()
+    try:
+        yield make
+    finally:
+        for s in servers:
+            s.stop()
+
+
+@pytest.fixture(scope="module")
+def make_server(tmp_path_factory):
+    """make_server(name, **env) -> a started Server (see `server_factory`), stopped at the end of
+    the test module: a server holds a gigabyte or two of compiled kernels, and a two-worker run
+    on a 24 GB machine must not keep one per module to the end of the session."""
+    with server_factory(tmp_path_factory) as make:
+        yield make
 
 
 @pytest.fixture(scope="session")
-def server(make_server) -> Server:
-    return make_server("main", SHELLPGA_MAX_UPLOAD_BYTES=UPLOAD_LIMIT)
+def server(tmp_path_factory) -> Server:
+    """The session's server: the dataset, its model and most service tests share it."""
+    with server_factory(tmp_path_factory) as make:
+        yield make("main", SHELLPGA_MAX_UPLOAD_BYTES=UPLOAD_LIMIT)
 
 
 @pytest.fixture(scope="session")
