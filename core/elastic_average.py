@@ -22,6 +22,7 @@ from .errors import ParameterError, SolverError
 from .gauge import align_to_references, gauge_dofs
 from .initial_paths import rotation_blend
 from .newton import NewtonOptions, NewtonReport, newton_minimize
+from .orientation import turned_faces
 from .rigid import align_rigidly
 
 
@@ -60,6 +61,11 @@ class ElasticAverageObjective:
             if b:
                 g += b * self.energy.grad1(q, t)
         return g.ravel()
+
+    def admissible(self, x: np.ndarray, x_new: np.ndarray) -> bool:
+        """Whether the step x -> x_new turns no face of q over (`orientation`)."""
+        faces = self.energy.topology.faces
+        return turned_faces(x.reshape(self.shape), x_new.reshape(self.shape), faces) == 0
 
     def hessian(self, x: np.ndarray) -> sp.spmatrix:
         q = x.reshape(self.shape)

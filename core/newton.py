@@ -3,8 +3,8 @@
 Minimises f(x) over x in R^n with the gauge dofs of every free shape held fixed (`gauge.py`). Each
 step factorises the reduced Hessian, shifted by the trust region's lambda c I (`TrustRegion`), by
 sparse Cholesky (the symbolic analysis once per solve, the pattern never changes); a step is
-accepted when the energy falls by a share of the quadratic model's prediction, and a non-finite
-energy rejects it, which is how a step that collapses a triangle is refused.
+accepted when the energy falls by a share of the quadratic model's prediction; a non-finite
+energy rejects it, and so does an objective's `admissible` (a step that turns a triangle over).
 """
 
 from __future__ import annotations
@@ -29,7 +29,9 @@ class Objective(Protocol):
 
     An objective over shapes may carry `length_scale` (or an `energy` that does): the unit of
     length of x. Gradient tolerances apply to length_scale * |grad f|, which does not change when
-    the shapes and the unit are scaled together (`shell_energy.ShellEnergy`)."""
+    the shapes and the unit are scaled together (`shell_energy.ShellEnergy`). It may carry
+    `admissible(x, x_new) -> bool`: a step to x_new is refused (as a non-finite energy is) where
+    that says False, as for a step that turns a triangle over (`orientation.py`)."""
 
     def value(self, x: np.ndarray) -> float: ...
 
@@ -127,6 +129,7 @@ def newton_minimize(
     g = _free(g_full, fixed)
     rep.initial_gradient_norm = float(np.linalg.norm(g_full))
     region, system, H = TrustRegion(), None, None
+    admissible = getattr(objective, "admissible", None)
     while True:
         # Converged on the whole gradient: its gauge components vanish with the free ones (the
         # energy is rigid-invariant) but can lag them where the gauge dofs are poorly conditioned.
@@ -160,6 +163,8 @@ def newton_minimize(
             f_new = objective.value(x_new)
             predicted = -float(g @ dx + 0.5 * dx @ (H @ dx))
             ratio = (f - f_new) / predicted if np.isfinite(f_new) and predicted > 0 else -np.inf
+            if admissible is not None and not admissible(x, x_new):
+                ratio = -np.inf  # e.g. a step that turns a triangle over: refused, lambda grows
             if np.isfinite(f_new) and ratio < ACCEPT_RATIO and _at_round_off(f, f_new, g, dx):
                 # Energy differences are at round-off (a sum of many element terms carries a
                 # relative error of ~1e-13): judge the step by the gradient instead, asking for
@@ -270,6 +275,10 @@ class PinnedObjective:
 
     def hessian(self, x):
         return self.objective.hessian(x)
+
+    def admissible(self, x, x_new) -> bool:
+        check = getattr(self.objective, "admissible", None)
+        return True if check is None else bool(check(x, x_new))
 
 
 def _free(g: np.ndarray, fixed: np.ndarray) -> np.ndarray:

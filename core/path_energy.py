@@ -14,6 +14,7 @@ import numpy as np
 import scipy.sparse as sp
 
 from .deformation_energy import DeformationEnergy
+from .orientation import turned_faces
 from .sparsity import BlockPattern
 
 
@@ -103,6 +104,11 @@ class PathObjective:
 
     def gradient(self, x: np.ndarray) -> np.ndarray:
         return self.K * euler_lagrange_residual(self.energy, self.nodes(x)).ravel()
+
+    def admissible(self, x: np.ndarray, x_new: np.ndarray) -> bool:
+        """Whether the step x -> x_new turns no face of an inner shape over (`orientation`)."""
+        faces = self.energy.topology.faces
+        return turned_faces(x.reshape(self.shape), x_new.reshape(self.shape), faces) == 0
 
     def hessian(self, x: np.ndarray) -> sp.spmatrix:
         nodes, K = self.nodes(x), self.K

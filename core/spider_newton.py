@@ -33,6 +33,7 @@ from .newton import (
     length_scale_of,
     newton_minimize,
 )
+from .orientation import turned_faces
 from .path_energy import PathObjective, euler_lagrange_residual, path_energy, tridiagonal_layout
 from .spider import Spider, mean_update, relax_arms, spider_residuals, spider_value
 
@@ -408,6 +409,8 @@ def schur_newton(
             f_new = spider_value(energy, trial, weights)
             finite = bool(np.isfinite(f_new))
             ratio = (f - f_new) / predicted if finite and predicted > 0 else -np.inf
+            if turned_faces(arms[:, 1:], trial[:, 1:], energy.topology.faces):
+                ratio = -np.inf  # the step turns a triangle over (`orientation.py`)
             if finite and ratio < ACCEPT_RATIO and abs(f_new - f) <= 1e-12 * max(abs(f), 1e-300):
                 # at round-off in the functional: judge the step by the residuals
                 el_new, gm_new = spider_residuals(energy, trial, weights)
@@ -589,6 +592,9 @@ def mean_newton(
                 trial = arms.copy()
                 trial[:, -1] += step * dm.reshape(M, 3)
                 trial[:, 1:-1] += step * np.stack(predictions).reshape(trial[:, 1:-1].shape)
+                if turned_faces(arms[0, -1], trial[0, -1], energy.topology.faces):
+                    step *= 0.5  # the mean step turns a triangle over (`orientation.py`)
+                    continue
                 t0 = time.perf_counter()
                 result = relax_arms(
                     energy, trial, trial[0, -1], arm_options, executor, fallback=arms
