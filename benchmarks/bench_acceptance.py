@@ -8,7 +8,7 @@ shape, or to `--pairs` shapes spread over a long sequence; the K = 1 and K = 4 m
 shapes; a full build at K = 4, J = min(10, n - 1), 1,000 coarse vertices. One row per dataset and
 task: solves converged, Newton iterations (median and max), seconds (in all and per iteration) and
 the largest final residual. Every solve runs in this process at the library's defaults (the
-energy's unit of length from the first shape, as the CLI and the service choose it); the first
+energy's unit of length from the shapes solved, as the CLI and the service choose it); the first
 solve of a topology includes its compilation, so the seconds of the first row of a dataset are a
 cold start. A solve that fails counts as not converged, with its message.
 """
@@ -96,7 +96,8 @@ def run_geodesics(name, K, pairs):
     results, t0 = [], time.perf_counter()
     for target in targets:
         shapes, topology = load_mesh_set([start, target])
-        energy = ShellEnergy(topology, length_scale=reference_length(shapes[0], topology.faces))
+        unit = reference_length(shapes, topology.faces)  # the pair's, as the CLI chooses it
+        energy = ShellEnergy(topology, length_scale=unit)
         try:
             g = geodesic(energy, shapes[0], shapes[1], K)
             r = {"converged": True, "iterations": g.report.iterations, "residual": g.residual}

@@ -129,7 +129,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     check_bind(settings)
     _configure_logging(settings.log_level)
     metrics = Metrics()
-    db = Database(settings.db_url)
+    db = Database(settings.db_url, busy_seconds=settings.db_busy_seconds)
     services = Services(
         settings=settings,
         db=db,

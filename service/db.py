@@ -44,6 +44,7 @@ from sqlalchemy import (
     text,
 )
 from sqlalchemy.engine import Engine
+from sqlalchemy.exc import OperationalError
 from sqlalchemy.orm import DeclarativeBase, Mapped, Session, mapped_column, sessionmaker
 from sqlalchemy.types import TypeDecorator
 
@@ -181,28 +182,42 @@ class MetaRow(Base):
     value: Mapped[str] = mapped_column(Text)
 
 
-def _sqlite_pragmas(dbapi_connection, connection_record):
-    cursor = dbapi_connection.cursor()
-    cursor.execute("PRAGMA journal_mode=WAL")
-    cursor.execute("PRAGMA synchronous=NORMAL")  # durable across process crashes in WAL mode
-    cursor.execute("PRAGMA foreign_keys=ON")
-    cursor.execute("PRAGMA busy_timeout=10000")
-    cursor.close()
+def _sqlite_pragmas(busy_seconds: float):
+    def on_connect(dbapi_connection, connection_record):
+        cursor = dbapi_connection.cursor()
+        cursor.execute("PRAGMA journal_mode=WAL")
+        cursor.execute("PRAGMA synchronous=NORMAL")  # durable across process crashes in WAL mode
+        cursor.execute("PRAGMA foreign_keys=ON")
+        # SQLite's busy handler retries a locked write until this has passed
+        cursor.execute(f"PRAGMA busy_timeout={max(1, round(1000 * busy_seconds))}")
+        cursor.close()
+
+    return on_connect
+
+
+def is_database_busy(exc: BaseException) -> bool:
+    """Whether `exc` is SQLite's "database is locked" (or "busy"): another writer held the lock
+    past the busy timeout."""
+    if not isinstance(exc, OperationalError):
+        return False
+    message = str(getattr(exc, "orig", exc)).lower()
+    return "database is locked" in message or "database is busy" in message
 
 
 class Database:
-    """The engine and a session factory; `session()` is a context manager."""
+    """The engine and a session factory; `session()` is a context manager. busy_seconds: how long
+    a write waits for another writer's lock (SQLite) before it fails (`is_database_busy`)."""
 
-    def __init__(self, url: str):
-        self.url = url
+    def __init__(self, url: str, busy_seconds: float = 10.0):
+        self.url, self.busy_seconds = url, float(busy_seconds)
         kwargs: dict[str, Any] = {"future": True}
         if url.startswith("sqlite"):
-            kwargs["connect_args"] = {"check_same_thread": False, "timeout": 10}
+            kwargs["connect_args"] = {"check_same_thread": False, "timeout": self.busy_seconds}
         else:
             kwargs["pool_pre_ping"] = True
         self.engine: Engine = create_engine(url, **kwargs)
         if url.startswith("sqlite"):
-            event.listen(self.engine, "connect", _sqlite_pragmas)
+            event.listen(self.engine, "connect", _sqlite_pragmas(self.busy_seconds))
         self._sessions = sessionmaker(self.engine, expire_on_commit=False)
 
     def create_all(self) -> None:
@@ -263,6 +278,7 @@ __all__ = [
     "JobRow",
     "MetaRow",
     "ModelRow",
+    "is_database_busy",
     "select",
     "utcnow",
 ]

@@ -34,10 +34,16 @@ from shellpga.core.errors import (
     StorageFullError,
 )
 from shellpga.core.safe_files import is_storage_full
+from sqlalchemy.exc import OperationalError
 from starlette.exceptions import HTTPException as StarletteHTTPException
 from starlette.routing import Match
 
+from .db import is_database_busy
+
 log = logging.getLogger("shellpga.service")
+
+#: What a write is told when another writer held the database's lock past the busy timeout.
+DATABASE_BUSY = "the database is locked by another writer; nothing was changed: retry"
 
 
 class ServiceError(Exception):
@@ -232,6 +238,14 @@ def install(app: FastAPI) -> None:
             exc.status_code, detail, _HTTP_CODES.get(exc.status_code, "http_error"), headers=headers
         )
 
+    @app.exception_handler(OperationalError)
+    async def _database(request: Request, exc: OperationalError):
+        if is_database_busy(exc):  # another writer held the lock past the busy timeout
+            seconds = request.app.state.services.settings.db_busy_seconds
+            detail = f"{DATABASE_BUSY} (waited {seconds:g} s)"
+            return problem(503, detail, "database_busy", headers={"Retry-After": "1"})
+        return await _internal(request, exc)
+
     @app.exception_handler(Exception)
     async def _internal(request: Request, exc: Exception):
         # Starlette re-raises after this response is sent, and uvicorn logs the traceback.
@@ -254,7 +268,8 @@ def problem_responses(*statuses: int) -> dict:
         413: "Request body too large, or compressed files that expand past the limit",
         422: "Invalid input: a malformed id, parameter or body (JSON that cannot be parsed "
         "included); the message names the problem",
-        503: "Not ready",
+        503: "Not ready, or the database locked by another writer (code database_busy, with "
+        "Retry-After)",
         507: "Insufficient storage: the server's disk is full; nothing was written",
     }
     return {s: {"model": Problem, "description": words.get(s, "Error")} for s in statuses}

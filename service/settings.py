@@ -119,6 +119,12 @@ class Settings(BaseSettings):
     max_job_attempts: int = Field(
         default=2, ge=1, description="starts of a job before an interrupted one is marked failed"
     )
+    db_busy_seconds: float = Field(
+        default=10.0,
+        gt=0,
+        description="how long a write waits while another writer holds the SQLite database's "
+        "lock; past it the request is answered 503 database_busy with Retry-After",
+    )
     shutdown_grace_seconds: float = Field(
         default=10.0, ge=0, description="how long shutdown waits for running jobs to stop"
     )

@@ -12,6 +12,7 @@ loopback peers) and turns what the method raises into a status with a message:
     core errors  -> by the HTTP status REST gives them (`errors.core_error_status`): the input's
                     problems and failed solves (REST's 422 "solver error: ...") INVALID_ARGUMENT;
     pydantic ValidationError -> INVALID_ARGUMENT naming the fields;
+    the database locked by another writer past its busy timeout -> UNAVAILABLE (database_busy);
     anything else -> INTERNAL with a fixed message (the traceback goes to the server log).
 
 The REST error code (`marker_error`, `not_found`, ...) travels as the trailing metadata
@@ -32,7 +33,14 @@ from shellpga.api.schemas import Scope
 from shellpga.core.errors import ShellPGAError
 from shellpga.core.safe_files import is_storage_full
 
-from ..errors import NotReady, ServiceError, core_error_status, storage_full_detail
+from ..db import is_database_busy
+from ..errors import (
+    DATABASE_BUSY,
+    NotReady,
+    ServiceError,
+    core_error_status,
+    storage_full_detail,
+)
 from ..security import Principal, authorize, websocket_token
 
 log = logging.getLogger("shellpga.service.grpc")
@@ -77,6 +85,8 @@ def status_of(exc: BaseException) -> tuple[grpc.StatusCode, str, str]:
         return grpc.StatusCode.INVALID_ARGUMENT, validation_detail(exc), "validation_error"
     if is_storage_full(exc):
         return grpc.StatusCode.RESOURCE_EXHAUSTED, storage_full_detail(exc), "insufficient_storage"
+    if is_database_busy(exc):
+        return grpc.StatusCode.UNAVAILABLE, DATABASE_BUSY, "database_busy"
     return grpc.StatusCode.INTERNAL, INTERNAL_MESSAGE, "internal_error"
 
 

@@ -59,7 +59,7 @@ def get_dataset_row(services: Services, ref: str) -> DatasetRow:
     status_code=201,
     response_model=DatasetInfo,
     dependencies=[Depends(require(Scope.admin))],
-    responses=problem_responses(401, 403, 413, 422, 507),
+    responses=problem_responses(401, 403, 413, 422, 503, 507),
     summary="Upload training meshes (one connectivity)",
     description="Multipart field `files`: one or more mesh files (PLY, OBJ, OFF, STL, optionally "
     ".gz; the format from the file name) sharing one connectivity, or a single .npz with "
@@ -100,10 +100,14 @@ def upload_dataset(
         sha256=sha,
         created=utcnow(),
     )
-    with services.db.session() as s:
-        s.add(row)
-        s.commit()
-        return dataset_info(row)
+    try:
+        with services.db.session() as s:
+            s.add(row)
+            s.commit()
+    except BaseException:
+        services.store.delete_dataset(dataset_id)  # no file without its row (a locked database)
+        raise
+    return dataset_info(row)
 
 
 @router.get(
