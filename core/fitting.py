@@ -536,7 +536,7 @@ def reconstruct_frame(model, sequence: FittedSequence, k: int, level: str = "ful
     """The mesh of frame k of a compressed sequence, placed on that frame's markers: the
     reconstruction of its (alpha, rho) moved by its rigid motion ('full': input resolution)."""
     space = as_model_space(model)
-    if sequence.model_id != space.digest:
+    if sequence.model_id not in space.known_digests:
         raise SequenceError(
             f"the sequence was fitted to model {sequence.model_id[:12]}, not {space.digest[:12]}"
         )

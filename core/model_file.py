@@ -13,10 +13,14 @@ those 64 hex digits: it catches damage the per-entry checks cannot see (zip head
 metadata.json holds `format` ("shellpga-model"), `format_version`, `shellpga_version` (of the
 writer), `created` (UTC, ISO 8601), `name`, `K`, `energy_params`, `stats`, `arrays` (entry name ->
 `field`, `key` (prolongation key or null), `shape`, `dtype`, `sha256` of the array's C-order bytes)
-and `content_sha256`, the model digest.
+and `content_sha256`, the metadata's checksum: the SHA-256 of a canonical JSON of name, K,
+energy_params, stats and the `arrays` table.
 
-The model digest is the SHA-256 of a canonical JSON of name, K, energy_params, stats and the
-`arrays` table: it identifies the model's content, whatever the writer version or creation time.
+The model digest (`model_digest`, the service's model id) is the SHA-256 of a canonical JSON of
+name, K, energy_params and the `arrays` table: the model's content and what it is called, not
+how long its build took or what its solver reported (`stats`), nor the writer version or creation
+time. Two builds of the same data with the same settings and the same result share it. It is
+computed from the metadata (the arrays enter through their checksums), so it is not stored.
 
 `energy_params` and `stats` are stored as JSON: numpy scalars and arrays become Python numbers and
 lists, tuples become lists, non-string keys become strings; a loaded model holds the JSON values.
@@ -58,8 +62,11 @@ _ZIP_DATE = (1980, 1, 1, 0, 0, 0)
 _INDEX_FIELDS = ("faces", "coarse_faces", "kept")
 # Plain numeric dtypes only: their .npy headers are always format 1.0/2.0, and never need pickle.
 _DTYPE_KINDS = "biufc"
-# The metadata fields the model digest covers (creation time and writer version are not content).
+# The metadata fields its checksum covers (creation time and writer version are not content).
 _DIGESTED = ("name", "K", "energy_params", "stats", "arrays")
+# The fields the model digest covers: not stats (build timings, solver reports).
+_IDENTITY_SCHEME = "shellpga-model-id/2"
+_IDENTIFIED = ("name", "K", "energy_params", "arrays")
 _SCALAR_FIELDS = ("energy_params", "K", "name", "stats", "prolongation")
 _ARRAY_FIELDS = tuple(
     f.name for f in dataclasses.fields(ShapeModel) if f.name not in _SCALAR_FIELDS
@@ -69,6 +76,7 @@ _KEY_RE = re.compile(r"[A-Za-z0-9_][A-Za-z0-9_.\-]*")
 __all__ = [
     "FORMAT_NAME",
     "MODEL_SUFFIX",
+    "earlier_model_digest",
     "load_model",
     "model_digest",
     "read_model_metadata",
@@ -114,7 +122,14 @@ def _array_sha256(a: np.ndarray) -> str:
 
 
 def _content_digest(fields: dict) -> str:
+    """The metadata checksum `content_sha256`."""
     content = {"digest": _DIGEST_SCHEME, **{k: fields[k] for k in _DIGESTED}}
+    return hashlib.sha256(_canonical(content)).hexdigest()
+
+
+def _identity_digest(fields: dict) -> str:
+    """The model digest: over `_IDENTIFIED` of the metadata fields."""
+    content = {"digest": _IDENTITY_SCHEME, **{k: fields[k] for k in _IDENTIFIED}}
     return hashlib.sha256(_canonical(content)).hexdigest()
 
 
@@ -173,10 +188,19 @@ def _prepare(model: ShapeModel) -> tuple[dict, dict[str, np.ndarray]]:
     return fields, arrays
 
 
-def model_digest(model: ShapeModel) -> str:
-    """The model digest (hex SHA-256) `save_model` returns for `model`, without writing a file."""
+def earlier_model_digest(model: ShapeModel) -> str:
+    """The digest releases before the current scheme gave `model` (name, K, energy_params, stats
+    and the arrays: the metadata checksum's fields): what older files, servers and sequences
+    call it."""
     fields, _ = _prepare(model)
     return _content_digest(fields)
+
+
+def model_digest(model: ShapeModel) -> str:
+    """The model digest (hex SHA-256) `save_model` returns for `model`, without writing a file:
+    its name, K, energy parameters and arrays, not its stats (see the module docstring)."""
+    fields, _ = _prepare(model)
+    return _identity_digest(fields)
 
 
 # --- writing ----------------------------------------------------------------------------------
@@ -230,17 +254,16 @@ def save_model(model: ShapeModel, path: str | os.PathLike) -> str:
     """
     path = Path(path)
     fields, arrays = _prepare(model)
-    digest = _content_digest(fields)
     metadata = {
         "format": FORMAT_NAME,
         "format_version": FORMAT_VERSION,
         "shellpga_version": _shellpga_version(),
         "created": _dt.datetime.now(_dt.UTC).isoformat(timespec="seconds"),
         **fields,
-        "content_sha256": digest,
+        "content_sha256": _content_digest(fields),
     }
     _write_container(path, metadata, arrays)
-    return digest
+    return _identity_digest(fields)
 
 
 # --- reading ----------------------------------------------------------------------------------

@@ -53,6 +53,14 @@ class ModelSpace:
         return model_digest(self.model)
 
     @cached_property
+    def known_digests(self) -> frozenset[str]:
+        """`digest` and the digest earlier releases gave the model (`earlier_model_digest`): the
+        ids a sequence fitted to this model may carry."""
+        from .model_file import earlier_model_digest
+
+        return frozenset((self.digest, earlier_model_digest(self.model)))
+
+    @cached_property
     def coarse_topology(self) -> Topology:
         return Topology.from_faces(self.model.coarse_faces, self.model.coarse_vertices)
 

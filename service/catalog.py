@@ -5,7 +5,9 @@
 - `load_models` runs at start: every row whose file is present and intact is loaded; a row
   without its file is dropped; a file without a row (a crash between writing it and recording
   it) is adopted as source "recovered"; a damaged file is moved aside to models/damaged/, and
-  `/readyz` reports every file there (status degraded) until an operator removes it.
+  `/readyz` reports every file there (status degraded) until an operator removes it; a file
+  filed under an earlier digest scheme is renamed to its digest now, and its row, jobs, fit
+  sessions and build results follow (`_rekey_model`).
 - `delete_model` removes the file first, then the row, so a crash in between cannot bring a
   deleted model back at the next start.
 """
@@ -18,9 +20,9 @@ import os
 
 from shellpga.core import FORMAT_VERSION, ModelSpace, ShapeModel, model_digest
 from shellpga.core.errors import ShellPGAError
-from sqlalchemy import select
+from sqlalchemy import select, update
 
-from .db import ModelRow, utcnow
+from .db import FitSessionRow, JobRow, ModelRow, utcnow
 
 log = logging.getLogger("shellpga.service")
 
@@ -166,7 +168,7 @@ def quarantined_models(store, reasons: dict[str, str]) -> list[dict]:
 def load_models(services) -> dict[str, int]:
     """Fill the registry from the store and the models table (see the module docstring); sets
     `services.quarantined` (`quarantined_models`)."""
-    summary = {"loaded": 0, "dropped": 0, "recovered": 0, "damaged": 0}
+    summary = {"loaded": 0, "dropped": 0, "recovered": 0, "damaged": 0, "renamed": 0}
     reasons: dict[str, str] = {}
     on_disk = set(services.store.model_digests())
     with services.db.session() as s:
@@ -182,9 +184,16 @@ def load_models(services) -> dict[str, int]:
     for digest in sorted(on_disk):
         try:
             model = services.store.load_model(digest)
-            if model_digest(model) != digest:
-                raise ShellPGAError("its content digest does not match its file name")
             ModelSpace(model)  # usable (J >= 1)
+            current = model_digest(model)
+            if current != digest:  # filed by an earlier digest scheme (one that covered stats)
+                _rekey_model(services, digest, current)
+                if digest in rows:
+                    rows[current] = rows.pop(digest)
+                summary["renamed"] += 1
+                digest = current
+            if digest in services.registry:  # both names were on disk (a crash mid-rename)
+                continue
         except (ShellPGAError, OSError) as exc:
             reasons[digest] = _quarantine(services, digest, f"cannot be loaded ({exc})")
             with services.db.session() as s:
@@ -205,6 +214,30 @@ def load_models(services) -> dict[str, int]:
     services.quarantined = quarantined_models(services.store, reasons)
     log.info("models at start: %s", summary)
     return summary
+
+
+def _rekey_model(services, old: str, new: str) -> None:
+    """Move the model `old` (an intact file whose digest is now `new`) to its new id: its row,
+    the jobs and fit sessions that name it and the build results that return it follow, in one
+    transaction, before the old file goes (`Store.rename_model`). Where a model with id `new` is
+    recorded already (the same content built twice), the old row goes and its references move.
+    The new file name exists before the rows move and the old one goes after, so a crash at any
+    point leaves what the next start completes."""
+    services.store.link_model(old, new)
+    with services.db.session() as s:
+        old_row, new_row = s.get(ModelRow, old), s.get(ModelRow, new)
+        if old_row is not None and new_row is None:
+            s.execute(update(ModelRow).where(ModelRow.id == old).values(id=new))
+        elif old_row is not None:
+            s.delete(old_row)
+        s.execute(update(JobRow).where(JobRow.model_id == old).values(model_id=new))
+        s.execute(update(FitSessionRow).where(FitSessionRow.model_id == old).values(model_id=new))
+        for job in s.scalars(select(JobRow).where(JobRow.result.is_not(None))):
+            if isinstance(job.result, dict) and job.result.get("model_id") == old:
+                job.result = {**job.result, "model_id": new}
+        s.commit()
+    services.store.delete_model(old)
+    log.warning("model %s: renamed to %s (this release's digest leaves out build stats)", old, new)
 
 
 def delete_model(services, digest: str) -> None:

@@ -153,6 +153,20 @@ class Store:
         """Digests of the model files present."""
         return sorted(p.stem for p in self.models_dir.glob("*.spga") if _DIGEST.fullmatch(p.stem))
 
+    def link_model(self, old: str, new: str) -> None:
+        """File the model stored as `old` under `new` as well (a hard link, or a copy where the
+        filesystem has none); nothing happens where `new` is stored already (the same content).
+        With `delete_model(old)` after it, a crash in between leaves the file under one name or
+        both, never neither."""
+        source, target = self.model_path(old), self.model_path(new)
+        if target.exists():
+            return
+        try:
+            os.link(source, target)
+        except OSError:
+            shutil.copy2(source, target)
+        fsync_directory(self.models_dir)
+
     def delete_model(self, digest: str) -> None:
         self.model_path(digest).unlink(missing_ok=True)
         fsync_directory(self.models_dir)

@@ -100,6 +100,15 @@ def test_prolongation_operator_from_the_model(model):
     np.testing.assert_array_equal(prolong(model.reflections_coarse), model.reflections)
 
 
+def test_two_builds_of_the_same_data_and_settings_share_the_model_id(tubes, model):
+    """The id is the content's: a second build (other timings in its stats) gets the same."""
+    energy, shapes = tubes
+    options = BuildOptions(K=2, J=2, coarse_vertices=COARSE, name="tubes", length_scale=1.0)
+    again = build_model(shapes, energy.topology.faces, options)
+    assert again.stats["seconds"] != model.stats["seconds"]
+    assert model_digest(again) == model_digest(model)
+
+
 def test_model_file_round_trip_of_a_build(model, tmp_path):
     stats = dict(model.stats)
     model.stats.pop("_progress")

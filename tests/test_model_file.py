@@ -13,7 +13,13 @@ import pytest
 from shellpga.core import model_file
 from shellpga.core.errors import ModelFileError, ModelVersionError
 from shellpga.core.model import FORMAT_VERSION, ShapeModel
-from shellpga.core.model_file import load_model, model_digest, read_model_metadata, save_model
+from shellpga.core.model_file import (
+    earlier_model_digest,
+    load_model,
+    model_digest,
+    read_model_metadata,
+    save_model,
+)
 
 N, M, m, K, J = 4, 30, 12, 2, 2
 ARRAY_FIELDS = model_file._ARRAY_FIELDS
@@ -156,7 +162,7 @@ def test_digest_stable_across_saves_and_creation_times(model, tmp_path, monkeypa
     assert digests[0] == digests[1] == model_digest(model)
     metas = [read_model_metadata(p) for p in files]
     assert metas[0]["created"] != metas[1]["created"]
-    assert metas[0]["content_sha256"] == digests[0]
+    assert metas[0]["content_sha256"] == metas[1]["content_sha256"]  # the metadata checksum
     assert model_digest(load_model(files[0])) == digests[0]
     assert len(digests[0]) == 64 and int(digests[0], 16) >= 0
 
@@ -170,7 +176,6 @@ def test_digest_stable_across_saves_and_creation_times(model, tmp_path, monkeypa
         lambda mo: setattr(mo, "gram", mo.gram.reshape(2, 8)),
         lambda mo: mo.prolongation.__setitem__("extra", np.zeros(1)),
         lambda mo: setattr(mo, "name", "other"),
-        lambda mo: mo.stats["newton"].__setitem__("converged", False),
         lambda mo: mo.energy_params.__setitem__("eta", 2e-3),
         lambda mo: setattr(mo, "K", 3),
     ],
@@ -180,6 +185,21 @@ def test_digest_changes_with_content(change):
     before = model_digest(model)
     change(model)
     assert model_digest(model) != before
+
+
+def test_digest_leaves_out_build_stats_which_the_checksum_covers(model, tmp_path):
+    """Build timings and solver reports (`stats`) are not the model: the digest (its id) stays;
+    the metadata checksum still covers them, and the digest earlier releases gave it did."""
+    before, earlier = model_digest(model), earlier_model_digest(model)
+    assert save_model(model, tmp_path / "a.spga") == before
+    first = read_model_metadata(tmp_path / "a.spga")
+    model.stats["seconds"] = 123.0
+    model.stats["newton"]["converged"] = False
+    assert model_digest(model) == before
+    assert earlier_model_digest(model) != earlier
+    assert save_model(model, tmp_path / "b.spga") == before
+    second = read_model_metadata(tmp_path / "b.spga")
+    assert first["content_sha256"] != second["content_sha256"]
 
 
 def test_metadata(model, saved):
@@ -192,7 +212,8 @@ def test_metadata(model, saved):
     assert created.utcoffset() == _dt.timedelta(0)
     assert meta["name"] == model.name and meta["K"] == K
     assert meta["energy_params"] == model.energy_params and meta["stats"] == model.stats
-    assert meta["content_sha256"] == digest
+    # the metadata checksum: the digest's fields and the stats (earlier releases' digest)
+    assert meta["content_sha256"] == earlier_model_digest(model) != digest
     assert meta["arrays"]["mean.npy"]["shape"] == [M, 3]
     assert meta["arrays"]["mean.npy"]["dtype"] == "<f8"
     assert meta["arrays"]["prolongation/indices.npy"]["key"] == "indices"

@@ -5,10 +5,14 @@ store is quarantined at start and reported by /readyz, the other models served."
 
 from __future__ import annotations
 
+import json
 import sqlite3
 import time
 
 from .helpers import tube_files, wait_job
+
+#: A row's timestamp as SQLAlchemy stores it in SQLite.
+STAMP = "2026-01-01 00:00:00.000000"
 
 
 def _db_job(server, job_id):
@@ -110,3 +114,53 @@ def test_restarts_lose_nothing(make_server, model_file):
     assert ids == {up["id"], final["model_id"]}
     assert c.get(f"/v1/models/{up['id']}/mean").status_code == 200
     assert {d["id"] for d in c.get("/v1/datasets").json()["datasets"]} >= {ds["id"]}
+
+
+def test_a_store_filed_under_the_earlier_digest_is_rekeyed(make_server, model_file):
+    """A store written by a release whose model digest covered the build stats: at start the
+    model file is renamed to its digest now, and its row, a build job and its result that name
+    it and a fit session on it follow; the model serves under the new id only."""
+    from shellpga.core import load_model
+    from shellpga.core.model_file import earlier_model_digest
+
+    srv = make_server("rekey")
+    c = srv.client
+    up = c.post("/v1/models/upload", files={"file": ("tubes.spga", model_file)})
+    assert up.status_code == 201, up.text
+    new_id = up.json()["id"]
+    body = {"model_id": new_id, "layout": {"vertex_ids": [0, 5, 17, 40]}, "gamma": 1.0}
+    session = c.post("/v1/fits", json=body)
+    assert session.status_code == 201, session.text
+    sid = session.json()["id"]
+    srv.stop()
+
+    # what the earlier release left: the same file under its earlier digest, rows keyed by it
+    models = srv.data_dir / "models"
+    old_id = earlier_model_digest(load_model(models / f"{new_id}.spga"))
+    assert old_id != new_id
+    (models / f"{new_id}.spga").rename(models / f"{old_id}.spga")
+    job_id = "ab" * 16
+    with sqlite3.connect(srv.data_dir / "shellpga.db") as db:
+        db.execute("UPDATE models SET id = ? WHERE id = ?", (old_id, new_id))
+        db.execute("UPDATE fit_sessions SET model_id = ? WHERE id = ?", (old_id, sid))
+        db.execute(
+            "INSERT INTO jobs (id, kind, state, stage, progress, params, model_id, result, "
+            "cancel_requested, attempts, source, created, updated) VALUES (?, 'build', "
+            "'succeeded', 'done', 1.0, '{}', ?, ?, 0, 1, 'api', ?, ?)",
+            (job_id, old_id, json.dumps({"model_id": old_id, "seconds": 1.0}), *[STAMP] * 2),
+        )
+
+    c = srv.start().client
+    assert sorted(p.name for p in models.glob("*.spga")) == [f"{new_id}.spga"]
+    assert [m["id"] for m in c.get("/v1/models").json()["models"]] == [new_id]
+    assert c.get(f"/v1/models/{new_id}").status_code == 200
+    assert c.get(f"/v1/models/{old_id}").status_code == 404
+    assert c.get(f"/v1/fits/{sid}").json()["model_id"] == new_id
+    job = c.get(f"/v1/jobs/{job_id}").json()
+    assert job["model_id"] == new_id and job["result"]["model_id"] == new_id, job
+    ready = c.get("/readyz").json()
+    assert "models_quarantined" not in ready.get("degraded", []), ready
+    # a second start finds nothing to rename
+    srv.stop()
+    c = srv.start().client
+    assert [m["id"] for m in c.get("/v1/models").json()["models"]] == [new_id]
