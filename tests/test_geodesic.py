@@ -397,7 +397,11 @@ def test_cat_pair_converges_at_defaults():
     shapes, topology = load_mesh_set([root / "reference.obj.gz", root / "0005.obj.gz"])
     W = ShellEnergy(topology, length_scale=reference_length(shapes[0], topology.faces))
     g = geodesic(W, shapes[0], shapes[1], K=2)
-    assert g.residual * W.length_scale < 1e-8
+    L = W.length_scale
+    assert g.report.converged and g.report.gradient_norm * L <= 1e-8
+    # The nodes are rigidly re-aligned after Newton: the same solution, but a rigid motion of the
+    # inner node moves this residual by round-off (7e-9 to 2e-8 absolute here, measured)
+    assert g.residual * L < 5e-8
     assert g.path_energy < path_energy(W, initial_path(W, shapes[0], shapes[1], 2, "rotation"))
 
 

@@ -289,7 +289,13 @@ def test_catalog_reconciles_store_and_rows(tmp_path):
     ModelInfo(**model_info(kept))  # no variance: compactness null, still a valid response
 
     fresh = services()
-    assert load_models(fresh) == {"loaded": 1, "dropped": 1, "recovered": 1, "damaged": 1}
+    assert load_models(fresh) == {
+        "loaded": 1,
+        "dropped": 1,
+        "recovered": 1,
+        "damaged": 1,
+        "renamed": 0,
+    }
     assert set(fresh.registry.ids()) == {kept.id, orphan}
     with fresh.db.session() as db:
         assert db.get(ModelRow, orphan).source == "recovered"
