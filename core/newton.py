@@ -163,14 +163,14 @@ def newton_minimize(
             f_new = objective.value(x_new)
             predicted = -float(g @ dx + 0.5 * dx @ (H @ dx))
             ratio = (f - f_new) / predicted if np.isfinite(f_new) and predicted > 0 else -np.inf
-            if admissible is not None and not admissible(x, x_new):
-                ratio = -np.inf  # e.g. a step that turns a triangle over: refused, lambda grows
             if np.isfinite(f_new) and ratio < ACCEPT_RATIO and _at_round_off(f, f_new, g, dx):
                 # Energy differences are at round-off (a sum of many element terms carries a
                 # relative error of ~1e-13): judge the step by the gradient instead, asking for
                 # a real decrease (a Newton step near a minimum cuts it by far more than half).
                 if np.linalg.norm(objective.gradient(x_new)) < 0.5 * gnorm:
                     ratio = 1.0
+            if admissible is not None and not admissible(x, x_new):
+                ratio = -np.inf  # e.g. a step that turns a triangle over: refused, lambda grows
             rep.seconds_line_search += time.perf_counter() - t0
             accepted = region.update(ratio, used)
             rep.regularisations += int(ratio < 0.25)

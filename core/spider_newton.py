@@ -409,13 +409,13 @@ def schur_newton(
             f_new = spider_value(energy, trial, weights)
             finite = bool(np.isfinite(f_new))
             ratio = (f - f_new) / predicted if finite and predicted > 0 else -np.inf
-            if turned_faces(arms[:, 1:], trial[:, 1:], energy.topology.faces):
-                ratio = -np.inf  # the step turns a triangle over (`orientation.py`)
             if finite and ratio < ACCEPT_RATIO and abs(f_new - f) <= 1e-12 * max(abs(f), 1e-300):
                 # at round-off in the functional: judge the step by the residuals
                 el_new, gm_new = spider_residuals(energy, trial, weights)
                 if np.sqrt(np.sum(el_new**2) + np.sum(gm_new**2)) < 0.5 * residual_norm:
                     ratio = 1.0
+            if turned_faces(arms[:, 1:], trial[:, 1:], energy.topology.faces):
+                ratio = -np.inf  # the step turns a triangle over (`orientation.py`)
             rep.seconds_line_search += time.perf_counter() - t0
             rep.regularisations += int(ratio < 0.25)
             if region.update(ratio, shift):
