@@ -85,7 +85,9 @@ def _row(dataset, task, results, seconds):
         "iterations_max": max(iterations) if iterations else None,
         "seconds": seconds,
         "seconds_per_iteration": seconds / sum(iterations) if iterations else None,
-        "residual_max": max((r["residual"] for r in results), default=None),
+        "residual_max": max(
+            (r["residual"] for r in results if r["residual"] is not None), default=None
+        ),
         "failures": [r["message"] for r in results if not r["converged"]],
     }
 
