@@ -22,7 +22,7 @@ from .errors import ParameterError, SolverError
 from .gauge import align_to_references, gauge_dofs
 from .initial_paths import rotation_blend
 from .newton import NewtonOptions, NewtonReport, newton_minimize
-from .orientation import turned_faces
+from .orientation import keeps_orientation
 from .rigid import align_rigidly
 
 
@@ -64,8 +64,7 @@ class ElasticAverageObjective:
 
     def admissible(self, x: np.ndarray, x_new: np.ndarray) -> bool:
         """Whether the step x -> x_new turns no face of q over (`orientation`)."""
-        faces = self.energy.topology.faces
-        return turned_faces(x.reshape(self.shape), x_new.reshape(self.shape), faces) == 0
+        return keeps_orientation(x, x_new, self.shape, self.energy.topology.faces)
 
     def hessian(self, x: np.ndarray) -> sp.spmatrix:
         q = x.reshape(self.shape)

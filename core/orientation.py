@@ -23,3 +23,9 @@ def turned_faces(x_old: np.ndarray, x_new: np.ndarray, faces: np.ndarray) -> int
     turns by a right angle or more from x_old to x_new, or vanishes."""
     n_old, n_new = face_normals(x_old, faces), face_normals(x_new, faces)
     return int(np.count_nonzero(~(np.sum(n_old * n_new, axis=-1) > 0)))
+
+
+def keeps_orientation(x: np.ndarray, x_new: np.ndarray, shape: tuple, faces: np.ndarray) -> bool:
+    """Whether the step between the flat vectors x and x_new of shapes `shape` (..., M, 3) turns
+    no face over: the `admissible` of the Newton objectives over shapes."""
+    return turned_faces(np.reshape(x, shape), np.reshape(x_new, shape), faces) == 0

@@ -14,7 +14,7 @@ import numpy as np
 import scipy.sparse as sp
 
 from .deformation_energy import DeformationEnergy
-from .orientation import turned_faces
+from .orientation import keeps_orientation
 from .sparsity import BlockPattern
 
 
@@ -107,8 +107,7 @@ class PathObjective:
 
     def admissible(self, x: np.ndarray, x_new: np.ndarray) -> bool:
         """Whether the step x -> x_new turns no face of an inner shape over (`orientation`)."""
-        faces = self.energy.topology.faces
-        return turned_faces(x.reshape(self.shape), x_new.reshape(self.shape), faces) == 0
+        return keeps_orientation(x, x_new, self.shape, self.energy.topology.faces)
 
     def hessian(self, x: np.ndarray) -> sp.spmatrix:
         nodes, K = self.nodes(x), self.K

@@ -414,7 +414,10 @@ def schur_newton(
                 el_new, gm_new = spider_residuals(energy, trial, weights)
                 if np.sqrt(np.sum(el_new**2) + np.sum(gm_new**2)) < 0.5 * residual_norm:
                     ratio = 1.0
-            if turned_faces(arms[:, 1:], trial[:, 1:], energy.topology.faces):
+            faces = energy.topology.faces  # inner nodes per arm, the shared mean once
+            if turned_faces(arms[:, 1:-1], trial[:, 1:-1], faces) or turned_faces(
+                arms[0, -1], trial[0, -1], faces
+            ):
                 ratio = -np.inf  # the step turns a triangle over (`orientation.py`)
             rep.seconds_line_search += time.perf_counter() - t0
             rep.regularisations += int(ratio < 0.25)

@@ -182,17 +182,12 @@ class MetaRow(Base):
     value: Mapped[str] = mapped_column(Text)
 
 
-def _sqlite_pragmas(busy_seconds: float):
-    def on_connect(dbapi_connection, connection_record):
-        cursor = dbapi_connection.cursor()
-        cursor.execute("PRAGMA journal_mode=WAL")
-        cursor.execute("PRAGMA synchronous=NORMAL")  # durable across process crashes in WAL mode
-        cursor.execute("PRAGMA foreign_keys=ON")
-        # SQLite's busy handler retries a locked write until this has passed
-        cursor.execute(f"PRAGMA busy_timeout={max(1, round(1000 * busy_seconds))}")
-        cursor.close()
-
-    return on_connect
+def _sqlite_pragmas(dbapi_connection, connection_record):
+    cursor = dbapi_connection.cursor()
+    cursor.execute("PRAGMA journal_mode=WAL")
+    cursor.execute("PRAGMA synchronous=NORMAL")  # durable across process crashes in WAL mode
+    cursor.execute("PRAGMA foreign_keys=ON")
+    cursor.close()
 
 
 def is_database_busy(exc: BaseException) -> bool:
@@ -212,12 +207,13 @@ class Database:
         self.url, self.busy_seconds = url, float(busy_seconds)
         kwargs: dict[str, Any] = {"future": True}
         if url.startswith("sqlite"):
+            # sqlite3's timeout is SQLite's busy timeout: a locked write is retried until then
             kwargs["connect_args"] = {"check_same_thread": False, "timeout": self.busy_seconds}
         else:
             kwargs["pool_pre_ping"] = True
         self.engine: Engine = create_engine(url, **kwargs)
         if url.startswith("sqlite"):
-            event.listen(self.engine, "connect", _sqlite_pragmas(self.busy_seconds))
+            event.listen(self.engine, "connect", _sqlite_pragmas)
         self._sessions = sessionmaker(self.engine, expire_on_commit=False)
 
     def create_all(self) -> None:

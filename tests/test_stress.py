@@ -204,14 +204,23 @@ def _stacks(proc, lines: queue.Queue, seconds: float = 3.0) -> list[str]:
         return []
     out, end = [], time.monotonic() + seconds
     while (left := end - time.monotonic()) > 0:
-        try:
-            line = lines.get(timeout=left)
-        except queue.Empty:
-            break
-        if line is None:
+        line = _next_line(lines, left)
+        if line is _NOTHING or line is None:
             break
         out.append(line)
     return out
+
+
+#: What `_next_line` returns when no line came in time.
+_NOTHING = object()
+
+
+def _next_line(lines: queue.Queue, timeout: float):
+    """The child's next output line (None once its output ended), or `_NOTHING` after `timeout`."""
+    try:
+        return lines.get(timeout=timeout)
+    except queue.Empty:
+        return _NOTHING
 
 
 def _reader(stream, lines: queue.Queue):
@@ -281,9 +290,8 @@ def watch(argv, *, env, cwd, import_timeout, cycle_timeout, total_timeout) -> tu
                     + "\nPython stacks:\n"
                     + "\n".join(stacks)
                 )
-            try:
-                line = lines.get(timeout=wait)
-            except queue.Empty:
+            line = _next_line(lines, wait)
+            if line is _NOTHING:
                 continue
             if line is None:
                 break
