@@ -1,15 +1,17 @@
-"""Memory that compiled Hessian kernels take per mesh topology, with and without the bound.
+"""What a new mesh topology costs a process that has already run the kernels on another one.
 
     .venv/bin/python benchmarks/bench_kernel_memory.py [--topologies 8] [--coarse 1000]
-        [--shapes 3,5,7] [--limit N]
+        [--shapes 3,5,7] [--json]
 
 Topologies like those of a cactus leave-one-out run: the 15 poses less pose i, decimated
-groupwise to --coarse vertices, for i = 0 .. --topologies - 1 (every one has the same vertex,
-face and hinge counts, but its own connectivity). On each: the Hessian blocks W_,11/12/22 once,
-then the summed Hessian sum_i W_,22[S_i, t] for each number of shapes in --shapes (a polyhedron
-with 2J + 1 corners uses J + 1). Printed per topology: the resident set's growth from each, the
-total, and how often `kernel_cache` cleared a kernel. --limit sets SHELLPGA_KERNEL_TOPOLOGIES for
-this run (default: the environment's, else 6); a large one shows the unbounded growth.
+groupwise to --coarse vertices, for i = 0 .. --topologies - 1 (the same vertex, face and hinge
+counts, but each its own connectivity), then the full-resolution cactus (a different size). On
+each, in one process: the Hessian blocks W_,11/12/22 (first call and the median of three more),
+and the summed Hessian sum_i W_,22[S_i, t] for each number of shapes in --shapes (a polyhedron
+with 2J + 1 corners uses J + 1). Printed per topology: the first call's time against the steady
+state, the resident set's growth and the number of executables JAX compiled meanwhile (from the
+kernels' jit caches). The first topology pays the compilation (or the load from the persistent
+cache); the others should pay neither.
 """
 
 from __future__ import annotations
@@ -17,15 +19,18 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import statistics
 import sys
+import time
 from pathlib import Path
 
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from _data import data_file  # noqa: E402
-from shellpga.core import ShellEnergy, Topology, kernel_cache, load_mesh_set  # noqa: E402
+from shellpga.core import ShellEnergy, Topology, load_mesh_set  # noqa: E402
 from shellpga.core.decimation import decimate_groupwise  # noqa: E402
+from shellpga.core.element_kernels import KERNELS  # noqa: E402
 
 
 def resident_mb() -> float:
@@ -34,47 +39,66 @@ def resident_mb() -> float:
     return pages * os.sysconf("SC_PAGE_SIZE") / 2**20
 
 
+def compiled_executables() -> int:
+    """Executables in the jit caches of all element kernels."""
+    return sum(k._cache_size() for kinds in KERNELS.values() for k in kinds.values())
+
+
+def topologies(n: int, coarse: int):
+    shapes, topology = load_mesh_set([data_file(f"goast/cactus/cactus{i}.ply") for i in range(15)])
+    for i in range(n):
+        train = np.delete(shapes, i, axis=0)
+        dec = decimate_groupwise(train, topology.faces, coarse)
+        yield f"leave out {i}", Topology.from_faces(dec.faces, dec.n_vertices), train[:, dec.kept]
+    yield "full cactus", topology, shapes
+
+
 def main():
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
     p.add_argument("--topologies", type=int, default=8)
     p.add_argument("--coarse", type=int, default=1000)
     p.add_argument("--shapes", default="3,5,7")
-    p.add_argument("--limit", type=int, default=None)
     p.add_argument("--json", action="store_true")
     args = p.parse_args()
-    if args.limit is not None:
-        kernel_cache.set_max_topologies(args.limit)
     counts = [int(x) for x in args.shapes.split(",")]
-    shapes, topology = load_mesh_set([data_file(f"goast/cactus/cactus{i}.ply") for i in range(15)])
     rows = []
-    for i in range(args.topologies):
-        train = np.delete(shapes, i, axis=0)
-        dec = decimate_groupwise(train, topology.faces, args.coarse)
-        coarse = train[:, dec.kept]
-        energy = ShellEnergy(Topology.from_faces(dec.faces, dec.n_vertices))
-        t = coarse[0]
-        start = resident_mb()
-        energy.hessian_blocks(coarse[1], t)
-        row = {"topology": i, "blocks_mb": resident_mb() - start}
+    for name, topology, x in topologies(args.topologies, args.coarse):
+        energy = ShellEnergy(topology)
+        s, t = x[1], x[0]
+        start, compiled = resident_mb(), compiled_executables()
+        t0 = time.perf_counter()
+        energy.hessian_blocks(s, t)
+        first = time.perf_counter() - t0
+        steady = []
+        for _ in range(3):
+            t0 = time.perf_counter()
+            energy.hessian_blocks(s, t)
+            steady.append(time.perf_counter() - t0)
         for b in counts:
-            before = resident_mb()
-            energy.hessian22_sum_blocks(coarse[1 : b + 1], t, np.ones(b))
-            row[f"sum{b}_mb"] = resident_mb() - before
-        row["resident_mb"] = resident_mb()
-        row["clears"] = kernel_cache.clears()
+            energy.hessian22_sum_blocks(x[1 : b + 1], t, np.ones(b))
+        row = {
+            "topology": name,
+            "vertices": topology.n_vertices,
+            "first_s": first,
+            "steady_s": statistics.median(steady),
+            "grew_mb": resident_mb() - start,
+            "resident_mb": resident_mb(),
+            "compiled": compiled_executables() - compiled,
+        }
         rows.append(row)
         print(json.dumps(row), file=sys.stderr, flush=True)
     if args.json:
-        print(json.dumps({"limit": kernel_cache.max_topologies(), "rows": rows}))
+        print(json.dumps({"rows": rows}))
         return
-    print(f"limit {kernel_cache.max_topologies()} topologies")
-    head = "".join(f" {'+sum ' + str(b):>8}" for b in counts)
-    print(f"{'topology':>8} {'+blocks':>8}{head} {'resident':>9} {'clears':>6}  (MB)")
+    print(
+        f"{'topology':>12} {'vertices':>8} {'first s':>8} {'steady s':>8} {'first/steady':>12} "
+        f"{'grew MB':>8} {'resident MB':>11} {'compiled':>8}"
+    )
     for r in rows:
-        sums = "".join(f" {r[f'sum{b}_mb']:>8.0f}" for b in counts)
         print(
-            f"{r['topology']:>8} {r['blocks_mb']:>8.0f}{sums} {r['resident_mb']:>9.0f} "
-            f"{r['clears']:>6}"
+            f"{r['topology']:>12} {r['vertices']:>8} {r['first_s']:>8.2f} {r['steady_s']:>8.3f} "
+            f"{r['first_s'] / r['steady_s']:>12.1f} {r['grew_mb']:>8.0f} {r['resident_mb']:>11.0f} "
+            f"{r['compiled']:>8}"
         )
 
 

@@ -46,12 +46,6 @@ def _cross(a, b):
     return (a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0])
 
 
-def _gather(x, elements):
-    """x (M, 3), elements (N, k) -> list over the k corners of 3-tuples of (N,) arrays."""
-    xt = x.T
-    return [tuple(xt[c][elements[:, i]] for c in range(3)) for i in range(elements.shape[1])]
-
-
 # --- element functions (elementwise on arrays of any shape) --------------------------------------
 
 
@@ -117,16 +111,6 @@ def _flat12(corners):
 
 def _theta_flat(*x):
     return _theta(*_corners12(x))
-
-
-def _weight_flat(*x):
-    return _bending_weight(*_corners12(x))
-
-
-def _bend_s_flat(*args):
-    *x, theta_t = args
-    d = _angle_change(theta_t, _theta(*_corners12(x)))
-    return d * d * _bending_weight(*_corners12(x))
 
 
 def _elementwise_derivs(fun, args, n_vars, *, hessian=True):
@@ -228,25 +212,76 @@ def _jacobian_columns(fn, x):
     return J
 
 
-# --- energies -----------------------------------------------------------------------------------
+# --- element energies on gathered corners ---------------------------------------------------------
 
 
-def energy_parts(s, t, faces, hinges, mu, lam):
-    fs = _gather(s, faces)
-    ft = _gather(t, faces)
-    _, _, gs = _fundamental_forms(*fs)
-    _, _, gt = _fundamental_forms(*ft)
-    mem = _membrane_density(gs, gt, mu, lam)
-    hs = _gather(s, hinges)
-    ht = _gather(t, hinges)
-    d = _angle_change(_theta(*ht), _theta(*hs))
-    bend = d * d * _bending_weight(*hs)
-    return jnp.sum(mem), jnp.sum(bend)
+def corners(X):
+    """X (3, k, C): coordinate, corner, element -> the k corners as 3-tuples of (C,) arrays."""
+    return [(X[0, i], X[1, i], X[2, i]) for i in range(X.shape[1])]
 
 
-def energy(s, t, faces, hinges, mu, lam, eta):
-    mem, bend = energy_parts(s, t, faces, hinges, mu, lam)
-    return mem + eta * bend
+def _as_soa(flat12):
+    """12 (C,) arrays in corner-major order (x0, y0, z0, x1, ...) -> (12, C), one array (later
+    arithmetic on it is one fusion; on the 12 arrays apiece XLA recomputes the shared terms in
+    each output's fusion)."""
+    return jnp.stack(flat12)
+
+
+def _soa_layout(G):
+    """(3k, C) corner-major rows -> (3, k, C), the layout of `corners`."""
+    return G.reshape(-1, 3, G.shape[-1]).transpose(1, 0, 2)
+
+
+def face_energy(S, T, mu, lam):
+    """Membrane energy of each face, S and T (3, 3, C) its undeformed and deformed corners."""
+    _, _, gs = _fundamental_forms(*corners(S))
+    _, _, gt = _fundamental_forms(*corners(T))
+    return _membrane_density(gs, gt, mu, lam)
+
+
+def hinge_energy(S, T):
+    """Bending energy (without eta) of each hinge, S and T (3, 4, C) its corners."""
+    hs = corners(S)
+    d = _angle_change(_theta(*corners(T)), _theta(*hs))
+    return d * d * _bending_weight(*hs)
+
+
+def _face_gradient(X, f):
+    """Corner gradient (3, 3, C) of a function of g = (u.u, u.v, v.v), f its derivatives in g:
+    d/du = 2 f0 u + f1 v, d/dv = f1 u + 2 f2 v, and x0 = -(u + v) takes minus their sum."""
+    u, v, _ = _fundamental_forms(*corners(X))
+    U, V = jnp.stack(u), jnp.stack(v)  # (3, C): coordinates by row
+    du = 2.0 * f[0] * U + f[1] * V
+    dv = f[1] * U + 2.0 * f[2] * V
+    return jnp.stack([-(du + dv), du, dv], axis=1)
+
+
+def face_gradient(S, T, mu, lam, wrt):
+    """d/dS (wrt 0) or d/dT (wrt 1) of each face's membrane energy, (3, 3, C)."""
+    _, _, gs = _fundamental_forms(*corners(S))
+    _, _, gt = _fundamental_forms(*corners(T))
+    grad, _ = _elementwise_derivs(
+        lambda s11, s12, s22, t11, t12, t22: _membrane_density(
+            (s11, s12, s22), (t11, t12, t22), mu, lam
+        ),
+        list(gs) + list(gt),
+        6,
+        hessian=False,
+    )
+    return _face_gradient(S, grad[0:3]) if wrt == 0 else _face_gradient(T, grad[3:6])
+
+
+def hinge_gradient(S, T, wrt):
+    """d/dS (wrt 0) or d/dT (wrt 1) of each hinge's bending energy delta^2 w_s, (3, 4, C):
+    d/dT = 2 delta w_s grad theta_t, d/dS = delta^2 grad w_s - 2 delta w_s grad theta_s."""
+    hs, ht = corners(S), corners(T)
+    delta = _angle_change(_theta(*ht), _theta(*hs))
+    if wrt == 1:
+        G = (2.0 * delta * _bending_weight(*hs)) * _as_soa(_theta_grad(*ht))
+    else:
+        w, gw = _weight_and_grad(*hs)
+        G = (delta * delta) * _as_soa(gw) - (2.0 * delta * w) * _as_soa(_theta_grad(*hs))
+    return _soa_layout(G)
 
 
 # --- Hessian element blocks ----------------------------------------------------------------------
@@ -309,7 +344,7 @@ def _vertex_blocks_face(Huu, Huv, Hvu, Hvv):
 
 
 def _stack_face_blocks(B):
-    """[p][q] -> [i][j] nested (F,) -> (F * 9, 9): rows (face, p, q), columns (i, j)."""
+    """[p][q] -> [i][j] nested (C,) -> (C, 81): per face the blocks (p, q), each row-major (i, j)."""
     n = B[0][0][0][0].shape[0]
     # nested stacks: one concatenate with 81 operands on the minor axis is many times slower on CPU
     pairs = [
@@ -317,97 +352,18 @@ def _stack_face_blocks(B):
         for p in range(3)
         for q in range(3)
     ]
-    return jnp.stack(pairs, axis=1).reshape(n * 9, 9)
+    return jnp.stack(pairs, axis=1).reshape(n, 81)
 
 
 def _stack_hinge_blocks(H):
-    """12 x 12 nested (H,) [3p + i][3q + j] -> (H * 16, 9): rows (hinge, p, q), cols (i, j)."""
+    """12 x 12 nested (C,) [3p + i][3q + j] -> (C, 144): per hinge the blocks (p, q), each (i, j)."""
     n = H[0][0].shape[0]
     pairs = [
         jnp.stack([H[3 * p + i][3 * q + j] for i in range(3) for j in range(3)], axis=-1)
         for p in range(4)
         for q in range(4)
     ]
-    return jnp.stack(pairs, axis=1).reshape(n * 16, 9)
-
-
-def element_hessians(s, t, faces, hinges, mu, lam, eta, which):
-    """dict name -> contributions (F*9 + H*16, 9), in the order of `sparsity.Assembly`."""
-    fs = _gather(s, faces)
-    ft = _gather(t, faces)
-    us, vs, gs = _fundamental_forms(*fs)
-    ut, vt, gt = _fundamental_forms(*ft)
-    if "11" in which or "12" in which:
-        grad, hess = _elementwise_derivs(
-            lambda s11, s12, s22, t11, t12, t22: _membrane_density(
-                (s11, s12, s22), (t11, t12, t22), mu, lam
-            ),
-            list(gs) + list(gt),
-            6,
-        )
-    else:  # only W_,22: derivatives in g_t alone
-        g3, h3 = _elementwise_derivs(
-            lambda t11, t12, t22, s11, s12, s22: _membrane_density(
-                (s11, s12, s22), (t11, t12, t22), mu, lam
-            ),
-            list(gt) + list(gs),
-            3,
-        )
-        grad = [None] * 3 + g3
-        hess = [[None] * 6 for _ in range(3)] + [[None] * 3 + row for row in h3]
-
-    # Materialise shared intermediates: otherwise XLA fuses (duplicates) their whole producer
-    # expressions into each of the many output fusions.
-    grad, hess, us, vs, ut, vt = _barrier((grad, hess, us, vs, ut, vt))
-
-    def F(a, b):
-        return [[hess[a + k][b + l] for l in range(3)] for k in range(3)]
-
-    face = {}
-    if "11" in which:
-        face["11"] = _vertex_blocks_face(*_edge_blocks(F(0, 0), grad[0:3], us, vs, us, vs))
-    if "22" in which:
-        face["22"] = _vertex_blocks_face(*_edge_blocks(F(3, 3), grad[3:6], ut, vt, ut, vt))
-    if "12" in which:
-        face["12"] = _vertex_blocks_face(*_edge_blocks(F(0, 3), None, us, vs, ut, vt))
-
-    xs = _flat12(_gather(s, hinges))
-    xt = _flat12(_gather(t, hinges))
-    theta_t = _theta_flat(*xt)
-    theta_s = _theta_flat(*xs)
-    delta = _angle_change(theta_t, theta_s)
-    w, gw = _weight_and_grad(*_corners12(xs))
-    hinge = {}
-    if "22" in which or "12" in which:
-        gth_t = _theta_grad(*_corners12(xt))
-        w, gw, delta, gth_t = _barrier((w, gw, delta, gth_t))
-    if "22" in which:
-        # 2 eta w (grad theta grad theta^T + delta Hess theta), Hess theta by JVPs of the gradient
-        hth_t = _barrier(_jacobian_columns(lambda *x: _theta_grad(*_corners12(x)), xt))
-        c = 2.0 * eta * w
-        cd = c * delta
-        hinge["22"] = [
-            [c * gth_t[i] * gth_t[j] + cd * hth_t[i][j] for j in range(12)] for i in range(12)
-        ]
-    if "12" in which:
-        gth_s = _theta_grad(*_corners12(xs))
-        row = _barrier([2.0 * eta * (delta * gw[i] - w * gth_s[i]) for i in range(12)])
-        hinge["12"] = [[row[i] * gth_t[j] for j in range(12)] for i in range(12)]
-    if "11" in which:
-
-        def grad_s(*x):  # d/ds of eta (theta_t - theta(s))^2 w(s)
-            corners = _corners12(x)
-            d = _angle_change(theta_t, _theta(*corners))
-            w_, gw_ = _weight_and_grad(*corners)
-            gth = _theta_grad(*corners)
-            return [eta * (d * d * a - 2.0 * d * w_ * b) for a, b in zip(gw_, gth, strict=True)]
-
-        hinge["11"] = _barrier(_jacobian_columns(grad_s, xs))
-
-    return {
-        name: jnp.concatenate([_stack_face_blocks(face[name]), _stack_hinge_blocks(hinge[name])])
-        for name in which
-    }
+    return jnp.stack(pairs, axis=1).reshape(n, 144)
 
 
 def _membrane_derivs_in_gt(gs, gt, mu, lam):
@@ -421,45 +377,100 @@ def _membrane_derivs_in_gt(gs, gt, mu, lam):
     )
 
 
-def element_hessian22_sum(S, weights, t, faces, hinges, mu, lam, eta):
-    """Contributions (F*9 + H*16, 9) of sum_i a_i W_,22[S_i, t], S (n, M, 3), a = weights (n,).
+# --- face Hessian blocks (C, 81) --------------------------------------------------------------------
 
-    The deformed shape t is shared, so everything that depends on S enters linearly through a few
-    per-element scalars and the chain rule to the vertices runs once, not n times:
-      membrane: sum_i a_i d^2 W_m/dg_t^2 and sum_i a_i dW_m/dg_t (3 + 6 numbers a face);
-      bending:  2 eta [ (sum_i a_i w_i) grad theta grad theta^T
-                        + (sum_i a_i w_i wrap(theta_t - theta_i)) Hess theta ],
-    with w_i = |e|^2 / (area(f) + area(f')) and theta_i the dihedral angle, both of S_i.
-    """
-    ft = _gather(t, faces)
-    ut, vt, gt = _fundamental_forms(*ft)
 
-    xt = _flat12(_gather(t, hinges))
-    theta_t = _theta_flat(*xt)
-
-    def per_shape(s):
-        _, _, gs = _fundamental_forms(*_gather(s, faces))
-        grad, hess = _membrane_derivs_in_gt(gs, gt, mu, lam)
-        xs = _gather(s, hinges)
-        w = _bending_weight(*xs)
-        return grad, hess, w, w * _angle_change(theta_t, _theta(*xs))
-
-    grad, hess, w, w_delta = jax.tree_util.tree_map(
-        lambda x: jnp.tensordot(weights, x, axes=1), jax.vmap(per_shape)(S)
+def face_hessian(S, T, mu, lam, name):
+    """W_,11 ("11") or W_,12 ("12", rows in s, columns in t) blocks of each face's membrane term."""
+    us, vs, gs = _fundamental_forms(*corners(S))
+    ut, vt, gt = _fundamental_forms(*corners(T))
+    grad, hess = _elementwise_derivs(
+        lambda s11, s12, s22, t11, t12, t22: _membrane_density(
+            (s11, s12, s22), (t11, t12, t22), mu, lam
+        ),
+        list(gs) + list(gt),
+        6,
     )
+    # Materialise shared intermediates: otherwise XLA fuses (duplicates) their whole producer
+    # expressions into each of the many output fusions.
+    grad, hess, us, vs, ut, vt = _barrier((grad, hess, us, vs, ut, vt))
+
+    def F(a, b):
+        return [[hess[a + k][b + l] for l in range(3)] for k in range(3)]
+
+    if name == "11":
+        blocks = _edge_blocks(F(0, 0), grad[0:3], us, vs, us, vs)
+    else:
+        blocks = _edge_blocks(F(0, 3), None, us, vs, ut, vt)
+    return _stack_face_blocks(_vertex_blocks_face(*blocks))
+
+
+def face_terms22(S, T, mu, lam):
+    """(9, C): d W_m / dg_t (3 numbers) and d^2 W_m / dg_t^2 (upper triangle, 6) of each face.
+
+    W_,22 is linear in these (`face_blocks22`), so a weighted sum over undeformed shapes sums them."""
+    _, _, gs = _fundamental_forms(*corners(S))
+    _, _, gt = _fundamental_forms(*corners(T))
+    grad, hess = _membrane_derivs_in_gt(gs, gt, mu, lam)
+    upper = [hess[i][j] for i in range(3) for j in range(i, 3)]
+    return jnp.stack([*grad, *upper])
+
+
+def face_blocks22(T, terms):
+    """W_,22 blocks (C, 81) of each face from its deformed corners and `face_terms22`."""
+    ut, vt, _ = _fundamental_forms(*corners(T))
+    c = terms
+    grad = [c[0], c[1], c[2]]
+    u = {(0, 0): c[3], (0, 1): c[4], (0, 2): c[5], (1, 1): c[6], (1, 2): c[7], (2, 2): c[8]}
+    hess = [[u[min(i, j), max(i, j)] for j in range(3)] for i in range(3)]
+    grad, hess, ut, vt = _barrier((grad, hess, ut, vt))
+    return _stack_face_blocks(_vertex_blocks_face(*_edge_blocks(hess, grad, ut, vt, ut, vt)))
+
+
+# --- hinge Hessian blocks (C, 144) -------------------------------------------------------------------
+
+
+def hinge_hessian(S, T, eta, name):
+    """W_,11 ("11") or W_,12 ("12") blocks of each hinge's bending term eta delta^2 w_s:
+    W_,12 = 2 eta (delta grad w_s - w_s grad theta_s) grad theta_t^T, W_,11 the Jacobian of the
+    closed-form s-gradient eta (delta^2 grad w_s - 2 delta w_s grad theta_s)."""
+    xs = _flat12(corners(S))
+    if name == "12":
+        xt = _flat12(corners(T))
+        delta = _angle_change(_theta_flat(*xt), _theta_flat(*xs))
+        w, gw = _weight_and_grad(*_corners12(xs))
+        gth_t = _theta_grad(*_corners12(xt))
+        gth_s = _theta_grad(*_corners12(xs))
+        w, gw, delta, gth_t, gth_s = _barrier((w, gw, delta, gth_t, gth_s))
+        row = _barrier([2.0 * eta * (delta * gw[i] - w * gth_s[i]) for i in range(12)])
+        return _stack_hinge_blocks([[row[i] * gth_t[j] for j in range(12)] for i in range(12)])
+    theta_t = _theta(*corners(T))
+
+    def grad_s(*x):
+        c = _corners12(x)
+        d = _angle_change(theta_t, _theta(*c))
+        w_, gw_ = _weight_and_grad(*c)
+        gth = _theta_grad(*c)
+        return [eta * (d * d * a - 2.0 * d * w_ * b) for a, b in zip(gw_, gth, strict=True)]
+
+    return _stack_hinge_blocks(_barrier(_jacobian_columns(grad_s, xs)))
+
+
+def hinge_terms22(S, T):
+    """(2, C): w_s and w_s wrap(theta_t - theta_s) of each hinge; W_,22 is linear in them."""
+    hs = corners(S)
+    w = _bending_weight(*hs)
+    return jnp.stack([w, w * _angle_change(_theta(*corners(T)), _theta(*hs))])
+
+
+def hinge_blocks22(T, terms, eta):
+    """W_,22 blocks (C, 144): 2 eta [w grad theta_t grad theta_t^T + w delta Hess theta_t]."""
+    xt = _flat12(corners(T))
     gth_t = _theta_grad(*_corners12(xt))
-    grad, hess, ut, vt, w, w_delta, gth_t = _barrier((grad, hess, ut, vt, w, w_delta, gth_t))
-    face = _vertex_blocks_face(*_edge_blocks(hess, grad, ut, vt, ut, vt))
+    c = 2.0 * eta * terms[0]
+    cd = 2.0 * eta * terms[1]
+    c, cd, gth_t = _barrier((c, cd, gth_t))
     hth_t = _barrier(_jacobian_columns(lambda *x: _theta_grad(*_corners12(x)), xt))
-    c = 2.0 * eta * w
-    cd = 2.0 * eta * w_delta
-    hinge = [[c * gth_t[i] * gth_t[j] + cd * hth_t[i][j] for j in range(12)] for i in range(12)]
-    return jnp.concatenate([_stack_face_blocks(face), _stack_hinge_blocks(hinge)])
-
-
-def energy_sum(S, weights, t, faces, hinges, mu, lam, eta):
-    """sum_i a_i W[S_i, t]."""
-    values = jax.vmap(energy, in_axes=(0, None, None, None, None, None, None))(
-        S, t, faces, hinges, mu, lam, eta
+    return _stack_hinge_blocks(
+        [[c * gth_t[i] * gth_t[j] + cd * hth_t[i][j] for j in range(12)] for i in range(12)]
     )
-    return jnp.dot(weights, values)

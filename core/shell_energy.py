@@ -20,26 +20,27 @@ from __future__ import annotations
 
 import hashlib
 import threading
-from functools import cached_property, partial
+from functools import cached_property
 
-import jax
 import jax.numpy as jnp
 import numpy as np
 import scipy.sparse as sp
 
 from . import (
-    _kernels,
     jax_config,  # noqa: F401  (float64 before any kernel is traced)
-    kernel_cache,
 )
 from ._kernels import _angle_change, _membrane_density
+from .element_kernels import HEAVY_CHUNKS, ElementChunks
 from .errors import ParameterError
-from .sparsity import Assembly, BlockPattern
+from .sparsity import BlockPattern, ElementScatter
 from .topology import Topology
 
 DEFAULT_MU = 1.0
 DEFAULT_LAM = 1.0
 DEFAULT_ETA = 1e-3
+
+#: element kinds: faces carry the membrane term, hinges the bending term
+KINDS = ("face", "hinge")
 
 
 # --- per-element energies -------------------------------------------------------------------------
@@ -78,58 +79,10 @@ def bending_element(xs, xt):
     return delta * delta * jnp.dot(e, e) / area_sum
 
 
-# --- whole-mesh kernels (jitted once per array shape, shared by every ShellEnergy) --------------
-# The element math lives in `_kernels` (structure-of-arrays form); see there for the Hessian
-# formulas. Element blocks are summed by the gather plan of `sparsity.Assembly`.
-
-_energy_parts_jit = jax.jit(_kernels.energy_parts)
-_energy_jit = jax.jit(_kernels.energy)
-_grad1_jit = jax.jit(jax.grad(_kernels.energy, argnums=0))
-_grad2_jit = jax.jit(jax.grad(_kernels.energy, argnums=1))
-_energy_batch_jit = jax.jit(
-    jax.vmap(_kernels.energy, in_axes=(0, 0, None, None, None, None, None)),
-)
-
-
-_grad2_batch_jit = jax.jit(
-    jax.vmap(jax.grad(_kernels.energy, argnums=1), in_axes=(0, None, None, None, None, None, None)),
-)
-_energy_sum_jit = jax.jit(_kernels.energy_sum)
-_grad2_sum_jit = jax.jit(jax.grad(_kernels.energy_sum, argnums=2))
-
-
-def _assemble(contrib, groups, zero_row):
-    """Grouped block sums (P, 9), in the grouped order of the `Assembly`."""
-    if zero_row:
-        contrib = jnp.concatenate([contrib, jnp.zeros((1, contrib.shape[1]), contrib.dtype)])
-    return jnp.concatenate([contrib[g].sum(axis=1) for g in groups])
-
-
-@partial(jax.jit, static_argnames=("which", "zero_row"))
-def _hessian_values(s, t, faces, hinges, groups, gathers, mu, lam, eta, which, zero_row):
-    """For each name in `which`: grouped block sums, reordered by the flat index in `gathers`."""
-    contrib = _kernels.element_hessians(s, t, faces, hinges, mu, lam, eta, which)
-    return tuple(
-        _assemble(contrib[name], groups, zero_row).reshape(-1)[g]
-        for name, g in zip(which, gathers, strict=True)
-    )
-
-
-@partial(jax.jit, static_argnames=("zero_row",))
-def _hessian22_sum_values(S, weights, t, faces, hinges, groups, gather, mu, lam, eta, zero_row):
-    """Block values of sum_i a_i W_,22[S_i, t], reordered by `gather`."""
-    contrib = _kernels.element_hessian22_sum(S, weights, t, faces, hinges, mu, lam, eta)
-    return _assemble(contrib, groups, zero_row).reshape(-1)[gather]
-
-
-kernel_cache.register(_hessian_values)
-kernel_cache.register(_hessian22_sum_values)
-
-
-def _host(x) -> np.ndarray | jax.Array:
-    """A kernel argument as float64: a host array goes to the jitted kernel as it is (jit's C++
-    dispatch moves it; `jnp.asarray` first takes Python's device_put path, 0.2 ms an array)."""
-    return x if isinstance(x, jax.Array) else np.asarray(x, dtype=np.float64)
+def _coordinates(x) -> np.ndarray:
+    """A shape (M, 3), or a stack of shapes (n, M, 3), as one (3, n M) float64 array: the
+    kernels' layout (coordinates by row, shape after shape)."""
+    return np.ascontiguousarray(np.asarray(x, dtype=np.float64).reshape(-1, 3).T)
 
 
 class ShellEnergy:
@@ -166,8 +119,6 @@ class ShellEnergy:
         self.length_scale = float(length_scale)
         # W_mem is linear in (mu, lam) and scales with area: the unit enters as mu / L^2, lam / L^2
         self._mu, self._lam = self.mu / self.length_scale**2, self.lam / self.length_scale**2
-        self._faces = jnp.asarray(topology.faces)
-        self._hinges = jnp.asarray(topology.hinges)
 
     def __repr__(self) -> str:
         return (
@@ -192,120 +143,178 @@ class ShellEnergy:
             self.length_scale,
         )
 
-    # --- sparsity, computed once per topology ---
+    # --- sparsity, chunks and the sums of element values, computed once per topology ---
 
     @cached_property
     def pattern(self) -> BlockPattern:
         """Block pattern shared by all Hessian blocks: vertex pairs sharing a face or a hinge."""
         return BlockPattern.from_pairs(self.topology.vertex_pairs, self.topology.n_vertices)
 
-    @cached_property
-    def _assembly(self) -> Assembly:
-        return Assembly.build(self.pattern, self.topology.faces, self.topology.hinges)
+    def _chunks(self, kind: str, n_shapes: int = 1) -> ElementChunks:
+        """This topology's faces or hinges in kernel chunks; for n_shapes > 1 those of n shapes
+        stacked (shape i's vertices offset by i M), to run a kernel on all of them at once."""
+        key = (kind, n_shapes)
+        chunks = self._chunk_cache.get(key)
+        if chunks is None:
+            e = self.topology.faces if kind == "face" else self.topology.hinges
+            if n_shapes > 1:
+                offsets = self.topology.n_vertices * np.arange(n_shapes)
+                e = (e[None] + offsets[:, None, None]).reshape(-1, e.shape[1])
+            chunks = self._chunk_cache.setdefault(key, ElementChunks(kind, e))
+        return chunks
 
     @cached_property
-    def _device_plan(self):
-        """Gather indices (on device) from grouped block sums to: block data, CSR data, CSR of ^T."""
-        a, pat = self._assembly, self.pattern
-        n = 9 * pat.n_blocks
-        perm = pat.csr_structure[0]
-        # transposed block data: T.ravel()[9 b + 3 i + j] = B.ravel()[9 tp[b] + 3 j + i]
-        flat = np.arange(n)
-        b, i, j = flat // 9, (flat // 3) % 3, flat % 3
-        transposed = 9 * pat.transpose_permutation[b] + 3 * j + i
-        dtype = np.int32 if n < 2**31 else np.int64
-        return {
-            "groups": tuple(jnp.asarray(g) for g in a.groups),
-            "blocks": jnp.asarray(a.value_index(flat).astype(dtype)),
-            "csr": jnp.asarray(a.value_index(perm).astype(dtype)),
-            "csr_t": jnp.asarray(a.value_index(transposed[perm]).astype(dtype)),
-        }
+    def _chunk_cache(self) -> dict:
+        return {}
 
     @cached_property
-    def _kernel_signature(self) -> tuple:
-        """What the Hessian kernels compile for: the shapes of this topology's plan."""
-        groups = tuple(g.shape for g in self._device_plan["groups"])
-        return (self.topology.n_vertices, self._faces.shape, self._hinges.shape, groups)
+    def _scatter(self) -> dict[str, ElementScatter]:
+        out = {}
+        for kind in KINDS:
+            chunks = self._chunks(kind)
+            out[kind] = ElementScatter(self.pattern, chunks.elements, chunks.spans(HEAVY_CHUNKS))
+        return out
 
-    def _hessian_values(self, s, t, which, layouts):
-        plan = self._device_plan
-        kernel_cache.use(_hessian_values, self._kernel_signature)
-        return _hessian_values(
-            _host(s),
-            _host(t),
-            self._faces,
-            self._hinges,
-            plan["groups"],
-            tuple(plan[layout] for layout in layouts),
-            self._mu,
-            self._lam,
-            self.eta,
-            which=tuple(which),
-            zero_row=self._assembly.needs_zero_row,
-        )
+    def _params(self, kind: str, name: str) -> tuple:
+        if kind == "face":
+            return (self._mu, self._lam)
+        return (self.eta,) if name in ("hessian11", "hessian12", "blocks22") else ()
+
+    def _weight(self, kind: str) -> float:
+        """The factor of a kind's energy, gradients and terms (eta for bending)."""
+        return 1.0 if kind == "face" else self.eta
+
+    def _run(self, kind, name, x, y, n_shapes=1) -> np.ndarray:
+        """Per-element outputs of kernel `name` on the pairs (x, y) (shapes or stacks of
+        n_shapes), without padding; None for a topology with no element of this kind."""
+        chunks = self._chunks(kind, n_shapes)
+        if not chunks.n_elements:
+            return None
+        out = chunks.run(name, (_coordinates(x), _coordinates(y)), params=self._params(kind, name))
+        return chunks.trimmed(name, out)
 
     # --- values and gradients ---
 
-    def _args(self):
-        return self._faces, self._hinges, self._mu, self._lam
-
     def energy(self, s, t) -> float:
         """W[s, t]."""
-        return float(_energy_jit(_host(s), _host(t), *self._args(), self.eta))
+        mem, bend = self.energy_parts(s, t)
+        return mem + bend
 
     def energy_parts(self, s, t) -> tuple[float, float]:
         """(W_mem[s, t], eta * W_bend[s, t])."""
-        mem, bend = _energy_parts_jit(_host(s), _host(t), *self._args())
-        return float(mem), self.eta * float(bend)
+        parts = []
+        for kind in KINDS:
+            e = self._run(kind, "energy", s, t)
+            parts.append(0.0 if e is None else self._weight(kind) * float(np.sum(e)))
+        return parts[0], parts[1]
+
+    def _batch_energies(self, S, T) -> np.ndarray:
+        """W[S_i, T_i] (n,) for stacks S, T (n, M, 3)."""
+        n = S.shape[0]
+        total = np.zeros(n)
+        for kind in KINDS:
+            e = self._run(kind, "energy", S, T, n)
+            if e is not None:
+                total += self._weight(kind) * e.reshape(n, -1).sum(axis=1)
+        return total
 
     def energy_batch(self, S, T) -> np.ndarray:
         """W[S_i, T_i] for stacks S, T (n, M, 3), vectorised over pairs."""
-        return np.asarray(_energy_batch_jit(_host(S), _host(T), *self._args(), self.eta))
+        return self._batch_energies(np.asarray(S, dtype=np.float64), T)
+
+    def _gradient(self, name, s, t) -> np.ndarray:
+        out = np.zeros((self.topology.n_vertices, 3))
+        for kind in KINDS:
+            g = self._run(kind, name, s, t)
+            if g is not None:
+                out += self._weight(kind) * self._scatter[kind].vertex_sum(g)
+        return out
 
     def grad1(self, s, t) -> np.ndarray:
         """W_,1[s, t]: derivative in the undeformed shape, (M, 3)."""
-        return np.asarray(_grad1_jit(_host(s), _host(t), *self._args(), self.eta))
+        return self._gradient("grad_s", s, t)
 
     def grad2(self, s, t) -> np.ndarray:
         """W_,2[s, t]: derivative in the deformed shape, (M, 3)."""
-        return np.asarray(_grad2_jit(_host(s), _host(t), *self._args(), self.eta))
+        return self._gradient("grad_t", s, t)
 
     def grad2_batch(self, S, t) -> np.ndarray:
         """W_,2[S_i, t] for a stack S (n, M, 3) and one t, (n, M, 3), vectorised over i."""
-        return np.asarray(_grad2_batch_jit(_host(S), _host(t), *self._args(), self.eta))
+        S = np.asarray(S, dtype=np.float64)
+        out = np.zeros(S.shape)
+        for kind in KINDS:
+            g = self._run(kind, "grad_t", S, np.broadcast_to(t, S.shape), S.shape[0])
+            if g is not None:
+                out += self._weight(kind) * self._scatter[kind].vertex_sums(g)
+        return out
 
     # --- sums over many undeformed shapes (elastic averages) ---
 
     def energy_sum(self, S, t, weights) -> float:
         """sum_i a_i W[S_i, t] for S (n, M, 3), a = weights (n,)."""
-        return float(_energy_sum_jit(_host(S), _host(weights), _host(t), *self._args(), self.eta))
+        S = np.asarray(S, dtype=np.float64)
+        return float(np.asarray(weights) @ self._batch_energies(S, np.broadcast_to(t, S.shape)))
+
+    def _weighted(self, kind, name, S, t, weights) -> np.ndarray | None:
+        """sum_i a_i of kernel `name`'s per-element outputs (..., N) on the pairs (S_i, t)."""
+        n = S.shape[0]
+        out = self._run(kind, name, S, np.broadcast_to(t, S.shape), n)
+        if out is None:
+            return None
+        stacked = out.reshape(out.shape[:-1] + (n, -1))
+        return np.tensordot(stacked, np.asarray(weights, dtype=np.float64), axes=([-2], [0]))
 
     def grad2_sum(self, S, t, weights) -> np.ndarray:
         """sum_i a_i W_,2[S_i, t], (M, 3)."""
-        return np.asarray(
-            _grad2_sum_jit(_host(S), _host(weights), _host(t), *self._args(), self.eta)
-        )
+        S = np.asarray(S, dtype=np.float64)
+        out = np.zeros((self.topology.n_vertices, 3))
+        for kind in KINDS:
+            g = self._weighted(kind, "grad_t", S, t, weights)
+            if g is not None:
+                out += self._weight(kind) * self._scatter[kind].vertex_sum(g)
+        return out
+
+    def _blocks22(self, t, terms: dict) -> np.ndarray:
+        """Pattern block values (P, 9) of W_,22 at t from each kind's (summed) terms22."""
+        total = np.zeros((self.pattern.n_blocks, 9))
+        for kind in KINDS:
+            if terms[kind] is None:
+                continue
+            out = self._chunks(kind).run(
+                "blocks22",
+                (_coordinates(t),),
+                per_element=(terms[kind],),
+                params=self._params(kind, "blocks22"),
+            )
+            total += self._scatter[kind].block_sum(out)
+        return total
 
     def hessian22_sum_blocks(self, S, t, weights) -> np.ndarray:
-        """Block values (P, 3, 3) of sum_i a_i W_,22[S_i, t]: one vertex chain rule for all i."""
-        plan = self._device_plan
-        kernel_cache.use(_hessian22_sum_values, self._kernel_signature)
-        values = _hessian22_sum_values(
-            _host(S),
-            _host(weights),
-            _host(t),
-            self._faces,
-            self._hinges,
-            plan["groups"],
-            plan["blocks"],
-            self._mu,
-            self._lam,
-            self.eta,
-            zero_row=self._assembly.needs_zero_row,
-        )
-        return np.asarray(values).reshape(-1, 3, 3)
+        """Block values (P, 3, 3) of sum_i a_i W_,22[S_i, t].
+
+        W_,22 is linear in a few per-element numbers of the undeformed shape (`_kernels`'
+        face_terms22, hinge_terms22): they are summed over i, and the chain rule to the vertices
+        runs once."""
+        S = np.asarray(S, dtype=np.float64)
+        terms = {kind: self._weighted(kind, "terms22", S, t, weights) for kind in KINDS}
+        return self._blocks22(t, terms).reshape(-1, 3, 3)
 
     # --- Hessians ---
+
+    def _block_values(self, s, t, name) -> np.ndarray:
+        """Pattern block values (P, 9) of W_,11, W_,12 or W_,22 at (s, t)."""
+        if name == "22":
+            return self._blocks22(t, {kind: self._run(kind, "terms22", s, t) for kind in KINDS})
+        total = np.zeros((self.pattern.n_blocks, 9))
+        for kind in KINDS:
+            chunks = self._chunks(kind)
+            if chunks.n_elements:
+                kernel = "hessian" + name
+                out = chunks.run(
+                    kernel, (_coordinates(s), _coordinates(t)), params=self._params(kind, kernel)
+                )
+                total += self._scatter[kind].block_sum(out)
+        return total
 
     def hessian_blocks(self, s, t, which: tuple[str, ...] = ("11", "12", "22")) -> tuple:
         """Block values (P, 3, 3) on `pattern` of the requested second derivatives.
@@ -317,28 +326,24 @@ class ShellEnergy:
         for name in which:
             if name not in ("11", "12", "22"):
                 raise ValueError(f"unknown Hessian block {name!r}; use '11', '12' or '22'")
-        values = self._hessian_values(s, t, which, ("blocks",) * len(which))
-        return tuple(np.asarray(v).reshape(-1, 3, 3) for v in values)
-
-    def _csr(self, s, t, name, layout="csr"):
-        (values,) = self._hessian_values(s, t, (name,), (layout,))
-        return self.pattern.csr_from_values(np.asarray(values))
+        return tuple(self._block_values(s, t, name).reshape(-1, 3, 3) for name in which)
 
     def hess11(self, s, t) -> sp.csr_matrix:
         """W_,11[s, t] as a (3M, 3M) sparse matrix, dofs ordered (x0, y0, z0, x1, ...)."""
-        return self._csr(s, t, "11")
+        return self.pattern.to_csr(self._block_values(s, t, "11"))
 
     def hess22(self, s, t) -> sp.csr_matrix:
         """W_,22[s, t] as a (3M, 3M) sparse matrix."""
-        return self._csr(s, t, "22")
+        return self.pattern.to_csr(self._block_values(s, t, "22"))
 
     def hess12(self, s, t) -> sp.csr_matrix:
         """W_,12[s, t]: rows = dofs of s, columns = dofs of t."""
-        return self._csr(s, t, "12")
+        return self.pattern.to_csr(self._block_values(s, t, "12"))
 
     def hess21(self, s, t) -> sp.csr_matrix:
         """W_,21[s, t] = W_,12[s, t]^T: rows = dofs of t, columns = dofs of s."""
-        return self._csr(s, t, "12", "csr_t")
+        blocks = self._block_values(s, t, "12").reshape(-1, 3, 3)
+        return self.pattern.to_csr(self.pattern.transpose_data(blocks))
 
 
 def reference_length(x: np.ndarray, faces: np.ndarray) -> float:

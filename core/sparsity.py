@@ -1,8 +1,9 @@
 """Block sparsity patterns of Hessians: 3x3 blocks on vertex pairs, computed once per topology.
 
 Every Hessian block of an energy on one topology (W_,11, W_,22, W_,12, W_,21) lives on the same block
-pattern: the vertex pairs that share an element. Values are scattered straight into BSR data arrays,
-so no sorting or duplicate summation happens per assembly.
+pattern: the vertex pairs that share an element. Per-element values are summed into vertices and into
+the pattern's blocks by sparse 0/1 matrices built once (`ElementScatter`), with no compiled code, so
+a new topology costs no compilation.
 """
 
 from __future__ import annotations
@@ -115,46 +116,54 @@ def element_block_indices(pattern: BlockPattern, elements: np.ndarray) -> np.nda
     return pattern.block_index(r.ravel(), c.ravel()).reshape(elements.shape[0], k, k)
 
 
-@dataclass(frozen=True, eq=False)
-class Assembly:
-    """Plan to sum element block contributions into a pattern without a scatter.
+class ElementScatter:
+    """Sums of one kind's per-element values into vertices and Hessian blocks, for one topology.
 
-    Contributions are the rows of the concatenation over the element arrays (in the order given)
-    of their (n, k, k) vertex blocks, row-major. Pattern blocks are grouped by their number of
-    contributions c; each group is one gather (n_c, c) and a sum, and `inverse` puts the grouped
-    blocks back into pattern order.
+    Built once per topology from its elements (N, k) and the chunks the Hessian kernels run on
+    (`spans`: (start, stop, size), see `element_kernels`) as sparse 0/1 matrices, with no entry
+    for a chunk's padding slots:
+    * `vertex_sum(g)`: corner gradients g (3, k, N) (coordinate, corner, element) -> the (M, 3)
+      vertex gradient;
+    * `block_sum(outputs)`: a chunk's element blocks (size, 9 k^2) (vertex blocks (p, q)
+      row-major, each 3x3 row-major) for every chunk -> the pattern's block values (P, 9).
     """
 
-    groups: tuple[np.ndarray, ...]
-    inverse: np.ndarray
-    n_contributions: int
-    needs_zero_row: bool  # some block has no contribution: its group points at row n_contributions
-
-    @classmethod
-    def build(cls, pattern: BlockPattern, *elements: np.ndarray) -> Assembly:
-        idx = np.concatenate([element_block_indices(pattern, e).ravel() for e in elements])
-        order = np.argsort(idx, kind="stable")
-        count = np.bincount(idx, minlength=pattern.n_blocks)
-        start = np.r_[0, np.cumsum(count)[:-1]]
-        groups, placed = [], []
-        for c in np.unique(count):
-            blocks = np.flatnonzero(count == c)
-            if c == 0:  # a block no element touches (cannot happen for element patterns)
-                groups.append(np.full((blocks.size, 1), idx.size, dtype=np.int64))
-            else:
-                groups.append(order[start[blocks][:, None] + np.arange(c)[None, :]])
-            placed.append(blocks)
-        inverse = np.empty(pattern.n_blocks, dtype=np.int64)
-        inverse[np.concatenate(placed)] = np.arange(pattern.n_blocks)
-        idx_dtype = np.int32 if idx.size < 2**31 - 1 else np.int64
-        return cls(
-            tuple(g.astype(idx_dtype) for g in groups),
-            inverse.astype(idx_dtype),
-            int(idx.size),
-            bool(count.min() == 0),
+    def __init__(self, pattern: BlockPattern, elements: np.ndarray, spans):
+        e = np.asarray(elements)
+        n_elements, k = e.shape
+        self.n_elements = n_elements
+        # column (corner i, element n) -> vertex e[n, i]
+        self._corner_sum = sp.csr_matrix(
+            (np.ones(e.size), (e.T.ravel(), np.arange(e.size))), shape=(pattern.n_rows, e.size)
         )
+        idx = element_block_indices(pattern, e).reshape(n_elements, k * k)
+        self._block_sums = []
+        for start, stop, size in spans:
+            rows = idx[start:stop].ravel()
+            self._block_sums.append(
+                sp.csr_matrix(
+                    (np.ones(rows.size), (rows, np.arange(rows.size))),
+                    shape=(pattern.n_blocks, size * k * k),
+                )
+            )
 
-    def value_index(self, flat_positions: np.ndarray) -> np.ndarray:
-        """Map positions into pattern-ordered block data (P*9 flat) to the grouped layout."""
-        flat_positions = np.asarray(flat_positions)
-        return self.inverse[flat_positions // 9].astype(np.int64) * 9 + flat_positions % 9
+    def vertex_sum(self, g: np.ndarray) -> np.ndarray:
+        """(M, 3) sums over the corners of the corner gradients g (3, k, N)."""
+        out = np.empty((self._corner_sum.shape[0], 3))
+        for a in range(3):  # one matrix-vector product a coordinate: rows stay contiguous
+            out[:, a] = self._corner_sum @ np.ascontiguousarray(g[a]).ravel()
+        return out
+
+    def vertex_sums(self, g: np.ndarray) -> np.ndarray:
+        """(n, M, 3) for the corner gradients g (3, k, n N) of n shapes, shape after shape."""
+        n = g.shape[2] // self.n_elements
+        per_shape = g.reshape(3, g.shape[1], n, self.n_elements)
+        return np.stack([self.vertex_sum(per_shape[:, :, i]) for i in range(n)])
+
+    def block_sum(self, outputs: list) -> np.ndarray:
+        """Pattern block values (P, 9) from every chunk's element blocks (size, 9 k^2)."""
+        total = None
+        for matrix, out in zip(self._block_sums, outputs, strict=True):
+            part = matrix @ out.reshape(-1, 9)
+            total = part if total is None else total + part
+        return total

@@ -6,9 +6,10 @@ in a child process that prints a heartbeat before and after every call; the pare
 cycle with a timeout, so a stall fails the test (naming the cycle and the call) instead of hanging
 the test session.
 
-Every cycle uses a freshly perturbed grid mesh of a new size, so every kernel is traced and
-compiled again (the persistent compilation cache is switched off in the child), then run a few
-times. Knobs (environment): SHELLPGA_STRESS_CYCLES (default 12: about 70 s, the suite's budget
+Every cycle uses a freshly perturbed grid mesh of a new size and clears JAX's in-memory caches
+(`jax.clear_caches`), so every kernel is traced and compiled again (the element kernels do not
+depend on the mesh, and the persistent compilation cache is switched off in the child), then
+run a few times. Knobs (environment): SHELLPGA_STRESS_CYCLES (default 12: about 70 s, the suite's budget
 is 20 minutes; raise it to watch longer), SHELLPGA_STRESS_CYCLE_TIMEOUT
 (seconds per cycle, default 60), SHELLPGA_STRESS_BUDGET (seconds for the child, default 150: on a
 slow machine it stops starting new cycles when that is spent, and the test needs at least
@@ -105,7 +106,8 @@ CHILD = textwrap.dedent(
         if k > 0 and elapsed + 1.5 * max(durations) > budget:
             beat("BUDGET", f"cycle={k}", "stopping early")
             break
-        n = 4 + k  # a new size every cycle: every kernel recompiles
+        n = 4 + k  # a new size every cycle, and the caches cleared: every kernel recompiles
+        jax.clear_caches()
         c0 = time.perf_counter()
         beat("START", f"cycle={k}", f"n_vertices={n * n}")
         s, t, topology = grid(n, rng)
