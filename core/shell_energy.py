@@ -316,6 +316,21 @@ class ShellEnergy:
                 total += self._scatter[kind].block_sum(out)
         return total
 
+    def _all_block_values(self, s, t) -> np.ndarray:
+        """Pattern block values (P, 27) of W_,11, W_,12 and W_,22 at (s, t), from one kernel
+        per element kind (the three share most of their intermediates)."""
+        total = np.zeros((self.pattern.n_blocks, 27))
+        for kind in KINDS:
+            chunks = self._chunks(kind)
+            if chunks.n_elements:
+                out = chunks.run(
+                    "hessians",
+                    (_coordinates(s), _coordinates(t)),
+                    params=self._params(kind, "hessian11"),
+                )
+                total += self._scatter[kind].block_sum(out, n_blocks=3)
+        return total
+
     def hessian_blocks(self, s, t, which: tuple[str, ...] = ("11", "12", "22")) -> tuple:
         """Block values (P, 3, 3) on `pattern` of the requested second derivatives.
 
@@ -326,6 +341,11 @@ class ShellEnergy:
         for name in which:
             if name not in ("11", "12", "22"):
                 raise ValueError(f"unknown Hessian block {name!r}; use '11', '12' or '22'")
+        if len(set(which)) == 3:
+            values = self._all_block_values(s, t).reshape(-1, 3, 3, 3)
+            return tuple(
+                np.ascontiguousarray(values[:, "11 12 22".split().index(n)]) for n in which
+            )
         return tuple(self._block_values(s, t, name).reshape(-1, 3, 3) for name in which)
 
     def hess11(self, s, t) -> sp.csr_matrix:

@@ -137,15 +137,17 @@ class ElementScatter:
             (np.ones(e.size), (e.T.ravel(), np.arange(e.size))), shape=(pattern.n_rows, e.size)
         )
         idx = element_block_indices(pattern, e).reshape(n_elements, k * k)
-        self._block_sums = []
+        # columns: the chunks' padded rows back to back; padding slots get no entry
+        rows, cols, offset = [], [], 0
         for start, stop, size in spans:
-            rows = idx[start:stop].ravel()
-            self._block_sums.append(
-                sp.csr_matrix(
-                    (np.ones(rows.size), (rows, np.arange(rows.size))),
-                    shape=(pattern.n_blocks, size * k * k),
-                )
-            )
+            rows.append(idx[start:stop].ravel())
+            cols.append(offset + np.arange((stop - start) * k * k))
+            offset += size * k * k
+        rows = np.concatenate(rows) if rows else np.zeros(0, dtype=np.intp)
+        cols = np.concatenate(cols) if cols else np.zeros(0, dtype=np.intp)
+        self._block_sum = sp.csr_matrix(
+            (np.ones(rows.size), (rows, cols)), shape=(pattern.n_blocks, offset)
+        )
 
     def vertex_sum(self, g: np.ndarray) -> np.ndarray:
         """(M, 3) sums over the corners of the corner gradients g (3, k, N)."""
@@ -160,10 +162,8 @@ class ElementScatter:
         per_shape = g.reshape(3, g.shape[1], n, self.n_elements)
         return np.stack([self.vertex_sum(per_shape[:, :, i]) for i in range(n)])
 
-    def block_sum(self, outputs: list) -> np.ndarray:
-        """Pattern block values (P, 9) from every chunk's element blocks (size, 9 k^2)."""
-        total = None
-        for matrix, out in zip(self._block_sums, outputs, strict=True):
-            part = matrix @ out.reshape(-1, 9)
-            total = part if total is None else total + part
-        return total
+    def block_sum(self, outputs: list, n_blocks: int = 1) -> np.ndarray:
+        """Pattern block values (P, 9 n_blocks) from every chunk's element blocks (size,
+        9 n_blocks k^2): per vertex pair (p, q), n_blocks 3x3 blocks side by side."""
+        rows = [out.reshape(-1, 9 * n_blocks) for out in outputs]
+        return self._block_sum @ (rows[0] if len(rows) == 1 else np.concatenate(rows))
