@@ -30,18 +30,13 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from _data import data_file  # noqa: E402
 from shellpga.core import ShellEnergy, Topology, load_mesh_set  # noqa: E402
 from shellpga.core.decimation import decimate_groupwise  # noqa: E402
-from shellpga.core.element_kernels import KERNELS  # noqa: E402
+from shellpga.core.element_kernels import compiled_executables  # noqa: E402
 
 
 def resident_mb() -> float:
     """The process's resident set, MB (Linux)."""
     pages = int(Path("/proc/self/statm").read_text().split()[1])
     return pages * os.sysconf("SC_PAGE_SIZE") / 2**20
-
-
-def compiled_executables() -> int:
-    """Executables in the jit caches of all element kernels."""
-    return sum(k._cache_size() for kinds in KERNELS.values() for k in kinds.values())
 
 
 def topologies(n: int, coarse: int):

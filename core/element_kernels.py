@@ -33,7 +33,7 @@ from . import (
 #: bound by dispatch, so they get a longer ladder (fewer calls); the Hessian kernels are bound by
 #: compute and compile time, so they get two sizes.
 LIGHT_CHUNKS = (8192, 2048, 512)
-HEAVY_CHUNKS = (1024,)
+HEAVY_CHUNKS = (4096, 512)
 
 
 def _face_grad_s(S, T, mu, lam):
@@ -128,6 +128,12 @@ ROW_OUTPUTS = ("hessian11", "hessian12", "hessians", "blocks22")
 def ladder(name: str) -> tuple[int, ...]:
     """The chunk sizes kernel `name` runs on."""
     return HEAVY_CHUNKS if name in ROW_OUTPUTS else LIGHT_CHUNKS
+
+
+def compiled_executables() -> int:
+    """How many executables the element kernels hold in this process (compiled or loaded from
+    the persistent cache): one per kernel and chunk size used, whatever the meshes."""
+    return sum(kernel._cache_size() for kinds in KERNELS.values() for kernel in kinds.values())
 
 
 def chunk_spans(n: int, sizes: tuple[int, ...]) -> tuple[tuple[int, int, int], ...]:

@@ -9,6 +9,8 @@
   shellpga_fit_frame_seconds{transport}    per-frame fitting latency
   shellpga_fit_sessions_open               fit sessions with a live stream
   shellpga_model_op_seconds{op}            projection, reconstruction, editing, variation sampling
+  shellpga_compiled_kernels                executables the element kernels hold in this process
+                                           (one per kernel and chunk size: it stops growing)
 
 The fits and projection routers increment theirs through `request.app.state.services.metrics`
 (or the `get_metrics` dependency): `metrics.frames_fitted.labels("websocket").inc()`,
@@ -31,6 +33,7 @@ from prometheus_client import (
 )
 from prometheus_client.core import GaugeMetricFamily
 from prometheus_client.registry import Collector
+from shellpga.core.element_kernels import compiled_executables
 
 _LATENCY_BUCKETS = (0.001, 0.0025, 0.005, 0.01, 0.025, 0.05, 0.1, 0.25, 0.5, 1, 2.5, 5, 10, 30)
 
@@ -49,6 +52,16 @@ class _JobsByState(Collector):
             counts = {}
         for (kind, state), n in sorted(counts.items()):
             family.add_metric([kind, state], n)
+        yield family
+
+
+class _CompiledKernels(Collector):
+    def collect(self):
+        family = GaugeMetricFamily(
+            "shellpga_compiled_kernels",
+            "Executables the element kernels hold (one per kernel and chunk size)",
+        )
+        family.add_metric([], compiled_executables())
         yield family
 
 
@@ -97,6 +110,7 @@ class Metrics:
             registry=r,
         )
         self._jobs_collector: _JobsByState | None = None
+        r.register(_CompiledKernels())
 
     def watch_jobs(self, counts: Callable[[], dict[tuple[str, str], int]]) -> None:
         """Report `counts()` ((kind, state) -> n) as shellpga_jobs at every scrape."""

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import re
+
 CONTRACT = {
     "/healthz": {"get"},
     "/readyz": {"get"},
@@ -49,6 +51,9 @@ def test_metrics_exposition(client, built):
     ):
         assert name in text, name
     assert 'shellpga_jobs{kind="build",state="succeeded"}' in text
+    # the server built a model: its element kernels hold executables, a handful whatever the mesh
+    (compiled,) = re.findall(r"^shellpga_compiled_kernels (\S+)$", text, re.M)
+    assert 0 < float(compiled) <= 64
     # latency by route template, not by raw path (no id explosion)
     assert 'route="/v1/models/{model_id}/mean"' in text
     assert built["model_id"] not in text
