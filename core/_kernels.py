@@ -1,8 +1,11 @@
-r"""Whole-mesh kernels of the discrete shell energy in structure-of-arrays form (private).
+r"""Element math of the discrete shell energy in structure-of-arrays form (private).
 
-Every per-element quantity is written on tuples of (N,) arrays (one array per coordinate), so XLA
+The functions take the gathered corners of C elements, S and T (3, k, C) (coordinate, corner,
+element), and return per-element values; `element_kernels` jits them for fixed chunk sizes.
+Every per-element quantity is written on tuples of (C,) arrays (one array per coordinate), so XLA
 fuses the element math into a few loops over contiguous vectors instead of many small strided ops
-on (N, k, 3) arrays.
+on (C, k, 3) arrays. Gradients are closed-form (membrane through the first fundamental forms,
+bending through grad theta and grad w) and combined on stacked (3k, C) arrays.
 
 Hessians use the structure of the energy instead of one big autodiff Hessian per element:
 
@@ -19,9 +22,6 @@ Hessians use the structure of the energy instead of one big autodiff Hessian per
 Shared intermediates are materialised with optimization_barrier (XLA CPU otherwise duplicates
 their producers into the many output fusions), and the 144 per-hinge entries are stacked in two
 levels (a single 144-operand minor-axis concatenate is several times slower).
-
-Element blocks are summed into the block pattern by `sparsity.Assembly` (grouped gathers, no
-scatter).
 """
 
 from __future__ import annotations

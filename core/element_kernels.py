@@ -11,9 +11,9 @@ copies of a real element. Summing per-element values into vertices and Hessian b
 host's work on sparse 0/1 matrices built once per topology, in which padded slots have no entry:
 padding contributes exactly nothing (`sparsity.ElementScatter`).
 
-Chunk sizes: `CHUNK` for the bulk, `SMALL_CHUNK` for a remainder that would leave most of a big
-chunk empty (and for small meshes), so at most SMALL_CHUNK elements or a quarter of a chunk are
-padding.
+Chunk sizes: a ladder per kernel (`ladder`, `chunk_spans`), each size used while the rest fills
+more than three quarters of it and the smallest to the end, so at most the smallest size or a
+quarter of the work is padding.
 """
 
 from __future__ import annotations
@@ -21,7 +21,6 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import jax
-import jax.numpy as jnp
 import numpy as np
 
 from . import (
@@ -68,33 +67,6 @@ def _hinge_hessian12(S, T, eta):
     return _kernels.hinge_hessian(S, T, eta, "12")
 
 
-def _stacked(blocks):
-    """Three (C, 9 k^2) block arrays (W_,11, W_,12, W_,22) -> (C, 27 k^2): per element and vertex
-    pair (p, q) the three 3x3 blocks side by side, so one sparse product sums all three."""
-    C, n = blocks[0].shape
-    return jnp.stack([b.reshape(C, n // 9, 9) for b in blocks], axis=2).reshape(C, 3 * n)
-
-
-def _face_hessians(S, T, mu, lam):
-    return _stacked(
-        [
-            _kernels.face_hessian(S, T, mu, lam, "11"),
-            _kernels.face_hessian(S, T, mu, lam, "12"),
-            _kernels.face_blocks22(T, _kernels.face_terms22(S, T, mu, lam)),
-        ]
-    )
-
-
-def _hinge_hessians(S, T, eta):
-    return _stacked(
-        [
-            _kernels.hinge_hessian(S, T, eta, "11"),
-            _kernels.hinge_hessian(S, T, eta, "12"),
-            _kernels.hinge_blocks22(T, _kernels.hinge_terms22(S, T), eta),
-        ]
-    )
-
-
 #: jitted kernels by element kind and name. Arguments (S, T, *parameters), but (T, terms22, *p)
 #: for "blocks22"; parameters (mu, lam) for faces, eta for the hinges' Hessians.
 KERNELS = {
@@ -104,7 +76,6 @@ KERNELS = {
         "grad_t": jax.jit(_face_grad_t),
         "hessian11": jax.jit(_face_hessian11),
         "hessian12": jax.jit(_face_hessian12),
-        "hessians": jax.jit(_face_hessians),
         "terms22": jax.jit(_kernels.face_terms22),
         "blocks22": jax.jit(lambda T, terms, mu, lam: _kernels.face_blocks22(T, terms)),
     },
@@ -114,7 +85,6 @@ KERNELS = {
         "grad_t": jax.jit(_hinge_grad_t),
         "hessian11": jax.jit(_hinge_hessian11),
         "hessian12": jax.jit(_hinge_hessian12),
-        "hessians": jax.jit(_hinge_hessians),
         "terms22": jax.jit(_kernels.hinge_terms22),
         "blocks22": jax.jit(_kernels.hinge_blocks22),
     },
@@ -122,7 +92,7 @@ KERNELS = {
 
 #: kernels whose per-element outputs run along the first axis (C, ...), on HEAVY_CHUNKS; the
 #: others' outputs run along the last axis, on LIGHT_CHUNKS
-ROW_OUTPUTS = ("hessian11", "hessian12", "hessians", "blocks22")
+ROW_OUTPUTS = ("hessian11", "hessian12", "blocks22")
 
 
 def ladder(name: str) -> tuple[int, ...]:

@@ -11,9 +11,10 @@ may cross the atan2 branch cut at +-pi between two shapes without bending by 2 p
 (Heeren et al. 2018, eq. 8; the bending weight has no factor 3, as in GOAST, so `eta` equals GOAST's
 `bendWeight`.)
 
-Gradients come from JAX autodiff of the whole sum; Hessian blocks from the chain rule through the
-first fundamental forms (membrane) and the dihedral angle (bending), see `_kernels`, summed into a
-block pattern computed once per topology.
+Gradients and Hessian blocks come from element kernels compiled once for fixed chunks of faces
+and hinges (`element_kernels`; closed-form gradients, Hessians by the chain rule through the first
+fundamental forms and the dihedral angle, see `_kernels`), summed into vertices and into a block
+pattern by sparse matrices built once per topology (`sparsity.ElementScatter`).
 """
 
 from __future__ import annotations
@@ -316,21 +317,6 @@ class ShellEnergy:
                 total += self._scatter[kind].block_sum(out)
         return total
 
-    def _all_block_values(self, s, t) -> np.ndarray:
-        """Pattern block values (P, 27) of W_,11, W_,12 and W_,22 at (s, t), from one kernel
-        per element kind (the three share most of their intermediates)."""
-        total = np.zeros((self.pattern.n_blocks, 27))
-        for kind in KINDS:
-            chunks = self._chunks(kind)
-            if chunks.n_elements:
-                out = chunks.run(
-                    "hessians",
-                    (_coordinates(s), _coordinates(t)),
-                    params=self._params(kind, "hessian11"),
-                )
-                total += self._scatter[kind].block_sum(out, n_blocks=3)
-        return total
-
     def hessian_blocks(self, s, t, which: tuple[str, ...] = ("11", "12", "22")) -> tuple:
         """Block values (P, 3, 3) on `pattern` of the requested second derivatives.
 
@@ -341,11 +327,6 @@ class ShellEnergy:
         for name in which:
             if name not in ("11", "12", "22"):
                 raise ValueError(f"unknown Hessian block {name!r}; use '11', '12' or '22'")
-        if len(set(which)) == 3:
-            values = self._all_block_values(s, t).reshape(-1, 3, 3, 3)
-            return tuple(
-                np.ascontiguousarray(values[:, "11 12 22".split().index(n)]) for n in which
-            )
         return tuple(self._block_values(s, t, name).reshape(-1, 3, 3) for name in which)
 
     def hess11(self, s, t) -> sp.csr_matrix:

@@ -162,8 +162,7 @@ class ElementScatter:
         per_shape = g.reshape(3, g.shape[1], n, self.n_elements)
         return np.stack([self.vertex_sum(per_shape[:, :, i]) for i in range(n)])
 
-    def block_sum(self, outputs: list, n_blocks: int = 1) -> np.ndarray:
-        """Pattern block values (P, 9 n_blocks) from every chunk's element blocks (size,
-        9 n_blocks k^2): per vertex pair (p, q), n_blocks 3x3 blocks side by side."""
-        rows = [out.reshape(-1, 9 * n_blocks) for out in outputs]
+    def block_sum(self, outputs: list) -> np.ndarray:
+        """Pattern block values (P, 9) from every chunk's element blocks (size, 9 k^2)."""
+        rows = [out.reshape(-1, 9) for out in outputs]
         return self._block_sum @ (rows[0] if len(rows) == 1 else np.concatenate(rows))
