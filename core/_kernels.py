@@ -246,6 +246,19 @@ def hinge_energy(S, T):
     return d * d * _bending_weight(*hs)
 
 
+def _membrane_derivs(gs, gt, mu, lam, *, hessian=True):
+    """Derivatives of the membrane density in its six numbers (g_s, g_t): grad (6,) and, with
+    `hessian`, the 6x6 second derivatives (nested lists of per-face arrays)."""
+    return _elementwise_derivs(
+        lambda s11, s12, s22, t11, t12, t22: _membrane_density(
+            (s11, s12, s22), (t11, t12, t22), mu, lam
+        ),
+        list(gs) + list(gt),
+        6,
+        hessian=hessian,
+    )
+
+
 def _face_gradient(X, f):
     """Corner gradient (3, 3, C) of a function of g = (u.u, u.v, v.v), f its derivatives in g:
     d/du = 2 f0 u + f1 v, d/dv = f1 u + 2 f2 v, and x0 = -(u + v) takes minus their sum."""
@@ -260,14 +273,7 @@ def face_gradient(S, T, mu, lam, wrt):
     """d/dS (wrt 0) or d/dT (wrt 1) of each face's membrane energy, (3, 3, C)."""
     _, _, gs = _fundamental_forms(*corners(S))
     _, _, gt = _fundamental_forms(*corners(T))
-    grad, _ = _elementwise_derivs(
-        lambda s11, s12, s22, t11, t12, t22: _membrane_density(
-            (s11, s12, s22), (t11, t12, t22), mu, lam
-        ),
-        list(gs) + list(gt),
-        6,
-        hessian=False,
-    )
+    grad, _ = _membrane_derivs(gs, gt, mu, lam, hessian=False)
     return _face_gradient(S, grad[0:3]) if wrt == 0 else _face_gradient(T, grad[3:6])
 
 
@@ -384,13 +390,7 @@ def face_hessian(S, T, mu, lam, name):
     """W_,11 ("11") or W_,12 ("12", rows in s, columns in t) blocks of each face's membrane term."""
     us, vs, gs = _fundamental_forms(*corners(S))
     ut, vt, gt = _fundamental_forms(*corners(T))
-    grad, hess = _elementwise_derivs(
-        lambda s11, s12, s22, t11, t12, t22: _membrane_density(
-            (s11, s12, s22), (t11, t12, t22), mu, lam
-        ),
-        list(gs) + list(gt),
-        6,
-    )
+    grad, hess = _membrane_derivs(gs, gt, mu, lam)
     # Materialise shared intermediates: otherwise XLA fuses (duplicates) their whole producer
     # expressions into each of the many output fusions.
     grad, hess, us, vs, ut, vt = _barrier((grad, hess, us, vs, ut, vt))

@@ -134,25 +134,15 @@ def test_padding_contributes_nothing():
 def test_a_new_topology_compiles_nothing():
     """Kernels compiled for one mesh serve another of a different size and connectivity."""
     rng = np.random.default_rng(5)
-    first = strip(600, rng)
-    W = ShellEnergy(first[2])
-    W.energy(first[0], first[1])
-    W.grad1(first[0], first[1])
-    W.grad2(first[0], first[1])
-    W.hessian_blocks(first[0], first[1])
-    compiled = {
-        (kind, name): k._cache_size() for kind, ks in KERNELS.items() for name, k in ks.items()
-    }
-    second = strip(900, rng)  # other counts, same chunk sizes (512-element chunks)
-    V = ShellEnergy(second[2])
-    V.energy(second[0], second[1])
-    V.grad1(second[0], second[1])
-    V.grad2(second[0], second[1])
-    V.hessian_blocks(second[0], second[1])
-    after = {
-        (kind, name): k._cache_size() for kind, ks in KERNELS.items() for name, k in ks.items()
-    }
-    assert after == compiled
+
+    def executables_after_every_method(s, t, topology) -> dict:
+        W = ShellEnergy(topology)
+        W.energy(s, t), W.grad1(s, t), W.grad2(s, t), W.hessian_blocks(s, t)
+        return {(kind, n): k._cache_size() for kind, ks in KERNELS.items() for n, k in ks.items()}
+
+    compiled = executables_after_every_method(*strip(600, rng))
+    # other counts and connectivity, the same chunk sizes (512-element chunks)
+    assert executables_after_every_method(*strip(900, rng)) == compiled
 
 
 def test_no_elements_to_run_is_refused():
