@@ -27,9 +27,7 @@ import jax.numpy as jnp
 import numpy as np
 import scipy.sparse as sp
 
-from . import (
-    jax_config,  # noqa: F401  (float64 before any kernel is traced)
-)
+from . import jax_config  # noqa: F401  (float64 before any kernel is traced)
 from ._kernels import _angle_change, _membrane_density
 from .element_kernels import HEAVY_CHUNKS, ElementChunks
 from .errors import ParameterError
