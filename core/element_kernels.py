@@ -19,6 +19,7 @@ quarter of the work is padding.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import partial
 
 import jax
 import numpy as np
@@ -35,56 +36,24 @@ LIGHT_CHUNKS = (8192, 2048, 512)
 HEAVY_CHUNKS = (4096, 512)
 
 
-def _face_grad_s(S, T, mu, lam):
-    return _kernels.face_gradient(S, T, mu, lam, 0)
-
-
-def _face_grad_t(S, T, mu, lam):
-    return _kernels.face_gradient(S, T, mu, lam, 1)
-
-
-def _face_hessian11(S, T, mu, lam):
-    return _kernels.face_hessian(S, T, mu, lam, "11")
-
-
-def _face_hessian12(S, T, mu, lam):
-    return _kernels.face_hessian(S, T, mu, lam, "12")
-
-
-def _hinge_grad_s(S, T):
-    return _kernels.hinge_gradient(S, T, 0)
-
-
-def _hinge_grad_t(S, T):
-    return _kernels.hinge_gradient(S, T, 1)
-
-
-def _hinge_hessian11(S, T, eta):
-    return _kernels.hinge_hessian(S, T, eta, "11")
-
-
-def _hinge_hessian12(S, T, eta):
-    return _kernels.hinge_hessian(S, T, eta, "12")
-
-
 #: jitted kernels by element kind and name. Arguments (S, T, *parameters), but (T, terms22, *p)
 #: for "blocks22"; parameters (mu, lam) for faces, eta for the hinges' Hessians.
 KERNELS = {
     "face": {
         "energy": jax.jit(_kernels.face_energy),
-        "grad_s": jax.jit(_face_grad_s),
-        "grad_t": jax.jit(_face_grad_t),
-        "hessian11": jax.jit(_face_hessian11),
-        "hessian12": jax.jit(_face_hessian12),
+        "grad_s": jax.jit(partial(_kernels.face_gradient, wrt=0)),
+        "grad_t": jax.jit(partial(_kernels.face_gradient, wrt=1)),
+        "hessian11": jax.jit(partial(_kernels.face_hessian, name="11")),
+        "hessian12": jax.jit(partial(_kernels.face_hessian, name="12")),
         "terms22": jax.jit(_kernels.face_terms22),
         "blocks22": jax.jit(lambda T, terms, mu, lam: _kernels.face_blocks22(T, terms)),
     },
     "hinge": {
         "energy": jax.jit(_kernels.hinge_energy),
-        "grad_s": jax.jit(_hinge_grad_s),
-        "grad_t": jax.jit(_hinge_grad_t),
-        "hessian11": jax.jit(_hinge_hessian11),
-        "hessian12": jax.jit(_hinge_hessian12),
+        "grad_s": jax.jit(partial(_kernels.hinge_gradient, wrt=0)),
+        "grad_t": jax.jit(partial(_kernels.hinge_gradient, wrt=1)),
+        "hessian11": jax.jit(partial(_kernels.hinge_hessian, name="11")),
+        "hessian12": jax.jit(partial(_kernels.hinge_hessian, name="12")),
         "terms22": jax.jit(_kernels.hinge_terms22),
         "blocks22": jax.jit(_kernels.hinge_blocks22),
     },
@@ -177,15 +146,9 @@ class ElementChunks:
         return [np.asarray(out) for out in pending]
 
     def trimmed(self, name: str, outputs: list) -> np.ndarray:
-        """The per-chunk outputs of kernel `name` without their padding, joined: (N, ...) for
-        the row-output kernels, (..., N) for the others."""
+        """The per-chunk outputs (..., size) of a kernel on the light ladder without their
+        padding, joined: (..., N). (The Hessian kernels' outputs go to
+        `sparsity.ElementScatter.block_sum` padded: its matrix has no entry for padding.)"""
         spans = self.spans(ladder(name))
-        if name in ROW_OUTPUTS:
-            parts = [
-                out[: stop - start] for out, (start, stop, _) in zip(outputs, spans, strict=True)
-            ]
-            return parts[0] if len(parts) == 1 else np.concatenate(parts)
-        parts = [
-            out[..., : stop - start] for out, (start, stop, _) in zip(outputs, spans, strict=True)
-        ]
+        parts = [out[..., : b - a] for out, (a, b, _) in zip(outputs, spans, strict=True)]
         return parts[0] if len(parts) == 1 else np.concatenate(parts, axis=-1)

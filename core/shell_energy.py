@@ -183,14 +183,19 @@ class ShellEnergy:
         """The factor of a kind's energy, gradients and terms (eta for bending)."""
         return 1.0 if kind == "face" else self.eta
 
-    def _run(self, kind, name, x, y, n_shapes=1) -> np.ndarray:
-        """Per-element outputs of kernel `name` on the pairs (x, y) (shapes or stacks of
-        n_shapes), without padding; None for a topology with no element of this kind."""
-        chunks = self._chunks(kind, n_shapes)
-        if not chunks.n_elements:
-            return None
-        out = chunks.run(name, (_coordinates(x), _coordinates(y)), params=self._params(kind, name))
-        return chunks.trimmed(name, out)
+    def _per_kind(self, name, x, y, n_shapes=1) -> dict:
+        """{kind: per-element outputs (..., N) of kernel `name` on the pairs (x, y) (shapes or
+        stacks of n_shapes), without padding; None for a kind the topology has no element of}.
+        The shapes are put in the kernels' layout once, for both kinds."""
+        coordinates = (_coordinates(x), _coordinates(y))
+        out = {}
+        for kind in KINDS:
+            chunks = self._chunks(kind, n_shapes)
+            out[kind] = None
+            if chunks.n_elements:
+                outputs = chunks.run(name, coordinates, params=self._params(kind, name))
+                out[kind] = chunks.trimmed(name, outputs)
+        return out
 
     # --- values and gradients ---
 
@@ -201,18 +206,15 @@ class ShellEnergy:
 
     def energy_parts(self, s, t) -> tuple[float, float]:
         """(W_mem[s, t], eta * W_bend[s, t])."""
-        parts = []
-        for kind in KINDS:
-            e = self._run(kind, "energy", s, t)
-            parts.append(0.0 if e is None else self._weight(kind) * float(np.sum(e)))
+        e = self._per_kind("energy", s, t)
+        parts = [0.0 if e[k] is None else self._weight(k) * float(np.sum(e[k])) for k in KINDS]
         return parts[0], parts[1]
 
     def _batch_energies(self, S, T) -> np.ndarray:
         """W[S_i, T_i] (n,) for stacks S, T (n, M, 3)."""
         n = S.shape[0]
         total = np.zeros(n)
-        for kind in KINDS:
-            e = self._run(kind, "energy", S, T, n)
+        for kind, e in self._per_kind("energy", S, T, n).items():
             if e is not None:
                 total += self._weight(kind) * e.reshape(n, -1).sum(axis=1)
         return total
@@ -221,28 +223,28 @@ class ShellEnergy:
         """W[S_i, T_i] for stacks S, T (n, M, 3), vectorised over pairs."""
         return self._batch_energies(np.asarray(S, dtype=np.float64), T)
 
-    def _gradient(self, name, s, t) -> np.ndarray:
+    def _vertex_sum(self, per_kind: dict) -> np.ndarray:
+        """The (M, 3) gradient from each kind's corner gradients (3, k, N)."""
         out = np.zeros((self.topology.n_vertices, 3))
-        for kind in KINDS:
-            g = self._run(kind, name, s, t)
+        for kind, g in per_kind.items():
             if g is not None:
                 out += self._weight(kind) * self._scatter[kind].vertex_sum(g)
         return out
 
     def grad1(self, s, t) -> np.ndarray:
         """W_,1[s, t]: derivative in the undeformed shape, (M, 3)."""
-        return self._gradient("grad_s", s, t)
+        return self._vertex_sum(self._per_kind("grad_s", s, t))
 
     def grad2(self, s, t) -> np.ndarray:
         """W_,2[s, t]: derivative in the deformed shape, (M, 3)."""
-        return self._gradient("grad_t", s, t)
+        return self._vertex_sum(self._per_kind("grad_t", s, t))
 
     def grad2_batch(self, S, t) -> np.ndarray:
         """W_,2[S_i, t] for a stack S (n, M, 3) and one t, (n, M, 3), vectorised over i."""
         S = np.asarray(S, dtype=np.float64)
         out = np.zeros(S.shape)
-        for kind in KINDS:
-            g = self._run(kind, "grad_t", S, np.broadcast_to(t, S.shape), S.shape[0])
+        per_kind = self._per_kind("grad_t", S, np.broadcast_to(t, S.shape), S.shape[0])
+        for kind, g in per_kind.items():
             if g is not None:
                 out += self._weight(kind) * self._scatter[kind].vertex_sums(g)
         return out
@@ -254,38 +256,33 @@ class ShellEnergy:
         S = np.asarray(S, dtype=np.float64)
         return float(np.asarray(weights) @ self._batch_energies(S, np.broadcast_to(t, S.shape)))
 
-    def _weighted(self, kind, name, S, t, weights) -> np.ndarray | None:
-        """sum_i a_i of kernel `name`'s per-element outputs (..., N) on the pairs (S_i, t)."""
+    def _weighted(self, name, S, t, weights) -> dict:
+        """{kind: sum_i a_i of kernel `name`'s per-element outputs (..., N) on (S_i, t)}."""
         n = S.shape[0]
-        out = self._run(kind, name, S, np.broadcast_to(t, S.shape), n)
-        if out is None:
-            return None
-        stacked = out.reshape(out.shape[:-1] + (n, -1))
-        return np.tensordot(stacked, np.asarray(weights, dtype=np.float64), axes=([-2], [0]))
+        a = np.asarray(weights, dtype=np.float64)
+        out = {}
+        for kind, v in self._per_kind(name, S, np.broadcast_to(t, S.shape), n).items():
+            stacked = None if v is None else v.reshape(v.shape[:-1] + (n, -1))
+            out[kind] = None if v is None else np.tensordot(stacked, a, axes=([-2], [0]))
+        return out
 
     def grad2_sum(self, S, t, weights) -> np.ndarray:
         """sum_i a_i W_,2[S_i, t], (M, 3)."""
-        S = np.asarray(S, dtype=np.float64)
-        out = np.zeros((self.topology.n_vertices, 3))
-        for kind in KINDS:
-            g = self._weighted(kind, "grad_t", S, t, weights)
-            if g is not None:
-                out += self._weight(kind) * self._scatter[kind].vertex_sum(g)
-        return out
+        return self._vertex_sum(self._weighted("grad_t", np.asarray(S, np.float64), t, weights))
 
     def _blocks22(self, t, terms: dict) -> np.ndarray:
         """Pattern block values (P, 9) of W_,22 at t from each kind's (summed) terms22."""
         total = np.zeros((self.pattern.n_blocks, 9))
+        coordinates = (_coordinates(t),)
         for kind in KINDS:
-            if terms[kind] is None:
-                continue
-            out = self._chunks(kind).run(
-                "blocks22",
-                (_coordinates(t),),
-                per_element=(terms[kind],),
-                params=self._params(kind, "blocks22"),
-            )
-            total += self._scatter[kind].block_sum(out)
+            if terms[kind] is not None:
+                out = self._chunks(kind).run(
+                    "blocks22",
+                    coordinates,
+                    per_element=(terms[kind],),
+                    params=self._params(kind, "blocks22"),
+                )
+                total += self._scatter[kind].block_sum(out)
         return total
 
     def hessian22_sum_blocks(self, S, t, weights) -> np.ndarray:
@@ -294,8 +291,7 @@ class ShellEnergy:
         W_,22 is linear in a few per-element numbers of the undeformed shape (`_kernels`'
         face_terms22, hinge_terms22): they are summed over i, and the chain rule to the vertices
         runs once."""
-        S = np.asarray(S, dtype=np.float64)
-        terms = {kind: self._weighted(kind, "terms22", S, t, weights) for kind in KINDS}
+        terms = self._weighted("terms22", np.asarray(S, dtype=np.float64), t, weights)
         return self._blocks22(t, terms).reshape(-1, 3, 3)
 
     # --- Hessians ---
@@ -303,15 +299,14 @@ class ShellEnergy:
     def _block_values(self, s, t, name) -> np.ndarray:
         """Pattern block values (P, 9) of W_,11, W_,12 or W_,22 at (s, t)."""
         if name == "22":
-            return self._blocks22(t, {kind: self._run(kind, "terms22", s, t) for kind in KINDS})
+            return self._blocks22(t, self._per_kind("terms22", s, t))
+        kernel = "hessian" + name
+        coordinates = (_coordinates(s), _coordinates(t))
         total = np.zeros((self.pattern.n_blocks, 9))
         for kind in KINDS:
             chunks = self._chunks(kind)
             if chunks.n_elements:
-                kernel = "hessian" + name
-                out = chunks.run(
-                    kernel, (_coordinates(s), _coordinates(t)), params=self._params(kind, kernel)
-                )
+                out = chunks.run(kernel, coordinates, params=self._params(kind, kernel))
                 total += self._scatter[kind].block_sum(out)
         return total
 

@@ -145,7 +145,7 @@ def test_a_new_topology_compiles_nothing():
     assert executables_after_every_method(*strip(900, rng)) == compiled
 
 
-def test_no_elements_to_run_is_refused():
+def test_no_elements_run_no_kernel():
     chunks = element_kernels.ElementChunks("face", np.zeros((0, 3), dtype=np.intp))
     assert chunks.spans(HEAVY_CHUNKS) == ()
     assert chunks.run("energy", (np.zeros((3, 1)), np.zeros((3, 1)))) == []
