@@ -27,12 +27,14 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 from _data import data_dir  # noqa: E402
 from shellpga.core import (  # noqa: E402
+    BuildOptions,
     ShellEnergy,
+    build_model,
     geodesic,
     load_mesh_set,
+    multiresolution_mean,
     reference_length,
 )
-from shellpga.core.build import BuildOptions, build_model, multiresolution_mean  # noqa: E402
 from shellpga.core.errors import SolverError  # noqa: E402
 
 #: name -> (reference or None, folder or list of files), relative to the shared data folder

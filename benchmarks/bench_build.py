@@ -23,7 +23,6 @@ seconds spent outside tasks (the client's serial work), the inputs of the scalin
 from __future__ import annotations
 
 import argparse
-import functools
 import json
 import os
 import pickle
@@ -34,7 +33,6 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-import shellpga.core.build as build_module  # noqa: E402
 from _data import data_file  # noqa: E402
 from shellpga.core import (  # noqa: E402
     BuildOptions,
@@ -43,7 +41,6 @@ from shellpga.core import (  # noqa: E402
     build_model,
     load_mesh_set,
 )
-from shellpga.core.decimation import decimate_groupwise  # noqa: E402
 
 
 def dataset(name: str, n: int | None):
@@ -67,7 +64,7 @@ class ProfilingExecutor:
         self.seconds = 0.0
 
     def map(self, fn, items, progress=None):
-        from shellpga.core.dask_executor import task_name
+        from shellpga.core import task_name
 
         items = list(items)
         k = self.kinds[task_name(fn)]
@@ -99,7 +96,7 @@ def make_executor(spec: str):
     """(executor, close) for --executor."""
     if spec == "local":
         return LocalExecutor(), lambda: None
-    from shellpga.core.dask_executor import DaskExecutor
+    from shellpga.core import DaskExecutor
 
     if spec.startswith("dask-local:"):
         ex = DaskExecutor.connect("local:" + spec.split(":", 1)[1])
@@ -128,16 +125,15 @@ def main():
     args = p.parse_args()
     if args.profile_tasks and args.executor != "local":
         raise SystemExit("--profile-tasks times tasks in this process: use --executor local")
-    if args.max_dihedral is not None:
-        limit = None if args.max_dihedral.lower() == "none" else float(args.max_dihedral)
-        build_module.decimate_groupwise = functools.partial(
-            decimate_groupwise, max_dihedral_degrees=limit
-        )
+    limit = None
+    if args.max_dihedral is not None and args.max_dihedral.lower() != "none":
+        limit = float(args.max_dihedral)
     shapes, topology = dataset(args.data, args.n)
     options = BuildOptions(
         K=args.K,
         J=min(args.J, shapes.shape[0] - 1),
         coarse_vertices=args.coarse,
+        max_dihedral_degrees=limit,
         newton=NewtonOptions(tol=args.tol, max_iter=args.max_iter),
     )
     executor, close = make_executor(args.executor)

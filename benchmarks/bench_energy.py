@@ -92,8 +92,7 @@ def main(argv=None) -> int:
         os.environ["SHELLPGA_JAX_CACHE"] = "off"  # read when shellpga.core is first imported
 
     import jax
-    from shellpga.core.mesh_io import load_mesh_set
-    from shellpga.core.shell_energy import ShellEnergy
+    from shellpga.core import ShellEnergy, load_mesh_set
 
     paths = [data_file(p) for p in args.shapes]
     (s, t), topology = load_mesh_set(paths)

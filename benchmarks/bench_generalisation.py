@@ -36,27 +36,26 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 from _data import data_file  # noqa: E402
 from shellpga.core import (  # noqa: E402
+    DEFAULT_ETA,
     BuildOptions,
     ModelSpace,
+    ProjectionOptions,
     ShellEnergy,
+    Spider,
     Topology,
     align_rigidly,
     build_model,
+    gram_matrix,
     load_mesh_set,
     load_model,
-    project,
-    save_model,
-)
-from shellpga.core.elastic_average import weighted_midpoint  # noqa: E402
-from shellpga.core.model import truncated  # noqa: E402
-from shellpga.core.pga import gram_matrix, principal_variations  # noqa: E402
-from shellpga.core.projection import (  # noqa: E402
-    ProjectionOptions,
     local_projection,
+    principal_variations,
+    project,
     rescale,
+    save_model,
+    truncated,
+    weighted_midpoint,
 )
-from shellpga.core.shell_energy import DEFAULT_ETA  # noqa: E402
-from shellpga.core.spider import Spider  # noqa: E402
 
 
 def vertex_error(x, target, faces, diagonal):

@@ -18,8 +18,13 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 from _data import data_file  # noqa: E402
-from shellpga.core import NewtonOptions, ShellEnergy, geodesic, load_mesh_set  # noqa: E402
-from shellpga.core.linear_solvers import default_backend  # noqa: E402
+from shellpga.core import (  # noqa: E402
+    NewtonOptions,
+    ShellEnergy,
+    default_backend,
+    geodesic,
+    load_mesh_set,
+)
 
 CASES = {
     "cactus0->cactus1": ("goast/cactus/cactus0.ply", "goast/cactus/cactus1.ply"),

@@ -18,6 +18,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 from _data import data_file  # noqa: E402
 from shellpga.core import (  # noqa: E402
+    INITIAL_PATHS,
     ConvergenceError,
     NewtonOptions,
     ShellEnergy,
@@ -25,7 +26,6 @@ from shellpga.core import (  # noqa: E402
     initial_path,
     load_mesh_set,
 )
-from shellpga.core.initial_paths import INITIAL_PATHS  # noqa: E402
 
 
 def main():

@@ -28,9 +28,13 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from _data import data_file  # noqa: E402
-from shellpga.core import ShellEnergy, Topology, load_mesh_set  # noqa: E402
-from shellpga.core.decimation import decimate_groupwise  # noqa: E402
-from shellpga.core.element_kernels import compiled_executables  # noqa: E402
+from shellpga.core import (  # noqa: E402
+    ShellEnergy,
+    Topology,
+    compiled_executables,
+    decimate_groupwise,
+    load_mesh_set,
+)
 
 
 def resident_mb() -> float:

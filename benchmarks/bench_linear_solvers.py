@@ -23,7 +23,7 @@ and, away from a critical point, by more: W is rigid-invariant, so H r_rot = ome
 g != 0, and the two constrained steps differ to first order in |g|. "dx vs A" is
 |dx - dx_A| / |dx_A|; "mod rigid" the same after projecting dx - dx_A off the rigid fields
 (core.gauge.rigid_fields, per shape); both vanish only where the rigid fields span null(H) (see
-tests/test_linear_solvers.py::test_reduced_step_is_kkt_step_modulo_rigid_motions). The exact
+tests/core_tests/test_linear_solvers.py::test_reduced_step_is_kkt_step_modulo_rigid_motions). The exact
 check of (C) is against PARDISO on the KKT matrix with the gauge-dof constraints [[H, E_g], [E_g^T,
 0]] (E_g: unit vectors of the eliminated dofs), the same step by another route: "dx vs KKT(E_g)".
 
@@ -56,14 +56,21 @@ import scipy.sparse as sp
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 from _data import data_file  # noqa: E402
-from shellpga.core import linear_solvers as ls  # noqa: E402
+from shellpga.core import (  # noqa: E402
+    BACKEND_PREFERENCE,
+    PathObjective,
+    ReducedSystem,
+    ShellEnergy,
+    SPDSolver,
+    available_backends,
+    factorize_spd,
+    far_apart_vertices,
+    load_mesh,
+    rigid_constraint_matrix,
+    rigid_fields,
+    stacked_gauge_dofs,
+)
 from shellpga.core.errors import FactorizationError  # noqa: E402
-from shellpga.core.gauge import far_apart_vertices, rigid_fields, stacked_gauge_dofs  # noqa: E402
-from shellpga.core.mesh_io import load_mesh  # noqa: E402
-from shellpga.core.newton import ReducedSystem  # noqa: E402
-from shellpga.core.path_energy import PathObjective  # noqa: E402
-from shellpga.core.rigid import rigid_constraint_matrix  # noqa: E402
-from shellpga.core.shell_energy import ShellEnergy  # noqa: E402
 
 # --- problem ---
 
@@ -266,7 +273,7 @@ class PinnedWoodbury:
     (U^T A^{-1} U - D) y = U^T A^{-1} r and dx = A^{-1} (r - U y).
     """
 
-    def __init__(self, Hs, C, pins, alpha, solver: ls.SPDSolver):
+    def __init__(self, Hs, C, pins, alpha, solver: SPDSolver):
         n = Hs.shape[0]
         self.A = (Hs + alpha * selection(n, pins).T @ selection(n, pins)).tocsr()
         self.A.sort_indices()
@@ -295,7 +302,7 @@ def bench_pinned(backend, P, Hs, repeat):
     row = {"method": f"B pinned + Woodbury / {backend}"}
     A = (Hs + alpha * selection(Hs.shape[0], pins).T @ selection(Hs.shape[0], pins)).tocsr()
     for _ in range(repeat):
-        solver = t("symbolic", ls.SPDSolver, A, backend)
+        solver = t("symbolic", SPDSolver, A, backend)
     pw = PinnedWoodbury(Hs, C, pins, alpha, solver)
     try:
         _, row["mem"] = peak_mb(lambda: t("numeric", solver.factorize, pw.A))
@@ -377,7 +384,7 @@ def main(argv=None):
     ap.add_argument("--mesh1", default="goast/cactus/cactus1.ply", help="under ../shared/data")
     ap.add_argument("--K", type=int, default=4, help="path segments (K - 1 free shapes)")
     ap.add_argument(
-        "--backends", default=",".join(ls.BACKEND_PREFERENCE), help="SPD backends for method C"
+        "--backends", default=",".join(BACKEND_PREFERENCE), help="SPD backends for method C"
     )
     ap.add_argument(
         "--woodbury-backends", default="cvxopt,pardiso", help="SPD backends for method B"
@@ -385,7 +392,7 @@ def main(argv=None):
     ap.add_argument("--taus", default="0,auto", help="tau values (x alpha), or 'auto'")
     ap.add_argument("--mkl-threads", type=int, default=None, help="MKL threads for PARDISO")
     args = ap.parse_args(argv)
-    available = ls.available_backends()
+    available = available_backends()
 
     def usable(names):
         out = []
@@ -431,7 +438,7 @@ def main(argv=None):
         if tok == "auto":  # smallest tau (decades of alpha) with H + tau I PD
             for f in (1e-5, 1e-4, 1e-3, 1e-2, 1e-1, 1.0):
                 try:
-                    ls.factorize_spd(H + f * alpha * sp.eye(n))
+                    factorize_spd(H + f * alpha * sp.eye(n))
                     taus.append(f)
                     break
                 except FactorizationError:
@@ -441,7 +448,7 @@ def main(argv=None):
     for tau_rel in taus:
         Hs = (H + tau_rel * alpha * sp.eye(n)).tocsr() if tau_rel else H
         try:
-            ls.factorize_spd(Hs)
+            factorize_spd(Hs)
             pd = "H + tau I is PD"
         except FactorizationError:
             pd = "H + tau I is not PD"

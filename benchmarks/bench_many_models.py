@@ -26,8 +26,12 @@ import httpx
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from bench_service import Serve, log  # noqa: E402
-from shellpga.core import BuildOptions, build_model, save_model  # noqa: E402
-from shellpga.core.demo_shapes import demo_tubes  # noqa: E402
+from shellpga.core import (  # noqa: E402
+    BuildOptions,
+    build_model,
+    demo_tubes,
+    save_model,
+)
 
 GRIDS = [(a, b) for b in (16, 20, 24, 28) for a in (8, 9, 10, 11, 12)]
 

@@ -23,11 +23,15 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 from _data import data_dir, data_file  # noqa: E402
-from shellpga.core import ShellEnergy, load_mesh_set  # noqa: E402
-from shellpga.core.decimation import decimate_groupwise  # noqa: E402
+from shellpga.core import (  # noqa: E402
+    Prolongation,
+    ShellEnergy,
+    decimate_groupwise,
+    load_mesh_set,
+    relax_fine,
+    rigid_alignment,
+)
 from shellpga.core.errors import ConvergenceError  # noqa: E402
-from shellpga.core.prolongation import Prolongation, relax_fine  # noqa: E402
-from shellpga.core.rigid import rigid_alignment  # noqa: E402
 
 
 def errors(x, s):

@@ -13,7 +13,7 @@ from pathlib import Path
 
 import numpy as np
 
-from . import model_commands, serve_command, use_commands
+from . import enable_kernel_cache, model_commands, serve_command, use_commands
 
 EXIT_INPUT = 2  # bad input or parameters
 EXIT_SOLVER = 3  # a solve did not converge
@@ -102,8 +102,7 @@ def _write_shapes(directory: Path, shapes, faces, stem: str, fmt: str):
 
 
 def _options(args):
-    from shellpga.core import NewtonOptions
-    from shellpga.core.geodesic import GEODESIC_MAX_ITER
+    from shellpga.core import GEODESIC_MAX_ITER, NewtonOptions
 
     cap = GEODESIC_MAX_ITER if args.max_iter is None else args.max_iter
     return NewtonOptions(tol=args.tol, max_iter=cap, backend=args.solver)
@@ -157,9 +156,7 @@ def cmd_interpolate(args) -> dict:
 
 def cmd_demo(args) -> dict:
     """Generated tubes: the geodesic from the straight to the most bent one, and extrapolation."""
-    from shellpga.core import Topology, path_energy, save_mesh
-    from shellpga.core.demo_shapes import demo_tubes
-    from shellpga.core.initial_paths import linear_blend
+    from shellpga.core import Topology, demo_tubes, linear_blend, path_energy, save_mesh
 
     shapes, faces = demo_tubes(n=args.n)
     topology = Topology.from_faces(faces, shapes.shape[1])
@@ -326,6 +323,8 @@ def main(argv=None) -> int:
 
     args = build_parser().parse_args(argv)
     try:
+        if args.command != "serve":  # the server points the cache at its own setting
+            enable_kernel_cache()
         result = args.run(args)
     except (ConvergenceError, SolverError) as exc:
         print(f"shellpga: solver error: {exc}", file=sys.stderr)

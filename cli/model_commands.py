@@ -22,8 +22,8 @@ def tried(path) -> str:
 def load_model_file(path):
     """The `ShapeModel` of a model file; a missing or unreadable file is a `ModelFileError` that
     names the full path tried."""
+    from shellpga.core import load_model
     from shellpga.core.errors import ModelFileError
-    from shellpga.core.model_file import load_model
 
     try:
         return load_model(path)
@@ -88,8 +88,7 @@ def _stage_bar(quiet: bool):
 
 
 def _build_options(args, **extra):
-    from shellpga.core import NewtonOptions
-    from shellpga.core.build import BuildOptions
+    from shellpga.core import BuildOptions, NewtonOptions
 
     return BuildOptions(
         K=args.K,
@@ -119,16 +118,14 @@ def _executor(args):
         return
     if args.workers != 1:
         raise ParameterError("--workers sets threads of the local executor; with --dask, omit it")
-    from shellpga.core.dask_executor import DaskExecutor
+    from shellpga.core import DaskExecutor
 
     with DaskExecutor.connect(args.dask) as executor:
         yield executor
 
 
 def cmd_build(args) -> dict:
-    from shellpga.core import load_mesh_set
-    from shellpga.core.build import build_model
-    from shellpga.core.model_file import save_model
+    from shellpga.core import build_model, load_mesh_set, save_model
 
     paths = mesh_paths(args.meshes)
     shapes, topology = load_mesh_set(paths, max_decompressed_bytes=mesh_limit())
@@ -176,7 +173,7 @@ def _summary(model) -> dict:
 
 
 def cmd_info(args) -> dict:
-    from shellpga.core.model_file import model_digest
+    from shellpga.core import model_digest
 
     model = load_model_file(args.model)
     return {
@@ -213,8 +210,7 @@ def cmd_export(args) -> dict:
 
 
 def cmd_mean(args) -> dict:
-    from shellpga.core import load_mesh_set, save_mesh
-    from shellpga.core.build import multiresolution_mean
+    from shellpga.core import load_mesh_set, multiresolution_mean, save_mesh
 
     shapes, topology = load_mesh_set(mesh_paths(args.meshes), max_decompressed_bytes=mesh_limit())
     progress, close = _stage_bar(args.quiet or args.json)

@@ -178,8 +178,7 @@ def cmd_markers(args) -> dict:
 
 
 def cmd_project(args) -> dict:
-    from shellpga.core import ProjectionOptions, project, reconstruct
-    from shellpga.core.projection import apply_rigid
+    from shellpga.core import ProjectionOptions, apply_rigid, project, reconstruct
 
     output = _check_mesh_output(args.output) if args.output else None
     space = _load_space(args.model)
@@ -266,8 +265,7 @@ def _load_handles(path) -> tuple[list, list, str | None]:
 
 def cmd_edit(args) -> dict:
     import numpy as np
-    from shellpga.core import edit
-    from shellpga.core.editing import check_handles
+    from shellpga.core import check_handles, edit
     from shellpga.core.errors import ParameterError
 
     output = _check_mesh_output(args.output)
@@ -495,9 +493,8 @@ def _load_sequence(path):
 
 
 def cmd_reconstruct(args) -> dict:
-    from shellpga.core import reconstruct
+    from shellpga.core import reconstruct, reconstruct_frame
     from shellpga.core.errors import ParameterError
-    from shellpga.core.fitting import reconstruct_frame
 
     if args.sequence is not None:
         if args.alpha is not None or args.rho is not None:

@@ -1,8 +1,10 @@
-"""JAX settings shellpga needs: 64-bit floats, and a persistent compilation cache.
+"""JAX settings shellpga needs: 64-bit floats, and (when asked for) a persistent compilation cache.
 
-The Newton solves need float64 (`jax_enable_x64`). Compiled kernels are cached on disk (directory
-from SHELLPGA_JAX_CACHE, default ~/.cache/shellpga/jax; "off" disables it) so a second process on the
-same topology size skips XLA compilation. A cache directory the user configured is left alone.
+Importing core sets `jax_enable_x64`, the one global change it makes: every solve needs float64,
+and JAX reads the flag when a kernel is first traced. The persistent compilation cache is the
+caller's choice: the CLI and the service point it at their directory with
+`enable_compilation_cache`, so a second process skips XLA compilation of the same kernels; a
+notebook or a library user may do the same, or not.
 """
 
 from __future__ import annotations
@@ -15,18 +17,24 @@ import jax
 jax.config.update("jax_enable_x64", True)
 
 
-def enable_compilation_cache(path: str | None = None) -> str | None:
-    """Point JAX's persistent compilation cache at shellpga's directory; returns it (or None).
+def default_compilation_cache_dir() -> Path:
+    """The per-user cache folder the CLI and the service use unless told otherwise."""
+    return Path.home() / ".cache" / "shellpga" / "jax"
 
-    An explicit `path` wins over a directory already configured: a Dask worker is handed its
-    client's directory this way, so every process on a machine shares one cache.
+
+def compilation_cache_dir() -> str | None:
+    """The folder JAX's persistent compilation cache is configured to use, or None."""
+    return jax.config.jax_compilation_cache_dir or None
+
+
+def enable_compilation_cache(path: str | os.PathLike) -> str | None:
+    """Point JAX's persistent compilation cache at `path` ("off": leave it unset); returns the
+    folder in use, or None when the cache is off or the folder cannot be made.
+
+    Entries are kept from 0.2 s of compile time up, whatever their size: the element kernels
+    each take about that long.
     """
-    if path is None and jax.config.jax_compilation_cache_dir:
-        return jax.config.jax_compilation_cache_dir
-    if path is None:
-        path = os.environ.get(
-            "SHELLPGA_JAX_CACHE", str(Path.home() / ".cache" / "shellpga" / "jax")
-        )
+    path = str(path)
     if path.lower() == "off":
         return None
     try:
@@ -37,6 +45,3 @@ def enable_compilation_cache(path: str | None = None) -> str | None:
     jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.2)
     jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
     return path
-
-
-enable_compilation_cache()

@@ -20,7 +20,7 @@ COPY cli ./cli
 # src/shellpga: the package folder pyproject.toml names, links to the four folders above
 COPY src ./src
 # the postgres extra: the psycopg driver for SHELLPGA_DATABASE_URL=postgresql+psycopg://...
-RUN /opt/shellpga/bin/pip install ".[postgres]" \
+RUN /opt/shellpga/bin/pip install ".[postgres,dask]" \
     && /opt/shellpga/bin/python -c "import shellpga.service.app, shellpga.core, distributed"
 
 # --- runtime: the environment only, as an unprivileged user ----------------------------------

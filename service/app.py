@@ -26,6 +26,7 @@ from contextlib import asynccontextmanager
 from pathlib import Path
 
 from fastapi import FastAPI
+from shellpga.core import enable_compilation_cache
 from starlette.concurrency import run_in_threadpool
 
 from . import errors, log_redaction
@@ -127,6 +128,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     a non-loopback host without API keys."""
     settings = settings if settings is not None else Settings()
     check_bind(settings)
+    enable_compilation_cache(settings.jax_cache)
     _configure_logging(settings.log_level)
     metrics = Metrics()
     db = Database(settings.db_url, busy_seconds=settings.db_busy_seconds)

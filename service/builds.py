@@ -14,7 +14,7 @@ futures at once instead of at the next progress report; an unreachable or stalle
 the job with an `ExecutorError` saying so.
 
 Demo. With `Settings.demo` on, the first start stores a dataset of five generated tubes
-(`shellpga.core.demo_shapes`, no third-party meshes) and queues a build of it (K = 2, J = 2, 120
+(`shellpga.core.demo_tubes`, no third-party meshes) and queues a build of it (K = 2, J = 2, 120
 coarse vertices; the first time mostly JAX compilation, minutes on a loaded two-core machine, 517 s
 at load 9 with a cold cache on 2026-12-21; about a second in a process with the kernels
 compiled), named "demo-tubes": the server answers at once and
@@ -30,8 +30,15 @@ import time
 
 import numpy as np
 from shellpga.api.schemas import BuildRequest, JobState
-from shellpga.core import BuildOptions, NewtonOptions, build_model
-from shellpga.core.demo_shapes import DEMO_GRID, DEMO_TUBES, tube_faces, tube_vertices
+from shellpga.core import (
+    DEMO_GRID,
+    DEMO_TUBES,
+    BuildOptions,
+    NewtonOptions,
+    build_model,
+    tube_faces,
+    tube_vertices,
+)
 from shellpga.core.errors import MeshError, ParameterError
 from sqlalchemy import select
 
@@ -99,7 +106,7 @@ class ClusterLink:
             return None
         with self._lock:
             if self._executor is None or not self._executor.running:
-                from shellpga.core.dask_executor import DaskExecutor
+                from shellpga.core import DaskExecutor
 
                 if self._executor is not None:  # dropped: free its client (and local cluster)
                     self._close_quietly()

@@ -21,6 +21,7 @@ from fastapi import FastAPI, Request
 from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse
 from shellpga.api.schemas import Problem
+from shellpga.core import is_storage_full
 from shellpga.core.errors import (
     MarkerError,
     MeshError,
@@ -33,7 +34,6 @@ from shellpga.core.errors import (
     SolverError,
     StorageFullError,
 )
-from shellpga.core.safe_files import is_storage_full
 from sqlalchemy.exc import OperationalError
 from starlette.exceptions import HTTPException as StarletteHTTPException
 from starlette.routing import Match

@@ -33,8 +33,8 @@ from collections import deque
 import anyio
 import numpy as np
 from fastapi import WebSocket, WebSocketDisconnect
+from shellpga.core import check_markers
 from shellpga.core.errors import MarkerError, ShellPGAError
-from shellpga.core.fitting import check_markers
 from starlette.concurrency import run_in_threadpool
 
 from .deps import Services

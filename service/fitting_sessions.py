@@ -22,11 +22,18 @@ import time
 from dataclasses import dataclass, field
 
 import numpy as np
-from shellpga.core import FitOptions, Fitter, MarkerLayout
+from shellpga.core import (
+    DEGENERATE_FLAGS,
+    FALLBACK_FLAGS,
+    FitOptions,
+    FittedSequence,
+    Fitter,
+    FrameFit,
+    MarkerLayout,
+    check_markers,
+    rigid_alignment,
+)
 from shellpga.core.errors import ShellPGAError
-from shellpga.core.fitting import FrameFit, check_markers
-from shellpga.core.rigid import rigid_alignment
-from shellpga.core.sequence import DEGENERATE_FLAGS, FALLBACK_FLAGS, FittedSequence
 from sqlalchemy import delete, select
 
 from .db import FitFrameRow, FitSessionRow, utcnow

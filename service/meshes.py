@@ -28,10 +28,10 @@ from shellpga.core import (
     check_vertices,
     load_mesh_set,
     mesh_from_arrays,
+    read_npy,
     save_mesh,
 )
 from shellpga.core.errors import MeshFormatError, MeshTooLargeError
-from shellpga.core.safe_files import read_npy
 
 from .errors import InvalidInput, NotAcceptable, PayloadTooLarge
 from .store import spool_upload

@@ -20,9 +20,8 @@ import time
 
 import numpy as np
 from shellpga.api.schemas import FitSessionCreate, ProjectionResult
-from shellpga.core import ProjectionOptions, project, reconstruct
+from shellpga.core import ProjectionOptions, apply_rigid, project, reconstruct
 from shellpga.core.errors import MarkerError, TopologyMismatchError
-from shellpga.core.projection import apply_rigid
 from sqlalchemy import select
 
 from . import builds

@@ -24,6 +24,7 @@ from typing import Annotated
 from pydantic import Field, field_validator
 from pydantic_settings import BaseSettings, NoDecode, SettingsConfigDict
 from shellpga.api.schemas import Scope
+from shellpga.core import default_compilation_cache_dir, parse_cluster_spec
 
 MiB = 1 << 20
 
@@ -136,6 +137,11 @@ class Settings(BaseSettings):
         "(tcp://host:8786), or local:N for a LocalCluster of N worker processes; unset: in-process",
     )
     demo: bool = Field(default=True, description="build a small demo model on first start")
+    jax_cache: str = Field(
+        default_factory=lambda: str(default_compilation_cache_dir()),
+        description="JAX's persistent compilation cache folder, shared by every shellpga process "
+        "that names it; 'off' for none",
+    )
 
     # Test only (tests/service_tests/test_service_streams.py): leave at their defaults.
     test_fit_delay_seconds: float = Field(
@@ -169,9 +175,7 @@ class Settings(BaseSettings):
     def _dask(cls, value):
         if value is None or not str(value).strip():
             return None
-        from shellpga.core.dask_executor import parse_spec
-
-        parse_spec(str(value))  # ParameterError (a ValueError) names what is wrong
+        parse_cluster_spec(str(value))  # ParameterError (a ValueError) names what is wrong
         return str(value).strip()
 
     @property

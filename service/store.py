@@ -6,7 +6,7 @@
     <data_dir>/datasets/<id>.npz       vertices (n, M, 3) float64, faces (F, 3) int64, names (n,)
     <data_dir>/tmp/                    uploads being validated; emptied at start
 
-Every write is atomic (`shellpga.core.safe_files.write_atomically`: a temporary file in the
+Every write is atomic (`shellpga.core.write_atomically`: a temporary file in the
 target directory, fsync, rename, fsync of the directory); a crash leaves either the old state or
 the new, never a partial file; a full disk raises `StorageFullError` (the service's 507) with the
 previous files unchanged and no temporary file left. Datasets are read back entry by entry through `read_npy` (headers
@@ -27,11 +27,14 @@ from pathlib import Path
 from typing import BinaryIO
 
 import numpy as np
-from shellpga.core import ShapeModel, load_model, model_digest, save_model
-from shellpga.core.safe_files import (
+from shellpga.core import (
+    ShapeModel,
     fsync_directory,
     is_storage_full,
+    load_model,
+    model_digest,
     read_npy,
+    save_model,
     storage_full_error,
     write_atomically,
 )

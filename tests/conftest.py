@@ -18,8 +18,16 @@ from pathlib import Path  # noqa: E402
 import numpy as np  # noqa: E402
 import pytest  # noqa: E402
 import trimesh  # noqa: E402
-from shellpga.core.demo_shapes import DEMO_GRID, DEMO_TUBES  # noqa: E402
-from shellpga.core.topology import Topology  # noqa: E402
+from shellpga.core import (  # noqa: E402
+    DEMO_GRID,
+    DEMO_TUBES,
+    Topology,
+    default_compilation_cache_dir,
+    enable_compilation_cache,
+)
+
+# The in-process kernels share the compilation cache the CLI and the servers the tests start use.
+enable_compilation_cache(os.environ.get("SHELLPGA_JAX_CACHE") or default_compilation_cache_dir())
 
 #: ../shared/data, relative to the repository root (tests/ -> repository -> its parent).
 DATA_DIR = Path(__file__).resolve().parents[1].parent / "shared" / "data"
@@ -113,8 +121,7 @@ TUBE_SIZE = DEMO_GRID
 
 def tube_family(*bends_twists):
     """Tubes of `TUBE_SIZE` with the given (bend, twist) pairs: (ShellEnergy, (n, M, 3))."""
-    from shellpga.core import ShellEnergy
-    from shellpga.core.demo_shapes import tube_faces, tube_vertices
+    from shellpga.core import ShellEnergy, tube_faces, tube_vertices
 
     faces = tube_faces(*TUBE_SIZE)
     shapes = np.stack([tube_vertices(*TUBE_SIZE, bend=b, twist=t) for b, t in bends_twists])

@@ -12,8 +12,14 @@ import sys
 import numpy as np
 import pytest
 from conftest import MODEL_TUBES, require_data, tube_family
-from shellpga.core import ShellEnergy, load_mesh, reference_length, save_mesh
-from shellpga.core.demo_shapes import tube_faces, tube_vertices
+from shellpga.core import (
+    ShellEnergy,
+    load_mesh,
+    reference_length,
+    save_mesh,
+    tube_faces,
+    tube_vertices,
+)
 
 
 def run_cli(*args, check=True):

@@ -8,8 +8,15 @@ import json
 import numpy as np
 import pytest
 from shellpga.cli.main import EXIT_INPUT, main
-from shellpga.core import MarkerLayout, load_marker_frames, save_mesh
-from shellpga.core.demo_shapes import DEMO_GRID, DEMO_TUBES, tube_faces, tube_vertices
+from shellpga.core import (
+    DEMO_GRID,
+    DEMO_TUBES,
+    MarkerLayout,
+    load_marker_frames,
+    save_mesh,
+    tube_faces,
+    tube_vertices,
+)
 
 IDS = [0, 40, 81, 122, 163, 190]
 

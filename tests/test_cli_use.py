@@ -15,12 +15,13 @@ from shellpga.core import (
     align_rigidly,
     load_mesh,
     load_sequence,
+    random_rigid_motion,
     save_mesh,
     save_model,
     save_sequence,
+    tube_faces,
+    tube_vertices,
 )
-from shellpga.core.demo_shapes import tube_faces, tube_vertices
-from shellpga.core.rigid import random_rigid_motion
 
 #: Markers at 20 vertices of the input mesh (192 vertices), fixed.
 MARKER_IDS = np.random.default_rng(0).choice(192, 20, replace=False)

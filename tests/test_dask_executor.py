@@ -20,8 +20,7 @@ import numpy as np
 import pytest
 from conftest import MODEL_COARSE, MODEL_TUBES, tube_family
 from distributed import get_task_stream
-from shellpga.core import BuildOptions, build_model
-from shellpga.core.dask_executor import DaskExecutor, parse_spec
+from shellpga.core import BuildOptions, DaskExecutor, build_model, parse_cluster_spec
 from shellpga.core.errors import ExecutorError, ParameterError
 
 OPTIONS = BuildOptions(K=2, J=2, coarse_vertices=MODEL_COARSE, name="tubes", length_scale=1.0)
@@ -177,11 +176,11 @@ def test_a_worker_killed_mid_build_is_survived(cluster, tubes, tube_model):
 
 
 def test_cluster_specs_and_an_unreachable_scheduler():
-    assert parse_spec("local:3") == ("local", 3)
-    assert parse_spec(" tcp://10.0.0.5:8786 ") == ("address", "tcp://10.0.0.5:8786")
+    assert parse_cluster_spec("local:3") == ("local", 3)
+    assert parse_cluster_spec(" tcp://10.0.0.5:8786 ") == ("address", "tcp://10.0.0.5:8786")
     for bad in ("local:0", "local:x", "", "local"):
         with pytest.raises(ParameterError):
-            parse_spec(bad)
+            parse_cluster_spec(bad)
     from shellpga.service.settings import Settings
 
     with pytest.raises(ValueError, match="local:N"):

@@ -21,8 +21,8 @@ DOCKER = ROOT / "docker"
 DOCKERFILE = DOCKER / "Dockerfile"
 COMPOSE = DOCKER / "compose.yaml"
 
-#: SHELLPGA_* variables read outside `Settings` (core/jax_config.py reads the cache folder).
-NON_SETTINGS_VARS = {"SHELLPGA_JAX_CACHE": ROOT / "core" / "jax_config.py"}
+#: SHELLPGA_* variables read outside `Settings`, and the file that reads each: none today.
+NON_SETTINGS_VARS: dict[str, Path] = {}
 #: Variables of the compose file that are Compose's own (publish ports, image, replicas).
 COMPOSE_ONLY_VARS = {
     "IMAGE",

@@ -71,8 +71,8 @@ def test_readme_explains_the_model_coordinates_as_the_code_has_them():
     accepted or refused by `check_alpha` as it says."""
     import numpy as np
     import pytest
+    from shellpga.core import alpha_from_coordinates, check_alpha, corner_order
     from shellpga.core.errors import ParameterError
-    from shellpga.core.polyhedron import alpha_from_coordinates, check_alpha, corner_order
 
     text = (ROOT / "README.md").read_text()
     section = text.split("## The model's coordinates (alpha, rho)", 1)[1].split("\n## ", 1)[0]

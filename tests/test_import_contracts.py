@@ -5,6 +5,7 @@ the sources with imports that break the layers shows the contracts are not vacuo
 
 from __future__ import annotations
 
+import ast
 import os
 import shutil
 import subprocess
@@ -22,6 +23,8 @@ CONTRACTS = (
     "core is a library: no web, database or RPC stack",
     "The client (clients/python) stands alone: no server code, no jax",
     "The server does not import the client",
+    "core's subpackages in layers",
+    "Outside core, only its public API",
 )
 
 
@@ -76,9 +79,11 @@ def test_imports_across_the_layers_break_the_contracts(tmp_path):
     )
     shutil.copy(REPO / "pyproject.toml", tmp_path / "pyproject.toml")
     for path, line in (
-        (package / "core" / "topology.py", "import shellpga.api.schemas"),
+        (package / "core" / "mesh" / "topology.py", "import shellpga.api.schemas"),
         (package / "cli" / "use_commands.py", "import shellpga.service.settings"),
         (client / "shellpga_client" / "errors.py", "import shellpga.core.errors"),
+        (package / "core" / "energy" / "sparsity.py", "import shellpga.core.model.model"),
+        (package / "service" / "registry.py", "import shellpga.core.use.projection"),
     ):
         path.write_text(path.read_text() + f"\n{line}  # noqa\n")
 
@@ -89,9 +94,60 @@ def test_imports_across_the_layers_break_the_contracts(tmp_path):
     assert status[CONTRACTS[1]] == "BROKEN", r.stdout
     assert status[CONTRACTS[3]] == "BROKEN", r.stdout
     assert status[CONTRACTS[4]] == "KEPT", r.stdout
+    assert status[CONTRACTS[5]] == "BROKEN", r.stdout
+    assert status[CONTRACTS[6]] == "BROKEN", r.stdout
     for importer, imported in (
-        ("shellpga.core.topology", "shellpga.api.schemas"),
+        ("shellpga.core.mesh.topology", "shellpga.api.schemas"),
         ("shellpga.cli.use_commands", "shellpga.service.settings"),
         ("shellpga_client.errors", "shellpga.core.errors"),
+        ("shellpga.core.energy.sparsity", "shellpga.core.model.model"),
+        ("shellpga.service.registry", "shellpga.core.use.projection"),
     ):
         assert f"{importer} -> {imported}" in r.stdout, r.stdout
+
+
+def core_imports_outside_the_public_api(path: Path) -> list[str]:
+    """The modules of shellpga.core below its public API (shellpga.core, shellpga.core.errors)
+    that a file imports."""
+    found = []
+    for node in ast.walk(ast.parse(path.read_text(), str(path))):
+        if isinstance(node, ast.ImportFrom) and node.module and node.level == 0:
+            names = [node.module]
+        elif isinstance(node, ast.Import):
+            names = [alias.name for alias in node.names]
+        else:
+            continue
+        found += [
+            n for n in names if n.startswith("shellpga.core.") and n != "shellpga.core.errors"
+        ]
+    return found
+
+
+#: Files outside tests/core_tests that reach below the public API, and why.
+BELOW_THE_API = {
+    # forges model files with valid checksums around edited metadata: the format's own writers
+    "tests/service_tests/test_service_models.py": ["shellpga.core.model"],
+}
+
+
+def test_benchmarks_and_tests_outside_core_use_its_public_api():
+    """Only core's own unit tests (tests/core_tests) reach below `shellpga.core`; benchmarks and
+    the CLI, service and client tests use what a user has (but for `BELOW_THE_API`)."""
+    files = sorted((REPO / "benchmarks").rglob("*.py")) + sorted(
+        p for p in (REPO / "tests").rglob("*.py") if "core_tests" not in p.parts
+    )
+    offenders = {
+        str(p.relative_to(REPO)): found
+        for p in files
+        if (found := core_imports_outside_the_public_api(p))
+        and found != BELOW_THE_API.get(str(p.relative_to(REPO)))
+    }
+    assert not offenders, offenders
+
+
+def test_the_public_api_check_sees_a_submodule_import(tmp_path):
+    bench = tmp_path / "bench.py"
+    bench.write_text(
+        "from shellpga.core.solvers.newton import ReducedSystem\nimport shellpga.core\n"
+    )
+    assert core_imports_outside_the_public_api(bench) == ["shellpga.core.solvers.newton"]

@@ -11,7 +11,7 @@ from __future__ import annotations
 import numpy as np
 from shellpga.api import schemas
 from shellpga.api.grpc_stubs import shellpga_pb2 as pb
-from shellpga.core.closeness import METRICS
+from shellpga.core import CLOSENESS_METRICS
 from shellpga.core.errors import MarkerError
 
 from ..errors import InvalidInput
@@ -99,8 +99,8 @@ def frame_reply(result: dict, vertices: np.ndarray | None = None) -> pb.FitReply
 def projection_metric(metric: str) -> str:
     """A ProjectRequest's metric ("" is the default, 'energy'); InvalidInput for others."""
     metric = metric or "energy"
-    if metric not in METRICS:
-        raise InvalidInput(f"metric must be one of {METRICS}, got {metric!r}")
+    if metric not in CLOSENESS_METRICS:
+        raise InvalidInput(f"metric must be one of {CLOSENESS_METRICS}, got {metric!r}")
     return metric
 
 

@@ -30,8 +30,8 @@ from urllib.parse import unquote
 import grpc
 from pydantic import ValidationError
 from shellpga.api.schemas import Scope
+from shellpga.core import is_storage_full
 from shellpga.core.errors import ShellPGAError
-from shellpga.core.safe_files import is_storage_full
 
 from ..db import is_database_busy
 from ..errors import (

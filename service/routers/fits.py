@@ -49,9 +49,8 @@ from shellpga.api.schemas import (
     Scope,
     SequenceOut,
 )
-from shellpga.core import load_marker_frames, save_sequence
+from shellpga.core import load_marker_frames, save_sequence, write_atomically
 from shellpga.core.errors import MarkerError, MarkerFileError, ShellPGAError
-from shellpga.core.safe_files import write_atomically
 from sqlalchemy import select
 from starlette.concurrency import run_in_threadpool
 

@@ -24,7 +24,7 @@ from pathlib import Path
 
 import httpx
 import numpy as np
-from shellpga.core.demo_shapes import DEMO_GRID, DEMO_TUBES
+from shellpga.core import DEMO_GRID, DEMO_TUBES
 from shellpga.service.builds import DEMO_BUILD
 
 REPO = Path(__file__).resolve().parents[2]
@@ -38,7 +38,7 @@ TUBES, GRID, BUILD = DEMO_TUBES, DEMO_GRID, dict(DEMO_BUILD)
 
 
 def tube_shapes(tubes=TUBES, grid=GRID):
-    from shellpga.core.demo_shapes import tube_faces, tube_vertices
+    from shellpga.core import tube_faces, tube_vertices
 
     faces = tube_faces(*grid)
     return np.stack([tube_vertices(*grid, bend=b, twist=t) for b, t in tubes]), faces

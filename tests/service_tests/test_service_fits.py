@@ -40,7 +40,7 @@ def layout_ids(seed=0, L=L):
 
 def motion(n, ids, seed=0):
     """n marker frames (n, L, 3): a tube bending and twisting while it turns and moves."""
-    from shellpga.core.demo_shapes import tube_vertices
+    from shellpga.core import tube_vertices
 
     frames = []
     phase = np.random.default_rng(seed).uniform(0, 1)

@@ -10,8 +10,7 @@ import zipfile
 import numpy as np
 import pytest
 import trimesh
-from shellpga.core import load_mesh, model_digest, reference_length
-from shellpga.core.model import FORMAT_VERSION
+from shellpga.core import FORMAT_VERSION, load_mesh, model_digest, reference_length
 
 from .helpers import BUILD, assert_problem, npz_bytes, tube_shapes
 

@@ -120,8 +120,7 @@ def test_a_store_filed_under_the_earlier_digest_is_rekeyed(make_server, model_fi
     """A store written by a release whose model digest covered the build stats: at start the
     model file is renamed to its digest now, and its row, a build job and its result that name
     it and a fit session on it follow; the model serves under the new id only."""
-    from shellpga.core import load_model
-    from shellpga.core.model_file import earlier_model_digest
+    from shellpga.core import earlier_model_digest, load_model
 
     srv = make_server("rekey")
     c = srv.client

@@ -18,7 +18,7 @@ TERMINAL_JOB_STATES = frozenset({"succeeded", "failed", "cancelled"})
 
 
 #: The codes of a frame's `flags` that make it a fallback, and those that make it degenerate
-#: (the server's `shellpga.core.sequence.FALLBACK_FLAGS` and `DEGENERATE_FLAGS`).
+#: (the server's `shellpga.core.use.sequence.FALLBACK_FLAGS` and `DEGENERATE_FLAGS`).
 FALLBACK_FLAGS = frozenset({"mean", "not_converged", "retried", "reference_restart"})
 DEGENERATE_FLAGS = frozenset({"high_residual", "at_mean"})
 

@@ -1,0 +1,63 @@
+"""Using a model: projection and reconstruction, handle-based editing, marker fitting and
+tracking, and fitted sequences.
+"""
+
+from .closeness import (
+    METRICS as CLOSENESS_METRICS,
+)
+from .editing import (
+    Edit,
+    check_handles,
+    edit,
+)
+from .fitting import (
+    FitOptions,
+    Fitter,
+    FrameFit,
+    check_markers,
+    fit_markers,
+    reconstruct_frame,
+)
+from .projection import (
+    Projection,
+    ProjectionOptions,
+    apply_rigid,
+    local_projection,
+    project,
+    reconstruct,
+    rescale,
+)
+from .sequence import (
+    DEGENERATE_FLAGS,
+    FALLBACK_FLAGS,
+    FittedSequence,
+    FrameRecord,
+    load_sequence,
+    save_sequence,
+)
+
+__all__ = [
+    "CLOSENESS_METRICS",
+    "DEGENERATE_FLAGS",
+    "Edit",
+    "FALLBACK_FLAGS",
+    "FitOptions",
+    "FittedSequence",
+    "Fitter",
+    "FrameFit",
+    "FrameRecord",
+    "Projection",
+    "ProjectionOptions",
+    "apply_rigid",
+    "check_handles",
+    "check_markers",
+    "edit",
+    "fit_markers",
+    "load_sequence",
+    "local_projection",
+    "project",
+    "reconstruct",
+    "reconstruct_frame",
+    "rescale",
+    "save_sequence",
+]
