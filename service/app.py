@@ -5,8 +5,8 @@ so the server answers at once):
   1. the data directory (locked for this process: one server per directory) and store
      (leftover temporary files removed), the database tables;
   2. the model registry filled from the store and the models table (`catalog.load_models`);
-  3. each router's `setup(services)` (job kinds), then job recovery (`JobManager.recover`) and
-     the job workers;
+  3. the job kinds' runners (`builds.register`, `recordings.register`), then job recovery
+     (`JobManager.recover`) and the job workers;
   4. the demo build queued if due (`builds.ensure_demo`).
 Shutdown stops the workers (running jobs are re-queued for the next start).
 gRPC (`service/grpc_api/`, on `grpc_port` unless `grpc_enabled` is off) is bound before step 1
@@ -29,8 +29,8 @@ from fastapi import FastAPI
 from shellpga.core import enable_compilation_cache
 from starlette.concurrency import run_in_threadpool
 
-from . import errors, log_redaction
-from .builds import ensure_demo
+from . import builds, errors, log_redaction, recordings
+from .builds import ClusterLink, ensure_demo
 from .catalog import load_models
 from .db import Database
 from .deps import Services
@@ -79,17 +79,15 @@ def _configure_logging(level: str) -> None:
     logger.setLevel(level.upper())
 
 
-def _startup(services: Services, modules) -> None:
+def _startup(services: Services) -> None:
     settings = services.settings
     Path(settings.data_dir).mkdir(parents=True, exist_ok=True)
     services.store.lock()
     services.store.init()
     services.db.create_all()
     load_models(services)
-    for module in modules:
-        setup = getattr(module, "setup", None)
-        if setup is not None:
-            setup(services)
+    builds.register(services)
+    recordings.register(services)
     services.jobs.recover()
     services.jobs.start()
     ensure_demo(services)
@@ -117,8 +115,7 @@ def _start_grpc(services: Services):
 def _shutdown(services: Services) -> None:
     services.ready = False
     services.jobs.shutdown(services.settings.shutdown_grace_seconds)
-    if services.cluster is not None:  # the Dask client (and a local:N cluster's processes)
-        services.cluster.close()
+    services.cluster.close()  # the Dask client (and a local:N cluster's processes)
     services.db.dispose()
     services.store.unlock()
 
@@ -146,6 +143,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         ),
         metrics=metrics,
         keys=KeyRing(settings.api_keys),
+        cluster=ClusterLink(settings.dask_address),
     )
     modules = _router_modules()
 
@@ -153,7 +151,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     async def lifespan(app: FastAPI):
         grpc_server = await run_in_threadpool(_start_grpc, services)
         try:
-            await run_in_threadpool(_startup, services, modules)
+            await run_in_threadpool(_startup, services)
         except BaseException:
             if grpc_server is not None:
                 await run_in_threadpool(grpc_server.stop, 0)

@@ -128,10 +128,8 @@ class ClusterLink:
                 self._close_quietly()
 
 
-def make_runner(services, cluster: ClusterLink | None = None):
-    """The runner of build jobs, bound to the app's services (and to `cluster`, by default the
-    one of `services.settings.dask_address`)."""
-    cluster = cluster or ClusterLink(services.settings.dask_address)
+def make_runner(services, cluster: ClusterLink):
+    """The runner of build jobs, bound to the app's services, its tasks run through `cluster`."""
 
     def run(ctx: JobContext) -> dict:
         params = ctx.params
@@ -155,6 +153,11 @@ def make_runner(services, cluster: ClusterLink | None = None):
         return {"model_id": row.id, "seconds": seconds}
 
     return run
+
+
+def register(services) -> None:
+    """Register the runner of build jobs (resumable: a build restarts from its dataset)."""
+    services.jobs.register(KIND, make_runner(services, services.cluster), resumable=True)
 
 
 # --- the demo ------------------------------------------------------------------------------------

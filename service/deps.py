@@ -1,7 +1,8 @@
 """The app's shared services and the FastAPI dependencies that hand them to routes.
 
 One `Services` object per app (`app.state.services`), built by `create_app`: settings, database,
-file store, model registry, job manager, metrics and the API key ring. Routes take what they need
+file store, model registry, job manager, metrics, the API key ring, the link to a Dask cluster (for
+builds) and the fit sessions. Routes take what they need
 as dependencies, e.g.
 
     @router.post("/{model_id}/project", dependencies=[Depends(require(Scope.fit))])
@@ -15,13 +16,14 @@ from __future__ import annotations
 
 from collections.abc import Iterator
 from dataclasses import dataclass, field
-from typing import Any
 
 from fastapi import Depends
 from sqlalchemy.orm import Session
 from starlette.requests import HTTPConnection
 
+from .builds import ClusterLink
 from .db import Database
+from .fitting_sessions import FitSessions
 from .jobs import JobManager
 from .metrics import Metrics
 from .registry import ModelRegistry
@@ -39,10 +41,14 @@ class Services:
     jobs: JobManager
     metrics: Metrics
     keys: KeyRing
+    cluster: ClusterLink  # where build jobs run their tasks (closed at shutdown)
+    fit_sessions: FitSessions = field(init=False)
     ready: bool = False
     grpc_port: int | None = None  # the port gRPC listens on (None: off or not started)
-    cluster: Any = None  # builds.ClusterLink of the build jobs (closed at shutdown)
     quarantined: list = field(default_factory=list)  # catalog.quarantined_models, set at start
+
+    def __post_init__(self):
+        self.fit_sessions = FitSessions(self)
 
 
 def get_services(conn: HTTPConnection) -> Services:

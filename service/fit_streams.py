@@ -39,7 +39,7 @@ from starlette.concurrency import run_in_threadpool
 
 from .deps import Services
 from .errors import InvalidInput, ServiceError, core_error_status
-from .fitting_sessions import rows_array, sessions_of
+from .fitting_sessions import rows_array
 
 log = logging.getLogger("shellpga.service.fits")
 
@@ -112,7 +112,7 @@ class _Stream:
 
     def __init__(self, websocket: WebSocket, services: Services, session_id: str, L: int):
         self.websocket = websocket
-        self.sessions = sessions_of(services)
+        self.sessions = services.fit_sessions
         self.session_id = session_id
         self.L = L
         self.max_bytes = services.settings.max_frame_bytes

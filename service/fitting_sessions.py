@@ -20,6 +20,7 @@ import logging
 import threading
 import time
 from dataclasses import dataclass, field
+from typing import TYPE_CHECKING
 
 import numpy as np
 from shellpga.core import (
@@ -37,10 +38,12 @@ from shellpga.core.errors import ShellPGAError
 from sqlalchemy import delete, select
 
 from .db import FitFrameRow, FitSessionRow, utcnow
-from .deps import Services
 from .errors import InvalidInput, NotFound
 from .ids import check_id
 from .store import new_id
+
+if TYPE_CHECKING:
+    from .deps import Services
 
 log = logging.getLogger("shellpga.service.fits")
 
@@ -142,7 +145,7 @@ class Live:
 
 
 class FitSessions:
-    """The sessions of one app (`sessions_of(services)`)."""
+    """The sessions of one app (`Services.fit_sessions`)."""
 
     def __init__(self, services: Services):
         self.services = services
@@ -369,19 +372,6 @@ class FitSessions:
                 if on_frame is not None:
                     on_frame(i, result)
             return results
-
-
-_SETUP_LOCK = threading.Lock()
-
-
-def sessions_of(services: Services) -> FitSessions:
-    """The app's `FitSessions` (made by the fits router's setup, or on first use)."""
-    with _SETUP_LOCK:
-        sessions = getattr(services, "fit_sessions", None)
-        if sessions is None:
-            sessions = FitSessions(services)
-            services.fit_sessions = sessions
-        return sessions
 
 
 def rows_array(rows, what: str, *, depth: int = 2) -> np.ndarray:

@@ -5,30 +5,50 @@ requests) and returns `api.schemas` objects or arrays; decoding the wire format 
 protobuf) stays with the transport. Errors are the service's and core's exception classes
 (`service/errors.py`), which each transport maps to its status codes.
 
+- `dataset_row`: a dataset by id or unique name;
 - `model_entry` / `model_row`: a model by id or unique name (a NotFound that says so while the
   demo model is being built); `model_rows`: every model's row, oldest first;
 - `check_connectivity`, `project_vertices`: projection of an (M, 3) array;
 - `reconstruct_shape`, `frame_vertices`: (alpha, rho) -> vertices (and the level's faces,
-  `level_faces`);
-- `open_session`: a new fit session from a `FitSessionCreate` (the limits checked).
+  `level_faces`); `variation_shape`: a point on a principal geodesic;
+- `edit_shape`: handle-based editing;
+- `open_session`: a new fit session from a `FitSessionCreate` (the limits checked);
+  `sequence_file`, `sequence_out`, `frame_mesh`: a session's sequence and its frames as meshes.
 Blocking (solves): call them from worker threads.
 """
 
 from __future__ import annotations
 
+import tempfile
 import time
+from pathlib import Path
 
 import numpy as np
-from shellpga.api.schemas import FitSessionCreate, ProjectionResult
-from shellpga.core import ProjectionOptions, apply_rigid, project, reconstruct
+from shellpga.api.schemas import (
+    EditProjection,
+    EditResult,
+    FitSessionCreate,
+    ProjectionResult,
+    SequenceOut,
+)
+from shellpga.core import (
+    ProjectionOptions,
+    apply_rigid,
+    edit,
+    principal_geodesic_point,
+    project,
+    reconstruct,
+    save_sequence,
+)
 from shellpga.core.errors import MarkerError, TopologyMismatchError
 from sqlalchemy import select
 
 from . import builds
-from .db import FitSessionRow, ModelRow
+from .db import DatasetRow, FitSessionRow, ModelRow
 from .deps import Services
-from .errors import InvalidInput, NotFound
-from .fitting_sessions import sessions_of
+from .errors import Conflict, InvalidInput, NotFound
+from .fitting_sessions import session_info
+from .ids import check_name, is_id
 from .registry import Entry
 
 
@@ -56,6 +76,26 @@ def model_row(services: Services, model_id: str) -> ModelRow:
     if row is None:
         raise NotFound(f"no model with id {digest}")
     return row
+
+
+def dataset_row(services: Services, ref: str) -> DatasetRow:
+    """The row of a dataset id, or of the name of exactly one dataset (NotFound, Conflict when
+    several datasets have that name, InvalidId for anything else)."""
+    check_name(ref, "dataset")
+    with services.db.session() as s:
+        if is_id(ref):
+            row = s.get(DatasetRow, ref)
+            if row is None:
+                raise NotFound(f"no dataset with id {ref}")
+            return row
+        rows = s.scalars(select(DatasetRow).where(DatasetRow.name == ref)).all()
+    if not rows:
+        raise NotFound(f"no dataset with id or name {ref!r}")
+    if len(rows) > 1:
+        raise Conflict(
+            f"{len(rows)} datasets are named {ref!r}; use the id (GET /v1/datasets lists them)"
+        )
+    return rows[0]
 
 
 def model_rows(services: Services) -> list[ModelRow]:
@@ -125,6 +165,43 @@ def reconstruct_shape(
     return np.asarray(shape), level_faces(entry, level)
 
 
+def variation_shape(services: Services, entry: Entry, j: int, t: float) -> np.ndarray:
+    """The shape at t on the j-th principal geodesic (input resolution, the model's frame)."""
+    start = time.perf_counter()
+    shape = principal_geodesic_point(entry.model, j, t)
+    services.metrics.model_op_seconds.labels("variation").observe(time.perf_counter() - start)
+    return shape
+
+
+def edit_shape(
+    services: Services, entry: Entry, handle_ids, positions: np.ndarray, level: str
+) -> EditResult:
+    """The shape nearest the model that meets the handles (eq. 21), with its projection."""
+    start = time.perf_counter()
+    result = edit(entry.space, handle_ids, positions, level=level)
+    services.metrics.model_op_seconds.labels("edit").observe(time.perf_counter() - start)
+    proj = result.projection
+    coarse = level == "coarse" and entry.space.is_multiresolution
+    faces = entry.model.coarse_faces if coarse else entry.model.faces
+    return EditResult(
+        vertices=np.asarray(result.shape).tolist(),
+        faces=np.asarray(faces).tolist(),
+        level=level,
+        alpha=np.asarray(proj.alpha).tolist(),
+        rho=float(proj.rho),
+        projection=EditProjection(
+            alpha=np.asarray(proj.alpha).tolist(),
+            rho=float(proj.rho),
+            residual=float(proj.residual),
+            rigid=np.asarray(proj.rigid).tolist(),
+            vertices=np.asarray(proj.aligned_mesh).tolist(),
+        ),
+        rounds=int(result.rounds),
+        converged=bool(result.converged),
+        seconds=float(result.seconds),
+    )
+
+
 def level_faces(entry: Entry, level: str) -> np.ndarray:
     """The faces of a reconstruction at `level`: the coarse mesh's for "coarse", else the
     model's input connectivity ("full", "fine")."""
@@ -149,6 +226,58 @@ def open_session(services: Services, body: FitSessionCreate) -> FitSessionRow:
     limit = services.settings.max_markers
     if len(ids) > limit:
         raise MarkerError(f"the layout has {len(ids)} markers; a session takes at most {limit}")
-    return sessions_of(services).create(
+    return services.fit_sessions.create(
         body.model_id, layout, body.gamma, body.level, body.max_rounds, body.tracking_radius
     )
+
+
+def sequence_file(services: Services, session_id: str) -> bytes:
+    """The session's compressed sequence as core's `.npz` sequence file."""
+    _, seq = services.fit_sessions.sequence(session_id)
+    with tempfile.TemporaryDirectory(dir=services.store.tmp_dir) as d:
+        path = Path(d) / "sequence.npz"
+        save_sequence(seq, path)
+        return path.read_bytes()
+
+
+def sequence_out(services: Services, session_id: str) -> SequenceOut:
+    """The session's compressed sequence, frame by frame (without timings)."""
+    row, seq = services.fit_sessions.sequence(session_id)
+    frames = [
+        {key: v for key, v in seq.frame(k).to_json().items() if key != "seconds"}
+        for k in range(seq.frames)
+    ]
+    return SequenceOut(
+        session_id=row.id,
+        model_id=row.model_id,
+        J=seq.J or _loaded_model_J(services, row.model_id),
+        gamma=row.gamma,
+        level=row.level,
+        layout=session_info(row)["layout"],
+        frames=frames,
+    )
+
+
+def _loaded_model_J(services: Services, model_id: str) -> int:
+    try:
+        return int(services.registry.entry(model_id).space.J)
+    except NotFound:
+        return 0
+
+
+def frame_mesh(
+    services: Services, session_id: str, k: int, level: str
+) -> tuple[np.ndarray, np.ndarray]:
+    """(vertices, faces) of frame k of a session, reconstructed at `level` and placed on its
+    markers."""
+    sessions = services.fit_sessions
+    row = sessions.row(session_id)
+    if k < 0:
+        raise NotFound(f"fit session {session_id} has no frame {k}")
+    frame = sessions.frame(session_id, k)
+    try:
+        entry = services.registry.entry(row.model_id)
+    except NotFound:
+        raise NotFound(f"the session's model {row.model_id} is not loaded (deleted?)") from None
+    placed = frame_vertices(entry, frame.alpha, frame.rho, frame.rigid, level)
+    return placed, level_faces(entry, level)

@@ -31,7 +31,7 @@ from shellpga.api.schemas import Scope
 from ..catalog import model_info
 from ..deps import Services
 from ..errors import InvalidInput
-from ..fitting_sessions import session_info, sessions_of
+from ..fitting_sessions import session_info
 from ..operations import (
     check_connectivity,
     frame_vertices,
@@ -89,7 +89,7 @@ class ShellPGAServicer(pb_grpc.ShellPGAServicer):
     def _session(self, first: pb.FitRequest):
         """The session row the stream's first request opens or resumes."""
         kind = first.WhichOneof("request")
-        sessions = sessions_of(self.services)
+        sessions = self.services.fit_sessions
         if kind == "open":
             return open_session(self.services, convert.open_request(first.open))
         if kind == "resume":
@@ -109,7 +109,7 @@ class ShellPGAServicer(pb_grpc.ShellPGAServicer):
         row = self._session(first)
         session_id = row.id
         L = session_info(row)["markers"]
-        sessions = sessions_of(self.services)
+        sessions = self.services.fit_sessions
         metrics = self.services.metrics
         metrics.fit_sessions_open.inc()
         answered = 0

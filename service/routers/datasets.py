@@ -12,8 +12,9 @@ from sqlalchemy import select
 from ..db import DatasetRow, utcnow
 from ..deps import Services, get_services
 from ..errors import Conflict, NotFound, problem_responses
-from ..ids import DatasetRef, check_name, is_id
+from ..ids import DatasetRef
 from ..meshes import MESH_CONTENT, mesh_response, negotiate, read_mesh_uploads
+from ..operations import dataset_row
 from ..security import require
 from ..store import new_id
 
@@ -32,26 +33,6 @@ def dataset_info(row: DatasetRow) -> DatasetInfo:
         bytes=row.bytes,
         created=row.created,
     )
-
-
-def get_dataset_row(services: Services, ref: str) -> DatasetRow:
-    """The row of a dataset id, or of the name of exactly one dataset (NotFound, Conflict when
-    several datasets have that name, InvalidId for anything else)."""
-    check_name(ref, "dataset")
-    with services.db.session() as s:
-        if is_id(ref):
-            row = s.get(DatasetRow, ref)
-            if row is None:
-                raise NotFound(f"no dataset with id {ref}")
-            return row
-        rows = s.scalars(select(DatasetRow).where(DatasetRow.name == ref)).all()
-    if not rows:
-        raise NotFound(f"no dataset with id or name {ref!r}")
-    if len(rows) > 1:
-        raise Conflict(
-            f"{len(rows)} datasets are named {ref!r}; use the id (GET /v1/datasets lists them)"
-        )
-    return rows[0]
 
 
 @router.post(
@@ -131,7 +112,7 @@ def list_datasets(services: Services = Depends(get_services)) -> DatasetList:
     summary="A dataset's metadata (by id or unique name)",
 )
 def get_dataset(dataset_id: DatasetRef, services: Services = Depends(get_services)) -> DatasetInfo:
-    return dataset_info(get_dataset_row(services, dataset_id))
+    return dataset_info(dataset_row(services, dataset_id))
 
 
 @router.get(
@@ -148,7 +129,7 @@ def get_dataset_mesh(
     accept: Annotated[str | None, Header()] = None,
     services: Services = Depends(get_services),
 ) -> Response:
-    row = get_dataset_row(services, dataset_id)
+    row = dataset_row(services, dataset_id)
     if not 0 <= index < row.n:
         raise NotFound(f"dataset {row.id} has meshes 0..{row.n - 1}, not {index}")
     fmt = negotiate(format, accept)
@@ -165,7 +146,7 @@ def get_dataset_mesh(
     summary="Delete a dataset (models built from it stay)",
 )
 def delete_dataset(dataset_id: DatasetRef, services: Services = Depends(get_services)) -> Response:
-    dataset_id = get_dataset_row(services, dataset_id).id
+    dataset_id = dataset_row(services, dataset_id).id
     active = services.jobs.active(dataset_id=dataset_id)
     if active:
         raise Conflict(

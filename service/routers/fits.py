@@ -20,12 +20,8 @@ pings) while frames are fitted, whatever the client's window (`fit_streams.py`).
 from __future__ import annotations
 
 import logging
-import shutil
-import tempfile
-from pathlib import Path
 from typing import Annotated, Literal
 
-import numpy as np
 from fastapi import (
     APIRouter,
     Depends,
@@ -49,80 +45,26 @@ from shellpga.api.schemas import (
     Scope,
     SequenceOut,
 )
-from shellpga.core import load_marker_frames, save_sequence, write_atomically
-from shellpga.core.errors import MarkerError, MarkerFileError, ShellPGAError
+from shellpga.core.errors import MarkerError, ShellPGAError
 from sqlalchemy import select
 from starlette.concurrency import run_in_threadpool
 
+from .. import recordings
 from ..db import FitSessionRow
 from ..deps import Services, get_services
-from ..errors import InvalidInput, NotFound, ServiceError, problem_responses
+from ..errors import InvalidInput, ServiceError, problem_responses
 from ..fit_streams import error_reply, serve_stream
-from ..fitting_sessions import rows_array, session_info, sessions_of
-from ..ids import DIGEST_REGEX, NAME_REGEX, SessionId, check_id, pattern
-from ..jobs import JobContext
+from ..fitting_sessions import rows_array, session_info
+from ..ids import DIGEST_REGEX, NAME_REGEX, SessionId, pattern
 from ..meshes import MESH_CONTENT, mesh_response, negotiate, safe_name
-from ..operations import frame_vertices, level_faces, open_session
+from ..operations import frame_mesh, open_session, sequence_file, sequence_out
 from ..security import require, require_websocket
-from ..store import new_id, spool_upload
 
 log = logging.getLogger("shellpga.service.fits")
 
 router = APIRouter(prefix="/v1/fits", tags=["fits"])
 
-JOB_KIND = "fit_file"
 SEQUENCE_MEDIA_TYPE = "application/vnd.shellpga.sequence+npz"
-RECORDING_SUFFIXES = (".c3d", ".csv", ".npy")
-
-
-def _recordings_dir(services: Services) -> Path:
-    d = Path(services.settings.data_dir) / "recordings"
-    d.mkdir(parents=True, exist_ok=True)
-    return d
-
-
-def _fit_file_runner(services: Services):
-    def run(ctx: JobContext) -> dict:
-        p = ctx.params
-        sid, rid, suffix = p["session_id"], p["recording"], p["suffix"]
-        check_id(sid, "fit session")
-        check_id(rid, "recording")
-        if suffix not in RECORDING_SUFFIXES:
-            raise MarkerFileError(f"unknown recording suffix {suffix!r}")
-        path = _recordings_dir(services) / f"{rid}{suffix}"
-        try:
-            sessions = sessions_of(services)
-            frames = _load_recording(services, sid, path, p.get("units", "m"))
-            total = len(frames)
-            ctx.progress("fitting", 0.0)
-            first = []
-
-            def on_frame(i, result):
-                if not first:
-                    first.append(result["frame"])
-                ctx.progress("fitting", (i + 1) / total)
-
-            sessions.fit(
-                sid, list(frames), "job", allow_missing=True, check_first=False, on_frame=on_frame
-            )
-            start = first[0] if first else None
-            return {
-                "session_id": sid,
-                "frames": total,
-                "first_frame": start,
-                "last_frame": None if start is None else start + total - 1,
-            }
-        finally:
-            path.unlink(missing_ok=True)
-
-    return run
-
-
-def setup(services: Services) -> None:
-    sessions_of(services)
-    # not resumable: frames fitted before a restart are stored; fitting the file again from its
-    # start would append them twice
-    services.jobs.register(JOB_KIND, _fit_file_runner(services), resumable=False)
 
 
 def _info(row: FitSessionRow) -> FitSessionInfo:
@@ -189,7 +131,7 @@ def list_sessions(
 def get_session(
     session_id: SessionId, services: Services = Depends(get_services)
 ) -> FitSessionInfo:
-    return _info(sessions_of(services).row(session_id))
+    return _info(services.fit_sessions.row(session_id))
 
 
 @router.delete(
@@ -201,7 +143,7 @@ def get_session(
     summary="Delete a fit session and its frames",
 )
 def delete_session(session_id: SessionId, services: Services = Depends(get_services)) -> Response:
-    sessions_of(services).delete(session_id)
+    services.fit_sessions.delete(session_id)
     return Response(status_code=204)
 
 
@@ -220,7 +162,7 @@ def delete_session(session_id: SessionId, services: Services = Depends(get_servi
 async def post_frames(
     session_id: SessionId, body: FramesRequest, services: Services = Depends(get_services)
 ) -> FramesResult:
-    sessions = sessions_of(services)
+    sessions = services.fit_sessions
     limit = services.settings.max_batch_frames
     if len(body.frames) > limit:
         raise InvalidInput(f"{len(body.frames)} frames in one batch; the limit is {limit}")
@@ -243,7 +185,7 @@ async def stream(
 ):
     """Each message one frame; each reply one fitted frame (see the module docstring)."""
     services: Services = websocket.app.state.services
-    sessions = sessions_of(services)
+    sessions = services.fit_sessions
     await websocket.accept()
     try:
         L = await run_in_threadpool(sessions.markers, session_id)
@@ -261,25 +203,6 @@ async def stream(
 
 
 # --- recordings ----------------------------------------------------------------------------------
-
-
-def _load_recording(services: Services, session_id: str, path: Path, units: str) -> np.ndarray:
-    """The frames of a recording (F, L, 3), matched to the session's layout: by name when the
-    layout has names (and the file labels), else the file's markers in order (L of them)."""
-    row = sessions_of(services).row(session_id)
-    names = (row.layout or {}).get("names")
-    L = session_info(row)["markers"]
-    try:
-        rec = load_marker_frames(path, names=names, units=units)
-    except MarkerFileError as exc:
-        raise MarkerFileError(str(exc).replace(str(path), path.name)) from None
-    frames = np.asarray(rec.positions)
-    if frames.shape[1] != L:
-        raise MarkerFileError(
-            f"the recording has {frames.shape[1]} markers per frame; the session's layout has {L}"
-            + ("" if names else " (give the layout 'names' to pick markers by label)")
-        )
-    return frames
 
 
 @router.post(
@@ -300,36 +223,8 @@ def post_recording(
     units: Annotated[Literal["m", "cm", "mm"], Form()] = "m",
     services: Services = Depends(get_services),
 ) -> JSONResponse:
-    sessions = sessions_of(services)
-    sessions.row(session_id)
     name = safe_name(file.filename, "recording")
-    suffix = Path(name).suffix.lower()
-    if suffix not in RECORDING_SUFFIXES:
-        raise MarkerFileError(
-            f"{name}: unknown recording format; send a {', '.join(RECORDING_SUFFIXES)} file"
-        )
-    rid = new_id()
-    tmp = Path(tempfile.mkdtemp(dir=services.store.tmp_dir))
-    try:
-        probe = tmp / f"{Path(name).stem[:60] or 'recording'}{suffix}"
-        spool_upload(file.file, probe)
-        frames = _load_recording(services, session_id, probe, units)
-        limit = services.settings.max_batch_frames
-        if frames.shape[0] > limit:
-            raise InvalidInput(f"{name}: {frames.shape[0]} frames; the limit is {limit}")
-        target = _recordings_dir(services) / f"{rid}{suffix}"
-        write_atomically(target, lambda f: f.write(probe.read_bytes()))
-    finally:
-        shutil.rmtree(tmp, ignore_errors=True)
-    params = {
-        "session_id": session_id,
-        "recording": rid,
-        "suffix": suffix,
-        "file": name,
-        "units": units,
-        "frames": int(frames.shape[0]),
-    }
-    info = services.jobs.submit(JOB_KIND, params)
+    info = recordings.accept_recording(services, session_id, file.file, name, units)
     href = f"/v1/jobs/{info['id']}"
     body = JobAccepted(job_id=info["id"], state=info["state"], href=href, events=f"{href}/events")
     return JSONResponse(body.model_dump(mode="json"), status_code=202, headers={"Location": href})
@@ -353,38 +248,13 @@ def get_sequence(
     format: Annotated[Literal["json", "npz"], Query()] = "json",
     services: Services = Depends(get_services),
 ):
-    row, seq = sessions_of(services).sequence(session_id)
     if format == "npz":
-        with tempfile.TemporaryDirectory(dir=services.store.tmp_dir) as d:
-            path = Path(d) / "sequence.npz"
-            save_sequence(seq, path)
-            data = path.read_bytes()
         return Response(
-            data,
+            sequence_file(services, session_id),
             media_type=SEQUENCE_MEDIA_TYPE,
             headers={"Content-Disposition": f'attachment; filename="fit-{session_id}.npz"'},
         )
-    frames = [
-        {key: v for key, v in seq.frame(k).to_json().items() if key != "seconds"}
-        for k in range(seq.frames)
-    ]
-    info = session_info(row)
-    return SequenceOut(
-        session_id=row.id,
-        model_id=row.model_id,
-        J=seq.J or _model_J(services, row.model_id),
-        gamma=row.gamma,
-        level=row.level,
-        layout=info["layout"],
-        frames=frames,
-    )
-
-
-def _model_J(services: Services, model_id: str) -> int:
-    try:
-        return int(services.registry.entry(model_id).space.J)
-    except NotFound:
-        return 0
+    return sequence_out(services, session_id)
 
 
 @router.get(
@@ -405,14 +275,5 @@ def get_frame_mesh(
     services: Services = Depends(get_services),
 ) -> Response:
     fmt = negotiate(format, accept)
-    sessions = sessions_of(services)
-    row = sessions.row(session_id)
-    if k < 0:
-        raise NotFound(f"fit session {session_id} has no frame {k}")
-    frame = sessions.frame(session_id, k)
-    try:
-        entry = services.registry.entry(row.model_id)
-    except NotFound:
-        raise NotFound(f"the session's model {row.model_id} is not loaded (deleted?)") from None
-    placed = frame_vertices(entry, frame.alpha, frame.rho, frame.rigid, level)
-    return mesh_response(placed, level_faces(entry, level), fmt, f"fit-{session_id[:8]}-frame{k}")
+    placed, faces = frame_mesh(services, session_id, k, level)
+    return mesh_response(placed, faces, fmt, f"fit-{session_id[:8]}-frame{k}")

@@ -7,7 +7,6 @@
 from __future__ import annotations
 
 import shutil
-import time
 from typing import Annotated
 
 from fastapi import APIRouter, Depends, File, Header, Query, Response, UploadFile
@@ -21,7 +20,7 @@ from shellpga.api.schemas import (
     ModelSummary,
     Scope,
 )
-from shellpga.core import ModelSpace, load_model, model_digest, principal_geodesic_point
+from shellpga.core import ModelSpace, load_model, model_digest
 from shellpga.core.errors import ModelFileError
 from sqlalchemy import func, select
 
@@ -32,22 +31,15 @@ from ..deps import Services, get_services
 from ..errors import Conflict, NotFound, problem_responses
 from ..ids import ModelRef
 from ..meshes import MESH_CONTENT, mesh_response, negotiate, safe_name
+from ..operations import dataset_row, model_rows, variation_shape
 from ..operations import model_entry as _entry
 from ..operations import model_row as _row
-from ..operations import model_rows
 from ..security import require
 from ..store import spool_upload
-from .datasets import get_dataset_row
 
 router = APIRouter(prefix="/v1/models", tags=["models"])
 
 MODEL_MEDIA_TYPE = "application/vnd.shellpga.model+zip"
-
-
-def setup(services: Services) -> None:
-    services.cluster = builds.ClusterLink(services.settings.dask_address)
-    runner = builds.make_runner(services, services.cluster)
-    services.jobs.register(builds.KIND, runner, resumable=True)
 
 
 @router.post(
@@ -61,7 +53,7 @@ def setup(services: Services) -> None:
     "at `href` (poll) or `events` (Server-Sent Events). The job's `model_id` names the model.",
 )
 def build(request: BuildRequest, services: Services = Depends(get_services)) -> JSONResponse:
-    dataset = get_dataset_row(services, request.dataset_id)
+    dataset = dataset_row(services, request.dataset_id)
     params = builds.validate_build(request, dataset)
     info = services.jobs.submit(builds.KIND, params, dataset_id=dataset.id)
     href = f"/v1/jobs/{info['id']}"
@@ -189,9 +181,7 @@ def get_variation(
 ) -> Response:
     fmt = negotiate(format, accept)
     entry = _entry(services, model_id)
-    start = time.perf_counter()
-    shape = principal_geodesic_point(entry.model, j, t)
-    services.metrics.model_op_seconds.labels("variation").observe(time.perf_counter() - start)
+    shape = variation_shape(services, entry, j, t)
     return mesh_response(shape, entry.model.faces, fmt, f"{entry.name}-p{j}-t{t:g}")
 
 

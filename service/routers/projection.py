@@ -14,15 +14,12 @@ The solves run in worker threads, never on the event loop.
 from __future__ import annotations
 
 import shutil
-import time
 from typing import Annotated, Literal
 
-import numpy as np
 from fastapi import APIRouter, Depends, Header, Query, Request, Response
 from fastapi.exceptions import RequestValidationError
 from pydantic import ValidationError
 from shellpga.api.schemas import (
-    EditProjection,
     EditRequest,
     EditResult,
     MeshFormat,
@@ -31,7 +28,6 @@ from shellpga.api.schemas import (
     ReconstructRequest,
     Scope,
 )
-from shellpga.core import edit
 from starlette.concurrency import run_in_threadpool
 from starlette.datastructures import UploadFile
 
@@ -40,7 +36,7 @@ from ..errors import BadRequest, InvalidInput, problem_responses
 from ..fitting_sessions import rows_array
 from ..ids import ModelRef
 from ..meshes import MESH_CONTENT, mesh_response, negotiate, read_mesh_uploads
-from ..operations import check_connectivity, project_vertices, reconstruct_shape
+from ..operations import check_connectivity, edit_shape, project_vertices, reconstruct_shape
 from ..registry import Entry
 from ..security import require
 
@@ -183,26 +179,4 @@ def edit_mesh(
 ) -> EditResult:
     entry = services.registry.entry(model_id)
     positions = rows_array(body.handle_positions, "handle_positions")
-    start = time.perf_counter()
-    result = edit(entry.space, body.handle_ids, positions, level=body.level)
-    services.metrics.model_op_seconds.labels("edit").observe(time.perf_counter() - start)
-    m = entry.model
-    proj = result.projection
-    faces = m.coarse_faces if body.level == "coarse" and entry.space.is_multiresolution else m.faces
-    return EditResult(
-        vertices=np.asarray(result.shape).tolist(),
-        faces=np.asarray(faces).tolist(),
-        level=body.level,
-        alpha=np.asarray(proj.alpha).tolist(),
-        rho=float(proj.rho),
-        projection=EditProjection(
-            alpha=np.asarray(proj.alpha).tolist(),
-            rho=float(proj.rho),
-            residual=float(proj.residual),
-            rigid=np.asarray(proj.rigid).tolist(),
-            vertices=np.asarray(proj.aligned_mesh).tolist(),
-        ),
-        rounds=int(result.rounds),
-        converged=bool(result.converged),
-        seconds=float(result.seconds),
-    )
+    return edit_shape(services, entry, body.handle_ids, positions, body.level)
