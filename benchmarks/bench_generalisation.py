@@ -181,11 +181,11 @@ def main():
                 "mean_error": mean_err,
                 "mean_energy": float(mean_energy),
                 "rho": proj.rho,
-                "fell_back_to_mean": proj.stats["fell_back_to_mean"],
+                "fell_back_to_mean": proj.stats.fell_back_to_mean,
                 "seconds": seconds,
                 "build_seconds": build_seconds,
             }
-            if args.scale_check and not proj.stats["fell_back_to_mean"]:
+            if args.scale_check and not proj.stats.fell_back_to_mean:
                 row["scale_dW"], row["scale_derror"] = scale_check(space, s, proj, faces, diagonal)
             rows.append(row)
             print(json.dumps(row), file=sys.stderr, flush=True)

@@ -17,6 +17,7 @@ the cold fits (the stream alone).
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import sys
 import time
@@ -122,8 +123,12 @@ def main():
                 "error": error(proj.aligned_mesh, s),
                 "mean_error": error(model.mean, s),
                 "rho": proj.rho,
-                "fell_back_to_mean": proj.stats["fell_back_to_mean"],
-                **{k: v for k, v in proj.stats.items() if k.startswith("seconds_")},
+                "fell_back_to_mean": proj.stats.fell_back_to_mean,
+                **{
+                    k: v
+                    for k, v in dataclasses.asdict(proj.stats).items()
+                    if k.startswith("seconds_")
+                },
             }
         )
         print(json.dumps(out["projection"][-1]), file=sys.stderr, flush=True)

@@ -191,18 +191,18 @@ def cmd_project(args) -> dict:
         "residual": p.residual,
         "mean_residual": p.mean_residual,
         "relative_residual": p.residual / p.mean_residual if p.mean_residual > 0 else 0.0,
-        "fell_back_to_mean": bool(stats.get("fell_back_to_mean", False)),
-        "message": stats.get("message", ""),
-        "iterations": int(stats.get("iterations", 0)),
-        "scale_reductions": int(stats.get("scale_reductions", 0)),
-        "seconds": float(stats.get("seconds", 0.0)),
+        "fell_back_to_mean": stats.fell_back_to_mean,
+        "message": stats.message,
+        "iterations": stats.iterations,
+        "scale_reductions": stats.scale_reductions,
+        "seconds": stats.seconds,
         "vertices": space.model.vertices,
         "model_id": space.digest,
         "metric": args.metric,
     }
     if args.metric == "vertex":
-        out["vertex_distance"] = float(stats["vertex_distance_coarse"])
-        out["mean_vertex_distance"] = float(stats["mean_vertex_distance_coarse"])
+        out["vertex_distance"] = float(stats.vertex_distance_coarse)
+        out["mean_vertex_distance"] = float(stats.mean_vertex_distance_coarse)
     if output is not None:
         if args.level == "fine":
             start = time.perf_counter()

@@ -143,15 +143,15 @@ def project_vertices(
         rho=float(proj.rho),
         residual=float(proj.residual),
         mean_residual=float(proj.mean_residual),
-        fell_back_to_mean=bool(stats.get("fell_back_to_mean", False)),
-        message=str(stats.get("message", "")),
-        iterations=int(stats.get("iterations", 0)),
-        seconds=float(stats.get("seconds", time.perf_counter() - start)),
+        fell_back_to_mean=stats.fell_back_to_mean,
+        message=stats.message,
+        iterations=stats.iterations,
+        seconds=stats.seconds,
         rigid=np.asarray(proj.rigid).tolist(),
         vertices=np.asarray(proj.aligned_mesh).tolist() if return_mesh else None,
         metric=metric,
-        vertex_distance=stats.get("vertex_distance_coarse"),
-        mean_vertex_distance=stats.get("mean_vertex_distance_coarse"),
+        vertex_distance=stats.vertex_distance_coarse,
+        mean_vertex_distance=stats.mean_vertex_distance_coarse,
     )
 
 

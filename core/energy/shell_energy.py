@@ -95,7 +95,7 @@ class ShellEnergy:
     and W_L[c s, c t] with L -> c L equals W_L[s, t]. `reference_length` gives an L that moves
     with the shapes (the entry points use it, so results do not depend on the mesh's units);
     L = 1 is GOAST's convention, the shapes' own units, and the default here.
-    Defaults mu = lam = 1, eta = 1e-3: the values of GOAST's examples and of the cactus test vectors.
+    Defaults mu = lam = 1, eta = 1e-3: the values of GOAST's examples and of its test vectors.
     """
 
     def __init__(

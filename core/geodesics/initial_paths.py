@@ -1,8 +1,7 @@
 r"""Starting paths for geodesic solves: vertex-linear, rotation-aware and NRIC blends.
 
-For large articulations the vertex-linear blend shrinks and folds the moving parts (on the most
-distant cactus pair, 2 -> 8 with K = 4, its path energy is 0.78 against the geodesic's 0.12, almost
-all of it bending). The rotation-aware blend
+For large articulations the vertex-linear blend shrinks and folds the moving parts (its path
+energy can be several times the geodesic's, almost all of it bending). The rotation-aware blend
 interpolates the deformation of every face in polar form, A_f = R_f S_f:
     T_f(t) = exp(t log R_f) ((1 - t) I + t S_f),
 then reconstructs the shape whose edges best match the blended edges in the least-squares sense
@@ -12,8 +11,8 @@ then reconstructs the shape whose edges best match the blended edges in the leas
 The NRIC blend (`nric_blend`) interpolates the rotation-invariant coordinates instead, edge lengths
 and dihedral angles, and reconstructs each shape from them by nonlinear least squares (sparse
 Levenberg-Marquardt) started from the rotation blend. It matches the bending of the end shapes far
-better: on cactus2 -> cactus8 (K = 4) its path energy is 0.19 against 0.68 (rotation) and 0.78
-(linear).
+better, and starts with a much lower path energy than either blend
+(benchmarks/bench_initial_paths.py).
 """
 
 from __future__ import annotations

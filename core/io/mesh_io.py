@@ -2,7 +2,7 @@
 
 Formats: PLY, OBJ, OFF, STL (and each of them gzipped, `.ply.gz` etc.). Coordinates are read at the
 precision the file declares (a PLY `float` property is 32-bit, as GOAST/OpenMesh read it too: the
-cactus test vectors depend on it) and computed with in float64 from then on.
+GOAST test vectors depend on it) and computed with in float64 from then on.
 """
 
 from __future__ import annotations

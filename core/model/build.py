@@ -81,8 +81,8 @@ class BuildOptions:
     lam: float = DEFAULT_LAM
     eta: float = DEFAULT_ETA
     length_scale: float | None = None
-    # A cap, not a target: an elastic average of many distant poses (48 horse frames) takes ~90
-    # mostly regularised Newton steps from the medoid.
+    # A cap, not a target: an elastic average of many distant poses needs many trust-region
+    # steps from the medoid.
     newton: NewtonOptions = field(default_factory=lambda: NewtonOptions(max_iter=200))
     alternating_rounds: int = 3
     coupled: bool = True
@@ -190,8 +190,8 @@ def _reporter(progress):
 
 class _ReportingExecutor:
     """`executor` whose every finished task calls `on_task(done, total)`: the build's progress
-    moves (and a cancel raised from it takes effect) within a round, not only between rounds -- a
-    round of 48 horse arms takes minutes."""
+    moves (and a cancel raised from it takes effect) within a round, not only between rounds: a
+    round of many long arms takes minutes."""
 
     def __init__(self, executor: Executor):
         self.executor = executor

@@ -32,6 +32,7 @@ from __future__ import annotations
 
 import dataclasses
 import datetime as _dt
+import functools
 import hashlib
 import json
 import os
@@ -43,6 +44,15 @@ import numpy as np
 
 from ..errors import ModelFileError, ModelVersionError
 from ..io.safe_files import read_npy, write_atomically
+from ..io.zip_container import (
+    ZIP_DATE,
+    array_sha256,
+    corrupted,
+    describe,
+    json_default,
+    read_entry,
+    shellpga_version,
+)
 from .model import FORMAT_VERSION, ShapeModel
 
 #: Value of `format` in metadata.json.
@@ -58,7 +68,6 @@ _TRAILER_HEX = 64
 # Far above any real stats dict; guards against a forged entry size making us read gigabytes.
 _MAX_METADATA_BYTES = 64 << 20
 # Fixed entry timestamps: the file's bytes then depend on the model and `created` only.
-_ZIP_DATE = (1980, 1, 1, 0, 0, 0)
 _INDEX_FIELDS = ("faces", "coarse_faces", "kept")
 # Plain numeric dtypes only: their .npy headers are always format 1.0/2.0, and never need pickle.
 _DTYPE_KINDS = "biufc"
@@ -87,38 +96,16 @@ __all__ = [
 # --- encoding ---------------------------------------------------------------------------------
 
 
-def _shellpga_version() -> str:
-    from importlib.metadata import PackageNotFoundError, version
-
-    try:
-        return version("shellpga")
-    except PackageNotFoundError:
-        return "unknown"
-
-
-def _json_default(obj):
-    if isinstance(obj, np.generic):
-        return obj.item()
-    if isinstance(obj, np.ndarray):
-        return obj.tolist()
-    raise TypeError(f"{type(obj).__name__} is not JSON-serialisable")
-
-
 def _to_json(value, what: str):
     """`value` as it comes back from JSON (the form stored, digested and loaded)."""
     try:
-        return json.loads(json.dumps(value, default=_json_default))
+        return json.loads(json.dumps(value, default=json_default))
     except (TypeError, ValueError) as exc:
         raise ModelFileError(f"cannot write model: {what} is not JSON-serialisable: {exc}") from exc
 
 
 def _canonical(value) -> bytes:
     return json.dumps(value, sort_keys=True, separators=(",", ":"), ensure_ascii=True).encode()
-
-
-def _array_sha256(a: np.ndarray) -> str:
-    # Over the C-order bytes only: dtype and shape sit beside it in the digested `arrays` table.
-    return hashlib.sha256(np.ascontiguousarray(a).reshape(-1).view(np.uint8)).hexdigest()
 
 
 def _content_digest(fields: dict) -> str:
@@ -163,7 +150,7 @@ def _prepare(model: ShapeModel) -> tuple[dict, dict[str, np.ndarray]]:
             "key": key,
             "shape": list(a.shape),
             "dtype": a.dtype.str,
-            "sha256": _array_sha256(a),
+            "sha256": array_sha256(a),
         }
 
     for field in _ARRAY_FIELDS:
@@ -211,11 +198,11 @@ def _write_container(path: Path, metadata: dict, arrays: dict[str, np.ndarray]) 
 
     def write(f):
         with zipfile.ZipFile(f, "w", compression=zipfile.ZIP_STORED, allowZip64=True) as zf:
-            info = zipfile.ZipInfo(_METADATA, date_time=_ZIP_DATE)
+            info = zipfile.ZipInfo(_METADATA, date_time=ZIP_DATE)
             text = json.dumps(metadata, indent=2, ensure_ascii=False) + "\n"
             zf.writestr(info, text.encode("utf-8"))
             for entry, a in arrays.items():
-                info = zipfile.ZipInfo(entry, date_time=_ZIP_DATE)
+                info = zipfile.ZipInfo(entry, date_time=ZIP_DATE)
                 # zipfile cannot switch to zip64 mid-entry; decide from the size up front.
                 with zf.open(info, "w", force_zip64=a.nbytes > (1 << 30)) as out:
                     np.lib.format.write_array(out, a, allow_pickle=False)
@@ -257,7 +244,7 @@ def save_model(model: ShapeModel, path: str | os.PathLike) -> str:
     metadata = {
         "format": FORMAT_NAME,
         "format_version": FORMAT_VERSION,
-        "shellpga_version": _shellpga_version(),
+        "shellpga_version": shellpga_version(),
         "created": _dt.datetime.now(_dt.UTC).isoformat(timespec="seconds"),
         **fields,
         "content_sha256": _content_digest(fields),
@@ -269,12 +256,8 @@ def save_model(model: ShapeModel, path: str | os.PathLike) -> str:
 # --- reading ----------------------------------------------------------------------------------
 
 
-def _corrupted(path: Path, detail: str) -> ModelFileError:
-    return ModelFileError(f"{path}: model file is truncated or corrupted ({detail})")
-
-
-def _describe(exc: BaseException) -> str:
-    return str(exc) or type(exc).__name__
+_corrupted = functools.partial(corrupted, kind="model", error=ModelFileError)
+_read_entry = functools.partial(read_entry, kind="model", error=ModelFileError, stored_only=True)
 
 
 def _open_zip(path: Path, f) -> zipfile.ZipFile:
@@ -286,22 +269,7 @@ def _open_zip(path: Path, f) -> zipfile.ZipFile:
     except Exception as exc:
         if head != b"PK\x03\x04":
             raise ModelFileError(f"{path}: not a shellpga model file (not a zip archive)") from exc
-        raise _corrupted(path, _describe(exc)) from exc
-
-
-def _read_entry(path: Path, zf: zipfile.ZipFile, name: str, limit: int | None = None) -> bytes:
-    try:
-        info = zf.getinfo(name)
-    except KeyError:
-        raise ModelFileError(f"{path}: model file is missing entry {name!r}") from None
-    if info.compress_type != zipfile.ZIP_STORED:
-        raise ModelFileError(f"{path}: entry {name!r} is compressed; shellpga stores entries")
-    if limit is not None and info.file_size > limit:
-        raise ModelFileError(f"{path}: entry {name!r} is implausibly large ({info.file_size} B)")
-    try:
-        return zf.read(info)  # checks the entry's CRC-32
-    except Exception as exc:  # BadZipFile, but also e.g. RuntimeError for a flipped encryption bit
-        raise _corrupted(path, f"entry {name!r}: {_describe(exc)}") from exc
+        raise _corrupted(path, describe(exc)) from exc
 
 
 def _read_metadata(path: Path, zf: zipfile.ZipFile) -> dict:
@@ -328,7 +296,7 @@ def _read_metadata(path: Path, zf: zipfile.ZipFile) -> dict:
         )
         raise ModelVersionError(
             f"{path}: model file has format version {version}; this release "
-            f"(shellpga {_shellpga_version()}) reads format version {FORMAT_VERSION} ({hint})"
+            f"(shellpga {shellpga_version()}) reads format version {FORMAT_VERSION} ({hint})"
         )
     missing = [k for k in (*_DIGESTED, "content_sha256") if k not in meta]
     if missing:
@@ -357,13 +325,13 @@ def _read_array(path: Path, zf: zipfile.ZipFile, entry: str, spec: dict) -> np.n
     try:
         a = read_npy(_read_entry(path, zf, entry), _DTYPE_KINDS)
     except ValueError as exc:
-        raise _corrupted(path, f"entry {entry!r}: {_describe(exc)}") from exc
+        raise _corrupted(path, f"entry {entry!r}: {describe(exc)}") from exc
     if a.dtype.str != spec.get("dtype") or list(a.shape) != spec.get("shape"):
         raise ModelFileError(
             f"{path}: entry {entry!r} holds {a.dtype.str} {list(a.shape)}, metadata says "
             f"{spec.get('dtype')} {spec.get('shape')}"
         )
-    if _array_sha256(a) != spec.get("sha256"):
+    if array_sha256(a) != spec.get("sha256"):
         raise ModelFileError(f"{path}: checksum mismatch in entry {entry!r}")
     return a
 

@@ -22,7 +22,7 @@ the collapse and against the input vertex normals at its corners), loses (almost
 area, or gets a quality 4 sqrt(3) A / sum l^2 below `min_quality` and below that of the worst face
 it replaces.
 
-Crease guard (`max_dihedral_degrees`, off by default; 150 is the value tried). The bending term of the shell energy is a
+Crease guard (`max_dihedral_degrees`, off by default). The bending term of the shell energy is a
 function of the signed dihedral angle (atan2), with its branch cut at +-pi: a hinge folded to
 near pi in some shape, or folded opposite ways in two shapes, puts Newton next to a jump of the
 energy. A hinge is a crease when, in some shape, the angle between its two face normals exceeds
@@ -36,16 +36,14 @@ collapses of a vertex at a crease go before all others, checked by the topology 
 and by the crease guard against the input's own bounds only (in every shape no hinge sharper than
 the input's sharpest there, no spread wider than the input's widest): undoing a fold turns and
 reshapes faces, which the flip, surface and quality guards would refuse, and may pass through a
-sharper state in a shape that was smooth there. The horse gallop's frames (8,431 vertices) have
-58 hinges beyond 150 degrees and 42 spreading over more than a half-turn (skin folded through
-itself at the legs and the neck, faces inverted in some frames); the cactus has none, so its
-decimation is the guarded quadric order alone.
+sharper state in a shape that was smooth there. Captured skin folds through itself at joints
+(hinges beyond 150 degrees, or spreading over more than a half-turn); a set without creases is
+decimated in the guarded quadric order alone.
 
-Why off by default (measured 2026-12-14, load ~5): with the guard at 150 the horse's Fréchet mean
-converges (217 s; without it, it does not), but its build still fails later (an arm node next to
-the mean cannot be reflected: both the shooting and the linear reflection fold faces at a
-145-degree hinge of the mean), while on the cactus the guarded coarse mesh made the coupled mean
-Newton stage run for more than 5 minutes instead of about 30 s.
+Why the guard is off by default: it lets some means of folded sets converge, but it keeps faces
+at folds the later stages still trip over, and on sets without creases its coarse meshes made
+the coupled mean Newton stage many times slower (docs/design.md and BENCHMARKS.md have the
+figures).
 """
 
 from __future__ import annotations

@@ -1,8 +1,8 @@
 r"""Anderson acceleration of a fixed-point iteration x <- G(x).
 
 Editing and marker fitting alternate between a shape s and its projection P[s]; as a plain
-fixed-point iteration that converges linearly and slowly (each round takes s only part of the way,
-about 0.6-0.7 of the error remaining on the cactus). Anderson's method (type II, depth m) takes the
+fixed-point iteration that converges linearly and slowly (each round takes s only part of the
+way). Anderson's method (type II, depth m) takes the
 combination of the last m + 1 iterates whose residuals f = G(x) - x cancel best:
 
     gamma = argmin |f_k - dF gamma|,    x_{k+1} = G(x_k) - dG gamma,

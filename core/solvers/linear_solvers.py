@@ -1,24 +1,23 @@
 r"""Sparse symmetric positive definite (SPD) factorisations behind one interface.
 
-Backends, in `BACKEND_PREFERENCE` order (`available_backends()` lists the importable ones); times
-are for the cactus K = 4 path Hessian with the gauge dofs eliminated (n = 47,349, 4.3 M
-nonzeros, 2 CPUs), see BENCHMARKS.md and benchmarks/RESULTS_linear_solvers.md:
+Backends, in `BACKEND_PREFERENCE` order, fastest first on path Hessians (`available_backends()`
+lists the importable ones; benchmarks/bench_linear_solvers.py measures them):
 
   "cvxopt"    CHOLMOD (supernodal, BLAS) from cvxopt's self-contained wheels (every platform): the
-              default. ~0.7 s numeric factorisation, symbolic analysis once per pattern.
-  "pardiso"   MKL PARDISO through pypardiso (mtype 2: real SPD, supernodal, multithreaded); ~0.5 s
-              numeric factorisation + ~0.5 s analysis. x86_64 only (the `mkl` wheel, ~700 MB). The
-              symbolic analysis (phase 11) is reusable: `SPDSolver.factorize` runs phase 22 only.
+              default; symbolic analysis once per pattern.
+  "pardiso"   MKL PARDISO through pypardiso (mtype 2: real SPD, supernodal, multithreaded). x86_64
+              only (the `mkl` wheel, ~700 MB). The symbolic analysis (phase 11) is reusable:
+              `SPDSolver.factorize` runs phase 22 only.
   "scipy"     SuperLU (`scipy.sparse.linalg.splu`) used as an LDL^T: symmetric MMD ordering on
               A + A^T, SymmetricMode, no pivoting (diag_pivot_thresh=0), so P A P^T = L U with
               U = D L^T, and positive definiteness is read off the signs of diag(U) (they give the
-              inertia). ~5 s but ~1 GB (stores L and U). Always available; no reusable analysis
-              (scipy exposes no SuperLU refactorisation).
-  "cholespy"  CHOLMOD inside cholespy (self-contained wheels for every platform); ~7 s, ~430 MB: the
-              cholespy build factorises simplicially (no BLAS). Batched solves are fast. No reusable
-              analysis (its constructor does analysis + factorisation in one).
-  "qdldl"     QDLDL (AMD + up-looking LDL^T, one thread), PD checked on D; ~10 s. `update()` reuses
-              the symbolic analysis, but the numeric factorisation is what costs.
+              inertia). Stores L and U (several times CHOLMOD's memory). Always available; no
+              reusable analysis (scipy exposes no SuperLU refactorisation).
+  "cholespy"  CHOLMOD inside cholespy (self-contained wheels for every platform), built to
+              factorise simplicially (no BLAS). Batched solves are fast. No reusable analysis (its
+              constructor does analysis + factorisation in one).
+  "qdldl"     QDLDL (AMD + up-looking LDL^T, one thread), PD checked on D. `update()` reuses the
+              symbolic analysis, but the numeric factorisation is what costs.
 
 `factorize_spd(A)` factorises once. `SPDSolver(pattern)` is the per-pattern object for Newton loops:
 it analyses once and `factorize(A)` reuses the analysis where the backend allows
@@ -26,8 +25,8 @@ it analyses once and `factorize(A)` reuses the analysis where the backend allows
 definite; everything is float64. cholespy's CHOLMOD also prints a warning to stderr on failure.
 
 The Newton matrices handed to these factorisations are the gauge-reduced Hessians of
-`core.newton.ReducedSystem`; benchmarks/RESULTS_linear_solvers.md compares that with KKT
-formulations of the rigid gauge.
+`newton.ReducedSystem`; benchmarks/RESULTS_linear_solvers.md compares that with KKT formulations
+of the rigid gauge.
 """
 
 from __future__ import annotations
@@ -50,8 +49,8 @@ __all__ = [
     "factorize_spd",
 ]
 
-# Best first, as measured on the cactus K=4 path Hessian (benchmarks/RESULTS_linear_solvers.md):
-# scipy beats cholespy by ~30 % on a pinned-KKT Newton step but needs ~2.4x its memory.
+# Best first on path Hessians (benchmarks/bench_linear_solvers.py): scipy is faster per Newton
+# step than cholespy but needs more than twice its memory.
 BACKEND_PREFERENCE = ("cvxopt", "pardiso", "scipy", "cholespy", "qdldl")
 
 _MODULES = {

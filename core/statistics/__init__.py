@@ -6,8 +6,8 @@ from .frechet_mean import (
     frechet_mean,
 )
 from .pga import (
-    ApproximateReflections,
     MODE_METRICS,
+    ApproximateReflections,
     PrincipalVariations,
     Spectrum,
     centred_gram,

@@ -10,9 +10,9 @@ elastic averages of their neighbours (eq. 24 at tau = 1/2). Stops when the Euler
 of every arm (eq. 23) and of the mean (eq. 25) are below the tolerance.
 
 At the final K a Newton solve on all arms and the mean finishes it (`spider_newton.py`): by
-default `schur_newton` (the mean block solved by its Schur complement; cactus, 15 poses, 1000
-vertices, K = 4: ~2 s a step, 4 steps after one alternating round per level), with `mean_newton`
-as its fallback; method "direct" is `coupled_newton` (the whole system factorised, ~7 s a step).
+default `schur_newton` (the mean block solved by its Schur complement, so a step costs about one
+arm factorisation per arm), with `mean_newton` as its fallback; method "direct" is
+`coupled_newton` (the whole system factorised, several times slower a step).
 """
 
 from __future__ import annotations

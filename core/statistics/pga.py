@@ -8,7 +8,7 @@ is symmetric by construction. For an eigenvector w_j (scaled so that sum_i |w_ji
 and p_-j = the reflection of p_j at m, so that (p_-j, m, p_j) is a discrete 3-geodesic.
 
 Where no 3-geodesic continues a point through the mean (shooting stalls: between distant poses
-with near-folded hinges, as in the horse gallop), the reflection falls back to the variational one,
+with near-folded hinges), the reflection falls back to the variational one,
 argmin_q 2 W[m, q] - W[a, q] (exact in the Euclidean limit, `geodesic.variational_reflection`);
 where that has no minimiser either (it is unbounded below for distant a), the arm node drops out
 of eq. 14 for the modes that weigh it negatively (the other weights renormalised).
@@ -21,13 +21,13 @@ aligned onto the mean,
     G_ij = K^2 / n <a_i - m, a_j - m>_M,
 the inner product linear PCA maximises variance in. W prices a limb's swing about its base at the
 hinges there, while the swing moves every vertex of the limb: eq. 11 ranks such a mode late, the
-vertex product early (cactus leave-one-out, BENCHMARKS.md). Eq. 14 builds the variations from
+vertex product early. Eq. 14 builds the variations from
 either's eigenvectors alike.
 
 Eq. 11's matrix is centred by the spider's weights omega (`centred_gram`), a departure from the
 paper: at the Frechet mean sum_i omega_i log_m(s_i) = 0, which eq. 11 keeps only to first order.
-Uncentred, the near-null direction omega took the 8th mode of every 14-pose cactus model, and
-its variation was the mean again.
+Uncentred, the near-null direction omega can rank among the leading modes, and its variation is
+the mean again.
 """
 
 from __future__ import annotations
@@ -72,14 +72,14 @@ def centred_gram(G: np.ndarray, weights: np.ndarray) -> np.ndarray:
     centred nodes a_i - sum_k omega_k a_k.
 
     At a Frechet mean sum_i omega_i log_m(s_i) = 0 in W's metric, so omega spans a null direction
-    of the Gram matrix of the logs in that metric. Eq. 11 keeps that only to first order: on the
-    cactus (14 poses) the eigenvector nearest omega (cosine 0.97) came 8th, with 5 % of the top
-    eigenvalue, and its eq. 14 variation, an elastic average of every arm node with about equal
-    weights, is the mean again (a mode spent on nothing). Centred, omega gets eigenvalue 0 (ranked
+    of the Gram matrix of the logs in that metric. Eq. 11 keeps that only to first order, so an
+    eigenvector close to omega can rank among the leading modes, and its eq. 14 variation, an
+    elastic average of every arm node with about equal weights, is the mean again (a mode spent on
+    nothing). Centred, omega gets eigenvalue 0 (ranked
     last) and every other eigenvector w is orthogonal to it (sum_i w_i = 0 for equal weights).
     The vertex product is left as it is: the Frechet mean is not the L2 centroid of the nodes,
-    and the offset between them is a direction the model can use (centred, the cactus
-    leave-one-out got worse on poses 1-3 at most J >= 9, by up to 0.9 % points)."""
+    and the offset between them is a direction the model can use (centring it made held-out
+    poses reconstruct worse)."""
     w = np.asarray(weights, dtype=np.float64)
     C = np.eye(len(w)) - np.outer(np.ones(len(w)), w / w.sum())
     G = C @ np.asarray(G, dtype=np.float64) @ C.T

@@ -18,13 +18,20 @@ from .fitting import (
     fit_markers,
     reconstruct_frame,
 )
+from .local_projection import (
+    local_projection,
+)
 from .projection import (
     Projection,
-    ProjectionOptions,
+    ProjectionStats,
     apply_rigid,
-    local_projection,
     project,
     reconstruct,
+)
+from .projection_options import (
+    ProjectionOptions,
+)
+from .rescaling import (
     rescale,
 )
 from .sequence import (
@@ -48,6 +55,7 @@ __all__ = [
     "FrameRecord",
     "Projection",
     "ProjectionOptions",
+    "ProjectionStats",
     "apply_rigid",
     "check_handles",
     "check_markers",

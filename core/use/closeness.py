@@ -8,8 +8,8 @@ V is the vertex distance a model is often scored by. W prices a limb's swing abo
 the hinges there, while the swing moves every vertex of the limb, so the W-closest point can be far
 in vertex terms. By the envelope theorem grad V = m (q - R s - b). Its Gauss-Newton Hessian is
 M - M F (F^T M F)^{-1} F^T M, with M = diag(m) and F the rigid fields at q: the alignment removes
-the rigid part of any change of q. With plain M, Gauss-Newton on the cactus stalled at its
-iteration cap in most cases, because the tangents of q carry rigid components.
+the rigid part of any change of q. With plain M, Gauss-Newton mostly stalls at its iteration cap,
+because the tangents of q carry rigid components.
 """
 
 from __future__ import annotations

@@ -29,7 +29,7 @@ Such an exact fit starts from the rejected linear step; if it fails from there, 
 again from the reference's fit. `fit_with_retries` (used by `fit_frames` and the service) retries
 a failed frame cold, then with a looser Newton tolerance.
 
-Every frame says whether it can be trusted, as a projection does (`Projection.stats`'
+Every frame says whether it can be trusted, as a projection does (`ProjectionStats`'
 `fell_back_to_mean` and `message`): `FrameFit.flags` holds a code per reason and `message` the
 reasons in words. Fallbacks (`sequence.FALLBACK_FLAGS`): the projection returned the mean
 ("mean"), the alternation stopped at max_rounds before converging ("not_converged"), the frame
@@ -356,8 +356,8 @@ class Fitter:
         fit_rms = float(np.sqrt(np.mean(np.sum(objective.misfit(s) ** 2, axis=1))))
         mesh = apply_rigid(proj.rigid, self._fine(proj.mesh))
         marker_rms = float(np.sqrt(np.mean(np.sum((B_fine @ mesh - x) ** 2, axis=1))))
-        if proj.stats.get("fell_back_to_mean"):
-            why = proj.stats.get("message") or "returned the mean (alpha = 0, rho = 1)"
+        if proj.stats.fell_back_to_mean:
+            why = proj.stats.message or "returned the mean (alpha = 0, rho = 1)"
             notes.append(("mean", f"the projection fell back to the mean: {why}"))
         if not self._converged:
             notes.append(
@@ -450,7 +450,7 @@ class Fitter:
     def _linearise(self, x, s, proj, offsets) -> FrameLinearisation | None:
         """The linearisation at an exact frame, or None where it does not apply (the projection
         fell back to the mean, or ended on the boundary of C^J) or its solves fail."""
-        if proj.stats.get("fell_back_to_mean") or proj.path is None:
+        if proj.stats.fell_back_to_mean or proj.path is None:
             return None
         if float(np.abs(proj.beta).sum()) >= 1.0 - 1e-9:
             return None

@@ -7,8 +7,8 @@ P[s] (paper section 5) in three steps, all on the model's coarse mesh:
 and (alpha, rho), 2J + 1 numbers, name the result: `reconstruct(alpha, rho)` = P[s].
 
 Where this departs from the paper, and why:
-- The scale. Eq. 17 takes rho = kappa min_j dist(mean, p_j) / dist(mean, s); on the cactus the
-  weakest variations lie so close to the mean that 1/rho reached 73-239 and the rescaling folded
+- The scale. Eq. 17 takes rho = kappa min_j dist(mean, p_j) / dist(mean, s); where the
+  weakest variations lie close to the mean, 1/rho grows to hundreds and the rescaling folds
   triangles. Here rho starts at min(1, kappa max_j dist(mean, p_j) / dist(mean, s)), kappa = 1 by
   default (C^J lies within max_j dist(mean, p_j) of the mean, so a farther s_loc cannot project to
   an interior point), and is reduced while the local projection ends on the boundary of C^J
@@ -30,10 +30,9 @@ Where this departs from the paper, and why:
   compare vertex distances. The scale is searched with W first, then reduced for the vertex
   metric down to VERTEX_SCALE_FLOOR times it. Where that scale cannot be rescaled, the smallest
   scale from the energy's down that can (`_vertex_walk`), else the energy's projection. The
-  model, the scaling and the rescaling are unchanged. Cactus leave-one-out (BENCHMARKS.md):
-  vertex errors at or below PCA's where the energy's are above, but shapes with more elastic
-  energy; best with a model whose modes are ordered by the vertex product too
-  (`BuildOptions(modes_by="vertex")`).
+  model, the scaling and the rescaling are unchanged. It gives lower vertex errors than W's
+  projection at more elastic energy; best with a model whose modes are ordered by the vertex
+  product too (`BuildOptions(modes_by="vertex")`).
 """
 
 from __future__ import annotations
@@ -47,184 +46,18 @@ import numpy as np
 
 from ..errors import ConvergenceError, ParameterError, SolverError
 from ..geodesics.elastic_average import weighted_midpoint
-from ..geodesics.shooting import shoot_forward, shoot_fraction
-from ..mesh.rigid import align_rigidly, rigid_alignment
+from ..mesh.rigid import rigid_alignment
 from ..mesh.topology import lumped_masses
 from ..model.model_space import ModelSpace, as_model_space
 from ..model.polyhedron import (
-    Polyhedron,
     alpha_from_coordinates,
     check_alpha,
     coordinates_from_alpha,
 )
-from ..solvers.newton import NewtonOptions
-from .closeness import METRICS, VertexCloseness, closeness
-
-
-@dataclass(frozen=True)
-class ProjectionOptions:
-    """kappa: scale factor of eq. 17 (see the module docstring); max_iter, tol: Gauss-Newton on
-    beta, stopped when the predicted decrease falls below tol * W[s_loc, q]; max_step: longest
-    rescaling step in units of the model's scale max_k dist(mean, p_k); scale_reductions: most
-    reductions of rho; metric: what the local projection minimises and the mean check compares,
-    'energy' (W, the paper's) or 'vertex' (the mass-weighted squared vertex distance after rigid
-    alignment, `closeness.py`); newton: the inner solves (polyhedron points, scaling)."""
-
-    kappa: float = 1.0
-    max_iter: int = 50
-    tol: float = 1e-8
-    max_step: float = 1.0
-    scale_reductions: int = 8
-    metric: str = "energy"
-    newton: NewtonOptions = NewtonOptions(tol=1e-9, max_iter=100)
-
-    def __post_init__(self):
-        if self.metric not in METRICS:
-            raise ParameterError(f"metric must be one of {METRICS}, got {self.metric!r}")
-        for name in ("kappa", "tol", "max_step"):
-            value = getattr(self, name)
-            if not (np.isfinite(value) and value > 0):
-                raise ParameterError(f"{name} must be a positive number, got {value}")
-        if self.kappa > 1:
-            raise ParameterError(f"kappa must lie in (0, 1], got {self.kappa}")
-        if int(self.max_iter) != self.max_iter or self.max_iter < 1:
-            raise ParameterError(f"max_iter must be a positive integer, got {self.max_iter}")
-        if int(self.scale_reductions) != self.scale_reductions or self.scale_reductions < 0:
-            raise ParameterError(
-                f"scale_reductions must be a non-negative integer, got {self.scale_reductions}"
-            )
-
-
-@dataclass
-class LocalProjection:
-    """argmin over C^J of W[s_loc, q] (or of the vertex closeness, `ProjectionOptions.metric`;
-    `energy` is the value minimised): coordinates beta, weights alpha, the point q, and whether
-    the minimiser lies on the boundary |beta|_1 = 1 of the polyhedron; unconstrained_l1 is
-    |beta|_1 of the last Gauss-Newton model's unconstrained minimiser (how far outside C^J the
-    best point would lie: `project` shrinks rho by it)."""
-
-    beta: np.ndarray
-    q: np.ndarray
-    energy: float
-    on_boundary: bool
-    iterations: int
-    converged: bool
-    unconstrained_l1: float = float("nan")
-
-    @property
-    def alpha(self) -> np.ndarray:
-        return alpha_from_coordinates(self.beta)
-
-
-def project_l1_ball(v: np.ndarray, radius: float = 1.0) -> np.ndarray:
-    """Euclidean projection of v onto {|x|_1 <= radius} (sort-based, Duchi et al. 2008)."""
-    if np.abs(v).sum() <= radius:
-        return v.copy()
-    u = np.sort(np.abs(v))[::-1]
-    cs = np.cumsum(u)
-    k = np.arange(1, u.size + 1)
-    r = np.nonzero(u * k > cs - radius)[0][-1]
-    theta = (cs[r] - radius) / (r + 1.0)
-    return np.sign(v) * np.maximum(np.abs(v) - theta, 0.0)
-
-
-#: the local projection counts as converged after STALL_ITERATIONS consecutive accepted steps
-#: that decrease f by less than STALL_DECREASE f
-STALL_ITERATIONS, STALL_DECREASE = 3, 1e-5
-
-
-def local_projection(
-    poly: Polyhedron,
-    s_loc: np.ndarray,
-    beta0: np.ndarray | None = None,
-    q0: np.ndarray | None = None,
-    options: ProjectionOptions = ProjectionOptions(),
-    stop_at_boundary: bool = False,
-) -> LocalProjection:
-    """argmin_{|beta|_1 <= 1} W[s_loc, q[alpha(beta)]] (eq. 18; with options.metric 'vertex' the
-    vertex closeness of `closeness.py` instead) by projected Gauss-Newton.
-
-    stop_at_boundary: return as soon as an iterate is on |beta|_1 = 1 with the unconstrained
-    minimiser beyond it (the caller will shrink the scale and solve again anyway)."""
-    J = poly.J
-    measure = closeness(options.metric, poly.energy, s_loc, poly.mean)
-    beta = np.zeros(J) if beta0 is None else project_l1_ball(np.asarray(beta0, dtype=np.float64))
-    q, _ = poly.point(alpha_from_coordinates(beta), q0, options.newton)
-    f = f0 = measure.value(q)
-    damping, converged, it, unconstrained = 1e-6, False, 0, float("nan")
-    stalled = 0  # consecutive short steps that barely decrease f (see STALL_* below)
-    # A trial point far from q either converges in a few Newton steps from q or is backtracked.
-    trial_newton = dataclasses.replace(options.newton, max_iter=min(options.newton.max_iter, 25))
-    for it in range(1, options.max_iter + 1):  # noqa: B007 (it is reported)
-        T = poly.tangents(beta, q).reshape(J, -1)
-        g_s, H_s = measure.derivatives(q)
-        grad = T @ g_s
-        B = T @ (H_s @ T.T)
-        # W_,22[s_loc, q] is indefinite away from s_loc: keep the model convex (eigenvalues
-        # clipped), so that every step descends and a small predicted decrease means converged.
-        lam, V = np.linalg.eigh(0.5 * (B + B.T))
-        lam = np.maximum(lam, 1e-6 * max(float(lam.max()), 1e-300))
-        B = (V * lam) @ V.T
-        scale = max(float(np.max(np.diag(B))), 1e-300)
-        try:
-            unconstrained = float(np.abs(beta + np.linalg.solve(B, -grad)).sum())
-        except np.linalg.LinAlgError:
-            unconstrained = float("inf")
-        accepted = False
-        while damping < 1e8:
-            try:
-                d = np.linalg.solve(B + damping * scale * np.eye(J), -grad)
-            except np.linalg.LinAlgError:
-                damping *= 10.0
-                continue
-            target = project_l1_ball(beta + d)
-            clipped = not np.allclose(target, beta + d, rtol=0.0, atol=1e-14)
-            d = target - beta
-            predicted = -(grad @ d + 0.5 * d @ B @ d)
-            if predicted <= options.tol * max(f, 1e-300):
-                if clipped:  # the projected step overshot along the boundary: shorten it
-                    damping *= 10.0
-                    continue
-                converged = True
-                break
-            step = 1.0
-            while step > 1e-4:
-                trial = beta + step * d
-                try:
-                    q_new, _ = poly.point(alpha_from_coordinates(trial), q, trial_newton)
-                    f_new = measure.value(q_new)
-                except (ConvergenceError, SolverError):
-                    f_new = np.inf
-                if np.isfinite(f_new) and f_new <= f - 1e-4 * step * predicted:
-                    accepted = True
-                    break
-                step *= 0.5
-            if accepted:
-                break
-            damping *= 10.0
-        if converged or not accepted:
-            # no step decreases f any more: converged when what is left is round-off of f0
-            converged = converged or f <= 1e-12 * f0 or predicted <= 1e-10 * f0
-            break
-        # Near the minimiser the predicted decrease can stay above tol * f while f moves only in
-        # its 6th digit: at the precision of the inner solves (an inexact gradient: steps cut to
-        # 1e-3) or zigzagging at half steps (the Gauss-Newton curvature too low). Cactus,
-        # vertex-ordered modes: 50 such iterations, then an error.
-        stalled = stalled + 1 if f - f_new < STALL_DECREASE * f else 0
-        beta, q, f = trial, q_new, f_new
-        if stalled >= STALL_ITERATIONS:
-            converged = True
-            break
-        damping = max(damping / 10.0, 1e-9)
-        if stop_at_boundary and np.abs(beta).sum() >= 1.0 - 1e-9 and unconstrained > 1.0:
-            break
-    on_boundary = bool(np.abs(beta).sum() >= 1.0 - 1e-9)
-    if not converged and not on_boundary:
-        raise ConvergenceError(
-            f"local projection did not converge in {it} Gauss-Newton iterations "
-            f"({options.metric} closeness {f:.6e})"
-        )
-    return LocalProjection(beta, q, float(f), on_boundary, it, converged, unconstrained)
+from .closeness import VertexCloseness
+from .local_projection import LocalProjection, local_projection
+from .projection_options import ProjectionOptions
+from .rescaling import RESCALE_REFINEMENTS, rescale, rescale_path
 
 
 def _search_scale(
@@ -243,25 +76,25 @@ def _search_scale(
             else weighted_midpoint(energy, poly.mean, s_coarse, rho, options.newton, s_loc_start)
         )
         s_loc_start = None  # a warm start serves the first scale only
-        stats["seconds_scaling"] = stats.get("seconds_scaling", 0.0) + time.perf_counter() - t0
+        stats.seconds_scaling += time.perf_counter() - t0
         t0 = time.perf_counter()
         last_try = reduction == options.scale_reductions or rho <= floor * (1.0 + 1e-9)
         local = local_projection(poly, s_loc, beta0, q0, options, not last_try)
-        stats["seconds_local"] = stats.get("seconds_local", 0.0) + time.perf_counter() - t0
-        stats["iterations"] += local.iterations
+        stats.seconds_local += time.perf_counter() - t0
+        stats.iterations += local.iterations
         if tried is not None:
             tried.append((rho, s_loc, local))
         t0 = time.perf_counter()
         if not local.on_boundary or last_try:
             break
-        stats["scale_reductions"] += 1
+        stats.scale_reductions += 1
         # beta grows about linearly with rho: aim at |beta|_1 = 0.8 (at least halve when
         # the estimate is unusable, at most shrink by 0.9 so the loop makes progress). A
         # cold start's first estimate comes from one iterate far from the result and falls
-        # short (measured on the cactus: the next projection's ends at 1.0-1.6): aim at 0.6
-        # there, which saves a third local projection on most poses.
+        # short (the next projection ends beyond the boundary again): aim at 0.6 there, which
+        # saves a third local projection on most shapes.
         b = local.unconstrained_l1
-        aim = 0.6 if cold and stats["scale_reductions"] == 1 else 0.8
+        aim = 0.6 if cold and stats.scale_reductions == 1 else 0.8
         factor = float(np.clip(aim / b, 0.05, 0.9)) if np.isfinite(b) and b > 0 else 0.5
         factor = max(factor, floor / rho)
         rho *= factor
@@ -276,9 +109,9 @@ VERTEX_SCALE_FLOOR = 0.05
 def _vertex_search(space, s_coarse, rho, s_loc, local, options, stats, tried=None):
     """The vertex metric's (rho, s_loc, local projection), searched from the energy's result: its
     scale first, reduced while the vertex-closest point lies beyond C^J, down to
-    VERTEX_SCALE_FLOOR times it. Searched on its own, the vertex metric shrank rho without
-    bound along variations that barely move the vertices (cactus: 1/rho = 1000, and the
-    rescaling failed). Where it does not converge: the energy's result, said in `stats`."""
+    VERTEX_SCALE_FLOOR times it. Searched on its own, the vertex metric shrinks rho without
+    bound along variations that barely move the vertices, and the rescaling fails. Where it does
+    not converge: the energy's result, said in `stats`."""
     try:
         return _search_scale(
             space,
@@ -294,15 +127,14 @@ def _vertex_search(space, s_coarse, rho, s_loc, local, options, stats, tried=Non
             tried=tried,
         )
     except ConvergenceError as exc:
-        stats["message"] = f"vertex metric: {exc}; kept the energy's local projection"
+        stats.message = f"vertex metric: {exc}; kept the energy's local projection"
         return rho, s_loc, local
 
 
 #: the scale factor between the steps of `_vertex_walk`
 VERTEX_WALK_FACTOR = 0.7
-#: refinements of the rescaling's steps tried in turn (`rescale_path`): the default, and the
-#: walk's, which gives up sooner (a scale that fails at twice the steps is left for a smaller one)
-RESCALE_REFINEMENTS = (1, 2, 4)
+#: refinements of the rescaling's steps the walk tries: it gives up sooner than the default
+#: (a scale that fails at twice the steps is left for a smaller one)
 VERTEX_WALK_REFINEMENTS = (1, 2)
 
 
@@ -312,15 +144,14 @@ def _vertex_walk(space, s_coarse, energy_choice, rho_failed, options, stats, fir
     whose projection rescales), each rescaled, until one does not rescale or lies inside C^J
     (the search's optimum). (rho, s_loc, local projection, P, path) of the last that rescaled,
     or None. `first`: the vertex search's local projection at rho_E (stopped where it met the
-    boundary), where the walk's first one starts. On the cactus's distant pose 3 (J = 7) the
-    vertex search's 1/rho = 48 folds; the walk stops at 1/rho = 30, 1.55 % of the diagonal from
-    the pose against the energy's 2.65 %."""
+    boundary), where the walk's first one starts. For a distant shape this finds a point closer
+    in vertex terms than the energy's projection where the vertex search's own scale folds."""
     energy, poly = space.coarse_energy, space.coarse_polyhedron
     rho, s_loc, local = energy_choice
     beta, q = (local.beta, local.q) if first is None else (first.beta, first.q)
     found = None
     t0 = time.perf_counter()
-    stats["vertex_walk_scales"] = 0
+    stats.vertex_walk_scales = 0
     while rho > rho_failed * (1.0 + 1e-9):
         if rho != energy_choice[0]:
             s_loc = weighted_midpoint(energy, poly.mean, s_coarse, rho, options.newton)
@@ -328,7 +159,7 @@ def _vertex_walk(space, s_coarse, energy_choice, rho_failed, options, stats, fir
             local = local_projection(poly, s_loc, beta, q, options)
         except ConvergenceError:
             break
-        stats["vertex_walk_scales"] += 1
+        stats.vertex_walk_scales += 1
         P, path, _ = _try_rescale(space, local.q, rho, options, refinements=VERTEX_WALK_REFINEMENTS)
         if P is None:
             break
@@ -337,7 +168,7 @@ def _vertex_walk(space, s_coarse, energy_choice, rho_failed, options, stats, fir
             break
         beta, q = VERTEX_WALK_FACTOR * local.beta, local.q
         rho *= VERTEX_WALK_FACTOR
-    stats["seconds_vertex_walk"] = time.perf_counter() - t0
+    stats.seconds_vertex_walk = time.perf_counter() - t0
     return found
 
 
@@ -360,68 +191,6 @@ def _try_rescale(space, q, rho, options, warm_path=None, refinements=RESCALE_REF
     return path[-1], path, None
 
 
-def rescale_path(
-    energy,
-    mean: np.ndarray,
-    q: np.ndarray,
-    t: float,
-    step_length: float,
-    options: ProjectionOptions = ProjectionOptions(),
-    warm: list[np.ndarray] | None = None,
-    refinements: tuple[int, ...] = RESCALE_REFINEMENTS,
-) -> list[np.ndarray]:
-    """The nodes [mean, y_1, ..., y_N] of I(mean, q, t), t >= 1, by geodesic shooting from the
-    mean in N equal steps of length at most `step_length` (in sqrt(W) units),
-    N = ceil(t dist(mean, q) / step_length): y_1 = I(mean, q, h), h = t / N (an eq. 24 point if
-    h < 1, a fractional shooting step from q if h > 1), then N - 1 shooting steps from
-    (mean, y_1). If one folds a triangle or fails to converge, N is multiplied by the next of
-    `refinements` (the steps halved, then quartered, by default). y_N is rigidly placed onto the
-    mean (the model frame). `warm`: the nodes for a nearby q and the same t; with the same N each
-    node's Newton solve starts from its counterpart (a stream of projections moves little between
-    calls), and a failure retries cold."""
-    if t < 1.0:
-        raise ParameterError(f"rescaling factor 1/rho must be >= 1, got {t}")
-    faces = energy.topology.faces
-    q = align_rigidly(q, mean, faces)  # the model frame: every result placed onto the mean
-    if t - 1.0 < 1e-12:
-        return [mean, q]
-    length = t * math.sqrt(max(energy.energy(mean, q), 0.0))
-    failure = None
-    steps = max(1, math.ceil(length / step_length - 1e-6))
-    tries = [(1, warm)] if warm is not None and len(warm) == steps + 1 else []
-    for refine, start in tries + [(r, None) for r in refinements]:
-        steps = max(1, math.ceil(length / step_length * refine - 1e-6))
-        h = t / steps
-        guess = [None] * (steps + 1) if start is None else start
-        try:
-            if abs(h - 1.0) < 1e-12:
-                first = q
-            elif h < 1.0:
-                first = weighted_midpoint(energy, mean, q, h, options.newton, guess[1])
-            else:
-                first = shoot_fraction(energy, mean, q, h - 1.0, x0=guess[1])[0]
-            nodes = [mean, first]
-            for k in range(2, steps + 1):
-                nodes.append(shoot_forward(energy, nodes[-2], nodes[-1], x0=guess[k])[0])
-            nodes[-1] = align_rigidly(nodes[-1], mean, faces)
-            return nodes
-        except SolverError as exc:
-            failure = exc
-    raise SolverError(f"rescaling by 1/rho = {t:.4g} failed even in small steps: {failure}")
-
-
-def rescale(
-    energy,
-    mean: np.ndarray,
-    q: np.ndarray,
-    t: float,
-    step_length: float,
-    options: ProjectionOptions = ProjectionOptions(),
-) -> np.ndarray:
-    """I(mean, q, t), t >= 1: the last node of `rescale_path`, in the model frame."""
-    return rescale_path(energy, mean, q, t, step_length, options)[-1]
-
-
 def rigid_transform(source: np.ndarray, target: np.ndarray, faces: np.ndarray) -> np.ndarray:
     """4x4 matrix of the mass-weighted rigid motion taking `source` onto `target`."""
     R, b = rigid_alignment(source, target, lumped_masses(target, faces))
@@ -435,6 +204,35 @@ def apply_rigid(T: np.ndarray, x: np.ndarray) -> np.ndarray:
 
 
 @dataclass
+class ProjectionStats:
+    """What a projection did.
+
+    iterations: Gauss-Newton iterations of the local projections, over all scales tried;
+    scale_reductions: how often rho was reduced; fell_back_to_mean: the result is the mean
+    (alpha = 0, rho = 1), for the reason in `message` (which also notes what is worth knowing about
+    a usable result); residual_coarse, mean_residual_coarse: W[s, P[s]] and W[s, mean] on the
+    coarse mesh; vertex_distance_coarse, mean_vertex_distance_coarse: the vertex closeness of P[s]
+    and of the mean there (metric 'vertex' only, else None); vertex_walk_scales: the scales the
+    vertex walk tried; seconds: wall time in all, seconds_<step>: per step.
+    """
+
+    iterations: int = 0
+    scale_reductions: int = 0
+    fell_back_to_mean: bool = False
+    message: str = ""
+    residual_coarse: float = float("nan")
+    mean_residual_coarse: float = float("nan")
+    vertex_distance_coarse: float | None = None
+    mean_vertex_distance_coarse: float | None = None
+    vertex_walk_scales: int = 0
+    seconds: float = 0.0
+    seconds_scaling: float = 0.0
+    seconds_local: float = 0.0
+    seconds_rescaling: float = 0.0
+    seconds_vertex_walk: float = 0.0
+
+
+@dataclass
 class Projection:
     """P[s] and its name (alpha, rho).
 
@@ -443,8 +241,7 @@ class Projection:
     residual: W[s, P[s]] at that resolution; mean_residual: W[s, mean] there; coarse: P[s] on the
     coarse mesh; local: q = P_loc[s_loc] on the coarse mesh; scaled: s_loc (None when rho = 1);
     path: the rescaling's nodes from the mean to P[s] (coarse; warm starts the next rescaling);
-    stats: iterations, timings, scale
-    halvings and a note when the projection fell back to the mean.
+    stats: what the projection did (`ProjectionStats`).
     """
 
     alpha: np.ndarray
@@ -455,7 +252,7 @@ class Projection:
     mean_residual: float
     coarse: np.ndarray
     local: np.ndarray
-    stats: dict = field(default_factory=dict)
+    stats: ProjectionStats = field(default_factory=ProjectionStats)
     scaled: np.ndarray | None = None
     path: list[np.ndarray] | None = field(default=None, repr=False)
 
@@ -487,80 +284,109 @@ def _as_levels(space: ModelSpace, shape) -> tuple[np.ndarray, np.ndarray | None]
     )
 
 
-def project(
-    model,
-    shape: np.ndarray,
-    options: ProjectionOptions = ProjectionOptions(),
-    warm: Projection | None = None,
-) -> Projection:
-    """P[s] for a shape s at the model's input (or coarse) resolution; `warm`, a previous
-    projection of a similar shape, starts the scale and the local projection: its scale is kept
-    (reduced if needed) unless the result would use less than 0.4 of C^J, then chosen afresh."""
-    space = as_model_space(model)
-    start = time.perf_counter()
-    by_energy = dataclasses.replace(options, metric="energy")
-    s_coarse, s_fine = _as_levels(space, shape)
+@dataclass
+class _ScaledLocal:
+    """A scale rho, the scaled shape s_loc = I(mean, s, rho) there (None for s = mean) and the
+    local projection of s_loc (None for s = mean)."""
+
+    rho: float
+    s_loc: np.ndarray | None
+    local: LocalProjection | None
+
+    def point(self, space: ModelSpace) -> tuple[np.ndarray, np.ndarray]:
+        """(beta, q) of the local projection; the mean's where there is none."""
+        if self.local is None:
+            return np.zeros(space.J), space.coarse_polyhedron.mean
+        return self.local.beta, self.local.q
+
+
+def _scaled_local_projection(
+    space: ModelSpace, s_coarse, options, warm, stats, vertex_tried
+) -> tuple[_ScaledLocal, _ScaledLocal | None] | None:
+    """Scaling and local projection (eqs. 17-18) on the coarse mesh: (the choice made, the
+    energy's choice), the same unless options.metric is 'vertex'; the energy's is None for
+    s = mean. `warm`'s scale and point start the search; None where that scale turned out much
+    smaller than this shape needs (under 0.4 of C^J used): the caller starts afresh."""
     energy, poly = space.coarse_energy, space.coarse_polyhedron
-    mean = poly.mean
-    stats = {"scale_reductions": 0, "iterations": 0, "fell_back_to_mean": False, "message": ""}
-    vertex_tried = []  # the vertex search's (rho, s_loc, local projection)s, in order
-    distance = math.sqrt(max(energy.energy(mean, s_coarse), 0.0))
+    distance = math.sqrt(max(energy.energy(poly.mean, s_coarse), 0.0))
     if distance == 0.0:
-        beta, q, rho = np.zeros(space.J), mean, 1.0
-        local, energy_choice = None, None
-    else:
-        rule = min(1.0, options.kappa * float(space.corner_distances.max()) / distance)
-        rho, beta0, q0, s_loc_start = rule, None, None, None
-        if warm is not None:
-            # A similar shape's scale: its reductions need not be searched again (a stream of
-            # frames would pay a second local projection per call).
-            rho_warm = min(rho, warm.rho)
-            s_loc_start = warm.scaled if rho_warm == warm.rho else None
-            beta0 = warm.beta * min(rho_warm / warm.rho, 1.0)
-            q0 = warm.local
-            rho = rho_warm
-        rho, s_loc, local = _search_scale(
-            space, s_coarse, rho, beta0, q0, s_loc_start, by_energy, warm is None, stats
-        )
-        if warm is not None and rho < rule and np.abs(local.beta).sum() < 0.4:
-            # the warm scale is much smaller than this shape needs: choose it afresh
-            return project(space, shape, options)
-        if local.on_boundary:
-            stats["message"] = (
-                "local projection on the boundary of the polyhedron at the smallest scale"
-            )
-        energy_choice = (rho, s_loc, local)
-        if options.metric == "vertex":
-            rho, s_loc, local = _vertex_search(
-                space, s_coarse, rho, s_loc, local, options, stats, vertex_tried
-            )
-        beta, q = local.beta, local.q
+        return _ScaledLocal(1.0, None, None), None
+    rule = min(1.0, options.kappa * float(space.corner_distances.max()) / distance)
+    rho, beta0, q0, s_loc_start = rule, None, None, None
+    if warm is not None:
+        # A similar shape's scale: its reductions need not be searched again (a stream of
+        # frames would pay a second local projection per call).
+        rho_warm = min(rho, warm.rho)
+        s_loc_start = warm.scaled if rho_warm == warm.rho else None
+        beta0 = warm.beta * min(rho_warm / warm.rho, 1.0)
+        q0 = warm.local
+        rho = rho_warm
+    by_energy = dataclasses.replace(options, metric="energy")
+    rho, s_loc, local = _search_scale(
+        space, s_coarse, rho, beta0, q0, s_loc_start, by_energy, warm is None, stats
+    )
+    if warm is not None and rho < rule and np.abs(local.beta).sum() < 0.4:
+        return None
+    if local.on_boundary:
+        stats.message = "local projection on the boundary of the polyhedron at the smallest scale"
+    energy_choice = _ScaledLocal(rho, s_loc, local)
+    if options.metric != "vertex":
+        return energy_choice, energy_choice
+    vertex = _vertex_search(space, s_coarse, rho, s_loc, local, options, stats, vertex_tried)
+    return _ScaledLocal(*vertex), energy_choice
+
+
+@dataclass
+class _Rescaled:
+    """The choice rescaled (eq. 20): P = I(mean, q, 1 / rho) and its path, or P None and the
+    failure."""
+
+    choice: _ScaledLocal
+    beta: np.ndarray
+    q: np.ndarray
+    P: np.ndarray | None
+    path: list[np.ndarray] | None
+    failure: SolverError | None
+
+
+def _rescaled(
+    space: ModelSpace, s_coarse, choice, energy_choice, options, warm, stats, vertex_tried
+) -> _Rescaled:
+    """The rescaling of `choice`; where the vertex metric's scale cannot be rescaled, the smallest
+    scale that can (`_vertex_walk`), or else the energy's choice."""
     t0 = time.perf_counter()
-    warm_path = warm.path if warm is not None and warm.rho == rho else None
-    P, path, failure = _try_rescale(space, q, rho, options, warm_path)
-    if P is None and energy_choice is not None and local is not energy_choice[2]:
-        # the vertex metric's scale could not be rescaled: the smallest scale that can be, or
-        # else the energy's projection
+    beta, q = choice.point(space)
+    warm_path = warm.path if warm is not None and warm.rho == choice.rho else None
+    P, path, failure = _try_rescale(space, q, choice.rho, options, warm_path)
+    if P is None and energy_choice is not None and choice.local is not energy_choice.local:
         first = vertex_tried[0][2] if vertex_tried else None
-        found = _vertex_walk(space, s_coarse, energy_choice, rho, options, stats, first)
+        as_tuple = (energy_choice.rho, energy_choice.s_loc, energy_choice.local)
+        found = _vertex_walk(space, s_coarse, as_tuple, choice.rho, options, stats, first)
         if found is None:
-            stats["message"] = (
-                f"vertex metric: rescaling failed ({failure}); the energy's projection"
-            )
-            rho, s_loc, local = energy_choice
-            beta, q = local.beta, local.q
-            P, path, failure = _try_rescale(space, q, rho, options)
+            stats.message = f"vertex metric: rescaling failed ({failure}); the energy's projection"
+            choice = energy_choice
+            beta, q = choice.point(space)
+            P, path, failure = _try_rescale(space, q, choice.rho, options)
         else:
-            stats["message"] = (
-                f"vertex metric: rescaling by 1/rho = {1.0 / rho:.4g} failed ({failure}); "
+            stats.message = (
+                f"vertex metric: rescaling by 1/rho = {1.0 / choice.rho:.4g} failed ({failure}); "
                 f"the vertex-closest point at 1/rho = {1.0 / found[0]:.4g} instead"
             )
             rho, s_loc, local, P, path = found
+            choice = _ScaledLocal(rho, s_loc, local)
             beta, q, failure = local.beta, local.q, None
-    stats["seconds_rescaling"] = time.perf_counter() - t0
+    stats.seconds_rescaling = time.perf_counter() - t0
+    return _Rescaled(choice, beta, q, P, path, failure)
+
+
+def _never_worse_than_mean(space: ModelSpace, s_coarse, result: _Rescaled, options, stats):
+    """`result`, or the mean (alpha = 0, rho = 1) where P is missing or no closer to s than the
+    mean in the measure the projection minimised; the coarse residuals (and vertex distances)
+    go into `stats`."""
+    energy, mean = space.coarse_energy, space.coarse_polyhedron.mean
+    P = result.P
     mean_residual_coarse = energy.energy(s_coarse, mean)
     residual_coarse = energy.energy(s_coarse, P) if P is not None else np.inf
-    # never worse than the mean, in the measure the projection minimised
     if options.metric == "vertex":
         to_s = VertexCloseness(energy, s_coarse, mean)
         worse = to_s.distance(P) if P is not None else np.inf
@@ -570,52 +396,96 @@ def project(
         worse, best = residual_coarse, mean_residual_coarse
         exceeded = f"W[s, P[s]] = {worse:.6e} exceeded W[s, mean] = {best:.6e}; "
     if not worse <= best * (1.0 + 1e-12):
-        stats["fell_back_to_mean"] = True
-        stats["message"] = (
+        failure = result.failure
+        stats.fell_back_to_mean = True
+        stats.message = (
             f"rescaling failed ({failure}); " if failure else exceeded
         ) + "returned the mean (alpha = 0, rho = 1)"
-        beta, q, rho, P, residual_coarse = np.zeros(space.J), mean, 1.0, mean, mean_residual_coarse
-        worse = best
+        result = _Rescaled(
+            _ScaledLocal(1.0, result.choice.s_loc, result.choice.local),
+            np.zeros(space.J),
+            mean,
+            mean,
+            result.path,
+            failure,
+        )
+        residual_coarse, worse = mean_residual_coarse, best
     if options.metric == "vertex":  # of the shape returned (finite: the mean's at worst)
-        stats["vertex_distance_coarse"], stats["mean_vertex_distance_coarse"] = worse, best
-    alpha = alpha_from_coordinates(beta)
-    stats["residual_coarse"] = float(residual_coarse)
-    stats["mean_residual_coarse"] = float(mean_residual_coarse)
+        stats.vertex_distance_coarse, stats.mean_vertex_distance_coarse = worse, best
+    stats.residual_coarse = float(residual_coarse)
+    stats.mean_residual_coarse = float(mean_residual_coarse)
+    return result
+
+
+def _at_input_resolution(space: ModelSpace, P, s_coarse, s_fine, options, stats):
+    """(mesh, residual, mean residual, target, faces): P and W[s, P], W[s, mean] at the input's
+    resolution (the coarse values where the input is coarse)."""
     if s_fine is None:
-        mesh, residual, mean_residual, target = P, residual_coarse, mean_residual_coarse, s_coarse
-        faces = space.model.coarse_faces
-    else:
-        fine = space.fine_energy
-        mesh = space.prolong(P)
-        mean_fine = space.prolong(mean)
-        residual, mean_residual = fine.energy(s_fine, mesh), fine.energy(s_fine, mean_fine)
-        target, faces = s_fine, space.model.faces
-        if (
-            residual > mean_residual
-            and options.metric == "energy"
-            and not stats["fell_back_to_mean"]
-        ):
-            # The coarse solve is better than the mean there (checked above); at the input
-            # resolution the prolongation's detail error (the same for both) can dominate W.
-            stats["message"] = (
-                f"at the input resolution W[s, P[s]] = {residual:.4e} exceeds W[s, mean] = "
-                f"{mean_residual:.4e} although the coarse solve improved on the mean "
-                f"({residual_coarse:.4e} < {mean_residual_coarse:.4e}): the prolonged detail "
-                "dominates W there; reconstruct(..., level='fine') solves at the input resolution"
-            )
-    stats["seconds"] = time.perf_counter() - start
+        return (
+            P,
+            stats.residual_coarse,
+            stats.mean_residual_coarse,
+            s_coarse,
+            space.model.coarse_faces,
+        )
+    fine = space.fine_energy
+    mesh = space.prolong(P)
+    mean_fine = space.prolong(space.coarse_polyhedron.mean)
+    residual, mean_residual = fine.energy(s_fine, mesh), fine.energy(s_fine, mean_fine)
+    if residual > mean_residual and options.metric == "energy" and not stats.fell_back_to_mean:
+        # The coarse solve is better than the mean there (checked before); at the input
+        # resolution the prolongation's detail error (the same for both) can dominate W.
+        stats.message = (
+            f"at the input resolution W[s, P[s]] = {residual:.4e} exceeds W[s, mean] = "
+            f"{mean_residual:.4e} although the coarse solve improved on the mean "
+            f"({stats.residual_coarse:.4e} < {stats.mean_residual_coarse:.4e}): the prolonged "
+            "detail dominates W there; reconstruct(..., level='fine') solves at the input "
+            "resolution"
+        )
+    return mesh, residual, mean_residual, s_fine, space.model.faces
+
+
+def project(
+    model,
+    shape: np.ndarray,
+    options: ProjectionOptions = ProjectionOptions(),
+    warm: Projection | None = None,
+) -> Projection:
+    """P[s] for a shape s at the model's input (or coarse) resolution; `warm`, a previous
+    projection of a similar shape, starts the scale and the local projection: its scale is kept
+    (reduced if needed) unless the result would use less than 0.4 of C^J, then chosen afresh.
+
+    The steps: scaling and local projection (`_scaled_local_projection`), rescaling
+    (`_rescaled`), the mean as the floor (`_never_worse_than_mean`), and the result at the input's
+    resolution (`_at_input_resolution`)."""
+    space = as_model_space(model)
+    start = time.perf_counter()
+    s_coarse, s_fine = _as_levels(space, shape)
+    stats, vertex_tried = ProjectionStats(), []  # vertex_tried: the vertex search's solves
+    chosen = _scaled_local_projection(space, s_coarse, options, warm, stats, vertex_tried)
+    if chosen is None:  # the warm scale is much smaller than this shape needs: choose afresh
+        warm, stats, vertex_tried = None, ProjectionStats(), []
+        chosen = _scaled_local_projection(space, s_coarse, options, None, stats, vertex_tried)
+    choice, energy_choice = chosen
+    result = _rescaled(space, s_coarse, choice, energy_choice, options, warm, stats, vertex_tried)
+    result = _never_worse_than_mean(space, s_coarse, result, options, stats)
+    mesh, residual, mean_residual, target, faces = _at_input_resolution(
+        space, result.P, s_coarse, s_fine, options, stats
+    )
+    stats.seconds = time.perf_counter() - start
+    choice = result.choice
     return Projection(
-        alpha=alpha,
-        rho=float(rho),
+        alpha=alpha_from_coordinates(result.beta),
+        rho=float(choice.rho),
         mesh=mesh,
         rigid=rigid_transform(mesh, target, faces),
         residual=float(residual),
         mean_residual=float(mean_residual),
-        coarse=P,
-        local=q,
+        coarse=result.P,
+        local=result.q,
         stats=stats,
-        scaled=None if local is None or rho == 1.0 else s_loc,
-        path=None if stats["fell_back_to_mean"] else path,
+        scaled=None if choice.local is None or choice.rho == 1.0 else choice.s_loc,
+        path=None if stats.fell_back_to_mean else result.path,
     )
 
 

@@ -27,7 +27,7 @@ Nothing is pickled; `load_sequence` checks format, version, shapes, checksums an
 from __future__ import annotations
 
 import datetime as _dt
-import hashlib
+import functools
 import json
 import math
 import numbers
@@ -41,6 +41,14 @@ import numpy as np
 from ..errors import MarkerError, SequenceError, SequenceFileError, SequenceVersionError
 from ..io.markers import MarkerLayout
 from ..io.safe_files import read_npy, write_atomically
+from ..io.zip_container import (
+    ZIP_DATE,
+    array_sha256,
+    corrupted,
+    json_default,
+    read_entry,
+    shellpga_version,
+)
 
 __all__ = [
     "DEGENERATE_FLAGS",
@@ -86,7 +94,6 @@ _NONNEGATIVE = ("marker_rms", "seconds")
 RIGID_TOL = 1e-6
 _METADATA = "metadata.npy"
 _MAX_METADATA_BYTES = 64 << 20
-_ZIP_DATE = (1980, 1, 1, 0, 0, 0)
 _REQUIRED = (
     "model_id",
     "model_name",
@@ -98,14 +105,6 @@ _REQUIRED = (
     "width",
     "arrays",
 )
-
-
-def _json_default(obj):
-    if isinstance(obj, np.generic):
-        return obj.item()
-    if isinstance(obj, np.ndarray):
-        return obj.tolist()
-    raise TypeError(f"{type(obj).__name__} is not JSON-serialisable")
 
 
 def _check_rigid(rigid: np.ndarray, first_frame: int = 0) -> None:
@@ -291,7 +290,7 @@ class FittedSequence:
         if not isinstance(self.options, dict):
             raise SequenceError(f"options must be a dict, got {type(self.options).__name__}")
         try:
-            text = json.dumps(self.options, default=_json_default, allow_nan=False)
+            text = json.dumps(self.options, default=json_default, allow_nan=False)
         except (TypeError, ValueError) as exc:
             raise SequenceError(f"options are not JSON-serialisable: {exc}") from exc
         self.options = json.loads(text)
@@ -421,19 +420,6 @@ class FittedSequence:
 # --- writing ----------------------------------------------------------------------------------
 
 
-def _shellpga_version() -> str:
-    from importlib.metadata import PackageNotFoundError, version
-
-    try:
-        return version("shellpga")
-    except PackageNotFoundError:
-        return "unknown"
-
-
-def _array_sha256(a: np.ndarray) -> str:
-    return hashlib.sha256(np.ascontiguousarray(a).reshape(-1).view(np.uint8)).hexdigest()
-
-
 def save_sequence(seq: FittedSequence, path: str | os.PathLike) -> None:
     """Write `seq` to `path` (conventionally `*.npz`) atomically.
 
@@ -451,7 +437,7 @@ def save_sequence(seq: FittedSequence, path: str | os.PathLike) -> None:
     metadata = {
         "format": SEQUENCE_FORMAT_NAME,
         "format_version": SEQUENCE_FORMAT_VERSION,
-        "shellpga_version": _shellpga_version(),
+        "shellpga_version": shellpga_version(),
         "created": _dt.datetime.now(_dt.UTC).isoformat(timespec="seconds"),
         **seq._header(),
         "frames": seq.frames,
@@ -459,7 +445,7 @@ def save_sequence(seq: FittedSequence, path: str | os.PathLike) -> None:
         "frame_flags": [list(f) for f in seq.flags],
         "frame_messages": list(seq.messages),
         "arrays": {
-            entry: {"shape": list(a.shape), "dtype": a.dtype.str, "sha256": _array_sha256(a)}
+            entry: {"shape": list(a.shape), "dtype": a.dtype.str, "sha256": array_sha256(a)}
             for entry, a in arrays.items()
         },
     }
@@ -469,7 +455,7 @@ def save_sequence(seq: FittedSequence, path: str | os.PathLike) -> None:
     def write(f):
         with zipfile.ZipFile(f, "w", compression=zipfile.ZIP_STORED, allowZip64=True) as zf:
             for entry, a in entries.items():
-                info = zipfile.ZipInfo(entry, date_time=_ZIP_DATE)
+                info = zipfile.ZipInfo(entry, date_time=ZIP_DATE)
                 with zf.open(info, "w", force_zip64=a.nbytes > (1 << 30)) as out:
                     np.lib.format.write_array(out, a, allow_pickle=False)
 
@@ -479,21 +465,8 @@ def save_sequence(seq: FittedSequence, path: str | os.PathLike) -> None:
 # --- reading ----------------------------------------------------------------------------------
 
 
-def _corrupted(path: Path, detail: str) -> SequenceFileError:
-    return SequenceFileError(f"{path}: sequence file is truncated or corrupted ({detail})")
-
-
-def _read_entry(path: Path, zf: zipfile.ZipFile, entry: str, limit: int | None = None) -> bytes:
-    try:
-        info = zf.getinfo(entry)
-    except KeyError:
-        raise SequenceFileError(f"{path}: sequence file is missing entry {entry!r}") from None
-    if limit is not None and info.file_size > limit:
-        raise SequenceFileError(f"{path}: entry {entry!r} is implausibly large")
-    try:
-        return zf.read(info)  # checks the CRC-32
-    except Exception as exc:  # BadZipFile, zlib errors, EOFError, ...
-        raise _corrupted(path, f"entry {entry!r}: {exc or type(exc).__name__}") from exc
+_corrupted = functools.partial(corrupted, kind="sequence", error=SequenceFileError)
+_read_entry = functools.partial(read_entry, kind="sequence", error=SequenceFileError)
 
 
 def _parse_npy(path: Path, entry: str, raw: bytes) -> np.ndarray:
@@ -525,7 +498,7 @@ def _metadata(path: Path, zf: zipfile.ZipFile) -> dict:
         hint = "a newer" if version > SEQUENCE_FORMAT_VERSION else "an older"
         raise SequenceVersionError(
             f"{path}: sequence file has format version {version} (written by {hint} shellpga); "
-            f"this release (shellpga {_shellpga_version()}) reads version {SEQUENCE_FORMAT_VERSION}"
+            f"this release (shellpga {shellpga_version()}) reads version {SEQUENCE_FORMAT_VERSION}"
         )
     missing = [k for k in _REQUIRED if k not in meta]
     if missing:
@@ -575,7 +548,7 @@ def load_sequence(path: str | os.PathLike) -> FittedSequence:
                     )
                 if a.dtype != np.float64:
                     raise SequenceFileError(f"{path}: entry {entry!r} is {a.dtype}, not float64")
-                if _array_sha256(a) != spec.get("sha256"):
+                if array_sha256(a) != spec.get("sha256"):
                     raise SequenceFileError(f"{path}: checksum mismatch in entry {entry!r}")
                 arrays[name] = a
     frames, width = meta["frames"], meta["width"]

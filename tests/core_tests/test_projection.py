@@ -3,6 +3,8 @@ on conftest's five-tube model (K = 2, J = 2, 192 input and 120 coarse vertices).
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import pytest
 from conftest import HELD_OUT_TUBE, MODEL_TUBES, tube_family
@@ -14,6 +16,7 @@ from shellpga.core import (
     project,
     reconstruct,
 )
+from shellpga.core.errors import SolverError
 from shellpga.core.mesh.rigid import random_rigid_motion
 from shellpga.core.model.polyhedron import (
     alpha_from_coordinates,
@@ -21,8 +24,9 @@ from shellpga.core.model.polyhedron import (
     coordinates_from_alpha,
 )
 from shellpga.core.solvers.gauge import rigid_fields
+from shellpga.core.use import projection
 from shellpga.core.use.closeness import VertexCloseness
-from shellpga.core.use.projection import local_projection, project_l1_ball
+from shellpga.core.use.local_projection import local_projection, project_l1_ball
 
 
 @pytest.fixture(scope="module")
@@ -174,8 +178,48 @@ def test_projection_is_never_worse_than_the_mean(tube_space, held_out):
     for s in [held_out, *training]:
         p = project(tube_space, s)
         assert p.residual <= p.mean_residual
-        assert p.stats["residual_coarse"] < 0.5 * p.stats["mean_residual_coarse"]
+        assert p.stats.residual_coarse < 0.5 * p.stats.mean_residual_coarse
         assert 0.0 < p.rho <= 1.0 and np.all(p.alpha >= 0) and p.alpha.sum() <= 1.0
+
+
+def test_a_failed_rescaling_gives_the_mean_and_says_why(tube_space, held_out):
+    """The mean guard: where the rescaling failed (no P), the mean (alpha = 0, rho = 1)."""
+    s = tube_space.restrict(held_out)
+    mean = tube_space.coarse_polyhedron.mean
+    choice = projection._ScaledLocal(0.5, s, None)
+    failed = projection._Rescaled(
+        choice, np.full(tube_space.J, 0.1), s, None, None, SolverError("injected")
+    )
+    stats = projection.ProjectionStats()
+    out = projection._never_worse_than_mean(tube_space, s, failed, ProjectionOptions(), stats)
+    assert stats.fell_back_to_mean and "rescaling failed (injected)" in stats.message
+    assert out.choice.rho == 1.0 and not out.beta.any() and out.P is mean
+    assert stats.residual_coarse == stats.mean_residual_coarse > 0
+
+
+def test_a_projection_closer_than_the_mean_passes_the_mean_guard(tube_space, held_out):
+    s = tube_space.restrict(held_out)
+    p = project(tube_space, s)
+    choice = projection._ScaledLocal(p.rho, p.scaled, None)
+    result = projection._Rescaled(choice, p.beta, p.local, p.coarse, p.path, None)
+    stats = projection.ProjectionStats()
+    out = projection._never_worse_than_mean(tube_space, s, result, ProjectionOptions(), stats)
+    assert out is result and not stats.fell_back_to_mean
+    assert stats.residual_coarse == pytest.approx(p.stats.residual_coarse, rel=1e-12)
+
+
+def test_a_warm_scale_far_too_small_is_chosen_afresh(tube_space, held_out):
+    """A warm start whose scale leaves most of C^J unused is dropped: the projection is the cold
+    one."""
+    cold = project(tube_space, held_out)
+    tiny = dataclasses.replace(cold, rho=0.01 * cold.rho, scaled=None)
+    s = tube_space.restrict(held_out)
+    stats = projection.ProjectionStats()
+    options = ProjectionOptions()
+    assert projection._scaled_local_projection(tube_space, s, options, tiny, stats, []) is None
+    again = project(tube_space, held_out, warm=tiny)
+    np.testing.assert_allclose(again.alpha, cold.alpha, rtol=0, atol=1e-12)
+    assert again.rho == cold.rho
 
 
 def test_local_projection_reports_the_boundary(tube_space):
@@ -271,7 +315,7 @@ def test_vertex_metric_recovers_a_shape_made_on_the_model(tube_space, alpha):
     p = project(tube_space, x, VERTEX)
     np.testing.assert_allclose(p.aligned_mesh, x, atol=1e-4)
     np.testing.assert_allclose(p.alpha / p.rho, alpha, atol=2e-3)
-    assert p.stats["vertex_distance_coarse"] <= 1e-4 * p.stats["mean_vertex_distance_coarse"]
+    assert p.stats.vertex_distance_coarse <= 1e-4 * p.stats.mean_vertex_distance_coarse
     np.testing.assert_allclose(
         reconstruct(tube_space, p.alpha, p.rho, level="full"), p.mesh, atol=1e-6
     )
@@ -285,12 +329,12 @@ def test_vertex_metric_is_rigid_invariant_and_never_worse_than_the_mean(tube_spa
     q = project(tube_space, held_out @ R.T + b, VERTEX)
     np.testing.assert_allclose(q.alpha, p.alpha, atol=1e-6)
     assert q.rho == pytest.approx(p.rho, abs=1e-9)
-    assert not p.stats["fell_back_to_mean"]
-    assert p.stats["vertex_distance_coarse"] < p.stats["mean_vertex_distance_coarse"]
+    assert not p.stats.fell_back_to_mean
+    assert p.stats.vertex_distance_coarse < p.stats.mean_vertex_distance_coarse
     by_energy = project(tube_space, held_out)
     mean = tube_space.coarse_polyhedron.mean
     V = VertexCloseness(tube_space.coarse_energy, tube_space.restrict(held_out), mean)
-    assert p.stats["vertex_distance_coarse"] <= V.distance(by_energy.coarse) * (1 + 1e-6)
+    assert p.stats.vertex_distance_coarse <= V.distance(by_energy.coarse) * (1 + 1e-6)
 
 
 def test_vertex_metric_falls_back_to_the_energy_projection_then_the_mean(
@@ -298,8 +342,6 @@ def test_vertex_metric_falls_back_to_the_energy_projection_then_the_mean(
 ):
     """A vertex scale that cannot be rescaled gets the energy's projection; when no rescaling
     succeeds, the mean, with finite distances (the mean's) in its statistics."""
-    import shellpga.core.use.projection as projection
-    from shellpga.core.errors import SolverError
 
     real = projection.rescale_path
     energy_rho = project(tube_space, held_out).rho
@@ -313,8 +355,8 @@ def test_vertex_metric_falls_back_to_the_energy_projection_then_the_mean(
 
     monkeypatch.setattr(projection, "rescale_path", first_fails)
     p = project(tube_space, held_out, VERTEX)
-    assert len(calls) == 2 and "the energy's projection" in p.stats["message"]
-    assert p.rho == pytest.approx(energy_rho) and not p.stats["fell_back_to_mean"]
+    assert len(calls) == 2 and "the energy's projection" in p.stats.message
+    assert p.rho == pytest.approx(energy_rho) and not p.stats.fell_back_to_mean
     energy = project(tube_space, held_out)
     np.testing.assert_allclose(p.alpha, energy.alpha, atol=1e-9)
 
@@ -323,9 +365,9 @@ def test_vertex_metric_falls_back_to_the_energy_projection_then_the_mean(
 
     monkeypatch.setattr(projection, "rescale_path", always_fails)
     p = project(tube_space, held_out, VERTEX)
-    assert p.stats["fell_back_to_mean"] and p.rho == 1.0
-    assert np.isfinite(p.stats["vertex_distance_coarse"])
-    assert p.stats["vertex_distance_coarse"] == p.stats["mean_vertex_distance_coarse"]
+    assert p.stats.fell_back_to_mean and p.rho == 1.0
+    assert np.isfinite(p.stats.vertex_distance_coarse)
+    assert p.stats.vertex_distance_coarse == p.stats.mean_vertex_distance_coarse
 
 
 def test_vertex_walk_returns_the_smallest_scale_that_rescales(tube_space, monkeypatch):
@@ -333,8 +375,6 @@ def test_vertex_walk_returns_the_smallest_scale_that_rescales(tube_space, monkey
     vertex-closest points at 1, 0.7, 0.7^2, ..., each rescaled. Where rescaling fails below a
     scale it returns the last scale above it, with that scale's vertex-closest point and its
     rescaling; with no failure it stops at the first point inside C^J."""
-    import shellpga.core.use.projection as projection
-    from shellpga.core.errors import SolverError
 
     far = tube_family((1.5, -0.3))[1][0]
     s = tube_space.restrict(far)
@@ -344,11 +384,11 @@ def test_vertex_walk_returns_the_smallest_scale_that_rescales(tube_space, monkey
     choice = (1.0, s, start)
     factor = projection.VERTEX_WALK_FACTOR
 
-    stats = {}
+    stats = projection.ProjectionStats()
     rho, s_loc, local, P, path = projection._vertex_walk(tube_space, s, choice, 1e-3, VERTEX, stats)
-    assert not local.on_boundary and stats["vertex_walk_scales"] >= 2
+    assert not local.on_boundary and stats.vertex_walk_scales >= 2
     steps = round(np.log(rho) / np.log(factor))
-    assert rho == pytest.approx(factor**steps) and steps == stats["vertex_walk_scales"] - 1
+    assert rho == pytest.approx(factor**steps) and steps == stats.vertex_walk_scales - 1
     np.testing.assert_allclose(path[-1], P)
     # the walk's point is the vertex-closest one at its scale
     fresh = local_projection(poly, s_loc, options=VERTEX)
@@ -363,7 +403,9 @@ def test_vertex_walk_returns_the_smallest_scale_that_rescales(tube_space, monkey
         return real(energy, mean, q, t, *args, **kwargs)
 
     monkeypatch.setattr(projection, "rescale_path", fails_beyond_cap)
-    capped = projection._vertex_walk(tube_space, s, choice, 1e-3, VERTEX, {})
+    capped = projection._vertex_walk(
+        tube_space, s, choice, 1e-3, VERTEX, projection.ProjectionStats()
+    )
     assert capped[0] == pytest.approx(factor ** (steps - 1))
     assert capped[2].on_boundary
     expected = real(
@@ -371,12 +413,17 @@ def test_vertex_walk_returns_the_smallest_scale_that_rescales(tube_space, monkey
     )
     np.testing.assert_allclose(capped[3], expected[-1], atol=1e-8)
     # no scale lies between the energy's and the failed one: nothing to walk
-    assert projection._vertex_walk(tube_space, s, choice, 1.0, VERTEX, {}) is None
+    assert (
+        projection._vertex_walk(tube_space, s, choice, 1.0, VERTEX, projection.ProjectionStats())
+        is None
+    )
     # warm-started from the vertex search's first local projection (stopped at the boundary)
     monkeypatch.setattr(projection, "rescale_path", real)
     first = local_projection(poly, s, start.beta, start.q, VERTEX, stop_at_boundary=True)
     assert first.on_boundary
-    warm = projection._vertex_walk(tube_space, s, choice, 1e-3, VERTEX, {}, first)
+    warm = projection._vertex_walk(
+        tube_space, s, choice, 1e-3, VERTEX, projection.ProjectionStats(), first
+    )
     assert warm[0] == pytest.approx(rho)
     np.testing.assert_allclose(warm[2].beta, local.beta, atol=1e-5)
 
@@ -384,8 +431,6 @@ def test_vertex_walk_returns_the_smallest_scale_that_rescales(tube_space, monkey
 def test_rescale_path_tries_each_refinement_then_raises(tube_space, monkeypatch):
     """A rescaling whose shooting fails is tried again with N times each of `refinements`
     (1, 2, 4 by default; the vertex walk's 1, 2), then raises naming the failure."""
-    import shellpga.core.use.projection as projection
-    from shellpga.core.errors import SolverError
 
     energy, poly = tube_space.coarse_energy, tube_space.coarse_polyhedron
     beta = np.zeros(poly.J)
@@ -440,7 +485,6 @@ def test_local_projection_stops_where_f_stalls(monkeypatch):
     """Three accepted steps in a row that move f by less than 1e-5 f: converged, near the
     minimiser. Without that rule the same solve runs into its 50-iteration cap and raises (the
     predicted decrease stays above tol * f for 58 steps)."""
-    import shellpga.core.use.projection as projection
     from shellpga.core.errors import ConvergenceError
 
     rng = np.random.default_rng(8)

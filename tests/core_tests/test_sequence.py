@@ -17,6 +17,7 @@ from shellpga.core import (
     load_sequence,
     save_sequence,
 )
+from shellpga.core.io.zip_container import array_sha256
 from shellpga.core.use import sequence as sequence_module
 
 J = 3
@@ -365,7 +366,7 @@ def test_inconsistent_contents_are_rejected(tmp_path):
     def nan_with_checksum(m, a):
         a["seconds"] = a["seconds"].copy()
         a["seconds"][2] = np.nan
-        m["arrays"]["seconds.npy"]["sha256"] = sequence_module._array_sha256(a["seconds"])
+        m["arrays"]["seconds.npy"]["sha256"] = array_sha256(a["seconds"])
 
     holder = {}
     out = rewrite(
