@@ -39,7 +39,7 @@ from starlette.concurrency import run_in_threadpool
 
 from .deps import Services
 from .errors import InvalidInput, ServiceError, core_error_status
-from .fitting_sessions import rows_array
+from .meshes import rows_array
 
 log = logging.getLogger("shellpga.service.fits")
 

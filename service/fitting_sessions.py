@@ -38,7 +38,7 @@ from shellpga.core.errors import ShellPGAError
 from sqlalchemy import delete, select
 
 from .db import FitFrameRow, FitSessionRow, utcnow
-from .errors import InvalidInput, NotFound
+from .errors import NotFound
 from .ids import check_id
 from .store import new_id
 
@@ -372,19 +372,3 @@ class FitSessions:
                 if on_frame is not None:
                     on_frame(i, result)
             return results
-
-
-def rows_array(rows, what: str, *, depth: int = 2) -> np.ndarray:
-    """Nested JSON lists of [x, y, z] rows as a float64 array ((N, 3), or (F, L, 3) with depth 3);
-    a ragged or mis-shaped list is an InvalidInput naming `what`."""
-
-    def ok(v, d):
-        if d == 1:
-            return len(v) == 3
-        return all(isinstance(r, list | tuple) and ok(r, d - 1) for r in v)
-
-    if not ok(rows, depth) or (depth == 3 and len({len(f) for f in rows}) > 1):
-        shape = "(N, 3)" if depth == 2 else "(frames, L, 3)"
-        raise InvalidInput(f"{what} must be a {shape} array of [x, y, z] rows")
-    a = np.asarray(rows, dtype=np.float64)
-    return a.reshape((-1, 3) if depth == 2 else (len(rows), -1, 3))

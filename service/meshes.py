@@ -10,6 +10,9 @@ read through a limit on its expanded size (`max_decompressed_bytes`, -> 413 past
 Writing (`mesh_response`): ply (binary, float64, bit-exact), obj / off (17 digits), stl, glb
 (binary glTF, through trimesh) or json (`api.schemas.MeshJSON`); chosen by a `format` parameter,
 else by the Accept header (`negotiate`).
+
+JSON arrays (`rows_array`): nested [x, y, z] rows (vertices, handle positions, marker frames) as
+float64 arrays, a ragged or mis-shaped list an InvalidInput naming the field.
 """
 
 from __future__ import annotations
@@ -231,3 +234,19 @@ def read_mesh_uploads(uploads, tmp_dir: Path, *, max_meshes: int, max_bytes: int
     except MeshTooLargeError as exc:
         raise _too_large(str(exc)) from None
     return shapes, topology.faces, names
+
+
+def rows_array(rows, what: str, *, depth: int = 2) -> np.ndarray:
+    """Nested JSON lists of [x, y, z] rows as a float64 array ((N, 3), or (F, L, 3) with depth 3);
+    a ragged or mis-shaped list is an InvalidInput naming `what`."""
+
+    def ok(v, d):
+        if d == 1:
+            return len(v) == 3
+        return all(isinstance(r, list | tuple) and ok(r, d - 1) for r in v)
+
+    if not ok(rows, depth) or (depth == 3 and len({len(f) for f in rows}) > 1):
+        shape = "(N, 3)" if depth == 2 else "(frames, L, 3)"
+        raise InvalidInput(f"{what} must be a {shape} array of [x, y, z] rows")
+    a = np.asarray(rows, dtype=np.float64)
+    return a.reshape((-1, 3) if depth == 2 else (len(rows), -1, 3))

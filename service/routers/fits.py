@@ -54,9 +54,9 @@ from ..db import FitSessionRow
 from ..deps import Services, get_services
 from ..errors import InvalidInput, ServiceError, problem_responses
 from ..fit_streams import error_reply, serve_stream
-from ..fitting_sessions import rows_array, session_info
+from ..fitting_sessions import session_info
 from ..ids import DIGEST_REGEX, NAME_REGEX, SessionId, pattern
-from ..meshes import MESH_CONTENT, mesh_response, negotiate, safe_name
+from ..meshes import MESH_CONTENT, mesh_response, negotiate, rows_array, safe_name
 from ..operations import frame_mesh, open_session, sequence_file, sequence_out
 from ..security import require, require_websocket
 

@@ -33,9 +33,8 @@ from starlette.datastructures import UploadFile
 
 from ..deps import Services, get_services
 from ..errors import BadRequest, InvalidInput, problem_responses
-from ..fitting_sessions import rows_array
 from ..ids import ModelRef
-from ..meshes import MESH_CONTENT, mesh_response, negotiate, read_mesh_uploads
+from ..meshes import MESH_CONTENT, mesh_response, negotiate, read_mesh_uploads, rows_array
 from ..operations import check_connectivity, edit_shape, project_vertices, reconstruct_shape
 from ..registry import Entry
 from ..security import require
