@@ -12,8 +12,7 @@
   shellpga_compiled_kernels                executables the element kernels hold in this process
                                            (one per kernel and chunk size: it stops growing)
 
-The fits and projection routers increment theirs through `request.app.state.services.metrics`
-(or the `get_metrics` dependency): `metrics.frames_fitted.labels("websocket").inc()`,
+The service layer increments its own through `services.metrics`: `metrics.frames_fitted.labels("websocket").inc()`,
 `metrics.fit_seconds.labels("websocket").observe(seconds)`, `metrics.model_op_seconds.labels(
 "project").observe(seconds)`.
 """
