@@ -19,7 +19,7 @@ from functools import partial
 import numpy as np
 import scipy.sparse as sp
 
-from ..energy.deformation_energy import DeformationEnergy, grad2_sum, hessian22_sum_blocks
+from ..energy.deformation_energy import DeformationEnergy, hessian22_sum_blocks
 from ..errors import ConvergenceError, FactorizationError, ParameterError
 from ..executors.executor import Executor, LocalExecutor
 from ..geodesics.path_energy import (
@@ -107,6 +107,69 @@ def coupled_newton(energy, spider: Spider, options: NewtonOptions) -> Spider:
     spider.arms = objective.arms(moved.ravel())
     spider.history.append((K, spider.functional, float(spider.arm_residuals.max())))
     return spider
+
+
+# --- what both spider Newtons share ---------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class _SpiderLayout:
+    """Sizes of a spider's Newton system: n arms of K segments on M vertices; an arm's inner
+    nodes are `size` unknowns, of which `last` is the node next to the mean."""
+
+    K: int
+    weights: np.ndarray
+    n: int
+    M: int
+    size: int
+    last: slice
+
+    @classmethod
+    def of(cls, spider: Spider, arms: np.ndarray, solver: str) -> _SpiderLayout:
+        K = spider.K
+        if K < 2:
+            raise ParameterError(f"{solver} needs K >= 2 (K = 1 is an elastic average)")
+        n, M = arms.shape[0], arms.shape[2]
+        dim = 3 * M
+        size = (K - 1) * dim
+        weights = np.asarray(spider.weights, dtype=np.float64)
+        return cls(K, weights, n, M, size, slice((K - 2) * dim, size))
+
+    def lift(self, C, v: np.ndarray) -> np.ndarray:
+        """C v placed at the last inner node of an arm's unknowns."""
+        y = np.zeros(self.size)
+        y[self.last] = C @ v
+        return y
+
+
+def _linearise(energy, arms, layout: _SpiderLayout, executor: Executor):
+    """(arm Hessians A_i, couplings C_i, mean block H) at `arms` (the arms through `executor`)."""
+    lin = executor.map(
+        partial(_arm_linearisation_task, energy), list(zip(arms, layout.weights, strict=True))
+    )
+    H_mean = energy.pattern.to_csr(
+        hessian22_sum_blocks(energy, arms[:, -2], arms[0, -1], layout.K * layout.weights)
+    )
+    return [H for H, _ in lin], [C for _, C in lin], H_mean
+
+
+def _schur_complement(H_mean, couplings, solve_arm, shift, fixed, layout: _SpiderLayout):
+    """v -> (H + shift I - sum_i C_i^T A_i^{-1} C_i) v on the mean's free dofs, A_i^{-1} applied by
+    `solve_arm(i, b)`."""
+
+    def apply(v):
+        out = H_mean @ v + shift * v
+        for i, C in enumerate(couplings):
+            out -= C.T @ solve_arm(i, layout.lift(C, v))[layout.last]
+        out[fixed] = 0.0
+        return out
+
+    return apply
+
+
+def _residual_norms(el, gm, n) -> tuple[float, float]:
+    """(largest arm residual, mean residual) of the Euler-Lagrange residuals (eqs. 23, 25)."""
+    return float(np.linalg.norm(el.reshape(n, -1), axis=1).max()), float(np.linalg.norm(gm))
 
 
 # --- Newton on all arms and the mean, the mean block solved by its Schur complement --------------
@@ -255,33 +318,23 @@ class _ShiftedBlocks:
         return self.mean_system.solve(self.mean_factor, b)
 
 
-def _schur_step(blocks, H_mean, couplings, g_arm, g_mean, last, size, rtol, rep):
+def _schur_step(blocks, H_mean, couplings, g_arm, g_mean, layout, rtol, rep):
     """The step of the shifted coupled system by the Schur complement of the mean block, PCG
     preconditioned by the shifted mean block. Returns (dx per arm, dm), or None where CG meets
     negative curvature (the shifted system is not positive definite)."""
-
-    def lift(C, v):
-        y = np.zeros(size)
-        y[last] = C @ v
-        return y
-
+    last = layout.last
     u = [blocks.solve_arm(i, g) for i, g in enumerate(g_arm)]  # A_i^{-1} g_i
     rhs = -g_mean + sum(C.T @ ui[last] for C, ui in zip(couplings, u, strict=True))
     rhs[blocks.mean_fixed] = 0.0
-
-    def apply(v):
-        out = H_mean @ v + blocks.mean_shift * v
-        for i, C in enumerate(couplings):
-            out -= C.T @ blocks.solve_arm(i, lift(C, v))[last]
-        out[blocks.mean_fixed] = 0.0
-        return out
-
+    apply = _schur_complement(
+        H_mean, couplings, blocks.solve_arm, blocks.mean_shift, blocks.mean_fixed, layout
+    )
     dm, its, negative = _pcg(apply, blocks.solve_mean, rhs, rtol, 200)
     rep.cg_iterations.append(its)
     if negative:
         return None
     dx = [
-        -(ui + blocks.solve_arm(i, lift(C, dm)))
+        -(ui + blocks.solve_arm(i, layout.lift(C, dm)))
         for i, (ui, C) in enumerate(zip(u, couplings, strict=True))
     ]
     return dx, dm
@@ -329,26 +382,19 @@ def schur_newton(
     max_iter = options.max_iter if max_iter is None else int(max_iter)
     executor = executor or LocalExecutor()
     rep = SchurNewtonReport()
-    K, weights = spider.K, np.asarray(spider.weights, dtype=np.float64)
-    if K < 2:
-        raise ParameterError("schur_newton needs K >= 2 (K = 1 is an elastic average)")
     arms = np.array(spider.arms, dtype=np.float64)
-    n, M = arms.shape[0], arms.shape[2]
-    dim = 3 * M
-    size = (K - 1) * dim
-    last = slice((K - 2) * dim, size)
+    layout = _SpiderLayout.of(spider, arms, "schur_newton")
+    K, weights, n, M = layout.K, layout.weights, layout.n, layout.M
     inner_ref, mean_ref = arms[:, 1:-1].copy(), arms[0, -1].copy()
     blocks = _ShiftedBlocks(
         [stacked_gauge_dofs(a) for a in inner_ref], gauge_dofs(mean_ref), options.backend
     )
     region = TrustRegion()
-    pattern = energy.pattern
 
     f = spider_value(energy, arms, weights)
     el, gm = spider_residuals(energy, arms, weights)
     while True:
-        rep.arm_residual = float(np.linalg.norm(el.reshape(n, -1), axis=1).max())
-        rep.mean_residual = float(np.linalg.norm(gm))
+        rep.arm_residual, rep.mean_residual = _residual_norms(el, gm, n)
         if rep.iterations:
             spider.arms = arms
             spider.history.append((K, f, rep.arm_residual))
@@ -370,12 +416,8 @@ def schur_newton(
         residual_norm = float(np.sqrt(np.sum(el**2) + np.sum(gm**2)))
 
         t0 = time.perf_counter()
-        lin = executor.map(
-            partial(_arm_linearisation_task, energy), list(zip(arms, weights, strict=True))
-        )
-        H_mean = pattern.to_csr(hessian22_sum_blocks(energy, arms[:, -2], arms[0, -1], K * weights))
+        arm_hessians, couplings, H_mean = _linearise(energy, arms, layout, executor)
         rep.seconds_linearisation += time.perf_counter() - t0
-        arm_hessians, couplings = [H for H, _ in lin], [C for _, C in lin]
         # forcing term of the inexact Newton step
         rtol = min(1e-2, max(1e-10, gnorm))
         accepted = False
@@ -386,7 +428,7 @@ def schur_newton(
                     partial(blocks.factorize, arm_hessians, H_mean), shift, region, rep
                 )
                 t0 = time.perf_counter()
-                step = _schur_step(blocks, H_mean, couplings, g_arm, g_mean, last, size, rtol, rep)
+                step = _schur_step(blocks, H_mean, couplings, g_arm, g_mean, layout, rtol, rep)
                 rep.seconds_cg += time.perf_counter() - t0
                 slope = (
                     None
@@ -406,7 +448,7 @@ def schur_newton(
             dx, dm = step
             t0 = time.perf_counter()
             predicted = -(
-                slope + 0.5 * _model_curvature(arm_hessians, H_mean, couplings, dx, dm, last)
+                slope + 0.5 * _model_curvature(arm_hessians, H_mean, couplings, dx, dm, layout.last)
             )
             trial = arms.copy()
             trial[:, 1:-1] += np.stack(dx).reshape(inner_ref.shape)
@@ -506,17 +548,11 @@ def mean_newton(
     max_iter = options.max_iter if max_iter is None else int(max_iter)
     executor = executor or LocalExecutor()
     rep = MeanNewtonReport()
-    K, weights = spider.K, np.asarray(spider.weights, dtype=np.float64)
-    if K < 2:
-        raise ParameterError("mean_newton needs K >= 2 (K = 1 is an elastic average)")
-    arm_options = dataclasses.replace(options, tol=tol)
     arms = np.array(spider.arms, dtype=np.float64)
-    n, M = arms.shape[0], arms.shape[2]
-    dim = 3 * M
-    size = (K - 1) * dim
-    last = slice((K - 2) * dim, size)
+    layout = _SpiderLayout.of(spider, arms, "mean_newton")
+    K, weights, n, M = layout.K, layout.weights, layout.n, layout.M
+    arm_options = dataclasses.replace(options, tol=tol)
     mean_ref = arms[0, -1].copy()
-    pattern = energy.pattern
     if not relaxed:
         t0 = time.perf_counter()
         result = relax_arms(energy, arms, mean_ref, arm_options, executor, required=True)
@@ -526,17 +562,10 @@ def mean_newton(
     arm_blocks = [_Regularised(stacked_gauge_dofs(a[1:-1]), options.backend) for a in arms]
     mean_block = _Regularised(gauge_dofs(mean_ref), options.backend)
 
-    def lift(C, v):
-        y = np.zeros(size)
-        y[last] = C @ v
-        return y
-
     f = spider_value(energy, arms, weights)
     while True:
-        el = np.stack([euler_lagrange_residual(energy, a) for a in arms])
-        gm = grad2_sum(energy, arms[:, -2], arms[0, -1], weights)
-        rep.arm_residual = float(np.linalg.norm(el.reshape(n, -1), axis=1).max())
-        rep.mean_residual = float(np.linalg.norm(gm))
+        el, gm = spider_residuals(energy, arms, weights)
+        rep.arm_residual, rep.mean_residual = _residual_norms(el, gm, n)
         spider.arms = arms
         spider.history.append((K, f, rep.arm_residual))
         if callback is not None:
@@ -555,29 +584,24 @@ def mean_newton(
         g[mean_block.fixed] = 0.0
 
         t0 = time.perf_counter()
-        lin = executor.map(
-            partial(_arm_linearisation_task, energy), list(zip(arms, weights, strict=True))
-        )
-        H_mean = pattern.to_csr(hessian22_sum_blocks(energy, arms[:, -2], arms[0, -1], K * weights))
-        for blk, (H, _) in zip(arm_blocks, lin, strict=True):
+        arm_hessians, couplings, H_mean = _linearise(energy, arms, layout, executor)
+        for blk, H in zip(arm_blocks, arm_hessians, strict=True):
             blk.factorize(H)
         mean_block.factorize(H_mean)
-        couplings = [C for _, C in lin]
         rep.seconds_linearisation += time.perf_counter() - t0
 
         t0 = time.perf_counter()
         rtol = min(1e-2, max(1e-10, float(np.linalg.norm(g))))
         dm = None
         for _ in range(8):
-            shift = mean_block.scale()
-
-            def apply(v, shift=shift, H_mean=H_mean, couplings=couplings):
-                out = H_mean @ v + shift * v
-                for C, blk in zip(couplings, arm_blocks, strict=True):
-                    out -= C.T @ blk.solve(lift(C, v))[last]
-                out[mean_block.fixed] = 0.0
-                return out
-
+            apply = _schur_complement(
+                H_mean,
+                couplings,
+                lambda i, b: arm_blocks[i].solve(b),
+                mean_block.scale(),
+                mean_block.fixed,
+                layout,
+            )
             x, its, negative = _pcg(apply, mean_block.solve, -g, rtol, 100)
             rep.cg_iterations.append(its)
             if not negative:
@@ -588,7 +612,9 @@ def mean_newton(
         predictions = (
             None
             if dm is None
-            else [-blk.solve(lift(C, dm)) for blk, C in zip(arm_blocks, couplings, strict=True)]
+            else [
+                -blk.solve(layout.lift(C, dm)) for blk, C in zip(arm_blocks, couplings, strict=True)
+            ]
         )
         rep.seconds_cg += time.perf_counter() - t0
 
