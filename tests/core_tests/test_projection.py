@@ -4,6 +4,7 @@ on conftest's five-tube model (K = 2, J = 2, 192 input and 120 coarse vertices).
 from __future__ import annotations
 
 import dataclasses
+import importlib
 
 import numpy as np
 import pytest
@@ -24,9 +25,12 @@ from shellpga.core.model.polyhedron import (
     coordinates_from_alpha,
 )
 from shellpga.core.solvers.gauge import rigid_fields
-from shellpga.core.use import projection
+from shellpga.core.use import projection, rescaling
 from shellpga.core.use.closeness import VertexCloseness
 from shellpga.core.use.local_projection import local_projection, project_l1_ball
+
+# the module, not the function of that name the package exports
+local_module = importlib.import_module("shellpga.core.use.local_projection")
 
 
 @pytest.fixture(scope="module")
@@ -443,13 +447,13 @@ def test_rescale_path_tries_each_refinement_then_raises(tube_space, monkeypatch)
         firsts.append(len(firsts))
         raise SolverError("injected shooting failure")
 
-    monkeypatch.setattr(projection, "shoot_forward", fails)
-    for refinements in (projection.RESCALE_REFINEMENTS, projection.VERTEX_WALK_REFINEMENTS):
+    monkeypatch.setattr(rescaling, "shoot_forward", fails)
+    for refinements in (rescaling.RESCALE_REFINEMENTS, projection.VERTEX_WALK_REFINEMENTS):
         firsts.clear()
         with pytest.raises(SolverError, match="injected shooting failure"):
-            projection.rescale_path(energy, poly.mean, q, 2.0, step, refinements=refinements)
+            rescaling.rescale_path(energy, poly.mean, q, 2.0, step, refinements=refinements)
         assert len(firsts) == len(refinements)
-    assert projection.RESCALE_REFINEMENTS == (1, 2, 4)
+    assert rescaling.RESCALE_REFINEMENTS == (1, 2, 4)
 
 
 class _LinearPolyhedron:
@@ -492,7 +496,7 @@ def test_local_projection_stops_where_f_stalls(monkeypatch):
     beta_star = np.array([0.3, -0.2])
     x_star = np.tensordot(beta_star, D, 1)
     poly = _LinearPolyhedron(D)
-    monkeypatch.setattr(projection, "closeness", lambda *args: _LowCurvature(x_star, 1.0))
+    monkeypatch.setattr(local_module, "closeness", lambda *args: _LowCurvature(x_star, 1.0))
     delta = np.linalg.lstsq(D.reshape(2, -1).T, rng.normal(size=12), rcond=None)[0]
     offset = np.tensordot(delta, D, 1)
     start = beta_star + delta * np.sqrt(2e-3 / np.sum(offset**2))  # f - f* = 1e-3
@@ -500,6 +504,6 @@ def test_local_projection_stops_where_f_stalls(monkeypatch):
     assert result.converged and not result.on_boundary and result.iterations < 30
     assert result.energy - 1.0 < 1e-4
     np.testing.assert_allclose(result.beta, beta_star, atol=1e-2)
-    monkeypatch.setattr(projection, "STALL_ITERATIONS", 10**9)
+    monkeypatch.setattr(local_module, "STALL_ITERATIONS", 10**9)
     with pytest.raises(ConvergenceError, match="did not converge in 50"):
         local_projection(poly, None, start)

@@ -155,7 +155,7 @@ def test_model_file_round_trip(client, built, model_file):
 
 def _rewrite(data: bytes, *, edit_meta=None, flip_at=None) -> bytes:
     """A copy of a model file with metadata edited (checksums recomputed), or a byte flipped."""
-    from shellpga.core import model_file as mf
+    from shellpga.core.model import model_file as mf
 
     if flip_at is not None:
         b = bytearray(data)
