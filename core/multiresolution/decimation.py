@@ -14,6 +14,10 @@ the quadric error summed over the whole set. The same collapses are applied to e
 coarse vertices are a subset `kept` of the input vertices, identical for all shapes: correspondence
 survives, and restriction to the coarse mesh is plain indexing.
 
+The mesh being rewritten is a `CollapseState` (`collapse_state.py`); whether a collapse may happen
+is decided guard by guard by `CollapseGuards` (`collapse_guards.py`); `decimate_groupwise` keeps
+the heap of candidate collapses and applies them.
+
 A collapse is refused when it would break the mesh or hurt the elasticity solver run on it later:
 the link condition fails (non-manifold result), a vertex next to the edge would drop below valence 3,
 a boundary vertex would leave the boundary (boundary vertices only collapse along boundary edges),
@@ -57,9 +61,8 @@ import numpy as np
 
 from ..errors import MeshError, ParameterError
 from ..mesh.topology import Topology
-
-#: Weight of the boundary-edge planes relative to the face planes (GH97 use a large penalty).
-BOUNDARY_WEIGHT = 10.0
+from .collapse_guards import CollapseGuards
+from .collapse_state import CollapseState
 
 
 @dataclass(frozen=True, eq=False)
@@ -162,85 +165,6 @@ def _identity(faces: np.ndarray, m: int, target: int) -> Decimation:
     return Decimation(kept, faces, m, faces, 0, 0.0, target, {})
 
 
-def _quality(p: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Triangles p (..., 3, 3) -> (normal*2A (..., 3), area (...), quality 4 sqrt3 A / sum l^2)."""
-    e0 = p[..., 1, :] - p[..., 0, :]
-    e1 = p[..., 2, :] - p[..., 1, :]
-    e2 = p[..., 0, :] - p[..., 2, :]
-    n = _cross(e0, -e2)
-    area = 0.5 * np.sqrt(np.sum(n * n, axis=-1))
-    lsq = np.sum(e0 * e0 + e1 * e1 + e2 * e2, axis=-1)
-    return n, area, 4.0 * np.sqrt(3.0) * area / np.maximum(lsq, 1e-300)
-
-
-def _directed(row: list[int]) -> tuple[tuple[int, int], ...]:
-    """The directed edges (a, b), (b, c), (c, a) of the face row (a, b, c)."""
-    a, b, c = row
-    return (a, b), (b, c), (c, a)
-
-
-def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """a x b over the last axis (np.cross costs more in axis bookkeeping on these small arrays)."""
-    out = np.empty(np.broadcast_shapes(a.shape, b.shape))
-    out[..., 0] = a[..., 1] * b[..., 2] - a[..., 2] * b[..., 1]
-    out[..., 1] = a[..., 2] * b[..., 0] - a[..., 0] * b[..., 2]
-    out[..., 2] = a[..., 0] * b[..., 1] - a[..., 1] * b[..., 0]
-    return out
-
-
-def _initial_quadrics(X: np.ndarray, faces: np.ndarray, boundary_edges: np.ndarray) -> np.ndarray:
-    """Summed-area plane quadrics per vertex and shape, (M, n, 4, 4); X is (M, n, 3)."""
-    M, n, _ = X.shape
-    p = X[faces]  # (F, 3, n, 3)
-    cross = np.cross(p[:, 1] - p[:, 0], p[:, 2] - p[:, 0])  # (F, n, 3)
-    dbl = np.linalg.norm(cross, axis=-1)
-    unit = cross / np.maximum(dbl, 1e-300)[..., None]
-    plane = np.concatenate([unit, -np.einsum("fsi,fsi->fs", unit, p[:, 0])[..., None]], -1)
-    Kf = 0.5 * dbl[..., None, None] * plane[..., :, None] * plane[..., None, :]  # (F, n, 4, 4)
-    Q = np.zeros((M, n, 4, 4))
-    for k in range(3):
-        np.add.at(Q, faces[:, k], Kf)
-    if boundary_edges.size:
-        # The plane through a boundary edge, perpendicular to its face: keeps the boundary curve.
-        a, b = boundary_edges[:, 0], boundary_edges[:, 1]
-        xa, xb = X[a], X[b]
-        face_of = _boundary_face_normals(X, faces, boundary_edges)
-        d = xb - xa
-        m = np.cross(d, face_of)
-        mn = np.linalg.norm(m, axis=-1)
-        m = m / np.maximum(mn, 1e-300)[..., None]
-        plane = np.concatenate([m, -np.einsum("esi,esi->es", m, xa)[..., None]], -1)
-        w = BOUNDARY_WEIGHT * np.einsum("esi,esi->es", d, d)
-        Kb = w[..., None, None] * plane[..., :, None] * plane[..., None, :]
-        np.add.at(Q, a, Kb)
-        np.add.at(Q, b, Kb)
-    return Q
-
-
-def _vertex_normals(X: np.ndarray, faces: np.ndarray) -> np.ndarray:
-    """Area-weighted unit vertex normals (M, n, 3) of X (M, n, 3)."""
-    p = X[faces]
-    cross = _cross(p[:, 1] - p[:, 0], p[:, 2] - p[:, 0])
-    out = np.zeros(X.shape)
-    for k in range(3):
-        np.add.at(out, faces[:, k], cross)
-    return out / np.maximum(np.linalg.norm(out, axis=-1, keepdims=True), 1e-300)
-
-
-def _boundary_face_normals(X, faces, boundary_edges):
-    """Unit normal (E_b, n, 3) of the face each boundary edge belongs to."""
-    M = X.shape[0]
-    a = faces.ravel()
-    b = np.roll(faces, -1, axis=1).ravel()
-    key = a * M + b
-    order = np.argsort(key)
-    pos = np.searchsorted(key[order], boundary_edges[:, 0] * M + boundary_edges[:, 1])
-    f = order[pos] // 3
-    p = X[faces[f]]  # (E_b, 3, n, 3)
-    c = np.cross(p[:, 1] - p[:, 0], p[:, 2] - p[:, 0])
-    return c / np.maximum(np.linalg.norm(c, axis=-1), 1e-300)[..., None]
-
-
 def decimate_groupwise(
     shapes,
     faces,
@@ -296,280 +220,33 @@ def decimate_groupwise(
     if target >= M:
         return _identity(topology.faces, M, target)
 
-    F = np.array(topology.faces, dtype=np.int64)
-    Xt = np.ascontiguousarray(X.transpose(1, 0, 2))  # (M, n, 3): a vertex's positions together
-    Q = _initial_quadrics(Xt, F, topology.boundary_edges)
-    diag2 = float(np.max(np.sum(np.ptp(X, axis=1) ** 2, axis=-1)))
-    area_eps = 1e-12 * diag2
-    VN = _vertex_normals(Xt, F)
-
-    face_alive = np.ones(F.shape[0], dtype=bool)
-    vfaces: list[set[int]] = [set() for _ in range(M)]
-    for f, (a, b, c) in enumerate(F.tolist()):
-        vfaces[a].add(f)
-        vfaces[b].add(f)
-        vfaces[c].add(f)
-    # Directed edge (a, b) -> the face holding it (a manifold oriented mesh has at most one):
-    # the crease guard finds the face across an edge here.
-    half = {(a, b): f for f, row in enumerate(F.tolist()) for a, b in _directed(row)}
-    alive = np.ones(M, dtype=bool)
-    on_boundary = np.zeros(M, dtype=bool)
-    bnb: dict[int, set[int]] = {}  # boundary neighbours of each boundary vertex
-    for a, b in topology.boundary_edges.tolist():
-        on_boundary[a] = on_boundary[b] = True
-        bnb.setdefault(a, set()).add(b)
-        bnb.setdefault(b, set()).add(a)
-    stamp = np.zeros(M, dtype=np.int64)
-    rejections = {
-        "link": 0,
-        "valence": 0,
-        "boundary": 0,
-        "flip": 0,
-        "surface": 0,
-        "area": 0,
-        "quality": 0,
-        "crease": 0,
-    }
-
-    def neighbours(a: int) -> set[int]:
-        out: set[int] = set()
-        for f in vfaces[a]:
-            out.update(F[f].tolist())
-        out.discard(a)
-        return out
-
-    def costs(U: np.ndarray, V: np.ndarray) -> np.ndarray:
-        h = np.concatenate([Xt[V], np.ones(Xt[V].shape[:-1] + (1,))], axis=-1)  # (K, n, 4)
-        return np.einsum("kni,knij,knj->k", h, Q[U] + Q[V], h)
+    state = CollapseState(X, topology)
+    guards = CollapseGuards(state, min_normal_cos, min_quality, crease_cos, remove_creases)
+    guards.mark_input_creases(topology)
+    at_crease, alive, stamp = guards.at_crease, state.alive, state.stamp
 
     def push(pairs) -> None:
         if not pairs:
             return
         U = np.fromiter((p[0] for p in pairs), dtype=np.int64, count=len(pairs))
         V = np.fromiter((p[1] for p in pairs), dtype=np.int64, count=len(pairs))
-        c = costs(U, V)
+        c = state.costs(U, V)
         su, sv, tier = stamp[U], stamp[V], np.where(at_crease[U], 0, 1)
         for k in range(len(pairs)):
             heapq.heappush(
                 heap, (int(tier[k]), float(c[k]), int(U[k]), int(V[k]), int(su[k]), int(sv[k]))
             )
 
-    def admissible(u: int, v: int) -> tuple[bool, list[int], list[int]]:
-        """Whether u -> v may collapse; returns the faces it removes and those it rewrites."""
-        shared, moved = [], []
-        for f in vfaces[u]:
-            (shared if v in F[f] else moved).append(f)
-        if not shared:
-            return False, shared, moved
-        boundary_edge = on_boundary[u] and v in bnb.get(u, ())
-        if on_boundary[u] and not boundary_edge:
-            rejections["boundary"] += 1
-            return False, shared, moved
-        if on_boundary[u] and on_boundary[v] and not boundary_edge:
-            rejections["boundary"] += 1
-            return False, shared, moved
-        if not on_boundary[u] and on_boundary[v] and len(shared) != 2:
-            rejections["boundary"] += 1
-            return False, shared, moved
-        opposite = set()
-        for f in shared:
-            opposite.update(F[f].tolist())
-        opposite -= {u, v}
-        nu, nv = neighbours(u), neighbours(v)
-        if (nu & nv) != opposite:
-            rejections["link"] += 1
-            return False, shared, moved
-        if len(nu | nv) - 2 < 3 or any(
-            len(vfaces[w]) - 1 < (2 if on_boundary[w] else 3) for w in opposite
-        ):
-            rejections["valence"] += 1
-            return False, shared, moved
-        if on_boundary[u] and len(bnb[u] | bnb[v]) - 2 < 2:
-            rejections["boundary"] += 1  # the boundary loop would shrink below a triangle
-            return False, shared, moved
-        if not moved:
-            return True, shared, moved
-        old = F[moved]  # (k, 3)
-        new = np.where(old == u, v, old)
-        p_old = Xt[old].transpose(2, 0, 1, 3)  # (n, k, 3, 3)
-        p_new = Xt[new].transpose(2, 0, 1, 3)
-        n_old, a_old, q_old = _quality(p_old)
-        n_new, a_new, q_new = _quality(p_new)
-        if np.any(a_new <= area_eps):
-            rejections["area"] += 1
-            return False, shared, moved
-        # u at a crease (see `creases`), with `remove_creases`: undoing a fold turns and
-        # reshapes faces, so the flip, surface and quality guards are waived; the area guard
-        # holds, and the crease guard against the input's own bounds: in every shape no hinge
-        # sharper than the input's sharpest there, no spread wider than the input's widest.
-        if remove_creases and at_crease[u]:
-            if is_crease(region(shared + moved)):
-                refuse, sharp = creases(shared, moved, new, n_new, a_new, input_bound)
-                if refuse:
-                    rejections["crease"] += 1
-                    return False, shared, moved
-                made_sharp.update(sharp)
-                return True, shared, moved
-        cosines = np.sum(n_old * n_new, axis=-1) / (4.0 * a_old * a_new)
-        if np.any(cosines < min_normal_cos):
-            rejections["flip"] += 1
-            return False, shared, moved
-        # Against the input surface too: steps that each turn a face a little must not add up
-        # to a flip. The corners are input vertices, whose input normals are at hand.
-        corner = VN[new].transpose(2, 0, 1, 3)  # (n, k, 3, 3)
-        surface = np.sum(n_new[:, :, None, :] * corner, axis=-1) / (2.0 * a_new[..., None])
-        if np.any(surface < min_normal_cos):
-            rejections["surface"] += 1
-            return False, shared, moved
-        worst_old = np.min(q_old, axis=1, keepdims=True)
-        if np.any(q_new < np.minimum(min_quality, worst_old)):
-            rejections["quality"] += 1
-            return False, shared, moved
-        if crease_cos is not None:
-            refuse, sharp = creases(shared, moved, new, n_new, a_new)
-            if refuse:
-                rejections["crease"] += 1
-                return False, shared, moved
-            made_sharp.update(sharp)
-        return True, shared, moved
-
-    def star_hinges(star: list[int]) -> tuple[np.ndarray, np.ndarray]:
-        """The hinges on the edges of the faces `star` (current mesh): face pairs (h, 2), the
-        first face holding the edge as a -> b, and those edges (h, 2)."""
-        in_star = set(star)
-        pairs, edges = [], []
-        for f in star:
-            row = F[f].tolist()
-            for a, b in _directed(row):
-                g = half.get((b, a))
-                if g is not None and (g not in in_star or g > f):
-                    pairs.append((f, g))
-                    edges.append((a, b))
-        return (
-            np.array(pairs, dtype=np.int64).reshape(-1, 2),
-            np.array(edges, dtype=np.int64).reshape(-1, 2),
-        )
-
-    def unit_normals(rows: np.ndarray) -> np.ndarray:
-        """(n, k, 3) unit normals of the faces `rows` (k, 3) in every shape."""
-        nrm, area, _ = _quality(Xt[rows].transpose(2, 0, 1, 3))
-        return nrm / np.maximum(2.0 * area, 1e-300)[..., None]
-
-    def hinge_state(nf, ng, edges) -> tuple[np.ndarray, float]:
-        """Summary of hinges with unit face normals nf, ng (n, h, 3), nf's face holding the edge
-        `edges` (h, 2) as a -> b: (per shape the least cosine of the angle between the normals
-        (n,), the largest spread over the shapes of a hinge's signed dihedral angle)."""
-        cos = np.sum(nf * ng, axis=-1)
-        e = (Xt[edges[:, 1]] - Xt[edges[:, 0]]).transpose(1, 0, 2)  # (n, h, 3)
-        sin = np.sum(_cross(nf, ng) * e, axis=-1) / np.maximum(np.linalg.norm(e, axis=-1), 1e-300)
-        theta = np.arctan2(sin, cos)
-        return np.min(cos, axis=1), float(np.max(np.ptp(theta, axis=0)))
-
-    def region(star: list[int]) -> tuple[np.ndarray, float]:
-        """`hinge_state` of the hinges on the edges of the faces `star`; no hinge: no crease."""
-        pairs, edges = star_hinges(star)
-        if not pairs.size:
-            return np.ones(X.shape[0]), 0.0
-        ids, inv = np.unique(pairs, return_inverse=True)
-        un = unit_normals(F[ids])
-        inv = inv.reshape(pairs.shape)
-        return hinge_state(un[:, inv[:, 0]], un[:, inv[:, 1]], edges)
-
-    def is_crease(state) -> bool:
-        return bool(np.any(state[0] < crease_cos)) or state[1] > np.pi
-
-    def creases(shared, moved, new, n_new, a_new, before=None) -> tuple[bool, set[int]]:
-        """The crease guard for the collapse u -> v that removes the faces `shared` and rewrites
-        `moved` (rows `new`, normals*2A `n_new`, areas `a_new` in every shape). Returns (refuse,
-        the vertices of the hinges that are creases after it). `before`: the `hinge_state` to
-        compare with (default: that of the faces at u, as below).
-
-        A hinge is a crease when, in some shape, the angle between the normals of its two faces
-        exceeds `max_dihedral_degrees`, or when its signed dihedral angle spreads over more
-        than a half-turn across the shapes (two shapes fold it opposite ways by more than 180
-        degrees together: the bending term, a function of the signed angle, then has its
-        branch cut between them). After: the hinges on the edges of the rewritten faces;
-        before: those on the edges of all faces at u. Refused when, in some shape s, the least
-        cosine after is below the limit's and below the least cosine before, or when the
-        largest spread after exceeds a half-turn and the largest before: a new crease, or a
-        crease made worse. A crease the input already has may stay, move or be smoothed away.
-        """
-        new_rows = new.tolist()
-        local = {}
-        for k, row in enumerate(new_rows):
-            for a, b in _directed(row):
-                local[(a, b)] = k
-        gone = set(shared) | set(moved)
-        ia, ib_local, ib_face, edges = [], [], [], []
-        for k, row in enumerate(new_rows):
-            for a, b in _directed(row):
-                j = local.get((b, a))
-                if j is not None:
-                    if j > k:
-                        ia.append(k), ib_local.append(j), ib_face.append(-1), edges.append((a, b))
-                    continue
-                g = half.get((b, a))
-                if g is None or g in gone:
-                    continue  # a boundary edge
-                ia.append(k), ib_local.append(-1), ib_face.append(g), edges.append((a, b))
-        if not ia:
-            return False, set()
-        ia, ib_local, ib_face = np.array(ia), np.array(ib_local), np.array(ib_face)
-        nn = n_new / (2.0 * a_new[..., None])  # (n, k, 3) unit normals of the rewritten faces
-        other = np.empty((nn.shape[0], ia.size, 3))
-        is_local = ib_local >= 0
-        other[:, is_local] = nn[:, ib_local[is_local]]
-        if not np.all(is_local):
-            other[:, ~is_local] = unit_normals(F[ib_face[~is_local]])
-        after = hinge_state(nn[:, ia], other, np.array(edges, dtype=np.int64))
-        if not is_crease(after):
-            return False, set()
-        if before is None:
-            before = region(list(gone))
-        c_new, r_new = after
-        c_old, r_old = before
-        if np.any((c_new < crease_cos) & (c_new < c_old)) or (r_new > np.pi and r_new > r_old):
-            return True, set()
-        # Accepted with a crease among its hinges: their vertices are at a crease now.
-        sharp = set()
-        for k in set(ia.tolist()) | {int(j) for j in ib_local[is_local]}:
-            sharp.update(new_rows[k])
-        for g in ib_face[~is_local].tolist():
-            sharp.update(F[g].tolist())
-        return False, sharp
-
-    # Vertices at an input crease (a hinge beyond the limit in some shape): with `remove_creases`
-    # their collapses come before all others (tier 0), so the creases the input has are
-    # smoothed away where the guards allow it.
-    at_crease = np.zeros(M, dtype=bool)
-    made_sharp: set[int] = set()
-    input_bound = None  # the input's hinge_state: the bound of the removal collapses
-    if crease_cos is not None and remove_creases and topology.hinges.size:
-        nrm = unit_normals(F)  # (n, F, 3)
-        hf, hinges = topology.hinge_faces, topology.hinges
-        nf, ng = nrm[:, hf[:, 0]], nrm[:, hf[:, 1]]  # face 0 holds the edge i -> j
-        cos = np.sum(nf * ng, axis=-1)
-        e = (Xt[hinges[:, 1]] - Xt[hinges[:, 0]]).transpose(1, 0, 2)
-        theta = np.arctan2(np.sum(_cross(nf, ng) * e, axis=-1) / np.linalg.norm(e, axis=-1), cos)
-        crease = np.any(cos < crease_cos, axis=0) | (np.ptp(theta, axis=0) > np.pi)
-        input_bound = (np.min(cos, axis=1), float(np.max(np.ptp(theta, axis=0))))
-        at_crease[hinges[crease].ravel()] = True
+    # Collapses by (tier, cost): tier 0 the vertices at a crease (with `remove_creases`), then
+    # the quadric order; an entry is stale when a stamp moved on since it was pushed.
     edges = topology.edges
-    heap: list = []
-    c0 = costs(np.r_[edges[:, 0], edges[:, 1]], np.r_[edges[:, 1], edges[:, 0]])
-    E = edges.shape[0]
-    tier0 = np.where(at_crease[np.r_[edges[:, 0], edges[:, 1]]], 0, 1).tolist()
+    U0, V0 = np.r_[edges[:, 0], edges[:, 1]], np.r_[edges[:, 1], edges[:, 0]]
+    c0 = state.costs(U0, V0)
+    tier0 = np.where(at_crease[U0], 0, 1).tolist()
     heap = [
         (tier0[k], float(c0[k]), int(a), int(b), 0, 0)
-        for k, (a, b) in enumerate(
-            zip(
-                np.r_[edges[:, 0], edges[:, 1]].tolist(),
-                np.r_[edges[:, 1], edges[:, 0]].tolist(),
-                strict=True,
-            )
-        )
+        for k, (a, b) in enumerate(zip(U0.tolist(), V0.tolist(), strict=True))
     ]
-    assert len(heap) == 2 * E
     heapq.heapify(heap)
 
     rejected_at: dict[int, set[tuple[int, int]]] = {}  # refused pairs, by both endpoints
@@ -578,58 +255,33 @@ def decimate_groupwise(
         tier, cost, u, v, su, sv = heapq.heappop(heap)
         if not (alive[u] and alive[v]) or stamp[u] != su or stamp[v] != sv:
             continue
-        if tier == 0 and not (at_crease[u] and is_crease(region(list(vfaces[u])))):
+        if tier == 0 and not (
+            at_crease[u] and guards.is_crease(state.region(list(state.vfaces[u])))
+        ):
             at_crease[u] = False  # its crease is gone: back to the quadric order
             heapq.heappush(heap, (1, cost, u, v, su, sv))
             continue
-        made_sharp.clear()
-        ok, shared, moved = admissible(u, v)
+        guards.made_sharp.clear()
+        ok, shared, moved = guards.admissible(u, v)
         if not ok:
             rejected_at.setdefault(u, set()).add((u, v))
             rejected_at.setdefault(v, set()).add((u, v))
             continue
-        # Collapse u -> v: drop the faces on the edge, rewrite u's other faces to v.
-        for f in shared:
-            face_alive[f] = False
-            row = F[f].tolist()
-            for w in row:
-                vfaces[w].discard(f)
-            for a, b in _directed(row):
-                del half[(a, b)]
-        for f in moved:
-            row = F[f]
-            before = row.tolist()
-            for a, b in _directed(before):
-                if half.get((a, b)) == f:
-                    del half[(a, b)]
-            row[row == u] = v
-            after = row.tolist()
-            for a, b in _directed(after):
-                half[(a, b)] = f
-            vfaces[v].add(f)
-        vfaces[u].clear()
-        alive[u] = False
-        Q[v] += Q[u]
-        if on_boundary[u]:
-            (w,) = bnb.pop(u) - {v}
-            bnb[v].discard(u)
-            bnb[v].add(w)
-            bnb[w].discard(u)
-            bnb[w].add(v)
+        state.collapse(u, v, shared, moved)
         n_alive -= 1
         done += 1
         max_cost = max(max_cost, cost)
         # Only costs with v in them changed (Q_v did): those entries go stale. Elsewhere the
         # heap entries stay valid (admissibility is checked when popped); what may have become
         # admissible are the refused pairs at a vertex whose faces changed.
-        ring = neighbours(v)
+        ring = state.neighbours(v)
         stamp[v] += 1
         pairs = {(v, w) for w in ring} | {(w, v) for w in ring}
         if remove_creases:
-            for w in made_sharp:  # a crease moved here: these vertices go first now
+            for w in guards.made_sharp:  # a crease moved here: these vertices go first now
                 if alive[w] and not at_crease[w]:
                     at_crease[w] = True
-                    pairs.update((w, x) for x in neighbours(w))
+                    pairs.update((w, x) for x in state.neighbours(w))
         for a in ring | {v, u}:
             for pair in rejected_at.pop(a, ()):
                 if alive[pair[0]] and alive[pair[1]]:
@@ -650,11 +302,11 @@ def decimate_groupwise(
     kept = np.flatnonzero(alive).astype(np.int64)
     index = np.full(M, -1, dtype=np.int64)
     index[kept] = np.arange(kept.size)
-    coarse = index[F[face_alive]]
+    coarse = index[state.F[state.face_alive]]
     if np.any(coarse < 0):  # an internal invariant: a live face on a removed vertex
         raise MeshError("decimation produced a face on a removed vertex (internal error)")
     Topology.from_faces(coarse, kept.size)  # manifold, oriented, no isolated vertex
     fine = np.array(topology.faces, dtype=np.int64)
     for arr in (kept, coarse, fine):
         arr.setflags(write=False)
-    return Decimation(kept, coarse, M, fine, done, float(max_cost), target, rejections)
+    return Decimation(kept, coarse, M, fine, done, float(max_cost), target, guards.rejections)

@@ -12,7 +12,8 @@ from conftest import require_data, tube_family
 from shellpga.core import NewtonOptions, ShellEnergy, Topology, load_mesh_set
 from shellpga.core.errors import ConvergenceError, MeshError, ParameterError
 from shellpga.core.mesh.rigid import rigid_alignment
-from shellpga.core.multiresolution.decimation import Decimation, _quality, decimate_groupwise
+from shellpga.core.multiresolution.collapse_state import _quality
+from shellpga.core.multiresolution.decimation import Decimation, decimate_groupwise
 from shellpga.core.multiresolution.prolongation import (
     Prolongation,
     closest_points,
