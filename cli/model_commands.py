@@ -148,7 +148,9 @@ def cmd_build(args) -> dict:
 
 
 def _summary(model) -> dict:
-    s = model.stats
+    from shellpga.core import BuildReport
+
+    report = BuildReport.of(model)
     return {
         "name": model.name,
         "n": model.n,
@@ -156,19 +158,19 @@ def _summary(model) -> dict:
         "coarse_vertices": model.coarse_vertices,
         "K": model.K,
         "J": model.J,
-        "modes_by": s.get("modes_by", "energy"),
+        "modes_by": report.modes_by,
         "eigenvalues": [float(v) for v in model.eigenvalues[: max(model.J, 1)]],
         "compactness": [float(c) for c in model.compactness[: model.J]],
-        "energy": s.get("energy"),
-        "arm_residual": s.get("arm_residual"),
-        "mean_residual": s.get("mean_residual"),
+        "energy": report.energy,
+        "arm_residual": report.arm_residual,
+        "mean_residual": report.mean_residual,
         # arm nodes / variations whose reflection at the mean is the variational approximation
         "approximate_reflections": {
-            k: v for k, v in (s.get("approximate_reflections") or {}).items() if k != "reasons"
+            k: v for k, v in report.approximate_reflections.items() if k != "reasons"
         },
         **model.energy_params,
-        "seconds": s.get("seconds", {}).get("total"),
-        "stage_seconds": {k: v for k, v in s.get("seconds", {}).items() if k != "total"},
+        "seconds": report.seconds,
+        "stage_seconds": report.stage_seconds,
     }
 
 

@@ -126,6 +126,7 @@ from .mesh import (
 from .model import (
     FORMAT_VERSION,
     BuildOptions,
+    BuildReport,
     ModelSpace,
     MultiresolutionMean,
     Polyhedron,
@@ -210,6 +211,7 @@ __all__ = [
     "ApproximateReflections",
     "BACKEND_PREFERENCE",
     "BuildOptions",
+    "BuildReport",
     "CLOSENESS_METRICS",
     "ConvergenceError",
     "DEFAULT_ETA",

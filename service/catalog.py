@@ -18,7 +18,7 @@ import logging
 import math
 import os
 
-from shellpga.core import FORMAT_VERSION, ModelSpace, ShapeModel, model_digest
+from shellpga.core import FORMAT_VERSION, BuildReport, ModelSpace, ShapeModel, model_digest
 from shellpga.core.errors import ShellPGAError
 from sqlalchemy import select, update
 
@@ -40,8 +40,7 @@ def _finite(value):
 
 def describe(model: ShapeModel) -> dict:
     """The metadata fields of `api.schemas.ModelInfo` that come from the model itself."""
-    stats = dict(model.stats)
-    decimation = stats.get("decimation") if isinstance(stats.get("decimation"), dict) else {}
+    report = BuildReport.of(model)
     energy = {k: float(model.energy_params.get(k, float("nan"))) for k in ("mu", "lam", "eta")}
     # models built before the energy had a unit of length are in their meshes' units
     energy["length_scale"] = float(model.energy_params.get("length_scale", 1.0))
@@ -55,13 +54,13 @@ def describe(model: ShapeModel) -> dict:
             "parameters": {
                 "K": int(model.K),
                 "J": int(model.J),
-                "coarse_vertices_target": decimation.get("target"),
-                "fine_relaxation": stats.get("fine_relaxation"),
-                "modes_by": stats.get("modes_by", "energy"),
-                "tolerance": stats.get("tolerance"),
+                "coarse_vertices_target": report.coarse_vertices_target,
+                "fine_relaxation": report.fine_relaxation,
+                "modes_by": report.modes_by,
+                "tolerance": report.tolerance,
                 **energy,
             },
-            "stats": stats,
+            "stats": dict(model.stats),
             "format_version": FORMAT_VERSION,
         }
     )

@@ -188,7 +188,7 @@ class _Stream:
                     results = await run_in_threadpool(
                         self.sessions.fit, self.session_id, [item], "websocket"
                     )
-                    reply = results[0]
+                    reply = results[0].model_dump()
                 except Exception as exc:
                     reply = error_reply(exc)
                 if self.closed is not None:

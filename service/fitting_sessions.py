@@ -23,6 +23,7 @@ from dataclasses import dataclass, field
 from typing import TYPE_CHECKING
 
 import numpy as np
+from shellpga.api.schemas import FrameResult
 from shellpga.core import (
     DEGENERATE_FLAGS,
     FALLBACK_FLAGS,
@@ -48,25 +49,25 @@ if TYPE_CHECKING:
 log = logging.getLogger("shellpga.service.fits")
 
 
-def frame_result(row: FitFrameRow) -> dict:
-    """The `api.schemas.FrameResult` fields of a stored frame."""
+def frame_result(row: FitFrameRow) -> FrameResult:
+    """A stored frame as the wire's `FrameResult` (REST, WebSocket and gRPC map from it)."""
     flags = list(row.flags or [])
-    return {
-        "frame": row.frame_index,
-        "alpha": list(row.alpha),
-        "rho": row.rho,
-        "marker_rms": row.marker_rms,
-        "fit_rms": row.fit_rms,
-        "fit_residual": row.fit_residual,
-        "rounds": row.rounds,
-        "tracked": row.rounds == 0,  # only a tracked frame runs no alternation round
-        "seconds": row.seconds,
-        "rigid": row.rigid,
-        "fallback": any(f in FALLBACK_FLAGS for f in flags),
-        "degenerate": any(f in DEGENERATE_FLAGS for f in flags),
-        "flags": flags,
-        "message": row.message or "",
-    }
+    return FrameResult(
+        frame=row.frame_index,
+        alpha=list(row.alpha),
+        rho=row.rho,
+        marker_rms=row.marker_rms,
+        fit_rms=row.fit_rms,
+        fit_residual=row.fit_residual,
+        rounds=row.rounds,
+        tracked=row.rounds == 0,  # only a tracked frame runs no alternation round
+        seconds=row.seconds,
+        rigid=row.rigid,
+        fallback=any(f in FALLBACK_FLAGS for f in flags),
+        degenerate=any(f in DEGENERATE_FLAGS for f in flags),
+        flags=flags,
+        message=row.message or "",
+    )
 
 
 def forced_mean(fitter: Fitter, x: np.ndarray, f: FrameFit) -> FrameFit:
@@ -288,7 +289,7 @@ class FitSessions:
         allow_missing: bool = False,
         check_first: bool = True,
         on_frame=None,
-    ) -> list[dict]:
+    ) -> list[FrameResult]:
         """Fit `frames` (each (L, 3)) in order as the session's next frames; each is stored as
         it is computed. Blocking: call from a worker thread. `check_first`: every frame is
         checked (shape, NaN, inf) before any is fitted, so a bad batch fits nothing.

@@ -105,7 +105,7 @@ def _runner(services: Services):
 
             def on_frame(i, result):
                 if not first:
-                    first.append(result["frame"])
+                    first.append(result.frame)
                 ctx.progress("fitting", (i + 1) / total)
 
             services.fit_sessions.fit(

@@ -9,6 +9,9 @@ from .build import (
     multiresolution_mean,
     principal_geodesic_point,
 )
+from .build_report import (
+    BuildReport,
+)
 from .model import (
     FORMAT_VERSION,
     ShapeModel,
@@ -33,6 +36,7 @@ from .polyhedron import (
 
 __all__ = [
     "BuildOptions",
+    "BuildReport",
     "FORMAT_VERSION",
     "ModelSpace",
     "MultiresolutionMean",

@@ -73,23 +73,23 @@ def _flat(a) -> list[float]:
     return np.asarray(a, dtype=np.float64).ravel().tolist()
 
 
-def frame_reply(result: dict, vertices: np.ndarray | None = None) -> pb.FitReply:
+def frame_reply(result: schemas.FrameResult, vertices: np.ndarray | None = None) -> pb.FitReply:
     """A stored frame (`fitting_sessions.frame_result`) as a reply."""
     fit = pb.FrameFit(
-        frame=int(result["frame"]),
-        alpha=_flat(result["alpha"]),
-        rho=float(result["rho"]),
-        marker_rms=float(result["marker_rms"]),
-        fit_residual=float(result["fit_residual"] or 0.0),
-        rounds=int(result["rounds"]),
-        tracked=bool(result.get("tracked", False)),
-        seconds=float(result["seconds"]),
-        rigid=_flat(result["rigid"]),
-        fit_rms=float(result.get("fit_rms") or 0.0),
-        fallback=bool(result.get("fallback", False)),
-        degenerate=bool(result.get("degenerate", False)),
-        flags=list(result.get("flags") or ()),
-        message=str(result.get("message") or ""),
+        frame=int(result.frame),
+        alpha=_flat(result.alpha),
+        rho=float(result.rho),
+        marker_rms=float(result.marker_rms),
+        fit_residual=float(result.fit_residual or 0.0),
+        rounds=int(result.rounds),
+        tracked=bool(result.tracked),
+        seconds=float(result.seconds),
+        rigid=_flat(result.rigid),
+        fit_rms=float(result.fit_rms or 0.0),
+        fallback=bool(result.fallback),
+        degenerate=bool(result.degenerate),
+        flags=list(result.flags),
+        message=str(result.message),
     )
     if vertices is not None:
         fit.vertices.extend(_flat(vertices))

@@ -147,9 +147,7 @@ class ShellPGAServicer(pb_grpc.ShellPGAServicer):
                 vertices = None
                 if frame.return_vertices:
                     entry = self.services.registry.entry(row.model_id)
-                    vertices = frame_vertices(
-                        entry, result["alpha"], result["rho"], result["rigid"], "full"
-                    )
+                    vertices = frame_vertices(entry, result.alpha, result.rho, result.rigid, "full")
                 yield convert.frame_reply(result, vertices)
                 answered += 1
         finally:

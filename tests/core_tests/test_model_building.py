@@ -294,3 +294,21 @@ def test_principal_geodesic_points(model):
         principal_geodesic_point(model, 3, 0.5)
     with pytest.raises(ParameterError, match="finite"):
         principal_geodesic_point(model, 1, float("nan"))
+
+
+def test_the_build_report_names_the_build_statistics(tube_model):
+    from shellpga.core import BuildReport
+
+    report = BuildReport.of(tube_model)
+    stats = tube_model.stats
+    assert report.seconds == stats["seconds"]["total"] > 0
+    assert set(report.stage_seconds) == set(stats["seconds"]) - {"total"}
+    assert report.arm_residual == stats["arm_residual"]
+    assert report.mean_residual == stats["mean_residual"]
+    assert report.coarse_vertices_target == stats["decimation"]["target"]
+    assert report.collapses == stats["decimation"]["collapses"]
+    assert report.modes_by == "energy" and report.tolerance == stats["tolerance"]
+    # a file written before a field existed: None, or the default, never a KeyError
+    old = BuildReport.from_stats({"seconds": {"total": 2.0}})
+    assert old.seconds == 2.0 and old.arm_residual is None and old.modes_by == "energy"
+    assert BuildReport.from_stats({}).stage_seconds == {}
