@@ -17,12 +17,22 @@ from __future__ import annotations
 import logging
 import math
 import os
+import shutil
 
-from shellpga.core import FORMAT_VERSION, BuildReport, ModelSpace, ShapeModel, model_digest
-from shellpga.core.errors import ShellPGAError
-from sqlalchemy import select, update
+from shellpga.core import (
+    FORMAT_VERSION,
+    BuildReport,
+    ModelSpace,
+    ShapeModel,
+    load_model,
+    model_digest,
+)
+from shellpga.core.errors import ModelFileError, ShellPGAError
+from sqlalchemy import func, select, update
 
 from .db import FitSessionRow, JobRow, ModelRow, utcnow
+from .errors import Conflict
+from .store import spool_upload
 
 log = logging.getLogger("shellpga.service")
 
@@ -248,3 +258,37 @@ def delete_model(services, digest: str) -> None:
             s.delete(row)
             s.commit()
     services.metrics.models_loaded.set(len(services.registry))
+
+
+def adopt_model_upload(services, upload, name: str) -> ModelRow:
+    """An uploaded model file (`upload`, file name `name`) read back completely (format
+    version, every checksum; J >= 1), stored under its content digest and recorded."""
+    tmp = services.store.temp_dir()
+    try:
+        path = tmp / "upload.spga"
+        spool_upload(upload, path)
+        try:
+            model = load_model(path)
+            ModelSpace(model)  # J >= 1: usable for projection and fitting
+        except ModelFileError as exc:
+            raise type(exc)(str(exc).replace(str(path), name)) from None
+        digest = model_digest(model)
+        size = services.store.adopt_model_file(path, digest)
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
+    return record_model(services, model, digest, size, source="upload")
+
+
+def remove_model_checked(services, ref: str, force: bool) -> None:
+    """Delete a model (id or unique name); refused while fit sessions refer to it, unless
+    `force`."""
+    digest = services.registry.resolve(ref)
+    with services.db.session() as s:
+        sessions = s.scalar(
+            select(func.count()).select_from(FitSessionRow).where(FitSessionRow.model_id == digest)
+        )
+    if sessions and not force:
+        raise Conflict(
+            f"model {digest} has {sessions} fit session(s); delete them first or pass force=true"
+        )
+    delete_model(services, digest)

@@ -2,21 +2,19 @@
 
 from __future__ import annotations
 
-import shutil
 from typing import Annotated
 
 from fastapi import APIRouter, Depends, File, Form, Header, Query, Response, UploadFile
 from shellpga.api.schemas import NAME_PATTERN, DatasetInfo, DatasetList, MeshFormat, Scope
-from sqlalchemy import select
 
-from ..db import DatasetRow, utcnow
+from ..datasets import create_dataset, dataset_rows, remove_dataset
+from ..db import DatasetRow
 from ..deps import Services, get_services
-from ..errors import Conflict, NotFound, problem_responses
+from ..errors import NotFound, problem_responses
 from ..ids import DatasetRef
-from ..meshes import MESH_CONTENT, mesh_response, negotiate, read_mesh_uploads
+from ..meshes import MESH_CONTENT, mesh_response, negotiate
 from ..operations import dataset_row
 from ..security import require
-from ..store import new_id
 
 router = APIRouter(prefix="/v1/datasets", tags=["datasets"])
 
@@ -52,42 +50,7 @@ def upload_dataset(
     name: Annotated[str | None, Form(pattern=NAME_PATTERN)] = None,
     services: Services = Depends(get_services),
 ) -> DatasetInfo:
-    settings = services.settings
-    tmp = services.store.temp_dir()
-    try:
-        shapes, faces, labels = read_mesh_uploads(
-            [(f.filename, f.file) for f in files],
-            tmp,
-            max_meshes=settings.max_dataset_meshes,
-            max_bytes=settings.decompressed_limit,
-        )
-    finally:
-        shutil.rmtree(tmp, ignore_errors=True)
-    dataset_id = new_id()
-    size, sha = services.store.put_dataset(dataset_id, shapes, faces, labels)
-    if not name:
-        first = labels[0].split("[")[0]
-        stem = first.split(".")[0] if "." in first else first
-        name = (stem or "dataset")[:64]
-    row = DatasetRow(
-        id=dataset_id,
-        name=name,
-        n=int(shapes.shape[0]),
-        vertices=int(shapes.shape[1]),
-        faces=int(faces.shape[0]),
-        files=labels,
-        source="upload",
-        bytes=size,
-        sha256=sha,
-        created=utcnow(),
-    )
-    try:
-        with services.db.session() as s:
-            s.add(row)
-            s.commit()
-    except BaseException:
-        services.store.delete_dataset(dataset_id)  # no file without its row (a locked database)
-        raise
+    row = create_dataset(services, [(f.filename, f.file) for f in files], name)
     return dataset_info(row)
 
 
@@ -99,9 +62,7 @@ def upload_dataset(
     summary="List datasets",
 )
 def list_datasets(services: Services = Depends(get_services)) -> DatasetList:
-    with services.db.session() as s:
-        rows = s.scalars(select(DatasetRow).order_by(DatasetRow.created)).all()
-        return DatasetList(datasets=[dataset_info(r) for r in rows])
+    return DatasetList(datasets=[dataset_info(r) for r in dataset_rows(services)])
 
 
 @router.get(
@@ -146,17 +107,5 @@ def get_dataset_mesh(
     summary="Delete a dataset (models built from it stay)",
 )
 def delete_dataset(dataset_id: DatasetRef, services: Services = Depends(get_services)) -> Response:
-    dataset_id = dataset_row(services, dataset_id).id
-    active = services.jobs.active(dataset_id=dataset_id)
-    if active:
-        raise Conflict(
-            f"dataset {dataset_id} is used by job {active[0]}, still queued or running; cancel "
-            "it first"
-        )
-    services.store.delete_dataset(dataset_id)
-    with services.db.session() as s:
-        row = s.get(DatasetRow, dataset_id)
-        if row is not None:
-            s.delete(row)
-            s.commit()
+    remove_dataset(services, dataset_id)
     return Response(status_code=204)

@@ -6,7 +6,6 @@
 
 from __future__ import annotations
 
-import shutil
 from typing import Annotated
 
 from fastapi import APIRouter, Depends, File, Header, Query, Response, UploadFile
@@ -20,22 +19,17 @@ from shellpga.api.schemas import (
     ModelSummary,
     Scope,
 )
-from shellpga.core import ModelSpace, load_model, model_digest
-from shellpga.core.errors import ModelFileError
-from sqlalchemy import func, select
 
 from .. import builds
-from ..catalog import delete_model, model_info, model_summary, record_model
-from ..db import FitSessionRow
+from ..catalog import adopt_model_upload, model_info, model_summary, remove_model_checked
 from ..deps import Services, get_services
-from ..errors import Conflict, NotFound, problem_responses
+from ..errors import NotFound, problem_responses
 from ..ids import ModelRef
 from ..meshes import MESH_CONTENT, mesh_response, negotiate, safe_name
 from ..operations import dataset_row, model_rows, variation_shape
 from ..operations import model_entry as _entry
 from ..operations import model_row as _row
 from ..security import require
-from ..store import spool_upload
 
 router = APIRouter(prefix="/v1/models", tags=["models"])
 
@@ -87,21 +81,7 @@ def upload_model(
     file: Annotated[UploadFile, File(description="a .spga model file")],
     services: Services = Depends(get_services),
 ) -> ModelInfo:
-    name = safe_name(file.filename, "model.spga")
-    tmp = services.store.temp_dir()
-    try:
-        path = tmp / "upload.spga"
-        spool_upload(file.file, path)
-        try:
-            model = load_model(path)
-            ModelSpace(model)  # J >= 1: usable for projection and fitting
-        except ModelFileError as exc:
-            raise type(exc)(str(exc).replace(str(path), name)) from None
-        digest = model_digest(model)
-        size = services.store.adopt_model_file(path, digest)
-    finally:
-        shutil.rmtree(tmp, ignore_errors=True)
-    row = record_model(services, model, digest, size, source="upload")
+    row = adopt_model_upload(services, file.file, safe_name(file.filename, "model.spga"))
     return ModelInfo(**model_info(row))
 
 
@@ -130,16 +110,7 @@ def remove_model(
     force: bool = False,
     services: Services = Depends(get_services),
 ) -> Response:
-    digest = services.registry.resolve(model_id)
-    with services.db.session() as s:
-        sessions = s.scalar(
-            select(func.count()).select_from(FitSessionRow).where(FitSessionRow.model_id == digest)
-        )
-    if sessions and not force:
-        raise Conflict(
-            f"model {digest} has {sessions} fit session(s); delete them first or pass force=true"
-        )
-    delete_model(services, digest)
+    remove_model_checked(services, model_id, force)
     return Response(status_code=204)
 
 
