@@ -172,6 +172,40 @@ def _residual_norms(el, gm, n) -> tuple[float, float]:
     return float(np.linalg.norm(el.reshape(n, -1), axis=1).max()), float(np.linalg.norm(gm))
 
 
+def _drive_spider_newton(
+    energy, spider, arms, layout, tol, max_iter, rep, step, callback, stage, *, record_start
+):
+    """The Newton loop both spider solvers run: residuals of every arm (eq. 23) and of the mean
+    (eq. 25) into `rep`, the iterate into `spider.history` (from the start with `record_start`,
+    else from the first step) and the `callback`, stop at tol or after max_iter steps;
+    `step(arms, f, el, gm)` gives the next (arms, f), or None where it found no step (its
+    message in `rep`). Returns the last arms."""
+    f = spider_value(energy, arms, layout.weights)
+    el, gm = spider_residuals(energy, arms, layout.weights)
+    while True:
+        rep.arm_residual, rep.mean_residual = _residual_norms(el, gm, layout.n)
+        if rep.iterations or record_start:
+            spider.arms = arms
+            spider.history.append((layout.K, f, rep.arm_residual))
+            if callback is not None:
+                callback(f"{stage}Newton {rep.iterations}", spider)
+        if rep.arm_residual <= tol and rep.mean_residual <= tol:
+            rep.converged = True
+            return arms
+        if rep.iterations >= max_iter:
+            rep.message = (
+                f"no convergence in {max_iter} iterations (arm residual {rep.arm_residual:.3e}, "
+                f"mean residual {rep.mean_residual:.3e})"
+            )
+            return arms
+        taken = step(arms, f, el, gm)
+        if taken is None:
+            return arms
+        arms, f = taken
+        el, gm = spider_residuals(energy, arms, layout.weights)
+        rep.iterations += 1
+
+
 # --- Newton on all arms and the mean, the mean block solved by its Schur complement --------------
 
 
@@ -384,28 +418,15 @@ def schur_newton(
     rep = SchurNewtonReport()
     arms = np.array(spider.arms, dtype=np.float64)
     layout = _SpiderLayout.of(spider, arms, "schur_newton")
-    K, weights, n, M = layout.K, layout.weights, layout.n, layout.M
+    K, weights, M = layout.K, layout.weights, layout.M
     inner_ref, mean_ref = arms[:, 1:-1].copy(), arms[0, -1].copy()
     blocks = _ShiftedBlocks(
         [stacked_gauge_dofs(a) for a in inner_ref], gauge_dofs(mean_ref), options.backend
     )
     region = TrustRegion()
 
-    f = spider_value(energy, arms, weights)
-    el, gm = spider_residuals(energy, arms, weights)
-    while True:
-        rep.arm_residual, rep.mean_residual = _residual_norms(el, gm, n)
-        if rep.iterations:
-            spider.arms = arms
-            spider.history.append((K, f, rep.arm_residual))
-            if callback is not None:
-                callback(f"{stage}Newton {rep.iterations}", spider)
-        if rep.arm_residual <= tol and rep.mean_residual <= tol:
-            rep.converged = True
-            break
-        if rep.iterations >= max_iter:
-            rep.message = f"no convergence in {max_iter} iterations"
-            break
+    def step(arms, f, el, gm):
+        """One trust-region step of the coupled system, by the Schur complement."""
         # gradient of the functional in the free dofs
         g_arm = [w * K * e.ravel() for w, e in zip(weights, el, strict=True)]
         for g, fixed in zip(g_arm, blocks.arm_fixed, strict=True):
@@ -477,10 +498,12 @@ def schur_newton(
                 f"{rep.arm_residual:.3e}, mean residual {rep.mean_residual:.3e}): no step of "
                 f"{MAX_TRIALS} tried decreased the functional"
             )
-            break
-        arms, f = trial, f_new
-        el, gm = spider_residuals(energy, arms, weights)
-        rep.iterations += 1
+            return None
+        return trial, f_new
+
+    arms = _drive_spider_newton(
+        energy, spider, arms, layout, tol, max_iter, rep, step, callback, stage, record_start=False
+    )
     moved = align_to_references(
         np.concatenate([arms[:, 1:-1].reshape((-1, M, 3)), arms[0, -1][None]]),
         np.concatenate([inner_ref.reshape((-1, M, 3)), mean_ref[None]]),
@@ -550,7 +573,7 @@ def mean_newton(
     rep = MeanNewtonReport()
     arms = np.array(spider.arms, dtype=np.float64)
     layout = _SpiderLayout.of(spider, arms, "mean_newton")
-    K, weights, n, M = layout.K, layout.weights, layout.n, layout.M
+    K, weights, M = layout.K, layout.weights, layout.M
     arm_options = dataclasses.replace(options, tol=tol)
     mean_ref = arms[0, -1].copy()
     if not relaxed:
@@ -562,24 +585,9 @@ def mean_newton(
     arm_blocks = [_Regularised(stacked_gauge_dofs(a[1:-1]), options.backend) for a in arms]
     mean_block = _Regularised(gauge_dofs(mean_ref), options.backend)
 
-    f = spider_value(energy, arms, weights)
-    while True:
-        el, gm = spider_residuals(energy, arms, weights)
-        rep.arm_residual, rep.mean_residual = _residual_norms(el, gm, n)
-        spider.arms = arms
-        spider.history.append((K, f, rep.arm_residual))
-        if callback is not None:
-            callback(f"{stage}Newton {rep.iterations}", spider)
-        if rep.arm_residual <= tol and rep.mean_residual <= tol:
-            rep.converged = True
-            break
-        if rep.iterations >= max_iter:
-            rep.message = (
-                f"no convergence in {max_iter} iterations (arm residual {rep.arm_residual:.3e}, "
-                f"mean residual {rep.mean_residual:.3e})"
-            )
-            break
-        rep.iterations += 1
+    def step(arms, f, el, gm):
+        """One Newton step on the reduced functional, the arms relaxed; an alternating round
+        where no step decreases it."""
         g = K * gm.ravel()
         g[mean_block.fixed] = 0.0
 
@@ -658,6 +666,11 @@ def mean_newton(
         for blk in arm_blocks:
             blk.relax()
         mean_block.relax()
+        return arms, f
+
+    arms = _drive_spider_newton(
+        energy, spider, arms, layout, tol, max_iter, rep, step, callback, stage, record_start=True
+    )
     rep.regularisations += sum(b.regularisations for b in arm_blocks) + mean_block.regularisations
     spider.arms = arms
     rep.seconds = time.perf_counter() - t_start
