@@ -2,8 +2,8 @@
 
 A job is a row of the jobs table plus, while this process owns it, a live entry in memory (the
 freshest state, which the REST and event-stream routes read). Kinds are registered with a runner
-`runner(ctx) -> result dict`; the model build (`builds.py`) is kind "build", and other routers
-add theirs (e.g. a recorded-file fit) in their `setup(services)`.
+`runner(ctx) -> result dict` at start-up: the model build (`builds.register`) is kind "build",
+a recorded marker file's fit (`recordings.register`) kind "fit_file".
 
 States: queued -> running -> succeeded | failed | cancelled (queued -> cancelled directly).
 `ctx.progress(stage, fraction)` records progress (the stage and a fraction in [0, 1]); it persists
