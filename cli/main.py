@@ -319,9 +319,9 @@ def _print_human(result: dict):
 
 
 def main(argv=None) -> int:
+    args = build_parser().parse_args(argv)  # --help and usage errors exit here, before jax loads
     from shellpga.core.errors import ConvergenceError, ShellPGAError, SolverError
 
-    args = build_parser().parse_args(argv)
     try:
         if args.command != "serve":  # the server points the cache at its own setting
             enable_kernel_cache()

@@ -17,6 +17,7 @@ import numpy as np
 from shellpga.core import load_marker_frames, write_atomically
 from shellpga.core.errors import MarkerFileError
 
+from .db import FitSessionRow
 from .deps import Services
 from .errors import InvalidInput
 from .fitting_sessions import session_info
@@ -34,10 +35,9 @@ def recordings_dir(services: Services) -> Path:
     return d
 
 
-def load_recording(services: Services, session_id: str, path: Path, units: str) -> np.ndarray:
-    """The frames of a recording (F, L, 3), matched to the session's layout: by name when the
-    layout has names (and the file labels), else the file's markers in order (L of them)."""
-    row = services.fit_sessions.row(session_id)
+def load_recording(row: FitSessionRow, path: Path, units: str) -> np.ndarray:
+    """The frames of a recording (F, L, 3), matched to the session `row`'s layout: by name when
+    the layout has names (and the file labels), else the file's markers in order (L of them)."""
     names = (row.layout or {}).get("names")
     L = session_info(row)["markers"]
     try:
@@ -58,7 +58,7 @@ def accept_recording(
 ) -> dict:
     """Check the recording `upload` (file name `name`) against the session, keep it, and queue
     the job that fits it; returns the job's info."""
-    services.fit_sessions.row(session_id)
+    row = services.fit_sessions.row(session_id)
     suffix = Path(name).suffix.lower()
     if suffix not in RECORDING_SUFFIXES:
         raise MarkerFileError(
@@ -69,7 +69,7 @@ def accept_recording(
     try:
         probe = tmp / f"{Path(name).stem[:60] or 'recording'}{suffix}"
         spool_upload(upload, probe)
-        frames = load_recording(services, session_id, probe, units)
+        frames = load_recording(row, probe, units)
         limit = services.settings.max_batch_frames
         if frames.shape[0] > limit:
             raise InvalidInput(f"{name}: {frames.shape[0]} frames; the limit is {limit}")
@@ -98,7 +98,8 @@ def _runner(services: Services):
             raise MarkerFileError(f"unknown recording suffix {suffix!r}")
         path = recordings_dir(services) / f"{rid}{suffix}"
         try:
-            frames = load_recording(services, sid, path, p.get("units", "m"))
+            row = services.fit_sessions.row(sid)
+            frames = load_recording(row, path, p.get("units", "m"))
             total = len(frames)
             ctx.progress("fitting", 0.0)
             first = []

@@ -18,16 +18,15 @@ from pathlib import Path  # noqa: E402
 import numpy as np  # noqa: E402
 import pytest  # noqa: E402
 import trimesh  # noqa: E402
+from shellpga.cli import enable_kernel_cache  # noqa: E402
 from shellpga.core import (  # noqa: E402
     DEMO_GRID,
     DEMO_TUBES,
     Topology,
-    default_compilation_cache_dir,
-    enable_compilation_cache,
 )
 
-# The in-process kernels share the compilation cache the CLI and the servers the tests start use.
-enable_compilation_cache(os.environ.get("SHELLPGA_JAX_CACHE") or default_compilation_cache_dir())
+# The in-process kernels share the compilation cache of the CLI and servers the tests start.
+enable_kernel_cache()
 
 #: ../shared/data, relative to the repository root (tests/ -> repository -> its parent).
 DATA_DIR = Path(__file__).resolve().parents[1].parent / "shared" / "data"

@@ -145,15 +145,16 @@ def _vertex_walk(space, s_coarse, energy_choice, rho_failed, options, stats, fir
     (the search's optimum). (rho, s_loc, local projection, P, path) of the last that rescaled,
     or None. `first`: the vertex search's local projection at rho_E (stopped where it met the
     boundary), where the walk's first one starts. For a distant shape this finds a point closer
-    in vertex terms than the energy's projection where the vertex search's own scale folds."""
+    in vertex terms than the energy's projection where the vertex search's own scale folds.
+    energy_choice: the energy's `_ScaledLocal`."""
     energy, poly = space.coarse_energy, space.coarse_polyhedron
-    rho, s_loc, local = energy_choice
+    rho, s_loc, local = energy_choice.rho, energy_choice.s_loc, energy_choice.local
     beta, q = (local.beta, local.q) if first is None else (first.beta, first.q)
     found = None
     t0 = time.perf_counter()
     stats.vertex_walk_scales = 0
     while rho > rho_failed * (1.0 + 1e-9):
-        if rho != energy_choice[0]:
+        if rho != energy_choice.rho:
             s_loc = weighted_midpoint(energy, poly.mean, s_coarse, rho, options.newton)
         try:
             local = local_projection(poly, s_loc, beta, q, options)
@@ -360,8 +361,7 @@ def _rescaled(
     P, path, failure = _try_rescale(space, q, choice.rho, options, warm_path)
     if P is None and energy_choice is not None and choice.local is not energy_choice.local:
         first = vertex_tried[0][2] if vertex_tried else None
-        as_tuple = (energy_choice.rho, energy_choice.s_loc, energy_choice.local)
-        found = _vertex_walk(space, s_coarse, as_tuple, choice.rho, options, stats, first)
+        found = _vertex_walk(space, s_coarse, energy_choice, choice.rho, options, stats, first)
         if found is None:
             stats.message = f"vertex metric: rescaling failed ({failure}); the energy's projection"
             choice = energy_choice

@@ -385,7 +385,7 @@ def test_vertex_walk_returns_the_smallest_scale_that_rescales(tube_space, monkey
     poly, energy = tube_space.coarse_polyhedron, tube_space.coarse_energy
     start = local_projection(poly, s)  # the energy's, at rho = 1: on the boundary
     assert start.on_boundary
-    choice = (1.0, s, start)
+    choice = projection._ScaledLocal(1.0, s, start)
     factor = projection.VERTEX_WALK_FACTOR
 
     stats = projection.ProjectionStats()
