@@ -433,6 +433,17 @@ class FitSessionInfo(_Out):
     tracking_radius: float | None = None
     state: str = Field(description="open")
     frames: int = Field(description="frames fitted so far")
+    provisional_frames: int = Field(
+        default=0, description="stored frames still flagged provisional (see FrameResult)"
+    )
+    refitting: int = Field(
+        default=0,
+        description="provisional frames this server is fitting exactly now (fewer than "
+        "provisional_frames only after a restart, which drops the exact fits in flight)",
+    )
+    final: bool = Field(
+        default=True, description="no frame is provisional: every stored frame is its final fit"
+    )
     stream: str = Field(description="the WebSocket path of the session's stream")
     created: datetime
     updated: datetime
@@ -468,7 +479,17 @@ class FrameResult(_Out):
         description="the fit looks wrong: marker_rms far above the session's typical one "
         "(high_residual), or the mean although the markers are not at it (at_mean)",
     )
-    flags: list[str] = Field(default_factory=list, description="the codes of fallback, degenerate")
+    provisional: bool = Field(
+        default=False,
+        description="a first answer on the linearisation beyond the tracking radius (flag "
+        "provisional): the server fits the frame exactly beside the stream and replaces the "
+        "stored frame with that fit (GET the frame or the sequence again; the session's "
+        "`final` says when no frame is left to replace). If that fit fails the frame keeps this "
+        "answer, flagged refit_failed",
+    )
+    flags: list[str] = Field(
+        default_factory=list, description="the codes of fallback, degenerate and provisional"
+    )
     message: str = Field(default="", description="the flags in words; empty for a clean frame")
 
 
@@ -501,7 +522,17 @@ class SequenceFrame(_Out):
         description="the fit looks wrong: marker_rms far above the session's typical one "
         "(high_residual), or the mean although the markers are not at it (at_mean)",
     )
-    flags: list[str] = Field(default_factory=list, description="the codes of fallback, degenerate")
+    provisional: bool = Field(
+        default=False,
+        description="a first answer on the linearisation beyond the tracking radius (flag "
+        "provisional): the server fits the frame exactly beside the stream and replaces the "
+        "stored frame with that fit (GET the frame or the sequence again; the session's "
+        "`final` says when no frame is left to replace). If that fit fails the frame keeps this "
+        "answer, flagged refit_failed",
+    )
+    flags: list[str] = Field(
+        default_factory=list, description="the codes of fallback, degenerate and provisional"
+    )
     message: str = Field(default="", description="the flags in words; empty for a clean frame")
 
 

@@ -115,6 +115,7 @@ def _start_grpc(services: Services):
 def _shutdown(services: Services) -> None:
     services.ready = False
     services.jobs.shutdown(services.settings.shutdown_grace_seconds)
+    services.fit_sessions.close()  # exact fits of provisional frames not started are dropped
     services.cluster.close()  # the Dask client (and a local:N cluster's processes)
     services.db.dispose()
     services.store.unlock()

@@ -4,8 +4,13 @@ A session is a row of `fit_sessions` (model, marker layout, gamma, level, frame 
 frame it fits is a row of `fit_frames`, written (and committed) as soon as the frame is computed
 and before its result is sent, so a restart loses no frame a client was told about.
 
-In memory each session has a `Live` entry, made on first use: the `shellpga.core.Fitter` (which
-holds the warm start of the next frame) and a lock. `fit(session_id, frames, transport)` runs in
+In memory each session has a `Live` entry, made on first use: its fitter (which holds the warm
+start of the next frame) and a lock. A session with a tracking radius answers on a
+`shellpga.core.StreamFitter`: every frame at once on the current linearisation, the exact fits
+in the fitter's worker thread. A frame answered beyond the radius is stored flagged
+`provisional`, and its row is replaced in place by its exact fit when that is done
+(`_refined`, in the worker thread; a second lock orders that write after the frame's first one).
+A session without one fits every frame exactly with a `shellpga.core.Fitter`. `fit(session_id, frames, transport)` runs in
 a worker thread (the routes call it through `run_in_threadpool`), holds the session's lock for
 the whole call, so the frames of one session are fitted one after another in the order they
 came (the next index is the stored frame count, read under the lock), while other sessions and
@@ -27,16 +32,18 @@ from shellpga.api.schemas import FrameResult
 from shellpga.core import (
     DEGENERATE_FLAGS,
     FALLBACK_FLAGS,
+    PROVISIONAL_FLAGS,
     FitOptions,
     FittedSequence,
     Fitter,
     FrameFit,
     MarkerLayout,
+    StreamFitter,
     check_markers,
     rigid_alignment,
 )
 from shellpga.core.errors import ShellPGAError
-from sqlalchemy import delete, select
+from sqlalchemy import String, cast, delete, func, select
 
 from .db import FitFrameRow, FitSessionRow, utcnow
 from .errors import NotFound
@@ -65,12 +72,13 @@ def frame_result(row: FitFrameRow) -> FrameResult:
         rigid=row.rigid,
         fallback=any(f in FALLBACK_FLAGS for f in flags),
         degenerate=any(f in DEGENERATE_FLAGS for f in flags),
+        provisional=any(f in PROVISIONAL_FLAGS for f in flags),
         flags=flags,
         message=row.message or "",
     )
 
 
-def forced_mean(fitter: Fitter, x: np.ndarray, f: FrameFit) -> FrameFit:
+def forced_mean(fitter: Fitter | StreamFitter, x: np.ndarray, f: FrameFit) -> FrameFit:
     """TEST ONLY (`Settings.test_fallback_frames`): frame `f` as if its projection had fallen
     back to the mean: alpha 0, rho 1, the mean placed rigidly onto the markers, flagged "mean"
     (and assessed by the fitter, as any frame)."""
@@ -129,20 +137,37 @@ def fit_options(gamma: float, level: str, options: dict) -> FitOptions:
     )
 
 
-def make_fitter(services: Services, model_id: str, layout: dict, options: FitOptions) -> Fitter:
-    """A Fitter on the loaded model; the layout validated against its input mesh (MarkerError
-    names an out-of-range id)."""
+def make_fitter(
+    services: Services, model_id: str, layout: dict, options: FitOptions, on_refined=None
+) -> Fitter | StreamFitter:
+    """The session's fitter on the loaded model: a StreamFitter with tracking (`on_refined` its
+    callback), a Fitter without; the layout validated against the model's input mesh
+    (MarkerError names an out-of-range id)."""
     space = services.registry.get(model_id)
     m = space.model
     marker_layout = MarkerLayout.from_json(layout).validate(m.vertices, m.faces)
-    return Fitter(space, marker_layout, options)
+    if not options.tracking:
+        return Fitter(space, marker_layout, options)
+    delay = services.settings.test_fit_delay_seconds  # test only: a slow exact solve
+    slow = (lambda _: time.sleep(delay)) if delay else None
+    return StreamFitter(space, marker_layout, options, on_refined=on_refined, on_exact=slow)
 
 
 @dataclass
 class Live:
-    fitter: Fitter | None
+    """A session in memory: its fitter (None until first used), the lock its frames are fitted
+    under, the lock its frame rows are written under, and the refinements that came before the
+    frame's first answer was stored."""
+
+    fitter: Fitter | StreamFitter | None
     lock: threading.Lock = field(default_factory=threading.Lock)
+    rows: threading.Lock = field(default_factory=threading.Lock)
+    early: dict = field(default_factory=dict)
     deleted: bool = False
+
+    def close(self) -> None:
+        if isinstance(self.fitter, StreamFitter):
+            self.fitter.close()
 
 
 class FitSessions:
@@ -178,10 +203,11 @@ class FitSessions:
         if tracking_radius is not None:
             stored["tracking_radius"] = float(tracking_radius)
         options = fit_options(gamma, level, stored)
-        fitter = make_fitter(self.services, entry.id, layout, options)
+        session_id = new_id()
+        fitter = make_fitter(self.services, entry.id, layout, options, self._on_refined(session_id))
         now = utcnow()
         row = FitSessionRow(
-            id=new_id(),
+            id=session_id,
             model_id=entry.id,
             layout=fitter.layout.to_json(),
             gamma=float(gamma),
@@ -208,8 +234,45 @@ class FitSessions:
                 s.execute(delete(FitSessionRow).where(FitSessionRow.id == session_id))
                 s.commit()
             live.deleted = True
+            live.close()
             with self._lock:
                 self._live.pop(session_id, None)
+
+    def close(self) -> None:
+        """Stop every session's exact fits not yet started (the server is stopping)."""
+        with self._lock:
+            entries = list(self._live.values())
+        for live in entries:
+            live.close()
+
+    def refits(self, session_id: str) -> int:
+        """Provisional frames of the session whose exact fit is queued or running here."""
+        with self._lock:
+            live = self._live.get(session_id)
+        fitter = live.fitter if live is not None else None
+        return fitter.pending if isinstance(fitter, StreamFitter) else 0
+
+    def provisional_frames(self, session_id: str) -> int:
+        """Stored frames of the session still flagged provisional."""
+        query = (
+            select(func.count())
+            .select_from(FitFrameRow)
+            .where(FitFrameRow.session_id == session_id)
+            .where(cast(FitFrameRow.flags, String).like('%"provisional"%'))
+        )
+        with self.services.db.session() as s:
+            return int(s.scalar(query))
+
+    def info(self, row: FitSessionRow) -> dict:
+        """The `api.schemas.FitSessionInfo` fields of a session: its row's, and how many of
+        its frames are provisional (stored, and being fitted exactly here)."""
+        provisional = self.provisional_frames(row.id)
+        return {
+            **session_info(row),
+            "provisional_frames": provisional,
+            "refitting": self.refits(row.id),
+            "final": provisional == 0,
+        }
 
     def frames(self, session_id: str) -> list[FitFrameRow]:
         with self.services.db.session() as s:
@@ -309,7 +372,13 @@ class FitSessions:
                         "(deleted?)"
                     ) from None
                 options = fit_options(row.gamma, row.level, row.options or {})
-                live.fitter = make_fitter(self.services, row.model_id, row.layout, options)
+                live.fitter = make_fitter(
+                    self.services,
+                    row.model_id,
+                    row.layout,
+                    options,
+                    self._on_refined(session_id),
+                )
             fitter = live.fitter
             if check_first:
                 for i, x in enumerate(frames):
@@ -324,48 +393,46 @@ class FitSessions:
             settings = self.services.settings
             delay = settings.test_fit_delay_seconds  # both test only
             forced = {int(k) for k in settings.test_fallback_frames.split(",") if k.strip()}
+            streaming = isinstance(fitter, StreamFitter)
             for i, x in enumerate(frames):
-                if delay:  # test only (Settings.test_fit_delay_seconds): a slow solve
-                    time.sleep(delay)
+                if delay and not streaming:  # test only (Settings.test_fit_delay_seconds)
+                    time.sleep(delay)  # a slow solve (a StreamFitter's exact fits sleep)
                 try:
-                    f = self._fit_one(fitter, x, allow_missing)
+                    if streaming:
+                        f = fitter.answer(x, allow_missing)
+                    else:
+                        f = self._fit_one(fitter, x, allow_missing)
                 except ShellPGAError as exc:
-                    fitter.reset()  # a failed frame leaves no warm start behind
+                    if not streaming:
+                        fitter.reset()  # a failed frame leaves no warm start behind
                     if len(frames) == 1:
                         raise
                     raise type(exc)(
                         f"frame {i}: {exc} ({i} frame(s) of the batch fitted and stored)"
                     ) from None
                 except BaseException:
-                    fitter.reset()
+                    if not streaming:
+                        fitter.reset()
                     raise
                 k = next_index + i
                 if k in forced:
                     f = forced_mean(fitter, x, f)
                 if f.flags:
                     log.warning("fit session %s: frame %d: %s", session_id, k, f.message)
-                frame_row = FitFrameRow(
-                    session_id=session_id,
-                    frame_index=k,
-                    alpha=np.asarray(f.alpha, dtype=float).tolist(),
-                    rho=float(f.rho),
-                    rigid=np.asarray(f.rigid, dtype=float).tolist(),
-                    marker_rms=float(f.marker_rms),
-                    fit_rms=float(f.fit_rms),
-                    fit_residual=float(f.fit_residual),
-                    rounds=int(f.rounds),
-                    seconds=float(f.seconds),
-                    flags=list(f.flags),
-                    message=f.message,
-                )
-                with self.services.db.session() as s:
-                    s.add(frame_row)
-                    session_row = s.get(FitSessionRow, session_id)
-                    if session_row is None:
-                        raise NotFound(f"fit session {session_id} was deleted")
-                    session_row.frames = k + 1
-                    session_row.updated = utcnow()
-                    s.commit()
+                frame_row = FitFrameRow(session_id=session_id, frame_index=k)
+                _write_frame(frame_row, f)
+                with live.rows:
+                    with self.services.db.session() as s:
+                        s.add(frame_row)
+                        session_row = s.get(FitSessionRow, session_id)
+                        if session_row is None:
+                            raise NotFound(f"fit session {session_id} was deleted")
+                        session_row.frames = k + 1
+                        session_row.updated = utcnow()
+                        s.commit()
+                    early = live.early.pop(k, None)
+                if early is not None:  # its exact fit was done before this first answer was stored
+                    self._store_refined(session_id, k, early)
                 metrics.frames_fitted.labels(transport).inc()
                 metrics.fit_seconds.labels(transport).observe(f.seconds)
                 result = frame_result(frame_row)
@@ -373,3 +440,51 @@ class FitSessions:
                 if on_frame is not None:
                     on_frame(i, result)
             return results
+
+    # --- refinement ---------------------------------------------------------------------------
+
+    def _on_refined(self, session_id: str):
+        """The StreamFitter callback of a session: a provisional frame's exact fit, stored."""
+
+        def on_refined(k: int, f: FrameFit) -> None:
+            try:
+                self._store_refined(session_id, k, f)
+            except Exception:
+                log.exception(
+                    "fit session %s: frame %d: the exact fit could not be stored", session_id, k
+                )
+
+        return on_refined
+
+    def _store_refined(self, session_id: str, k: int, f: FrameFit) -> None:
+        """Replace frame k's row by its exact fit `f` (kept for later when the frame's first
+        answer is not stored yet; dropped when the session is gone)."""
+        with self._lock:
+            live = self._live.get(session_id)
+        if live is None or live.deleted:
+            return
+        with live.rows:
+            with self.services.db.session() as s:
+                row = s.get(FitFrameRow, (session_id, k))
+                if row is None:
+                    live.early[k] = f
+                    return
+                _write_frame(row, f)
+                s.commit()
+        if f.flags:
+            log.warning("fit session %s: frame %d refined: %s", session_id, k, f.message)
+        self.services.metrics.frames_refined.inc()
+
+
+def _write_frame(row: FitFrameRow, f: FrameFit) -> None:
+    """The fit `f` into a frame row's columns."""
+    row.alpha = np.asarray(f.alpha, dtype=float).tolist()
+    row.rho = float(f.rho)
+    row.rigid = np.asarray(f.rigid, dtype=float).tolist()
+    row.marker_rms = float(f.marker_rms)
+    row.fit_rms = float(f.fit_rms)
+    row.fit_residual = float(f.fit_residual)
+    row.rounds = int(f.rounds)
+    row.seconds = float(f.seconds)
+    row.flags = list(f.flags)
+    row.message = f.message

@@ -6,7 +6,8 @@
   shellpga_build_duration_seconds          successful model builds
   shellpga_models_loaded                   models in the registry
   shellpga_frames_fitted_total{transport}  frames fitted (transport: websocket, rest, job)
-  shellpga_fit_frame_seconds{transport}    per-frame fitting latency
+  shellpga_fit_frame_seconds{transport}    per-frame fitting latency (a frame's first answer)
+  shellpga_frames_refined_total            provisional frames replaced by their exact fit
   shellpga_fit_sessions_open               fit sessions with a live stream
   shellpga_model_op_seconds{op}            projection, reconstruction, editing, variation sampling
   shellpga_compiled_kernels                executables the element kernels hold in this process
@@ -90,6 +91,11 @@ class Metrics:
         self.models_loaded = Gauge("shellpga_models_loaded", "Models in memory", registry=r)
         self.frames_fitted = Counter(
             "shellpga_frames_fitted_total", "Marker frames fitted", ["transport"], registry=r
+        )
+        self.frames_refined = Counter(
+            "shellpga_frames_refined_total",
+            "Provisional frames replaced by their exact fit",
+            registry=r,
         )
         self.fit_seconds = Histogram(
             "shellpga_fit_frame_seconds",

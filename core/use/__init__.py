@@ -37,10 +37,14 @@ from .rescaling import (
 from .sequence import (
     DEGENERATE_FLAGS,
     FALLBACK_FLAGS,
+    PROVISIONAL_FLAGS,
     FittedSequence,
     FrameRecord,
     load_sequence,
     save_sequence,
+)
+from .stream_fitting import (
+    StreamFitter,
 )
 
 __all__ = [
@@ -53,9 +57,11 @@ __all__ = [
     "Fitter",
     "FrameFit",
     "FrameRecord",
+    "PROVISIONAL_FLAGS",
     "Projection",
     "ProjectionOptions",
     "ProjectionStats",
+    "StreamFitter",
     "apply_rigid",
     "check_handles",
     "check_markers",

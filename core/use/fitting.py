@@ -165,9 +165,34 @@ class FrameFit(FrameFlagged):
             "tracked": self.tracked,
             "fallback": self.fallback,
             "degenerate": self.degenerate,
+            "provisional": self.provisional,
             "flags": list(self.flags),
             "message": self.message,
         }
+
+
+@dataclass(frozen=True)
+class ExactStart:
+    """Where an exact fit of a tracked frame starts: its tracked s, and the reference frame's
+    (s_r, P[s_r]), whose projection warm-starts the fit and from which it is fitted again if it
+    fails from s."""
+
+    shape: np.ndarray = field(repr=False)
+    reference: tuple = field(repr=False)
+
+
+@dataclass(frozen=True)
+class TrackedAnswer:
+    """`Fitter.track`'s answer: the tracked frame, whether it lies within the tracking radius
+    and C^J (then it stands as the frame's fit), where its exact fit starts, how far the
+    linearisation was followed (move / the mean's bounding-box diagonal) and whether its step
+    left C^J (the frame then names the step's point on its edge)."""
+
+    frame: FrameFit
+    within: bool
+    start: ExactStart
+    move: float
+    outside: bool
 
 
 def marker_matrix(layout, space: ModelSpace) -> sp.csr_matrix:
@@ -272,23 +297,28 @@ class Fitter:
             self._typical.append(rms)
         return frame.noted(notes)
 
-    def continue_from(self, other: Fitter) -> None:
-        """Start the next frame from `other`'s last frame (same model and layout)."""
-        self._last, self._linear, self._reference = other._last, other._linear, other._reference
+    def warm_state(self) -> tuple:
+        """What the next frame starts from (for `continue_from`): the last frame's fit and the
+        linearisation it tracks on."""
+        return self._last, self._linear, self._reference
+
+    def continue_from(self, other: Fitter | tuple) -> None:
+        """Start the next frame from `other`'s last frame (a Fitter of the same model and
+        layout, or its `warm_state`)."""
+        state = other.warm_state() if isinstance(other, Fitter) else other
+        self._last, self._linear, self._reference = state
 
     def _fine(self, level_shape: np.ndarray) -> np.ndarray:
         return self.space.prolong(level_shape) if self._coarse else level_shape
 
-    def fit(self, markers, allow_missing: bool = False) -> FrameFit:
-        """Fit one frame (L, 3); warm-started from the previous frame unless `reset`. With
-        `allow_missing`, NaN markers (gaps in a recording) are left out of this frame."""
-        start = time.perf_counter()
+    def _frame_rows(self, markers, allow_missing: bool):
+        """(x, present, B, B_fine, offsets, all_offsets) of one frame: its present markers, the
+        rows of B and B_fine for them, and the marker offsets at s (present ones, all)."""
         x, present = check_markers(markers, self.L, allow_missing)
         B, B_fine = self.B, self.B_fine
         if not present.all():
             _check_spread(x[present], "markers present in this frame")
             B, B_fine, x = B[present], B_fine[present], x[present]
-        opt = self.options
 
         def all_offsets(s):  # (L, 3), every marker of the layout
             if not self._coarse:
@@ -298,11 +328,36 @@ class Fitter:
         def offsets(s):  # the markers present in this frame
             return all_offsets(s)[present]
 
+        return x, present, B, B_fine, offsets, all_offsets
+
+    def fit(
+        self,
+        markers,
+        allow_missing: bool = False,
+        *,
+        start: ExactStart | None = None,
+        track: bool = True,
+        linearise: bool = True,
+    ) -> FrameFit:
+        """Fit one frame (L, 3); warm-started from the previous frame unless `reset`. With
+        `allow_missing`, NaN markers (gaps in a recording) are left out of this frame.
+
+        start: fit exactly from this tracked step instead (`track` gives it). track: with
+        tracking, try the frame on the linearisation first (False: fit it exactly).
+        linearise: with tracking, linearise at the frame when it is fitted exactly (False: the
+        fit only, e.g. to refine an earlier answer; the next frame is then not tracked)."""
+        started = time.perf_counter()
+        x, present, B, B_fine, offsets, all_offsets = self._frame_rows(markers, allow_missing)
+        opt = self.options
         from_tracked, notes = False, []
-        if opt.tracking and self._linear is not None:
-            frame = self._tracked(x, present, B, B_fine, offsets, start)
-            if frame is not None:
-                return self.assess(frame)
+        if start is not None:
+            self._last = (start.shape, start.reference[1], False)
+            self._linear, self._reference = None, start.reference
+            from_tracked = True
+        elif opt.tracking and track and self._linear is not None:
+            answer = self._tracked(x, present, B, B_fine, offsets, started)
+            if answer is not None and answer.within:
+                return self.assess(answer.frame)
             from_tracked = True
 
         def relax(p, s):
@@ -346,7 +401,7 @@ class Fitter:
         objective = AnchoredObjective(self.energy, proj.aligned_mesh, opt.gamma, B, offsets(s), x)
         self._last = (s, proj, True)
         self._linear, self._reference = None, None
-        if opt.tracking:
+        if opt.tracking and linearise:
             # A missing marker's reference position: where the fit puts it. That adds no residual,
             # so (s, P[s]) stays the fixed point, now for every marker of the layout.
             x_all = self.B @ s + all_offsets(s)
@@ -375,22 +430,47 @@ class Fitter:
             fit_rms=fit_rms,
             fit_residual=proj.residual,
             rounds=rounds,
-            seconds=time.perf_counter() - start,
+            seconds=time.perf_counter() - started,
             shape=s,
             mesh=mesh,
             projection=proj,
         )
         return self.assess(frame.noted(notes))
 
-    def fit_with_retries(self, markers, allow_missing: bool = False, on_retry=None) -> FrameFit:
+    def track(self, markers, allow_missing: bool = False) -> TrackedAnswer:
+        """The frame on the last exact frame's linearisation, however far that takes it (a step
+        out of C^J shortened to its edge): the frame (`tracked`, assessed), whether it lies within
+        the tracking radius and C^J, and the start of its exact fit (`fit(start=...)`).
+        SolverError when there is no linearisation (no exact frame yet, or the last one fell
+        back to the mean) or the one at hand cannot be solved for this frame's markers."""
+        if self._linear is None:
+            raise SolverError("no linearisation to track on: no exact frame to linearise at")
+        started = time.perf_counter()
+        x, present, B, B_fine, offsets, _ = self._frame_rows(markers, allow_missing)
+        answer = self._tracked(x, present, B, B_fine, offsets, started)
+        if answer is None:
+            raise SolverError("the linearised fit cannot be solved for this frame's markers")
+        return dataclasses.replace(answer, frame=self.assess(answer.frame))
+
+    def fit_with_retries(
+        self,
+        markers,
+        allow_missing: bool = False,
+        on_retry=None,
+        *,
+        start: ExactStart | None = None,
+        track: bool = True,
+        linearise: bool = True,
+    ) -> FrameFit:
         """`fit`, and a frame whose solve fails tried again: cold (when it started warm), then
         cold with a 10x looser Newton tolerance (Newton was seen to stall at |grad| ~ 1e-8, on
         round-off, from some starts where another start converges). on_retry(message) is told
         of each retry; when every try fails, the cold try's error is raised (a warm start's failure
-        depends on the frames before) and the next frame starts cold."""
-        warm = self.is_warm
+        depends on the frames before) and the next frame starts cold. `start`, `track`,
+        `linearise`: as `fit`'s (the retries start cold)."""
+        warm = self.is_warm or start is not None
         try:
-            return self.fit(markers, allow_missing)
+            return self.fit(markers, allow_missing, start=start, track=track, linearise=linearise)
         except SolverError as exc:
             first = exc
         self.reset()
@@ -398,7 +478,7 @@ class Fitter:
             if on_retry is not None:
                 on_retry(f"fit from the warm start failed ({first}); retrying the frame cold")
             try:
-                result = self.fit(markers, allow_missing)
+                result = self.fit(markers, allow_missing, linearise=linearise)
                 why = f"the fit from the warm start failed ({first}); fitted cold"
                 return result.noted([("retried", why)])
             except SolverError as exc:
@@ -413,7 +493,7 @@ class Fitter:
         retry = Fitter(self.space, self.layout, loose)
         retry._typical = self._typical
         try:
-            result = retry.fit(markers, allow_missing)
+            result = retry.fit(markers, allow_missing, linearise=linearise)
         except SolverError:
             raise first from None
         self.continue_from(retry)  # the next frame starts warm from this one
@@ -461,10 +541,10 @@ class Fitter:
         except SolverError:
             return None
 
-    def _tracked(self, x, present, B, B_fine, offsets, start) -> FrameFit | None:
+    def _tracked(self, x, present, B, B_fine, offsets, started) -> TrackedAnswer | None:
         """The frame (x: its markers `present`, B and B_fine: their rows) on the last exact
-        frame's linearisation, or None if it leaves the trust region (then the caller fits it
-        exactly, from the tracked s)."""
+        frame's linearisation (None where its solve fails for these markers); an exact fit of
+        the frame then starts from the tracked s."""
         linear = self._linear
         try:
             t = linear.solve(x, present)
@@ -472,15 +552,12 @@ class Fitter:
             return None
         s_prev, proj_prev, _ = self._last
         self._last = (t.shape, proj_prev, False)  # an exact fit of this frame starts here
-        if not (
-            t.move <= self.options.tracking_radius * self._size
-            and float(np.abs(t.beta).sum()) < 1.0
-            and np.all(np.isfinite(t.shape))
-        ):
+        if not np.all(np.isfinite(t.shape)):
             return None
+        within = t.move <= self.options.tracking_radius * self._size and not t.outside
         mesh = apply_rigid(t.rigid, self._fine(t.model_shape))
         misfit = B @ t.shape + offsets(t.shape) - x
-        return FrameFit(
+        frame = FrameFit(
             alpha=alpha_from_coordinates(t.beta),
             rho=linear.rho,
             rigid=t.rigid,
@@ -488,12 +565,14 @@ class Fitter:
             fit_rms=float(np.sqrt(np.mean(np.sum(misfit**2, axis=1)))),
             fit_residual=float(self.energy.energy(t.shape, t.model_shape)),
             rounds=0,
-            seconds=time.perf_counter() - start,
+            seconds=time.perf_counter() - started,
             shape=t.shape,
             mesh=mesh,
             projection=None,
             tracked=True,
         )
+        move = t.move / self._size
+        return TrackedAnswer(frame, within, ExactStart(t.shape, self._reference), move, t.outside)
 
     def new_sequence(self) -> FittedSequence:
         """An empty compressed sequence for this fitter's model, layout and options."""
@@ -525,7 +604,15 @@ class Fitter:
         for k, markers in enumerate(frames):
             f = self.fit_with_retries(markers, allow_missing, on_retry)
             seq.append(
-                f.alpha, f.rho, f.rigid, f.marker_rms, f.fit_residual, f.seconds, f.flags, f.message
+                f.alpha,
+                f.rho,
+                f.rigid,
+                f.marker_rms,
+                f.fit_residual,
+                f.seconds,
+                f.flags,
+                f.message,
+                f.tracked,
             )
             if progress is not None:
                 progress(k + 1, frames.shape[0])

@@ -18,8 +18,10 @@ File format (`save_sequence`, version 1): an `.npz` (a zip of `.npy` entries, st
 Each frame also says whether its answer fell back or looks degenerate (`flags`, codes of
 `FALLBACK_FLAGS` and `DEGENERATE_FLAGS`, and `message`, the same in words; nothing for a clean
 frame), kept in the metadata as `frame_flags` (a list of lists of codes) and `frame_messages` (a
-list of strings), one entry per frame. Files written before these keys existed read as frames
-without flags, and readers that do not know them ignore them, so the format stays version 1.
+list of strings), one entry per frame, and whether each frame was solved on a linearisation
+(tracked) or fitted exactly, as `frame_tracked` (a list of booleans). Files written before these
+keys existed read as frames without flags, fitted exactly, and readers that do not know them
+ignore them, so the format stays version 1.
 
 Nothing is pickled; `load_sequence` checks format, version, shapes, checksums and finiteness.
 """
@@ -53,6 +55,7 @@ from ..io.zip_container import (
 __all__ = [
     "DEGENERATE_FLAGS",
     "FALLBACK_FLAGS",
+    "PROVISIONAL_FLAGS",
     "SEQUENCE_FORMAT_NAME",
     "SEQUENCE_FORMAT_VERSION",
     "FittedSequence",
@@ -72,6 +75,12 @@ FALLBACK_FLAGS = {
     "not_converged": "the alternation stopped at max_rounds before it converged",
     "retried": "the solve failed and the frame was fitted again (cold, or with a looser tolerance)",
     "reference_restart": "the exact fit from the tracked step failed; fitted from the reference",
+    "refit_failed": "answered on the linearisation beyond its radius; its exact fit failed",
+}
+#: Codes of a frame's `flags` that make its answer provisional: a first answer, on the
+#: linearisation beyond its radius, that an exact fit of the frame is to replace.
+PROVISIONAL_FLAGS = {
+    "provisional": "answered on the linearisation beyond its radius; an exact fit replaces it",
 }
 #: Codes of a frame's `flags` that say its fit looks wrong.
 DEGENERATE_FLAGS = {
@@ -183,6 +192,11 @@ class FrameFlagged:
         """Whether the frame's fit looks wrong (a code of `DEGENERATE_FLAGS`)."""
         return any(f in DEGENERATE_FLAGS for f in self.flags)
 
+    @property
+    def provisional(self) -> bool:
+        """Whether the frame's answer is to be replaced by an exact fit (`PROVISIONAL_FLAGS`)."""
+        return any(f in PROVISIONAL_FLAGS for f in self.flags)
+
 
 @dataclass(frozen=True, eq=False)
 class FrameRecord(FrameFlagged):
@@ -197,6 +211,7 @@ class FrameRecord(FrameFlagged):
     seconds: float
     flags: tuple[str, ...] = ()
     message: str = ""
+    tracked: bool = False
 
     def to_json(self) -> dict:
         return {
@@ -209,6 +224,8 @@ class FrameRecord(FrameFlagged):
             "seconds": self.seconds,
             "fallback": self.fallback,
             "degenerate": self.degenerate,
+            "provisional": self.provisional,
+            "tracked": self.tracked,
             "flags": list(self.flags),
             "message": self.message,
         }
@@ -245,8 +262,10 @@ class FittedSequence:
     alpha         (F, 2J) model coordinates; (0, 0) while empty and J is not yet known
     rho (F,), rigid (F, 4, 4), marker_rms (F,), fit_residual (F,), seconds (F,)
     options       the fit's options, a JSON object (stored as it comes back from JSON)
-    flags         per frame, a tuple of codes (`FALLBACK_FLAGS`, `DEGENERATE_FLAGS`; () when
-                  clean); messages: per frame, the same in words ("" when clean)
+    flags         per frame, a tuple of codes (`FALLBACK_FLAGS`, `DEGENERATE_FLAGS`,
+                  `PROVISIONAL_FLAGS`; () when clean); messages: per frame, the same in words
+                  ("" when clean)
+    tracked       per frame, whether it was solved on a linearisation (True) or fitted exactly
 
     Grow it with `append` (amortised O(1) per frame); the arrays are float64 and always finite.
     """
@@ -265,6 +284,7 @@ class FittedSequence:
     options: dict = field(default_factory=dict)
     flags: list | None = None
     messages: list | None = None
+    tracked: list | None = None
     # Capacity buffers behind the arrays (see `append`), and the views last handed out from them.
     _store: dict = field(default_factory=dict, init=False, repr=False)
     _issued: dict = field(default_factory=dict, init=False, repr=False)
@@ -310,6 +330,12 @@ class FittedSequence:
             setattr(self, name, _per_frame(name, value, frames, width))
         _check_rigid(self.rigid)
         self.flags, self.messages = _notes(self.flags, self.messages, frames)
+        tracked = [False] * frames if self.tracked is None else self.tracked
+        if not isinstance(tracked, list | tuple) or len(tracked) != frames:
+            raise SequenceError(f"tracked must be a list of {frames} booleans (one per frame)")
+        if not all(isinstance(t, bool) for t in tracked):
+            raise SequenceError("tracked must hold booleans, one per frame")
+        self.tracked = list(tracked)
 
     # --- size -----------------------------------------------------------------------------------
 
@@ -330,14 +356,24 @@ class FittedSequence:
     # --- growing --------------------------------------------------------------------------------
 
     def append(
-        self, alpha, rho, rigid, marker_rms, fit_residual, seconds, flags=(), message: str = ""
+        self,
+        alpha,
+        rho,
+        rigid,
+        marker_rms,
+        fit_residual,
+        seconds,
+        flags=(),
+        message: str = "",
+        tracked: bool = False,
     ) -> int:
         """Add one fitted frame; return its index.
 
         alpha (2J,) must match the earlier frames' J; rigid (4, 4) must be a rigid motion; all
         values finite, marker_rms and seconds >= 0; `flags` (codes) and `message` say whether it
-        fell back or is degenerate (`FALLBACK_FLAGS`, `DEGENERATE_FLAGS`). Raises `SequenceError`
-        otherwise, leaving the sequence as it was.
+        fell back or is degenerate (`FALLBACK_FLAGS`, `DEGENERATE_FLAGS`), `tracked` whether it
+        was solved on a linearisation. Raises `SequenceError` otherwise, leaving the sequence as
+        it was.
         """
         F = self.frames
         lengths = {name: np.shape(getattr(self, name))[:1] for name in _PER_FRAME}
@@ -375,6 +411,7 @@ class FittedSequence:
             self._issued[name] = view
         self.flags.append(note)
         self.messages.append(text)
+        self.tracked.append(bool(tracked))
         return F
 
     # --- reading --------------------------------------------------------------------------------
@@ -396,6 +433,7 @@ class FittedSequence:
             seconds=float(self.seconds[k]),
             flags=tuple(self.flags[k]),
             message=self.messages[k],
+            tracked=self.tracked[k],
         )
 
     def _header(self) -> dict:
@@ -444,6 +482,7 @@ def save_sequence(seq: FittedSequence, path: str | os.PathLike) -> None:
         "width": int(seq.alpha.shape[1]),
         "frame_flags": [list(f) for f in seq.flags],
         "frame_messages": list(seq.messages),
+        "frame_tracked": list(seq.tracked),
         "arrays": {
             entry: {"shape": list(a.shape), "dtype": a.dtype.str, "sha256": array_sha256(a)}
             for entry, a in arrays.items()
@@ -569,6 +608,7 @@ def load_sequence(path: str | os.PathLike) -> FittedSequence:
             options=meta["options"],
             flags=meta.get("frame_flags"),
             messages=meta.get("frame_messages"),
+            tracked=meta.get("frame_tracked"),
             **arrays,
         )
     except (MarkerError, SequenceError) as exc:

@@ -37,8 +37,10 @@ from .projection_derivatives import projection_jacobian, rescaling_tangents
 @dataclass
 class TrackedFrame:
     """A linearised frame: beta (J,), the fitted s and the model shape P (model frame, the
-    linearised P_r + T dbeta), the 4x4 motion placing P onto s, dbeta = beta - beta_r and
-    move = RMS over vertices of T dbeta (how far the linearisation was followed)."""
+    linearised P_r + T dbeta), the 4x4 motion placing P onto s, dbeta = beta - beta_r,
+    move = RMS over vertices of T dbeta (how far the linearisation was followed) and `outside`:
+    whether the solved step left C^J (|beta|_1 >= 1; then beta and P are those of the step
+    shortened to |beta|_1 = `solve`'s max_l1, and move is the solved step's)."""
 
     beta: np.ndarray
     shape: np.ndarray
@@ -46,6 +48,7 @@ class TrackedFrame:
     rigid: np.ndarray
     move: float
     step: np.ndarray = field(repr=False)
+    outside: bool = False
 
 
 class FrameLinearisation:
@@ -113,9 +116,16 @@ class FrameLinearisation:
         self._systems[key] = (solver, Z, C)
         return solver, Z, C
 
-    def solve(self, x: np.ndarray, present: np.ndarray | None = None, passes: int = 2):
+    def solve(
+        self,
+        x: np.ndarray,
+        present: np.ndarray | None = None,
+        passes: int = 2,
+        max_l1: float = 0.99,
+    ):
         """The linearised fixed point (a `TrackedFrame`) for the markers x (L', 3) of the
-        markers `present` (a mask over the layout's L; all when None)."""
+        markers `present` (a mask over the layout's L; all when None). A step that leaves C^J
+        names the point of the step at |beta|_1 = max_l1 instead (`TrackedFrame.outside`)."""
         if present is None:
             present = np.ones(self.B.shape[0], dtype=bool)
         K, Z, C = self._system(present)
@@ -131,11 +141,27 @@ class FrameLinearisation:
             ds = K.solve(rhs) - self.gamma * (Z @ step)
             s = self.s_ref + ds.reshape(self.s_ref.shape)
             shift = self._offsets(s)[present] - o_ref
+        move = float(np.sqrt(max(step @ self._gram @ step, 0.0)))
+        outside = float(np.abs(self.beta_ref + step).sum()) >= 1.0
+        if outside:
+            step = step * _l1_fraction(self.beta_ref, step, max_l1)
         P = self.P_ref + np.tensordot(step, self.T, axes=1)
         # s lives in the reference frame's placement; move it and P's placement back onto x
         back = np.eye(4)
         back[:3, :3], back[:3, 3] = R.T, -R.T @ b
         s_world = apply_rigid(back, s)
         rigid = back @ rigid_transform(P, s, self.faces)
-        move = float(np.sqrt(max(step @ self._gram @ step, 0.0)))
-        return TrackedFrame(self.beta_ref + step, s_world, P, rigid, move, step)
+        return TrackedFrame(self.beta_ref + step, s_world, P, rigid, move, step, outside)
+
+
+def _l1_fraction(beta: np.ndarray, step: np.ndarray, bound: float) -> float:
+    """The c in [0, 1] with |beta + c step|_1 = bound, for |beta|_1 < bound <= |beta + step|_1
+    (bisection: the norm is convex in c, below the bound at 0 and above it at 1)."""
+    lo, hi = 0.0, 1.0
+    for _ in range(50):
+        mid = 0.5 * (lo + hi)
+        if float(np.abs(beta + mid * step).sum()) <= bound:
+            lo = mid
+        else:
+            hi = mid
+    return lo

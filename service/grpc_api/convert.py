@@ -88,6 +88,7 @@ def frame_reply(result: schemas.FrameResult, vertices: np.ndarray | None = None)
         fit_rms=float(result.fit_rms or 0.0),
         fallback=bool(result.fallback),
         degenerate=bool(result.degenerate),
+        provisional=bool(result.provisional),
         flags=list(result.flags),
         message=str(result.message),
     )

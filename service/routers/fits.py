@@ -54,7 +54,6 @@ from ..db import FitSessionRow
 from ..deps import Services, get_services
 from ..errors import InvalidInput, ServiceError, problem_responses
 from ..fit_streams import error_reply, serve_stream
-from ..fitting_sessions import session_info
 from ..ids import DIGEST_REGEX, NAME_REGEX, SessionId, pattern
 from ..meshes import MESH_CONTENT, mesh_response, negotiate, rows_array, safe_name
 from ..operations import frame_mesh, open_session, sequence_file, sequence_out
@@ -67,8 +66,8 @@ router = APIRouter(prefix="/v1/fits", tags=["fits"])
 SEQUENCE_MEDIA_TYPE = "application/vnd.shellpga.sequence+npz"
 
 
-def _info(row: FitSessionRow) -> FitSessionInfo:
-    return FitSessionInfo(**session_info(row))
+def _info(services: Services, row: FitSessionRow) -> FitSessionInfo:
+    return FitSessionInfo(**services.fit_sessions.info(row))
 
 
 # --- sessions ------------------------------------------------------------------------------------
@@ -87,7 +86,7 @@ def _info(row: FitSessionRow) -> FitSessionInfo:
 )
 def create_session(body: FitSessionCreate, services: Services = Depends(get_services)):
     row = open_session(services, body)
-    info = _info(row)
+    info = _info(services, row)
     return JSONResponse(
         info.model_dump(mode="json"), status_code=201, headers={"Location": f"/v1/fits/{row.id}"}
     )
@@ -118,7 +117,7 @@ def list_sessions(
         query = query.where(FitSessionRow.model_id == services.registry.resolve(model_id))
     with services.db.session() as s:
         rows = s.scalars(query).all()
-    return FitSessionList(sessions=[_info(r) for r in rows])
+    return FitSessionList(sessions=[_info(services, r) for r in rows])
 
 
 @router.get(
@@ -131,7 +130,7 @@ def list_sessions(
 def get_session(
     session_id: SessionId, services: Services = Depends(get_services)
 ) -> FitSessionInfo:
-    return _info(services.fit_sessions.row(session_id))
+    return _info(services, services.fit_sessions.row(session_id))
 
 
 @router.delete(

@@ -115,11 +115,11 @@ def test_a_failed_frame_is_retried_cold_then_looser(tube_space, unseen, monkeypa
     fitter.fit(markers)
     real, tries = Fitter.fit, []
 
-    def failing(self, x, allow_missing=False):
+    def failing(self, x, allow_missing=False, **options):
         tries.append(self.options.newton.tol)
         if len(tries) <= failures:
             raise ConvergenceError(f"try {len(tries)} stalled (injected)")
-        return real(self, x, allow_missing)
+        return real(self, x, allow_missing, **options)
 
     monkeypatch.setattr(Fitter, "fit", failing)
     messages = []

@@ -130,6 +130,8 @@ def test_to_json():
         "seconds",
         "fallback",
         "degenerate",
+        "provisional",
+        "tracked",
         "flags",
         "message",
     }
@@ -158,6 +160,30 @@ def test_frame_flags_round_trip(tmp_path):
     with pytest.raises(SequenceError, match="flags"):
         seq.append(row.alpha, 1.0, row.rigid, 0.5, 0.9, 1.0, "mean")
     assert seq.frames == k + 1  # left as it was
+
+
+def test_how_each_frame_was_fitted_round_trips(tmp_path):
+    """A tracked frame, a provisional one (a first answer to be replaced) and exact ones."""
+    from shellpga.core.use.sequence import PROVISIONAL_FLAGS
+
+    seq = grown(2)
+    row = seq.frame(1)
+    seq.append(row.alpha, 1.0, row.rigid, 0.1, 0.2, 0.01, (), "", tracked=True)
+    seq.append(row.alpha, 1.0, row.rigid, 0.1, 0.2, 0.01, ("provisional",), "far", tracked=True)
+    assert "provisional" in PROVISIONAL_FLAGS
+    assert seq.tracked == [False, False, True, True]
+    assert seq.frame(3).provisional and not seq.frame(3).fallback and not seq.frame(2).provisional
+    save_sequence(seq, tmp_path / "s.npz")
+    back = load_sequence(tmp_path / "s.npz")
+    assert back.tracked == seq.tracked and back.frame(3).to_json()["provisional"]
+    with pytest.raises(SequenceError, match="tracked"):
+        FittedSequence(**{**_fields(seq), "tracked": [True]})
+
+
+def _fields(seq: FittedSequence) -> dict:
+    names = ("model_id", "model_name", "layout", "gamma", "resolution", "options")
+    per_frame = ("alpha", "rho", "rigid", "marker_rms", "fit_residual", "seconds")
+    return {n: getattr(seq, n) for n in names + per_frame}
 
 
 @pytest.mark.parametrize(

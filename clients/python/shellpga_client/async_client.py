@@ -231,6 +231,20 @@ class AsyncClient:
     async def get_fit(self, session) -> FitSession:
         return await self._send(calls.get_fit(session))
 
+    async def wait_fit_final(
+        self, session, timeout: float | None = None, poll_interval: float = 0.5
+    ) -> FitSession:
+        """As `ShellPGAClient.wait_fit_final`."""
+        deadline = None if timeout is None else time.monotonic() + timeout
+        while not (info := await self.get_fit(session)).final:
+            if deadline is not None and time.monotonic() > deadline:
+                raise Timeout(
+                    f"fit session {info.id}: {info.provisional_frames} frame(s) still "
+                    f"provisional after {timeout} s"
+                )
+            await asyncio.sleep(poll_interval)
+        return info
+
     async def list_fits(self, model=None) -> list[FitSession]:
         return await self._send(calls.list_fits(model))
 

@@ -343,9 +343,10 @@ class Client:
         tracking_radius: float | None = None,
     ) -> FitSession:
         """A fit session: markers at `vertex_ids`, or on `face_ids` at `barycentric` weights;
-        `tracking_radius` (coarse level): warm frames near the last exact one are solved on its
-        linearisation (milliseconds) while the model shape moves less than this times its
-        bounding-box diagonal."""
+        `tracking_radius` (coarse level): every frame after the first is answered at once on the
+        linearisation at the last exact frame (milliseconds); a frame that moves the model shape
+        by more than this times its bounding-box diagonal is answered `provisional` and fitted
+        exactly beside the stream, its stored frame replaced (`wait_fit_final`)."""
         layout = calls.layout_spec(vertex_ids, face_ids, barycentric, names)
         return self._send(
             calls.create_fit(model, layout, gamma, level, max_rounds, tracking_radius)
@@ -353,6 +354,21 @@ class Client:
 
     def get_fit(self, session) -> FitSession:
         return self._send(calls.get_fit(session))
+
+    def wait_fit_final(
+        self, session, timeout: float | None = None, poll_interval: float = 0.5
+    ) -> FitSession:
+        """Wait until no stored frame of the session is provisional (every exact fit of the
+        frames answered beyond the tracking radius is stored); raises `Timeout`."""
+        deadline = None if timeout is None else time.monotonic() + timeout
+        while not (info := self.get_fit(session)).final:
+            if deadline is not None and time.monotonic() > deadline:
+                raise Timeout(
+                    f"fit session {info.id}: {info.provisional_frames} frame(s) still "
+                    f"provisional after {timeout} s"
+                )
+            time.sleep(poll_interval)
+        return info
 
     def list_fits(self, model=None) -> list[FitSession]:
         return self._send(calls.list_fits(model))

@@ -58,6 +58,7 @@ def frame_fit(m: pb.FrameFit) -> FrameFit:
         degenerate=bool(m.degenerate),
         flags=tuple(m.flags),
         message=m.message,
+        provisional=bool(m.provisional),
     )
 
 

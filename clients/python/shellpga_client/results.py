@@ -19,8 +19,12 @@ TERMINAL_JOB_STATES = frozenset({"succeeded", "failed", "cancelled"})
 
 #: The codes of a frame's `flags` that make it a fallback, and those that make it degenerate
 #: (the server's `shellpga.core.use.sequence.FALLBACK_FLAGS` and `DEGENERATE_FLAGS`).
-FALLBACK_FLAGS = frozenset({"mean", "not_converged", "retried", "reference_restart"})
+FALLBACK_FLAGS = frozenset(
+    {"mean", "not_converged", "retried", "reference_restart", "refit_failed"}
+)
 DEGENERATE_FLAGS = frozenset({"high_residual", "at_mean"})
+#: ... and the code of a first answer that the server replaces by an exact fit (`PROVISIONAL_FLAGS`).
+PROVISIONAL_FLAGS = frozenset({"provisional"})
 
 
 def _f64(x, shape: tuple[int, ...] | None = None) -> np.ndarray:
@@ -217,7 +221,9 @@ class EditResult:
 
 @dataclass(frozen=True)
 class FitSession:
-    """A fit session: a model, a marker layout of `markers` markers, gamma; `frames` so far."""
+    """A fit session: a model, a marker layout of `markers` markers, gamma; `frames` so far, of
+    which `provisional_frames` are first answers the server is still to replace by their exact
+    fits (`final` once there are none)."""
 
     id: str
     model_id: str
@@ -231,6 +237,8 @@ class FitSession:
     stream: str
     raw: dict = field(repr=False, compare=False, default_factory=dict)
     tracking_radius: float | None = None
+    provisional_frames: int = 0
+    final: bool = True
 
     @classmethod
     def from_json(cls, b: dict) -> FitSession:
@@ -247,6 +255,8 @@ class FitSession:
             b.get("stream", f"/v1/fits/{b['id']}/stream"),
             b,
             _opt_float(b.get("tracking_radius")),
+            int(b.get("provisional_frames", 0)),
+            bool(b.get("final", True)),
         )
 
 
@@ -258,8 +268,10 @@ class FrameFit:
     `fallback`: the answer is not the solve's own (its projection fell back to the mean, the
     alternation stopped before converging, or the frame needed a retry); `degenerate`: the fit
     looks wrong (a marker RMS far above the session's typical one, or the mean although the
-    markers are not at it). `flags` names each reason by its code, `message` says it in words;
-    check them before trusting a frame."""
+    markers are not at it); `provisional`: a first answer on the linearisation beyond the
+    tracking radius, which the server replaces by the frame's exact fit (read the frame or the
+    sequence again once the session is `final`). `flags` names each reason by its code,
+    `message` says it in words; check them before trusting a frame."""
 
     frame: int
     alpha: np.ndarray
@@ -276,6 +288,7 @@ class FrameFit:
     degenerate: bool = False
     flags: tuple[str, ...] = ()
     message: str = ""
+    provisional: bool = False
 
     @classmethod
     def from_json(cls, b: dict) -> FrameFit:
@@ -295,6 +308,7 @@ class FrameFit:
             degenerate=bool(b.get("degenerate", False)),
             flags=tuple(b.get("flags") or ()),
             message=str(b.get("message") or ""),
+            provisional=bool(b.get("provisional", False)),
         )
 
 
@@ -334,6 +348,12 @@ class Sequence:
     def degenerate(self) -> np.ndarray:
         """(F,) whether each frame's fit looks degenerate (see `FrameFit.degenerate`)."""
         return np.array([bool(set(self._flags(k)) & DEGENERATE_FLAGS) for k in range(self.frames)])
+
+    @property
+    def provisional(self) -> np.ndarray:
+        """(F,) whether each frame is a first answer still to be replaced (`FrameFit.provisional`)."""
+        flags = PROVISIONAL_FLAGS
+        return np.array([bool(set(self._flags(k)) & flags) for k in range(self.frames)])
 
     @classmethod
     def from_json(cls, b: dict) -> Sequence:

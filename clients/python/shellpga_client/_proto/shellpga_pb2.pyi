@@ -69,7 +69,7 @@ class FitRequest(_message.Message):
     def __init__(self, open: _Optional[_Union[OpenFit, _Mapping]] = ..., resume: _Optional[_Union[ResumeFit, _Mapping]] = ..., frame: _Optional[_Union[Frame, _Mapping]] = ...) -> None: ...
 
 class FrameFit(_message.Message):
-    __slots__ = ("frame", "alpha", "rho", "marker_rms", "fit_residual", "rounds", "seconds", "rigid", "vertices", "fit_rms", "tracked", "fallback", "degenerate", "flags", "message")
+    __slots__ = ("frame", "alpha", "rho", "marker_rms", "fit_residual", "rounds", "seconds", "rigid", "vertices", "fit_rms", "tracked", "fallback", "degenerate", "flags", "message", "provisional")
     FRAME_FIELD_NUMBER: _ClassVar[int]
     ALPHA_FIELD_NUMBER: _ClassVar[int]
     RHO_FIELD_NUMBER: _ClassVar[int]
@@ -85,6 +85,7 @@ class FrameFit(_message.Message):
     DEGENERATE_FIELD_NUMBER: _ClassVar[int]
     FLAGS_FIELD_NUMBER: _ClassVar[int]
     MESSAGE_FIELD_NUMBER: _ClassVar[int]
+    PROVISIONAL_FIELD_NUMBER: _ClassVar[int]
     frame: int
     alpha: _containers.RepeatedScalarFieldContainer[float]
     rho: float
@@ -100,7 +101,8 @@ class FrameFit(_message.Message):
     degenerate: bool
     flags: _containers.RepeatedScalarFieldContainer[str]
     message: str
-    def __init__(self, frame: _Optional[int] = ..., alpha: _Optional[_Iterable[float]] = ..., rho: _Optional[float] = ..., marker_rms: _Optional[float] = ..., fit_residual: _Optional[float] = ..., rounds: _Optional[int] = ..., seconds: _Optional[float] = ..., rigid: _Optional[_Iterable[float]] = ..., vertices: _Optional[_Iterable[float]] = ..., fit_rms: _Optional[float] = ..., tracked: _Optional[bool] = ..., fallback: _Optional[bool] = ..., degenerate: _Optional[bool] = ..., flags: _Optional[_Iterable[str]] = ..., message: _Optional[str] = ...) -> None: ...
+    provisional: bool
+    def __init__(self, frame: _Optional[int] = ..., alpha: _Optional[_Iterable[float]] = ..., rho: _Optional[float] = ..., marker_rms: _Optional[float] = ..., fit_residual: _Optional[float] = ..., rounds: _Optional[int] = ..., seconds: _Optional[float] = ..., rigid: _Optional[_Iterable[float]] = ..., vertices: _Optional[_Iterable[float]] = ..., fit_rms: _Optional[float] = ..., tracked: _Optional[bool] = ..., fallback: _Optional[bool] = ..., degenerate: _Optional[bool] = ..., flags: _Optional[_Iterable[str]] = ..., message: _Optional[str] = ..., provisional: _Optional[bool] = ...) -> None: ...
 
 class FitReply(_message.Message):
     __slots__ = ("session_id", "frame")
