@@ -10,9 +10,14 @@ import numpy as np
 import pytest
 from shellpga.core import FitOptions, Fitter, ParameterError, StreamFitter
 from shellpga.core.errors import ConvergenceError
-from test_tracking import TRACK, motion, rms_to  # noqa: F401 (motion is a fixture)
+from test_tracking import TRACK, rms_to, tube_motion
 
 EXACT = FitOptions(gamma=1.0, tol=1e-9, max_rounds=60)
+
+
+@pytest.fixture(scope="module")
+def motion(tube_space):
+    return tube_motion(tube_space)
 
 
 def exact_fits(tube_space, layout, frames):
@@ -38,9 +43,7 @@ def test_every_frame_is_answered_while_an_exact_fit_is_held(tube_space, motion):
             assert release.wait(60), "the test never released the exact fit"
 
     refined = {}
-    stream = StreamFitter(
-        tube_space, layout, TRACK, on_refined=refined.__setitem__, on_exact=hold
-    )
+    stream = StreamFitter(tube_space, layout, TRACK, on_refined=refined.__setitem__, on_exact=hold)
     answers = [stream.answer(x) for x in frames]
     assert [f.tracked for f in answers] == [False] + [True] * 7  # only frame 0 waited
     provisional = [k for k, f in enumerate(answers) if f.provisional]
@@ -118,9 +121,7 @@ def test_the_first_frame_is_fitted_before_it_is_answered_and_errors_reach_the_ca
 def test_close_drops_the_refits_not_started(tube_space, motion):
     layout, frames = motion
     release = threading.Event()
-    stream = StreamFitter(
-        tube_space, layout, TRACK, on_exact=lambda k: k and release.wait(60)
-    )
+    stream = StreamFitter(tube_space, layout, TRACK, on_exact=lambda k: k and release.wait(60))
     for x in frames:
         stream.answer(x)
     stream.close()

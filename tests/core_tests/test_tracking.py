@@ -94,7 +94,11 @@ TRACK = FitOptions(gamma=1.0, tol=1e-9, max_rounds=60, tracking=True, tracking_r
 
 @pytest.fixture(scope="module")
 def motion(tube_space):
-    """Markers (24) along a smooth bend of the held-out tube, 8 frames."""
+    return tube_motion(tube_space)
+
+
+def tube_motion(tube_space):
+    """Markers (24) along a smooth bend of the held-out tube, 8 frames: (layout, (8, 24, 3))."""
     layout = layout_of(tube_space, 24)
     bend, twist = HELD_OUT_TUBE
     shapes = tube_family(*[(bend + 0.02 * k, twist - 0.01 * k) for k in range(8)])[1]
