@@ -522,6 +522,11 @@ class SequenceFrame(_Out):
         description="the fit looks wrong: marker_rms far above the session's typical one "
         "(high_residual), or the mean although the markers are not at it (at_mean)",
     )
+    tracked: bool = Field(
+        default=False,
+        description="solved on the linearisation at an exact frame (tracking_radius); false: "
+        "fitted exactly",
+    )
     provisional: bool = Field(
         default=False,
         description="a first answer on the linearisation beyond the tracking radius (flag "

@@ -165,9 +165,10 @@ class Live:
     early: dict = field(default_factory=dict)
     deleted: bool = False
 
-    def close(self) -> None:
+    def close(self, wait: bool = False) -> None:
+        """Stop its exact fits not started (wait: until the one running has ended)."""
         if isinstance(self.fitter, StreamFitter):
-            self.fitter.close()
+            self.fitter.close(wait)
 
 
 class FitSessions:
@@ -239,11 +240,14 @@ class FitSessions:
                 self._live.pop(session_id, None)
 
     def close(self) -> None:
-        """Stop every session's exact fits not yet started (the server is stopping)."""
+        """Stop every session's exact fits not yet started, and wait for those running (the
+        server is stopping)."""
         with self._lock:
             entries = list(self._live.values())
         for live in entries:
             live.close()
+        for live in entries:
+            live.close(wait=True)
 
     def refits(self, session_id: str) -> int:
         """Provisional frames of the session whose exact fit is queued or running here."""
@@ -322,6 +326,7 @@ class FitSessions:
                 f.seconds,
                 tuple(f.flags or ()),
                 f.message or "",
+                tracked=f.rounds == 0,  # only a tracked answer runs no alternation round
             )
         return row, seq
 

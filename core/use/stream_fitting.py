@@ -275,10 +275,13 @@ class StreamFitter:
         with self._cond:
             return self._cond.wait_for(idle, timeout) and not self._closed
 
-    def close(self) -> None:
+    def close(self, wait: bool = False) -> None:
         """Drop the exact fits not started; one that is running finishes (a solve cannot be
-        interrupted) and is still reported to on_refined."""
+        interrupted) and is still reported to on_refined. wait: until the worker has ended."""
         with self._cond:
             self._closed = True
             self._refits.clear()
             self._cond.notify_all()
+            thread = self._thread
+        if wait and thread is not None:
+            thread.join()

@@ -127,6 +127,7 @@ def test_close_drops_the_refits_not_started(tube_space, motion):
     stream.close()
     release.set()
     assert not stream.wait(1)  # closed
+    stream.close(wait=True)  # the running fit ends
     with pytest.raises(ParameterError, match="closed"):
         for x in frames[::-1]:  # a frame far enough to need an exact fit
             stream.answer(x)

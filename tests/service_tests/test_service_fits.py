@@ -226,31 +226,63 @@ def test_in_process_matches_and_ws_overhead(server, client, built, model):
     client.delete(f"/v1/fits/{session['id']}")
 
 
-def test_a_tracking_session_is_cores_tracking_fitter(server, client, built, model):
-    """tracking_radius: the session's frames are those of core's tracking Fitter (the same
-    frames tracked, the same alpha), its info and sequence name the radius."""
-    from shellpga.core import FitOptions, Fitter, MarkerLayout
+def test_a_tracking_session_is_cores_stream_fitter(server, client, built, model):
+    """tracking_radius: the session answers on core's StreamFitter. Up to the first frame
+    beyond the radius its answers are core's (the same frames tracked, the same alpha); once
+    final, every provisional frame is replaced by its exact fit, which is core's exact fit of
+    that frame; the info and the sequence name the radius."""
+    from shellpga.core import (
+        FitOptions,
+        Fitter,
+        MarkerLayout,
+        StreamFitter,
+        align_rigidly,
+        load_sequence,
+        reconstruct,
+    )
 
     ids = layout_ids(seed=7)
-    frames = motion(40, ids, seed=7)[:6]  # small steps: most frames within the radius
+    layout = MarkerLayout.from_vertex_ids(ids)
+    frames = motion(12, ids, seed=7)[:6]  # a few frames within the radius, then beyond
     options = FitOptions(gamma=1.0, tracking=True, tracking_radius=0.01)
-    fitter = Fitter(model, MarkerLayout.from_vertex_ids(ids), options)
-    local = [fit_local(fitter, x) for x in frames]
+    local_stream = StreamFitter(model, layout, options)
+    local = [local_stream.answer(x) for x in frames]
+    local_stream.close()
+    far = next(k for k, f in enumerate(local) if f.provisional)
+    assert far >= 2 and not local[0].tracked and all(f.tracked for f in local[1:])
     session = new_session(client, built["model_id"], ids, tracking_radius=0.01)
-    assert session["tracking_radius"] == 0.01
+    assert session["tracking_radius"] == 0.01 and session["final"]
     replies = stream(server, session["id"], frames, binary={1, 2})
     assert [r["tracked"] for r in replies] == [f.tracked for f in local]
-    assert not local[0].tracked and sum(f.tracked for f in local) >= 2
-    for f, r in zip(local, replies, strict=True):
-        assert (r["rounds"] == 0) == r["tracked"]
+    for f, r in list(zip(local, replies, strict=True))[: far + 1]:
+        assert (r["rounds"] == 0) == r["tracked"] and r["provisional"] == f.provisional
         np.testing.assert_allclose(r["alpha"], f.alpha, atol=1e-6)
         assert abs(r["marker_rms"] - f.marker_rms) < 1e-6 * f.marker_rms + 1e-9
-    from shellpga.core import load_sequence
-
+    provisional = [r["frame"] for r in replies if r["provisional"]]
+    deadline = time.monotonic() + 600
+    while not (info := client.get(f"/v1/fits/{session['id']}").json())["final"]:
+        assert info["provisional_frames"] >= 1 and time.monotonic() < deadline, info
+        time.sleep(0.2)
+    assert info["provisional_frames"] == 0 and info["refitting"] == 0
+    seq = client.get(f"/v1/fits/{session['id']}/sequence").json()["frames"]
+    for k in provisional:
+        got = seq[k]
+        assert not got["provisional"] and not got["tracked"] and not got["fallback"], got
+        cold = fit_local(Fitter(model, layout, FitOptions(gamma=1.0)), frames[k])
+        # the same shape; its name (alpha, rho) may differ: a tracking reference keeps room
+        shape = reconstruct(model, got["alpha"], got["rho"], level="full")
+        target = reconstruct(model, cold.alpha, cold.rho, level="full")
+        miss = align_rigidly(shape, target, model.faces) - target
+        assert np.sqrt(np.mean(np.sum(miss**2, 1))) < 1e-3 * np.linalg.norm(np.ptp(target, 0))
+        assert abs(got["marker_rms"] - cold.marker_rms) < 0.05 * cold.marker_rms + 1e-6
     r = client.get(f"/v1/fits/{session['id']}/sequence?format=npz")
     with tempfile.TemporaryDirectory() as d:
         (Path(d) / "s.npz").write_bytes(r.content)
-        assert load_sequence(Path(d) / "s.npz").options["tracking_radius"] == 0.01
+        stored = load_sequence(Path(d) / "s.npz")
+    assert stored.options["tracking_radius"] == 0.01
+    assert stored.tracked == [r["tracked"] and r["frame"] not in provisional for r in replies]
+    metrics = client.get("/metrics").text
+    assert "shellpga_frames_refined_total" in metrics
     client.delete(f"/v1/fits/{session['id']}")
 
 

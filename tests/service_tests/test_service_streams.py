@@ -1,7 +1,8 @@
 """Fit streams that must not die, against a real server whose fits are slowed on purpose.
 
 The server of this module runs with the test-only settings `SHELLPGA_TEST_FIT_DELAY_SECONDS`
-(every frame's fit first sleeps) and `SHELLPGA_TEST_FALLBACK_FRAMES` (frame 3 of every session is
+(every exact fit first sleeps: each frame of an exact session, each exact fit in the worker of
+a tracking session) and `SHELLPGA_TEST_FALLBACK_FRAMES` (frame 3 of every session is
 replaced by the mean and flagged as a projection that fell back to it), and with a WebSocket
 keepalive of 0.5 s / 1 s (uvicorn's `--ws-ping-interval`, `--ws-ping-timeout`); the client pings
 as often. A server that stopped reading the socket while a frame is fitted (so that neither side's
@@ -79,9 +80,10 @@ def check_flags(fits, forced=FORCED):
 
 
 def test_websocket_window_with_a_slow_fit(slow, py_client):
+    """An exact session: every frame's fit is slow, and the pings flow meanwhile."""
     srv, mid = slow
     ids = layout_ids(seed=3)
-    session = new_session(srv.client, mid, ids, tracking_radius=0.01)
+    session = new_session(srv.client, mid, ids)
     frames = motion(6, ids, seed=3)
     start = time.monotonic()
     fits = py_client.stream_websocket(
@@ -110,9 +112,7 @@ def test_grpc_stream_with_a_slow_fit(slow, py_client):
     srv, mid = slow
     ids = layout_ids(seed=5)
     frames = motion(5, ids, seed=5)
-    stream = py_client.stream_grpc(
-        frames, model=mid, vertex_ids=ids, gamma=1.0, tracking_radius=0.01
-    )
+    stream = py_client.stream_grpc(frames, model=mid, vertex_ids=ids, gamma=1.0)
     fits = stream.collect()
     assert [f.frame for f in fits] == list(range(5))
     check_flags(fits)
@@ -176,3 +176,59 @@ def test_a_disconnect_is_logged_and_stops_the_fits(slow):
     assert 1 <= n <= 2, n
     time.sleep(2 * DELAY)
     assert srv.client.get(f"/v1/fits/{sid}").json()["frames"] == n
+
+
+@pytest.mark.parametrize("transport", ["websocket", "grpc"])
+def test_a_tracking_stream_never_waits_for_an_exact_fit(slow, py_client, transport):
+    """Every exact fit sleeps first, yet after the first frame every frame is answered at once
+    on the linearisation, in order; when the stream ends the exact fits of the provisional
+    frames are still running. Once the session is final they have replaced those frames."""
+    srv, mid = slow
+    ids = layout_ids(seed=8)
+    frames = motion(6, ids, seed=8)  # large steps: frames beyond the radius
+    if transport == "websocket":
+        sid = new_session(srv.client, mid, ids, tracking_radius=0.01)["id"]
+        fits = py_client.stream_websocket(
+            sid, frames, window=3, ping_interval=0.5, ping_timeout=1.0, reply_timeout=300
+        ).collect()
+    else:
+        stream = py_client.stream_grpc(
+            frames, model=mid, vertex_ids=ids, gamma=1.0, tracking_radius=0.01
+        )
+        fits = stream.collect()
+        sid = stream.session_id
+    info = py_client.get_fit(sid)
+    assert [f.frame for f in fits] == list(range(6))
+    assert not fits[0].tracked and all(f.tracked for f in fits[1:])
+    provisional = [f.frame for f in fits if f.provisional]
+    assert provisional and all("provisional" in fits[k].flags for k in provisional)
+    assert not info.final and info.provisional_frames >= 1 and info.raw["refitting"] >= 1
+    final = py_client.wait_fit_final(sid, timeout=300)
+    assert final.final and final.provisional_frames == 0 and final.frames == 6
+    seq = srv.client.get(f"/v1/fits/{sid}/sequence").json()["frames"]
+    for k in provisional:
+        assert not seq[k]["provisional"] and not seq[k]["tracked"], seq[k]
+        if k != FORCED:  # (a forced frame's first answer was the mean; its refit is not)
+            assert seq[k]["marker_rms"] <= fits[k].marker_rms + 1e-9
+    assert not any(f["provisional"] for f in seq)
+    assert list(py_client.sequence(sid).provisional) == [False] * 6
+
+
+def test_a_client_leaving_mid_refinement_loses_nothing(slow, py_client):
+    srv, mid = slow
+    ids = layout_ids(seed=9)
+    sid = new_session(srv.client, mid, ids, tracking_radius=0.01)["id"]
+    frames = motion(5, ids, seed=9)
+    with connect(ws_url(srv, sid), open_timeout=30) as ws:
+        replies = []
+        for x in frames:
+            ws.send(json.dumps({"markers": x.tolist()}))
+            replies.append(json.loads(ws.recv(timeout=120)))
+        ws.close(code=4000, reason="client gone mid refinement")
+    assert any(r["provisional"] for r in replies)
+    assert not py_client.get_fit(sid).final  # the refits outlive the stream
+    final = py_client.wait_fit_final(sid, timeout=300)
+    assert final.frames == 5 and final.provisional_frames == 0
+    seq = srv.client.get(f"/v1/fits/{sid}/sequence").json()["frames"]
+    assert [f["frame"] for f in seq] == list(range(5))
+    assert all(not f["provisional"] for f in seq)
