@@ -453,6 +453,15 @@ class FitSessionList(_Out):
     sessions: list[FitSessionInfo]
 
 
+#: What `provisional` says, on a streamed frame and on a stored one.
+PROVISIONAL_DESCRIPTION = (
+    "a first answer on the linearisation beyond the tracking radius (flag provisional): the "
+    "server fits the frame exactly beside the stream and replaces the stored frame with that fit "
+    "(GET the frame or the sequence again; the session's `final` says when no frame is left to "
+    "replace). If that fit fails the frame keeps this answer, flagged refit_failed"
+)
+
+
 class FrameResult(_Out):
     """One fitted frame: P[s*] as (alpha, rho), `rigid` placing it onto the markers."""
 
@@ -479,14 +488,7 @@ class FrameResult(_Out):
         description="the fit looks wrong: marker_rms far above the session's typical one "
         "(high_residual), or the mean although the markers are not at it (at_mean)",
     )
-    provisional: bool = Field(
-        default=False,
-        description="a first answer on the linearisation beyond the tracking radius (flag "
-        "provisional): the server fits the frame exactly beside the stream and replaces the "
-        "stored frame with that fit (GET the frame or the sequence again; the session's "
-        "`final` says when no frame is left to replace). If that fit fails the frame keeps this "
-        "answer, flagged refit_failed",
-    )
+    provisional: bool = Field(default=False, description=PROVISIONAL_DESCRIPTION)
     flags: list[str] = Field(
         default_factory=list, description="the codes of fallback, degenerate and provisional"
     )
@@ -527,14 +529,7 @@ class SequenceFrame(_Out):
         description="solved on the linearisation at an exact frame (tracking_radius); false: "
         "fitted exactly",
     )
-    provisional: bool = Field(
-        default=False,
-        description="a first answer on the linearisation beyond the tracking radius (flag "
-        "provisional): the server fits the frame exactly beside the stream and replaces the "
-        "stored frame with that fit (GET the frame or the sequence again; the session's "
-        "`final` says when no frame is left to replace). If that fit fails the frame keeps this "
-        "answer, flagged refit_failed",
-    )
+    provisional: bool = Field(default=False, description=PROVISIONAL_DESCRIPTION)
     flags: list[str] = Field(
         default_factory=list, description="the codes of fallback, degenerate and provisional"
     )
@@ -550,4 +545,8 @@ class SequenceOut(_Out):
     gamma: float
     level: Literal["coarse", "full"]
     layout: dict[str, Any]
+    final: bool = Field(
+        default=True,
+        description="no frame is provisional: every frame is its final fit (see FrameResult)",
+    )
     frames: list[SequenceFrame]

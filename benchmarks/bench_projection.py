@@ -45,6 +45,19 @@ from shellpga.core import (  # noqa: E402
 )
 
 
+def cactus_model(path: str | None):
+    """(the 15 cactus poses, faces, the K = 4, J = 10, 1,000-coarse model of them): read from
+    `path` when that file exists, else built (and written there when a path is given)."""
+    shapes, topology = load_mesh_set([data_file(f"goast/cactus/cactus{i}.ply") for i in range(15)])
+    faces = topology.faces
+    if path and Path(path).exists():
+        return shapes, faces, load_model(path)
+    model = build_model(shapes, faces, BuildOptions(K=4, J=10, coarse_vertices=1000))
+    if path:
+        save_model(model, path)
+    return shapes, faces, model
+
+
 def motion(shapes, faces, poses, frames):
     """`frames` vertex blends along the rigidly aligned poses."""
     keys = [shapes[poses[0]]]
@@ -91,14 +104,7 @@ def main():
     )
     p.add_argument("--json", action="store_true")
     args = p.parse_args()
-    shapes, topology = load_mesh_set([data_file(f"goast/cactus/cactus{i}.ply") for i in range(15)])
-    faces = topology.faces
-    if args.model and Path(args.model).exists():
-        model = load_model(args.model)
-    else:
-        model = build_model(shapes, faces, BuildOptions(K=4, J=10, coarse_vertices=1000))
-        if args.model:
-            save_model(model, args.model)
+    shapes, faces, model = cactus_model(args.model)
     space = ModelSpace(model)
     diagonal = float(np.linalg.norm(np.ptp(model.mean, axis=0)))
 

@@ -254,6 +254,7 @@ def sequence_out(services: Services, session_id: str) -> SequenceOut:
         gamma=row.gamma,
         level=row.level,
         layout=session_info(row)["layout"],
+        final=not any(f["provisional"] for f in frames),
         frames=frames,
     )
 

@@ -211,6 +211,7 @@ def test_a_tracking_stream_never_waits_for_an_exact_fit(slow, py_client, transpo
         if k != FORCED:  # (a forced frame's first answer was the mean; its refit is not)
             assert seq[k]["marker_rms"] <= fits[k].marker_rms + 1e-9
     assert not any(f["provisional"] for f in seq)
+    assert srv.client.get(f"/v1/fits/{sid}/sequence").json()["final"]
     assert list(py_client.sequence(sid).provisional) == [False] * 6
 
 
