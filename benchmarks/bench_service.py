@@ -19,8 +19,8 @@ the in-process fits.
 2. Fit streams: `--markers` vertex markers (random, seed 0) on a smooth motion of `--frames` frames
    (vertex blends of the rigidly aligned training shapes `--poses`, as in bench_projection.py),
    fitted at the coarse level with gamma 1 and max_rounds 12 (the service's defaults; `--tracking
-   RADIUS`: sessions with tracked frames) three ways: in-process (`shellpga.core.Fitter` on the
-   same model file), over the WebSocket /v1/fits/{id}/stream (binary float64 frames) and over gRPC
+   RADIUS`: sessions with tracked frames, answered at once) three ways: in-process
+   (`shellpga.core.Fitter` on the same model file; a `StreamFitter` with --tracking), over the WebSocket /v1/fits/{id}/stream (binary float64 frames) and over gRPC
    FitStream; one frame in flight at a time (each frame sent after the previous reply), a fresh
    session / Fitter per pass, so frame 0 starts cold and frames 1.. warm from the frame before.
    Before timing, each way fits the first `--warmup` frames once (kernel compilation, connections).
@@ -58,7 +58,14 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 from bench_projection import motion  # noqa: E402
-from shellpga.core import FitOptions, Fitter, MarkerLayout, ModelSpace, load_model  # noqa: E402
+from shellpga.core import (  # noqa: E402
+    FitOptions,
+    Fitter,
+    MarkerLayout,
+    ModelSpace,
+    StreamFitter,
+    load_model,
+)
 
 REPO = Path(__file__).resolve().parents[1]
 FIT = {"gamma": 1.0, "level": "coarse", "max_rounds": 12}
@@ -243,13 +250,21 @@ def fit_options() -> FitOptions:
 
 
 def fit_inprocess(space, layout, frames):
-    fitter = Fitter(space, layout, fit_options())
+    """The frames through what a session fits with: a `StreamFitter` with tracking (answers at
+    once; its exact fits in its worker, closed after the pass), else a `Fitter`."""
+    options = fit_options()
+    fitter = (
+        StreamFitter(space, layout, options) if options.tracking else Fitter(space, layout, options)
+    )
+    fit = fitter.answer if options.tracking else fitter.fit
     out = []
     for x in frames:
         t0 = time.perf_counter()
-        f = fitter.fit(x)
+        f = fit(x)
         dt = time.perf_counter() - t0
         out.append({"latency": dt, "server": None, "alpha": np.asarray(f.alpha).tolist()})
+    if options.tracking:
+        fitter.close(wait=True)
     return out
 
 
