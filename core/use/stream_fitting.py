@@ -237,12 +237,12 @@ class StreamFitter:
                     job.state = self._exact.warm_state()
             except Exception as exc:  # noqa: BLE001 (a failed refit keeps the first answer)
                 job.error, last = exc, None
+            if job.first is not None and self.on_refined is not None:
+                self._call(self.on_refined, job.index, self._refined(job))  # before it is done
             with self._cond:
                 self._running = None
                 job.done.set()
                 self._cond.notify_all()
-            if job.first is not None and self.on_refined is not None:
-                self._call(self.on_refined, job.index, self._refined(job))
 
     def _call(self, callback, *args) -> None:
         try:
@@ -263,8 +263,8 @@ class StreamFitter:
     # --- waiting and closing --------------------------------------------------------------------
 
     def wait(self, timeout: float | None = None) -> bool:
-        """Wait until every exact fit queued so far is done; whether they are (False: timed
-        out, or closed first)."""
+        """Wait until every exact fit queued so far is done and reported to on_refined; whether
+        they are (False: timed out, or closed first)."""
 
         def idle():
             ref = self._reference
