@@ -28,7 +28,8 @@ the in-process fits.
    / time of the pass), per-frame latency median / p90 over frames 1.. (warm), and for the two
    protocols the server's own fit time per frame (the reply's "seconds") and the overhead: median
    pass time over the in-process median pass time, minus 1. The alphas of the three ways are
-   compared (max |difference|).
+   compared (max |difference|). A tracking session's pass ends once its provisional frames are
+   refined (GET /v1/fits/{id} until `final`), which is not timed.
 
 The machine's load average is printed before and after (`uptime`): on a shared machine every
 figure is an upper bound. The server's log is kept when --keep-log is given (else removed with
@@ -292,10 +293,18 @@ def fit_websocket(url: str, model_id: str, ids, frames):
             if "error" in reply:
                 raise RuntimeError(f"websocket frame {len(out)}: {reply}")
             out.append({"latency": dt, "server": reply["seconds"], "alpha": reply["alpha"]})
+    wait_final(url, sid)
     return out
 
 
-def fit_grpc(target: str, model_id: str, ids, frames):
+def wait_final(url: str, sid: str) -> None:
+    """Until the session's provisional frames are refined (a tracking session's exact fits run
+    after its stream; the next pass is not to share the cores with them)."""
+    while not httpx.get(url + f"/v1/fits/{sid}", timeout=60.0).json().get("final", True):
+        time.sleep(0.2)
+
+
+def fit_grpc(url: str, target: str, model_id: str, ids, frames):
     import grpc
     from shellpga.api.grpc_stubs import shellpga_pb2 as pb
     from shellpga.api.grpc_stubs import shellpga_pb2_grpc as pb_grpc
@@ -320,7 +329,7 @@ def fit_grpc(target: str, model_id: str, ids, frames):
     out = []
     with grpc.insecure_channel(target) as channel:
         replies = pb_grpc.ShellPGAStub(channel).FitStream(requests())
-        next(replies)  # the session id
+        sid = next(replies).session_id
         try:
             for x in frames:
                 flat = np.ravel(np.asarray(x, dtype=np.float64)).tolist()
@@ -333,6 +342,7 @@ def fit_grpc(target: str, model_id: str, ids, frames):
             outbox.put(None)
             for _ in replies:
                 pass
+    wait_final(url, sid)
     return out
 
 
@@ -366,7 +376,7 @@ def bench_streams(url, target, model_id, space, ids, frames, repeat, warmup):
     ways = {
         "inprocess": lambda fr: fit_inprocess(space, layout, fr),
         "websocket": lambda fr: fit_websocket(url, model_id, ids, fr),
-        "grpc": lambda fr: fit_grpc(target, model_id, ids, fr),
+        "grpc": lambda fr: fit_grpc(url, target, model_id, ids, fr),
     }
     names = list(ways)
     for name in names:  # compilation in both processes, first connections

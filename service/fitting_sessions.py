@@ -422,8 +422,10 @@ class FitSessions:
                 k = next_index + i
                 if k in forced:
                     f = forced_mean(fitter, x, f)
-                if f.flags:
+                if f.fallback or f.degenerate:
                     log.warning("fit session %s: frame %d: %s", session_id, k, f.message)
+                elif f.flags:  # provisional: a first answer, to be refined
+                    log.debug("fit session %s: frame %d: %s", session_id, k, f.message)
                 frame_row = FitFrameRow(session_id=session_id, frame_index=k)
                 _write_frame(frame_row, f)
                 with live.rows:

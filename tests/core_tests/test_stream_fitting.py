@@ -137,3 +137,21 @@ def test_options_are_checked(tube_space, motion):
     layout, _ = motion
     with pytest.raises(ParameterError, match="tracking"):
         StreamFitter(tube_space, layout, EXACT)
+
+
+def test_frames_with_gaps_are_answered_and_refined(tube_space, motion):
+    """Missing markers (NaN, allow_missing): answered on the markers present, refined exactly on
+    them, like any frame."""
+    layout, frames = motion
+    frames = frames.copy()
+    frames[5:, 3] = np.nan
+    refined = {}
+    stream = StreamFitter(tube_space, layout, TRACK, on_refined=refined.__setitem__)
+    answers = [stream.answer(x, allow_missing=True) for x in frames]
+    assert all(f.tracked for f in answers[1:]) and answers[5].provisional
+    assert stream.wait(120) and 5 in refined
+    cold = Fitter(tube_space, layout, EXACT).fit(frames[5], allow_missing=True)
+    faces = tube_space.model.faces
+    assert rms_to(refined[5].mesh, cold.mesh, faces) < 1e-4 * size_of(cold.mesh)
+    with pytest.raises(Exception, match="NaN"):
+        stream.answer(frames[6])  # without allow_missing
