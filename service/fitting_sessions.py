@@ -1,4 +1,4 @@
-"""Fit sessions in memory and in the database: one `Fitter` and one lock per session.
+"""Fit sessions in memory and in the database: one fitter and one lock per session.
 
 A session is a row of `fit_sessions` (model, marker layout, gamma, level, frame count); every
 frame it fits is a row of `fit_frames`, written (and committed) as soon as the frame is computed
@@ -9,12 +9,12 @@ start of the next frame) and a lock. A session with a tracking radius answers on
 `shellpga.core.StreamFitter`: every frame at once on the current linearisation, the exact fits
 in the fitter's worker thread. A frame answered beyond the radius is stored flagged
 `provisional`, and its row is replaced in place by its exact fit when that is done
-(`_refined`, in the worker thread; a second lock orders that write after the frame's first one).
-A session without one fits every frame exactly with a `shellpga.core.Fitter`. `fit(session_id, frames, transport)` runs in
-a worker thread (the routes call it through `run_in_threadpool`), holds the session's lock for
-the whole call, so the frames of one session are fitted one after another in the order they
-came (the next index is the stored frame count, read under the lock), while other sessions and
-requests go on in other threads. After a restart the entry is rebuilt from the row: the fitter
+(`_store_refined`, in the worker thread; a second lock orders that write after the frame's first
+one). A session without one fits every frame exactly with a `shellpga.core.Fitter`.
+`fit(session_id, frames, transport)` runs in a worker thread (the routes call it through
+`run_in_threadpool`) and holds the session's lock for the whole call, so the frames of one
+session are fitted one after another in the order they came (the next index is the stored frame
+count, read under the lock), while other sessions and requests go on in other threads. After a restart the entry is rebuilt from the row: the fitter
 starts cold and the frame indices continue after the stored ones.
 """
 
@@ -403,8 +403,8 @@ class FitSessions:
                 if delay and not streaming:  # test only (Settings.test_fit_delay_seconds)
                     time.sleep(delay)  # a slow solve (a StreamFitter's exact fits sleep)
                 try:
-                    if streaming:
-                        f = fitter.answer(x, allow_missing)
+                    if streaming:  # the session's numbering: it survives restarts
+                        f = fitter.answer(x, allow_missing, index=next_index + i)
                     else:
                         f = self._fit_one(fitter, x, allow_missing)
                 except ShellPGAError as exc:

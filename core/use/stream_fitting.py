@@ -126,12 +126,14 @@ class StreamFitter:
 
     # --- answering ------------------------------------------------------------------------------
 
-    def answer(self, markers, allow_missing: bool = False) -> FrameFit:
-        """The next frame's first answer (frame index `frames` before the call). NaN markers
-        are missing samples with `allow_missing`. Raises what an exact fit raises only for a
-        frame that is fitted exactly before it is answered."""
+    def answer(self, markers, allow_missing: bool = False, index: int | None = None) -> FrameFit:
+        """The next frame's first answer. NaN markers are missing samples with `allow_missing`.
+        index: the frame's index, which on_refined reports (default `frames`, the frames
+        answered so far; a caller that numbers frames itself, e.g. a session resumed after a
+        restart, passes its own). Raises what an exact fit raises only for a frame that is
+        fitted exactly before it is answered."""
         x, _ = check_markers(markers, self.L, allow_missing)
-        index = self.frames
+        index = self.frames if index is None else int(index)
         self._adopt_reference()
         frame = self._track(index, x, allow_missing)
         if frame is None and self._reference is not None:

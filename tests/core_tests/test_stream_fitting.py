@@ -155,3 +155,14 @@ def test_frames_with_gaps_are_answered_and_refined(tube_space, motion):
     assert rms_to(refined[5].mesh, cold.mesh, faces) < 1e-4 * size_of(cold.mesh)
     with pytest.raises(Exception, match="NaN"):
         stream.answer(frames[6])  # without allow_missing
+
+
+def test_a_caller_numbers_the_frames(tube_space, motion):
+    """A session resumed after a restart goes on from its stored frame count: on_refined names
+    the caller's index."""
+    layout, frames = motion
+    refined = {}
+    stream = StreamFitter(tube_space, layout, TRACK, on_refined=refined.__setitem__)
+    answers = [stream.answer(x, index=100 + k) for k, x in enumerate(frames[:6])]
+    assert stream.wait(120) and stream.frames == 106
+    assert sorted(refined) == [100 + k for k, f in enumerate(answers) if f.provisional]
