@@ -438,8 +438,7 @@ class FitSessionInfo(_Out):
     )
     refitting: int = Field(
         default=0,
-        description="provisional frames this server is fitting exactly now (fewer than "
-        "provisional_frames only after a restart, which drops the exact fits in flight)",
+        description="provisional frames this server is fitting exactly now (queued or running)",
     )
     final: bool = Field(
         default=True, description="no frame is provisional: every stored frame is its final fit"

@@ -86,6 +86,7 @@ def _startup(services: Services) -> None:
     services.store.init()
     services.db.create_all()
     load_models(services)
+    services.fit_sessions.drop_lost_refits()
     builds.register(services)
     recordings.register(services)
     services.jobs.recover()

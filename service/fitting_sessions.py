@@ -156,14 +156,15 @@ def make_fitter(
 @dataclass
 class Live:
     """A session in memory: its fitter (None until first used), the lock its frames are fitted
-    under, the lock its frame rows are written under, and the refinements that came before the
-    frame's first answer was stored."""
+    under, the lock its frame rows are written under, the refinements that came before the
+    frame's first answer was stored, and the generation of its fitter."""
 
     fitter: Fitter | StreamFitter | None
     lock: threading.Lock = field(default_factory=threading.Lock)
     rows: threading.Lock = field(default_factory=threading.Lock)
     early: dict = field(default_factory=dict)
     deleted: bool = False
+    generation: int = 0  # of the fitter: the refits of a discarded one are not stored
 
     def close(self, wait: bool = False) -> None:
         """Stop its exact fits not started (wait: until the one running has ended)."""
@@ -229,7 +230,7 @@ class FitSessions:
     def delete(self, session_id: str) -> None:
         self.row(session_id)
         live = self._entry(session_id)
-        with live.lock:  # waits for a frame being fitted
+        with live.lock, live.rows:  # waits for a frame being fitted, and for a refit's write
             with self.services.db.session() as s:
                 s.execute(delete(FitFrameRow).where(FitFrameRow.session_id == session_id))
                 s.execute(delete(FitSessionRow).where(FitSessionRow.id == session_id))
@@ -256,13 +257,32 @@ class FitSessions:
         fitter = live.fitter if live is not None else None
         return fitter.pending if isinstance(fitter, StreamFitter) else 0
 
+    def drop_lost_refits(self) -> None:
+        """At start-up: frames still provisional lost their exact fits with the process that
+        ran them (their markers are not stored), so they are flagged `refit_failed`, keeping
+        their first answers, and their sessions can become final."""
+        with self.services.db.session() as s:
+            rows = s.scalars(select(FitFrameRow).where(_provisional(FitFrameRow.flags))).all()
+            for row in rows:
+                flags = [c for c in (row.flags or []) if c != "provisional"]
+                row.flags = [*flags, "refit_failed"]
+                why = "its exact fit was lost when the server stopped; this is its first answer"
+                row.message = f"{why}, which said: {row.message}" if row.message else why
+            s.commit()
+        if rows:
+            log.warning(
+                "%d provisional frame(s) lost their exact fits when the server stopped; flagged "
+                "refit_failed",
+                len(rows),
+            )
+
     def provisional_frames(self, session_id: str) -> int:
         """Stored frames of the session still flagged provisional."""
         query = (
             select(func.count())
             .select_from(FitFrameRow)
             .where(FitFrameRow.session_id == session_id)
-            .where(cast(FitFrameRow.flags, String).like('%"provisional"%'))
+            .where(_provisional(FitFrameRow.flags))
         )
         with self.services.db.session() as s:
             return int(s.scalar(query))
@@ -382,7 +402,7 @@ class FitSessions:
                     row.model_id,
                     row.layout,
                     options,
-                    self._on_refined(session_id),
+                    self._on_refined(session_id, live.generation),
                 )
             fitter = live.fitter
             if check_first:
@@ -428,18 +448,27 @@ class FitSessions:
                     log.debug("fit session %s: frame %d: %s", session_id, k, f.message)
                 frame_row = FitFrameRow(session_id=session_id, frame_index=k)
                 _write_frame(frame_row, f)
-                with live.rows:
-                    with self.services.db.session() as s:
-                        s.add(frame_row)
-                        session_row = s.get(FitSessionRow, session_id)
-                        if session_row is None:
-                            raise NotFound(f"fit session {session_id} was deleted")
-                        session_row.frames = k + 1
-                        session_row.updated = utcnow()
-                        s.commit()
-                    early = live.early.pop(k, None)
+                try:
+                    with live.rows:
+                        with self.services.db.session() as s:
+                            s.add(frame_row)
+                            session_row = s.get(FitSessionRow, session_id)
+                            if session_row is None:
+                                raise NotFound(f"fit session {session_id} was deleted")
+                            session_row.frames = k + 1
+                            session_row.updated = utcnow()
+                            s.commit()
+                        early = live.early.pop(k, None)
+                except BaseException:
+                    if streaming:  # frame k is not stored: its refit must not land on the next
+                        with live.rows:  # frame k (the fitter is rebuilt, cold)
+                            live.close()
+                            live.fitter = None
+                            live.early.clear()
+                            live.generation += 1
+                    raise
                 if early is not None:  # its exact fit was done before this first answer was stored
-                    self._store_refined(session_id, k, early)
+                    self._on_refined(session_id, live.generation)(k, early)
                 metrics.frames_fitted.labels(transport).inc()
                 metrics.fit_seconds.labels(transport).observe(f.seconds)
                 result = frame_result(frame_row)
@@ -450,12 +479,13 @@ class FitSessions:
 
     # --- refinement ---------------------------------------------------------------------------
 
-    def _on_refined(self, session_id: str):
-        """The StreamFitter callback of a session: a provisional frame's exact fit, stored."""
+    def _on_refined(self, session_id: str, generation: int = 0):
+        """The StreamFitter callback of a session's fitter of `generation`: a provisional
+        frame's exact fit, stored."""
 
         def on_refined(k: int, f: FrameFit) -> None:
             try:
-                self._store_refined(session_id, k, f)
+                self._store_refined(session_id, k, f, generation)
             except Exception:
                 log.exception(
                     "fit session %s: frame %d: the exact fit could not be stored", session_id, k
@@ -463,14 +493,17 @@ class FitSessions:
 
         return on_refined
 
-    def _store_refined(self, session_id: str, k: int, f: FrameFit) -> None:
+    def _store_refined(self, session_id: str, k: int, f: FrameFit, generation: int) -> None:
         """Replace frame k's row by its exact fit `f` (kept for later when the frame's first
-        answer is not stored yet; dropped when the session is gone)."""
+        answer is not stored yet; dropped when the session is gone, or the fitter of
+        `generation` was discarded)."""
         with self._lock:
             live = self._live.get(session_id)
-        if live is None or live.deleted:
+        if live is None:
             return
         with live.rows:
+            if live.deleted or live.generation != generation:
+                return
             with self.services.db.session() as s:
                 row = s.get(FitFrameRow, (session_id, k))
                 if row is None:
@@ -481,6 +514,11 @@ class FitSessions:
         if f.flags:
             log.warning("fit session %s: frame %d refined: %s", session_id, k, f.message)
         self.services.metrics.frames_refined.inc()
+
+
+def _provisional(flags_column):
+    """The SQL condition: a frame row's flags hold "provisional" (flags are a JSON list)."""
+    return cast(flags_column, String).like('%"provisional"%')
 
 
 def _write_frame(row: FitFrameRow, f: FrameFit) -> None:

@@ -268,9 +268,9 @@ class Fitter:
         """Whether the next frame starts from the last one."""
         return self._last is not None
 
-    def assess(self, frame: FrameFit) -> FrameFit:
+    def assess(self, frame: FrameFit, learn: bool = True) -> FrameFit:
         """`frame` with its degenerate-fit flags ("high_residual", "at_mean"; the module
-        docstring) added; an unflagged frame joins what is typical."""
+        docstring) added; an unflagged frame joins what is typical (unless not `learn`)."""
         rms, floor = float(frame.marker_rms), DEGENERATE_FLOOR * self._size
         typical = None
         if len(self._typical) >= TYPICAL_MIN_FRAMES:
@@ -293,7 +293,7 @@ class Fitter:
                     f"(the median of the last {len(self._typical)} unflagged frames)",
                 )
             )
-        if not notes and not frame.flags:
+        if learn and not notes and not frame.flags:
             self._typical.append(rms)
         return frame.noted(notes)
 
@@ -450,7 +450,8 @@ class Fitter:
         answer = self._tracked(x, present, B, B_fine, offsets, started)
         if answer is None:
             raise SolverError("the linearised fit cannot be solved for this frame's markers")
-        return dataclasses.replace(answer, frame=self.assess(answer.frame))
+        # an answer beyond the radius is no measure of what is typical
+        return dataclasses.replace(answer, frame=self.assess(answer.frame, learn=answer.within))
 
     def fit_with_retries(
         self,

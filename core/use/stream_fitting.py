@@ -219,32 +219,38 @@ class StreamFitter:
     def _work(self) -> None:
         last = None  # the frame the worker fitted last, if that fit succeeded
         while (job := self._next_job()) is not None:
-            start = job.start
-            if last is not None and last == job.index - 1:
-                start = None  # frames in order: each from the one before
-            elif start is None:
-                self._exact.reset()  # nothing to start from: cold
             try:
-                if self.on_exact is not None:
-                    self._call(self.on_exact, job.index)
-                job.fit = self._exact.fit_with_retries(
-                    job.markers,
-                    job.allow_missing,
-                    start=start,
-                    track=False,
-                    linearise=job.reference,
-                )
-                last = job.index
-                if job.reference:
-                    job.state = self._exact.warm_state()
-            except Exception as exc:  # noqa: BLE001 (a failed refit keeps the first answer)
-                job.error, last = exc, None
-            if job.first is not None and self.on_refined is not None:
-                self._call(self.on_refined, job.index, self._refined(job))  # before it is done
-            with self._cond:
-                self._running = None
-                job.done.set()
-                self._cond.notify_all()
+                last = self._run(job, last)
+            finally:  # whatever happened, nobody waits on it for ever
+                with self._cond:
+                    self._running = None
+                    job.done.set()
+                    self._cond.notify_all()
+
+    def _run(self, job: _ExactJob, last: int | None) -> int | None:
+        """Fit the job exactly and report it; the index of the frame fitted (None: failed)."""
+        chain = last is not None and last == job.index - 1  # in order: from the frame before
+        start = None if chain else job.start
+        try:
+            if start is None and not chain:
+                self._exact.reset()  # nothing to start from: cold
+            if self.on_exact is not None:
+                self._call(self.on_exact, job.index)
+            job.fit = self._exact.fit_with_retries(
+                job.markers,
+                job.allow_missing,
+                start=start,
+                track=False,
+                linearise=job.reference,
+            )
+            last = job.index
+            if job.reference:
+                job.state = self._exact.warm_state()
+        except Exception as exc:  # noqa: BLE001 (a failed refit keeps the first answer)
+            job.error, last = exc, None
+        if job.first is not None and self.on_refined is not None:  # reported before it is done
+            self._call(lambda: self.on_refined(job.index, self._refined(job)))
+        return last
 
     def _call(self, callback, *args) -> None:
         try:
@@ -278,11 +284,17 @@ class StreamFitter:
             return self._cond.wait_for(idle, timeout) and not self._closed
 
     def close(self, wait: bool = False) -> None:
-        """Drop the exact fits not started; one that is running finishes (a solve cannot be
-        interrupted) and is still reported to on_refined. wait: until the worker has ended."""
+        """Drop the exact fits not started (a frame waiting on one gets ParameterError); one
+        that is running finishes (a solve cannot be interrupted) and is still reported to
+        on_refined. wait: until the worker has ended."""
         with self._cond:
             self._closed = True
+            dropped = [*self._refits, self._reference]
             self._refits.clear()
+            for job in dropped:
+                if job is not None and job is not self._running and not job.done.is_set():
+                    job.error = ParameterError("the stream fitter was closed before this fit")
+                    job.done.set()
             self._cond.notify_all()
             thread = self._thread
         if wait and thread is not None:

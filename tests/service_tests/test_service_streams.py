@@ -233,3 +233,30 @@ def test_a_client_leaving_mid_refinement_loses_nothing(slow, py_client):
     seq = srv.client.get(f"/v1/fits/{sid}/sequence").json()["frames"]
     assert [f["frame"] for f in seq] == list(range(5))
     assert all(not f["provisional"] for f in seq)
+
+
+def test_refits_lost_when_the_server_stops_are_flagged(make_server, model_file):
+    """Exact fits that sleep long are still queued when the server is killed; at the next start
+    their frames keep their first answers, flagged refit_failed, and the session is final."""
+    srv = make_server("lostrefits", SHELLPGA_TEST_FIT_DELAY_SECONDS=5)
+    up = srv.client.post("/v1/models/upload", files={"file": ("tubes.spga", model_file)})
+    assert up.status_code == 201, up.text
+    ids = layout_ids(seed=10)
+    sid = new_session(srv.client, up.json()["id"], ids, tracking_radius=0.01)["id"]
+    frames = motion(5, ids, seed=10)
+    r = srv.client.post(f"/v1/fits/{sid}/frames", json={"frames": frames.tolist()}, timeout=600)
+    assert r.status_code == 200, r.text
+    first = r.json()["frames"]
+    provisional = [f["frame"] for f in first if f["provisional"]]
+    assert provisional and not srv.client.get(f"/v1/fits/{sid}").json()["final"]
+    srv.kill()
+    srv.start()
+    info = srv.client.get(f"/v1/fits/{sid}").json()
+    assert info["final"] and info["provisional_frames"] == 0 and info["frames"] == 5, info
+    seq = srv.client.get(f"/v1/fits/{sid}/sequence").json()["frames"]
+    for k in provisional:
+        got = seq[k]
+        assert "refit_failed" in got["flags"] and got["fallback"] and not got["provisional"]
+        assert "lost when the server stopped" in got["message"]
+        assert got["alpha"] == first[k]["alpha"]  # the first answer, kept
+    assert "flagged refit_failed" in srv.log()
