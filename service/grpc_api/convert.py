@@ -133,6 +133,25 @@ def mesh(vertices: np.ndarray, faces: np.ndarray) -> pb.Mesh:
     )
 
 
+def fit_session_info(info: dict) -> pb.FitSessionInfo:
+    """`FitSessions.info(row)` as a message, by way of the REST `FitSessionInfo` JSON."""
+    j = schemas.FitSessionInfo(**info).model_dump(mode="json")
+    radius = j.get("tracking_radius")
+    return pb.FitSessionInfo(
+        id=j["id"],
+        model_id=j["model_id"],
+        markers=j["markers"],
+        gamma=j["gamma"],
+        level=j["level"],
+        frames=j["frames"],
+        has_tracking_radius=radius is not None,
+        tracking_radius=radius or 0.0,
+        provisional_frames=j["provisional_frames"],
+        refitting=j["refitting"],
+        final=j["final"],
+    )
+
+
 def model_info(info: dict) -> pb.ModelInfo:
     """`catalog.model_info(row)` as a message, by way of the REST `ModelInfo` JSON."""
     j = schemas.ModelInfo(**info).model_dump(mode="json")

@@ -1,7 +1,8 @@
 """The RPCs of `shellpga.v1.ShellPGA`, on the REST app's services (the same registry, sessions,
 database and metrics; the logic lives in `service/operations.py` and `fitting_sessions.py`).
 
-Scopes as REST: Project, Reconstruct and FitStream need `fit`; GetModel and ListModels `read`.
+Scopes as REST: Project, Reconstruct and FitStream need `fit`; GetModel, ListModels and
+GetFitSession `read`.
 
 FitStream: the first request opens a session (`open`, as POST /v1/fits) or resumes one
 (`resume`); the first reply is the session id. Then each request is one frame, fitted and stored
@@ -65,6 +66,11 @@ class ShellPGAServicer(pb_grpc.ShellPGAServicer):
     def ListModels(self, request: pb.ListModelsRequest, context) -> pb.ListModelsReply:
         rows = model_rows(self.services)
         return pb.ListModelsReply(models=[convert.model_info(model_info(r)) for r in rows])
+
+    @rpc(Scope.read)
+    def GetFitSession(self, request: pb.GetFitSessionRequest, context) -> pb.FitSessionInfo:
+        sessions = self.services.fit_sessions
+        return convert.fit_session_info(sessions.info(sessions.row(request.session_id)))
 
     # --- projection -----------------------------------------------------------------------------
 

@@ -212,6 +212,10 @@ def test_tracking_sessions_over_rest_and_grpc(client, built, streams):
     for a, b in zip(rest, grpc, strict=True):
         assert (a.rounds == 0) == a.tracked
         np.testing.assert_allclose(a.alpha, b.alpha, rtol=0, atol=ALPHA_TOL)
+    final = client.wait_fit_final(session, timeout=300)  # the provisional frames refined
+    over_grpc = client.grpc.get_fit(session)
+    assert final.final and over_grpc.final and over_grpc.frames == final.frames == 4
+    assert over_grpc.tracking_radius == 0.01 and over_grpc.provisional_frames == 0
     client.delete_fit(session)
 
 

@@ -128,6 +128,7 @@ def test_reflection_lists_and_describes_the_service(channel):
         "Reconstruct",
         "GetModel",
         "ListModels",
+        "GetFitSession",
     ]
 
 
@@ -248,6 +249,22 @@ def test_tracking_radius_reaches_the_session(stub, rest):
     fits = [r.frame for r in replies[1:]]
     assert not fits[0].tracked and any(f.tracked for f in fits[1:])
     assert all((f.rounds == 0) == f.tracked for f in fits)
+    sid = replies[0].session_id
+    # the session's state over gRPC is REST's (wait until the refits, if any, are done)
+    deadline = time.monotonic() + 300
+    while not (
+        got := stub.GetFitSession(pb.GetFitSessionRequest(session_id=sid), metadata=READ)
+    ).final:
+        assert time.monotonic() < deadline and got.provisional_frames >= 1, got
+        time.sleep(0.2)
+    info = rest.get(f"/v1/fits/{sid}").json()
+    assert got.id == sid and got.frames == info["frames"] == 4 and got.final and info["final"]
+    assert got.has_tracking_radius and got.tracking_radius == 0.01 and got.markers == len(ids)
+    assert got.provisional_frames == info["provisional_frames"] == 0
+    code, details, rest_code = status_of(
+        lambda: stub.GetFitSession(pb.GetFitSessionRequest(session_id="0" * 32), metadata=READ)
+    )
+    assert code == grpc.StatusCode.NOT_FOUND and "fit session" in details
 
 
 def test_disconnect_mid_stream_keeps_the_fitted_frames(stub, rest):

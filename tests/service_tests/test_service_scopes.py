@@ -48,6 +48,7 @@ REST_SCOPES = {
 GRPC_SCOPES = {
     "GetModel": READ,
     "ListModels": READ,
+    "GetFitSession": READ,
     "Project": FIT,
     "Reconstruct": FIT,
     "FitStream": FIT,

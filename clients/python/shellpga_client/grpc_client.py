@@ -1,6 +1,6 @@
 """The gRPC side (api/shellpga.proto, package shellpga.v1): the bidirectional `FitStream` and the
-unary `Project`, `Reconstruct`, `GetModel`, `ListModels`, with the key in the metadata
-`authorization: Bearer <key>` and every non-OK status raised as the typed exception."""
+unary `Project`, `Reconstruct`, `GetModel`, `ListModels`, `GetFitSession`, with the key in the
+metadata `authorization: Bearer <key>` and every non-OK status raised as the typed exception."""
 
 from __future__ import annotations
 
@@ -15,7 +15,7 @@ from ._proto import shellpga_pb2_grpc as pb_grpc
 from .errors import InvalidInput, ShellPGAError, from_grpc
 from .frames import FrameStream
 from .meshes import Mesh
-from .results import FrameFit, Model, Projection
+from .results import FitSession, FrameFit, Model, Projection
 
 #: The server's default gRPC port (service/settings.py, SHELLPGA_GRPC_PORT).
 DEFAULT_GRPC_PORT = 50051
@@ -128,6 +128,26 @@ class GrpcClient:
     def get_model(self, model) -> Model:
         mid = getattr(model, "id", model)
         return model_info(self._unary(self._stub.GetModel, pb.GetModelRequest(model_id=mid)))
+
+    def get_fit(self, session) -> FitSession:
+        """A fit session's state (GetFitSession): its frames, `provisional_frames` and `final`
+        (the layout and the other settings are REST's: `Client.get_fit`)."""
+        sid = getattr(session, "id", session)
+        m = self._unary(self._stub.GetFitSession, pb.GetFitSessionRequest(session_id=sid))
+        return FitSession.from_json(
+            {
+                "id": m.id,
+                "model_id": m.model_id,
+                "markers": m.markers,
+                "gamma": m.gamma,
+                "level": m.level,
+                "frames": m.frames,
+                "tracking_radius": m.tracking_radius if m.has_tracking_radius else None,
+                "provisional_frames": m.provisional_frames,
+                "refitting": m.refitting,
+                "final": m.final,
+            }
+        )
 
     def project(
         self, model, vertices, return_mesh: bool = False, metric: str = "energy"

@@ -198,6 +198,38 @@ class ModelInfo(_message.Message):
     created: str
     def __init__(self, id: _Optional[str] = ..., name: _Optional[str] = ..., n: _Optional[int] = ..., vertices: _Optional[int] = ..., coarse_vertices: _Optional[int] = ..., faces: _Optional[int] = ..., K: _Optional[int] = ..., J: _Optional[int] = ..., eigenvalues: _Optional[_Iterable[float]] = ..., source: _Optional[str] = ..., created: _Optional[str] = ...) -> None: ...
 
+class GetFitSessionRequest(_message.Message):
+    __slots__ = ("session_id",)
+    SESSION_ID_FIELD_NUMBER: _ClassVar[int]
+    session_id: str
+    def __init__(self, session_id: _Optional[str] = ...) -> None: ...
+
+class FitSessionInfo(_message.Message):
+    __slots__ = ("id", "model_id", "markers", "gamma", "level", "frames", "has_tracking_radius", "tracking_radius", "provisional_frames", "refitting", "final")
+    ID_FIELD_NUMBER: _ClassVar[int]
+    MODEL_ID_FIELD_NUMBER: _ClassVar[int]
+    MARKERS_FIELD_NUMBER: _ClassVar[int]
+    GAMMA_FIELD_NUMBER: _ClassVar[int]
+    LEVEL_FIELD_NUMBER: _ClassVar[int]
+    FRAMES_FIELD_NUMBER: _ClassVar[int]
+    HAS_TRACKING_RADIUS_FIELD_NUMBER: _ClassVar[int]
+    TRACKING_RADIUS_FIELD_NUMBER: _ClassVar[int]
+    PROVISIONAL_FRAMES_FIELD_NUMBER: _ClassVar[int]
+    REFITTING_FIELD_NUMBER: _ClassVar[int]
+    FINAL_FIELD_NUMBER: _ClassVar[int]
+    id: str
+    model_id: str
+    markers: int
+    gamma: float
+    level: str
+    frames: int
+    has_tracking_radius: bool
+    tracking_radius: float
+    provisional_frames: int
+    refitting: int
+    final: bool
+    def __init__(self, id: _Optional[str] = ..., model_id: _Optional[str] = ..., markers: _Optional[int] = ..., gamma: _Optional[float] = ..., level: _Optional[str] = ..., frames: _Optional[int] = ..., has_tracking_radius: _Optional[bool] = ..., tracking_radius: _Optional[float] = ..., provisional_frames: _Optional[int] = ..., refitting: _Optional[int] = ..., final: _Optional[bool] = ...) -> None: ...
+
 class ListModelsRequest(_message.Message):
     __slots__ = ()
     def __init__(self) -> None: ...

@@ -59,6 +59,11 @@ class ShellPGAStub:
                 request_serializer=shellpga__pb2.ListModelsRequest.SerializeToString,
                 response_deserializer=shellpga__pb2.ListModelsReply.FromString,
                 _registered_method=True)
+        self.GetFitSession = channel.unary_unary(
+                '/shellpga.v1.ShellPGA/GetFitSession',
+                request_serializer=shellpga__pb2.GetFitSessionRequest.SerializeToString,
+                response_deserializer=shellpga__pb2.FitSessionInfo.FromString,
+                _registered_method=True)
 
 
 class ShellPGAServicer:
@@ -97,6 +102,13 @@ class ShellPGAServicer:
         context.set_details('Method not implemented!')
         raise NotImplementedError('Method not implemented!')
 
+    def GetFitSession(self, request, context):
+        """A fit session's state: its frames, and whether any is still provisional (REST GET /v1/fits/{id}).
+        """
+        context.set_code(grpc.StatusCode.UNIMPLEMENTED)
+        context.set_details('Method not implemented!')
+        raise NotImplementedError('Method not implemented!')
+
 
 def add_ShellPGAServicer_to_server(servicer, server):
     rpc_method_handlers = {
@@ -124,6 +136,11 @@ def add_ShellPGAServicer_to_server(servicer, server):
                     servicer.ListModels,
                     request_deserializer=shellpga__pb2.ListModelsRequest.FromString,
                     response_serializer=shellpga__pb2.ListModelsReply.SerializeToString,
+            ),
+            'GetFitSession': grpc.unary_unary_rpc_method_handler(
+                    servicer.GetFitSession,
+                    request_deserializer=shellpga__pb2.GetFitSessionRequest.FromString,
+                    response_serializer=shellpga__pb2.FitSessionInfo.SerializeToString,
             ),
     }
     generic_handler = grpc.method_handlers_generic_handler(
@@ -261,6 +278,33 @@ class ShellPGA:
             '/shellpga.v1.ShellPGA/ListModels',
             shellpga__pb2.ListModelsRequest.SerializeToString,
             shellpga__pb2.ListModelsReply.FromString,
+            options,
+            channel_credentials,
+            insecure,
+            call_credentials,
+            compression,
+            wait_for_ready,
+            timeout,
+            metadata,
+            _registered_method=True)
+
+    @staticmethod
+    def GetFitSession(request,
+            target,
+            options=(),
+            channel_credentials=None,
+            call_credentials=None,
+            insecure=False,
+            compression=None,
+            wait_for_ready=None,
+            timeout=None,
+            metadata=None):
+        return grpc.experimental.unary_unary(
+            request,
+            target,
+            '/shellpga.v1.ShellPGA/GetFitSession',
+            shellpga__pb2.GetFitSessionRequest.SerializeToString,
+            shellpga__pb2.FitSessionInfo.FromString,
             options,
             channel_credentials,
             insecure,
