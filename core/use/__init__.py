@@ -21,6 +21,9 @@ from .fitting import (
 from .local_projection import (
     local_projection,
 )
+from .playback import (
+    decode_frames,
+)
 from .projection import (
     Projection,
     ProjectionStats,
@@ -65,6 +68,7 @@ __all__ = [
     "apply_rigid",
     "check_handles",
     "check_markers",
+    "decode_frames",
     "edit",
     "fit_markers",
     "load_sequence",

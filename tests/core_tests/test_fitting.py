@@ -13,6 +13,7 @@ from shellpga.core import (
     ParameterError,
     SequenceError,
     align_rigidly,
+    decode_frames,
     fit_markers,
     load_sequence,
     project,
@@ -164,7 +165,18 @@ def test_sequence_round_trip_and_frame_reconstruction(tube_space, tmp_path):
         assert err == pytest.approx(seq.marker_rms[k], rel=1e-3, abs=1e-6)
     with pytest.raises(ParameterError, match="out of range"):
         reconstruct_frame(tube_space, back, 2)
+    # decoded in order, warm-started: the frame-by-frame reconstructions
+    size = float(np.linalg.norm(np.ptp(tube_space.model.mean, axis=0)))
+    for level in ("coarse", "full"):
+        decoded = list(decode_frames(tube_space, back, [0, 1, 0], level=level))
+        for k, mesh in zip([0, 1, 0], decoded, strict=True):
+            one = reconstruct_frame(tube_space, back, k, level=level)
+            assert np.abs(mesh - one).max() < 1e-6 * size
+    with pytest.raises(ParameterError, match="out of range"):
+        decode_frames(tube_space, back, [0, 2])
     back.model_id = "0" * 64
+    with pytest.raises(SequenceError, match="not"):
+        decode_frames(tube_space, back)
     with pytest.raises(SequenceError, match="another|not"):
         reconstruct_frame(tube_space, back, 0)
 
