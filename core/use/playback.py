@@ -4,9 +4,8 @@ Frame k of a sequence names the mesh rigid_k I(mean, q[alpha_k], 1 / rho_k) (`re
 Consecutive frames of a motion are close, so the Newton solves of one frame start well from the
 last frame's solutions: the polyhedron point q[alpha_k] from q[alpha_{k-1}], and each node of
 the rescaling's shooting path from its counterpart, where the path has as many steps. That gives
-the same meshes as frame-by-frame reconstruction, to the solvers' tolerance, in less time: on
-the 15-pose cactus model (coarse level), 0.42 s a frame warm against 0.71 s cold, 3e-10 of the
-diagonal apart. Video rates need more than warm starts (see docs/design.md).
+the same meshes as frame-by-frame reconstruction, to the solvers' tolerance, in less time
+(measured, and what video rates need beyond it: docs/design.md).
 """
 
 from __future__ import annotations

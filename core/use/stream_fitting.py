@@ -13,8 +13,7 @@ stalls for the 1-2 s of an exact fit there. A `StreamFitter` does not wait (afte
   once it is done are tracked on its linearisation.
 - The other provisional frames are fitted exactly whenever the worker has no reference to fit,
   in frame order, each warm-started from the frame before where the worker fitted that one
-  (a tracked step far from its linearisation is a poor start: on the cactus, 4-6 rounds of the
-  alternation against 1-2 from the frame before).
+  (a tracked step far from its linearisation is a poor start; docs/design.md).
 
 Each exact fit of a provisional frame replaces its answer: `on_refined(index, frame)` is called
 in the worker thread with the exact fit, or, where every retry of that fit failed, with the first
@@ -25,9 +24,8 @@ linearisation to answer on (the last exact fit fell back to the mean, or the lin
 cannot be solved for the frame's markers).
 
 One worker thread runs the exact fits, one at a time. A solve releases the interpreter in its
-compiled kernels and sparse factorisations, so answers go on beside it. On the cactus model
-(40 markers) a tracked solve took 4.5 ms alone and 9 ms (median; at most 25 ms) beside a
-running exact fit.
+compiled kernels and sparse factorisations, so answers go on beside it (measured in
+docs/design.md, "Streams answered at once").
 """
 
 from __future__ import annotations
@@ -120,9 +118,9 @@ class StreamFitter:
     @property
     def pending(self) -> int:
         """Provisional frames whose exact fit is not done yet (queued or running)."""
-        with self._cond:
-            jobs = {id(j): j for j in (*self._refits, self._reference, self._running) if j}
-            return sum(1 for j in jobs.values() if j.first is not None and not j.done.is_set())
+        with self._cond:  # the running job is the reference or was taken off the refits
+            jobs = {*self._refits, self._reference, self._running} - {None}
+            return sum(1 for j in jobs if j.first is not None and not j.done.is_set())
 
     # --- answering ------------------------------------------------------------------------------
 
