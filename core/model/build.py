@@ -369,6 +369,7 @@ def build_model(
             "target": None if target is None else int(target),
             "reached": bool(decimation.reached),
             "collapses": int(decimation.collapses),
+            "small_faces": int(decimation.small_faces),
             "max_cost": float(decimation.max_cost),
         },
         "fine_relaxation": bool(options.fine_relaxation),

@@ -42,6 +42,7 @@ class CollapseGuards:
         self.rejections = dict.fromkeys(GUARDS, 0)
         self.at_crease = np.zeros(state.M, dtype=bool)
         self.made_sharp: set[int] = set()  # vertices at a crease after the last admitted collapse
+        self.removing_small = False  # the pass that removes small faces (`small_face_geometry`)
         self.input_bound = None
 
     def refuse(self, guard: str) -> bool:
@@ -107,6 +108,8 @@ class CollapseGuards:
         n_new, a_new, q_new = _quality(st.Xt[new].transpose(2, 0, 1, 3))
         if np.any(a_new <= st.area_eps):
             return self.refuse("area"), shared, moved
+        if self.removing_small:
+            return self.small_face_geometry(shared, moved, new, n_old, a_old, n_new, a_new)
         # u at a crease, with `remove_creases`: undoing a fold turns and reshapes faces, so the
         # flip, surface and quality guards are waived; the area guard holds, and the crease
         # guard against the input's own bounds.
@@ -119,6 +122,22 @@ class CollapseGuards:
                 return True, shared, moved
         if not self.geometry(old, new, n_old, a_old, q_old, n_new, a_new, q_new):
             return False, shared, moved
+        if self.crease_cos is not None:
+            refuse, sharp = self.creases(shared, moved, new, n_new, a_new)
+            if refuse:
+                return self.refuse("crease"), shared, moved
+            self.made_sharp.update(sharp)
+        return True, shared, moved
+
+    def small_face_geometry(self, shared, moved, new, n_old, a_old, n_new, a_new):
+        """The guards of a collapse that removes a small face (`removing_small`): no rewritten
+        face turns by more than acos(min_normal_cos) against itself, and the crease guard where
+        it is on. The surface and quality guards are waived: next to a face much smaller than
+        its neighbours the input vertex normals say little, and the face it removes is the
+        worst in the elastic solves (docs/design.md)."""
+        cosines = np.sum(n_old * n_new, axis=-1) / (4.0 * a_old * a_new)
+        if np.any(cosines < self.min_normal_cos):
+            return self.refuse("flip"), shared, moved
         if self.crease_cos is not None:
             refuse, sharp = self.creases(shared, moved, new, n_new, a_new)
             if refuse:

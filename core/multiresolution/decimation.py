@@ -44,6 +44,17 @@ sharper state in a shape that was smooth there. Captured skin folds through itse
 (hinges beyond 150 degrees, or spreading over more than a half-turn); a set without creases is
 decimated in the guarded quadric order alone.
 
+Small-face removal (`min_face_area`, default 5 %). The quadric order keeps faces where the
+input has fine detail, and the guards keep some next to folds; on captured animal poses the
+coarse mesh then has faces a few hundredths of a percent of the median area or less, in every
+shape. Such a face resists being crushed only by its membrane energy, which scales with its area,
+while the bending terms on its hinges do not shrink with it (|e|^2 / area stays of order one), so
+where the shapes bend a region opposite ways the elastic solves crush it and Newton creeps. After
+the quadric order, faces below the fraction of the median face area in every shape are collapsed,
+smallest first, each by the cheapest collapse of one of its edges that passes the topology, area,
+flip and crease guards (the surface and quality guards are waived: next to a face that small the
+input normals say little). The coarse mesh may then have fewer vertices than the target.
+
 Why the guard is off by default: it lets some means of folded sets converge, but it keeps faces
 at folds the later stages still trip over, and on sets without creases its coarse meshes made
 the coupled mean Newton stage many times slower (docs/design.md and BENCHMARKS.md have the
@@ -62,7 +73,10 @@ import numpy as np
 from ..errors import MeshError, ParameterError
 from ..mesh.topology import Topology
 from .collapse_guards import CollapseGuards
-from .collapse_state import CollapseState
+from .collapse_state import CollapseState, _quality
+
+#: Faces below this fraction of the median face area in every shape are collapsed at the end.
+SMALL_FACE_AREA = 0.05
 
 
 @dataclass(frozen=True, eq=False)
@@ -77,6 +91,7 @@ class Decimation:
     max_cost      largest summed quadric error of a performed collapse
     target        the requested vertex count; `reached` says whether m <= target
     rejections    how many candidate collapses each guard refused (statistics)
+    small_faces   how many of the collapses removed small faces (`min_face_area`)
     """
 
     kept: np.ndarray
@@ -87,6 +102,7 @@ class Decimation:
     max_cost: float = 0.0
     target: int = 0
     rejections: dict = field(default_factory=dict)
+    small_faces: int = 0
 
     @property
     def n_vertices(self) -> int:
@@ -165,6 +181,42 @@ def _identity(faces: np.ndarray, m: int, target: int) -> Decimation:
     return Decimation(kept, faces, m, faces, 0, 0.0, target, {})
 
 
+def _remove_small_faces(state: CollapseState, guards: CollapseGuards, fraction: float) -> int:
+    """Collapse faces whose area is below `fraction` of the median in every shape, smallest
+    first, each by the cheapest admissible collapse of one of its edges (`small_face_geometry`),
+    until none is left or none can go; returns the number of collapses."""
+    guards.removing_small = True
+    removed = 0
+    try:
+        while True:
+            live = np.flatnonzero(state.face_alive)
+            _, area, _ = _quality(state.Xt[state.F[live]].transpose(2, 0, 1, 3))  # (n, k)
+            median = np.median(area, axis=1)
+            relative = np.max(area / median[:, None], axis=0)
+            small = live[np.argsort(relative)][: np.count_nonzero(relative < fraction)]
+            before = removed
+            for f in small.tolist():
+                if not state.face_alive[f]:
+                    continue
+                _, a_f, _ = _quality(state.Xt[state.F[f]].transpose(1, 0, 2))
+                if np.max(a_f / median) >= fraction:
+                    continue  # grown by an earlier collapse of this pass
+                row = state.F[f].tolist()
+                U = np.array([row[0], row[1], row[1], row[2], row[2], row[0]], dtype=np.int64)
+                V = np.array([row[1], row[0], row[2], row[1], row[0], row[2]], dtype=np.int64)
+                for k in np.argsort(state.costs(U, V)).tolist():
+                    u, v = int(U[k]), int(V[k])
+                    ok, shared, moved = guards.admissible(u, v)
+                    if ok:
+                        state.collapse(u, v, shared, moved)
+                        removed += 1
+                        break
+            if removed == before:
+                return removed
+    finally:
+        guards.removing_small = False
+
+
 def decimate_groupwise(
     shapes,
     faces,
@@ -175,6 +227,7 @@ def decimate_groupwise(
     min_quality: float = 0.3,
     max_dihedral_degrees: float | None = None,
     remove_creases: bool = True,
+    min_face_area: float = SMALL_FACE_AREA,
 ) -> Decimation:
     """Decimate n corresponding meshes (n, M, 3) on one face array (F, 3) to `target_vertices`.
 
@@ -192,6 +245,9 @@ def decimate_groupwise(
         sharpest input hinge).
     remove_creases: collapse the vertices at input creases first (module docstring); rejection
         counts go to `result.rejections["crease"]`.
+    min_face_area: after the quadric order, faces whose area is below this fraction of the
+        coarse mesh's median face area in every shape are collapsed (small-face removal, module
+        docstring; 0 turns it off). The result may then have fewer vertices than the target.
     """
     X = np.asarray(shapes, dtype=np.float64)
     if X.ndim == 2:
@@ -209,6 +265,8 @@ def decimate_groupwise(
         raise ParameterError(f"target_vertices must be >= 4, got {target}")
     if not (-1.0 < min_normal_cos < 1.0):
         raise ParameterError(f"min_normal_cos must lie in (-1, 1), got {min_normal_cos}")
+    if not (0.0 <= min_face_area < 1.0):
+        raise ParameterError(f"min_face_area must lie in [0, 1), got {min_face_area}")
     if not (0.0 <= min_quality < 1.0):
         raise ParameterError(f"min_quality must lie in [0, 1), got {min_quality}")
     if max_dihedral_degrees is not None and not (0.0 < max_dihedral_degrees < 180.0):
@@ -290,6 +348,9 @@ def decimate_groupwise(
         if progress is not None and (done % 256 == 0 or n_alive <= target):
             progress(done, total)
 
+    small = _remove_small_faces(state, guards, min_face_area) if min_face_area > 0 else 0
+    n_alive -= small
+    done += small
     if n_alive > target:
         warnings.warn(
             f"decimate_groupwise: stopped at {n_alive} vertices, no admissible collapse left to "
@@ -309,4 +370,6 @@ def decimate_groupwise(
     fine = np.array(topology.faces, dtype=np.int64)
     for arr in (kept, coarse, fine):
         arr.setflags(write=False)
-    return Decimation(kept, coarse, M, fine, done, float(max_cost), target, guards.rejections)
+    return Decimation(
+        kept, coarse, M, fine, done, float(max_cost), target, guards.rejections, small
+    )

@@ -13,7 +13,11 @@ from shellpga.core import NewtonOptions, ShellEnergy, Topology, load_mesh_set
 from shellpga.core.errors import ConvergenceError, MeshError, ParameterError
 from shellpga.core.mesh.rigid import rigid_alignment
 from shellpga.core.multiresolution.collapse_state import _quality
-from shellpga.core.multiresolution.decimation import Decimation, decimate_groupwise
+from shellpga.core.multiresolution.decimation import (
+    SMALL_FACE_AREA,
+    Decimation,
+    decimate_groupwise,
+)
 from shellpga.core.multiresolution.prolongation import (
     Prolongation,
     closest_points,
@@ -259,6 +263,33 @@ def test_unreachable_target_stops_cleanly_with_a_warning():
     assert not dec.reached and dec.n_vertices >= 6
     assert dec.topology().boundary_edges.shape[0] >= 6
     assert _quality(dec.restrict(shapes)[:, dec.faces])[1].min() > 1e-6
+
+
+def test_small_faces_are_collapsed_on_a_captured_animal():
+    """Two Sumner lion poses at 1,000 vertices: the quadric order leaves faces far below the
+    median area in both shapes (the elastic solves crush them, docs/design.md); the small-face
+    pass collapses them all, and without it they stay."""
+    root = require_data("sumner-lion-poses")
+    shapes, topology = load_mesh_set([root / "reference.obj.gz", root / "1.obj.gz"])
+
+    def smallest(dec):
+        _, area, _ = _quality(dec.restrict(shapes)[:, dec.faces])
+        return np.max(area / np.median(area, axis=1, keepdims=True), axis=0).min()
+
+    dec = decimate_groupwise(shapes, topology.faces, 1000)
+    assert dec.small_faces > 0 and smallest(dec) >= SMALL_FACE_AREA
+    assert dec.collapses == shapes.shape[1] - dec.n_vertices
+    Topology.from_faces(dec.faces, dec.n_vertices)
+    without = decimate_groupwise(shapes, topology.faces, 1000, min_face_area=0.0)
+    assert without.small_faces == 0 and smallest(without) < 0.1 * SMALL_FACE_AREA
+    assert without.n_vertices == 1000 and dec.n_vertices < 1000
+
+
+@pytest.mark.parametrize("fraction", [-0.1, 1.0, float("nan")])
+def test_nonsense_small_face_fractions_are_refused(fraction):
+    energy, shapes = tube_family((0.0, 0.0))
+    with pytest.raises(ParameterError, match="min_face_area"):
+        decimate_groupwise(shapes, energy.topology.faces, 50, min_face_area=fraction)
 
 
 def test_closed_mesh_goes_down_to_a_tetrahedron():
