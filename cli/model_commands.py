@@ -126,6 +126,7 @@ def _executor(args):
 
 def cmd_build(args) -> dict:
     from shellpga.core import build_model, load_mesh_set, save_model
+    from shellpga.core.errors import ConvergenceError
 
     paths = mesh_paths(args.meshes)
     shapes, topology = load_mesh_set(paths, max_decompressed_bytes=mesh_limit())
@@ -141,10 +142,23 @@ def cmd_build(args) -> dict:
     try:
         with _executor(args) as executor:
             model = build_model(shapes, topology.faces, options, executor, progress)
+    except ConvergenceError as exc:
+        raise _with_input_names(exc, paths) from exc
     finally:
         close()
     digest = save_model(model, args.output)
     return {**_summary(model), "digest": digest, "written": str(args.output)}
+
+
+def _with_input_names(exc, paths):
+    """The build's error with the file of each "input shape i" it names: the user's own names."""
+    from shellpga.core.errors import ConvergenceError
+
+    named = sorted({int(i) for i in re.findall(r"input shape (\d+)", str(exc))})
+    files = [f"input shape {i} is {paths[i]}" for i in named if 0 <= i < len(paths)]
+    if not files:
+        return exc
+    return ConvergenceError(f"{exc} ({'; '.join(files)})", exc.report)
 
 
 def _summary(model) -> dict:

@@ -425,3 +425,17 @@ def test_edit_bad_handle_files_exit_2(built_model, tmp_path):
     )
     proc = run_cli("edit", path, "--handles", "absent.json", "-o", out_mesh, check=False)
     assert proc.returncode == 2 and os.path.abspath("absent.json") in proc.stderr
+
+
+def test_a_build_error_names_the_files_of_the_inputs_it_names(tmp_path):
+    """ "input shape i" in a build's error gets the user's own file name beside it."""
+    from shellpga.cli.model_commands import _with_input_names
+    from shellpga.core.errors import ConvergenceError
+
+    paths = [tmp_path / f"pose{i}.ply" for i in range(3)]
+    report = object()
+    exc = ConvergenceError("arm 2 (from input shape 2), midpoint 1 of 1: no convergence", report)
+    named = _with_input_names(exc, paths)
+    assert str(named).endswith(f"(input shape 2 is {paths[2]})") and named.report is report
+    plain = ConvergenceError("the elastic average from the medoid (K = 1): no convergence")
+    assert _with_input_names(plain, paths) is plain

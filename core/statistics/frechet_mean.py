@@ -29,7 +29,7 @@ from ..geodesics.elastic_average import ElasticAverageObjective, minimize_single
 from ..geodesics.geodesic import _check_K, geodesic
 from ..mesh.topology import check_vertices
 from ..solvers.newton import NewtonOptions, length_scale_of
-from .spider import Spider, mean_update, refine_arm, relax_arms
+from .spider import Spider, mean_update, refine_arm_task, relax_arms
 from .spider_newton import coupled_newton, mean_newton, schur_newton
 
 __all__ = ["Spider", "coupled_newton", "frechet_mean", "mean_newton", "schur_newton"]
@@ -121,7 +121,9 @@ def frechet_mean(
     for level in levels:
         current = spider.K
         if level == 2 * current:
-            arms = executor.map(partial(refine_arm, energy, options=loose), list(spider.arms))
+            arms = executor.map(
+                partial(refine_arm_task, energy, loose), list(enumerate(spider.arms))
+            )
         else:  # K not a power of two: new arms of that length, from their default starts
             arms = executor.map(partial(_arm_of_length, energy, level, options), list(spider.arms))
         spider.arms = np.stack(arms)

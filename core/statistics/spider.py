@@ -94,13 +94,29 @@ def mean_update(energy, arms, weights, options) -> np.ndarray:
 
 
 def refine_arm(energy, arm, options) -> np.ndarray:
-    """Arm with K nodes -> 2K: old nodes kept at even indices, midpoints in between."""
+    """Arm with K nodes -> 2K: old nodes kept at even indices, midpoints in between; a midpoint
+    that does not converge raises ConvergenceError naming it."""
     K = arm.shape[0] - 1
     out = np.empty((2 * K + 1,) + arm.shape[1:])
     out[0::2] = arm
     for k in range(K):
-        out[2 * k + 1] = weighted_midpoint(energy, arm[k], arm[k + 1], 0.5, options)
+        try:
+            out[2 * k + 1] = weighted_midpoint(energy, arm[k], arm[k + 1], 0.5, options)
+        except ConvergenceError as exc:
+            raise ConvergenceError(
+                f"midpoint {k + 1} of {K} on the way to K = {2 * K}: {exc}", exc.report
+            ) from exc
     return out
+
+
+def refine_arm_task(energy, options, item) -> np.ndarray:
+    """`refine_arm` of item = (i, arm): the executor task of the cascade in K, whose error names
+    arm i (from input shape i), so that a build says which input it could not join to the mean."""
+    i, arm = item
+    try:
+        return refine_arm(energy, arm, options)
+    except ConvergenceError as exc:
+        raise ConvergenceError(f"arm {i} (from input shape {i}), {exc}", exc.report) from exc
 
 
 def relax_arm(energy, arm, mean, options, fallback=None):

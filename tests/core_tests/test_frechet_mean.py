@@ -379,3 +379,17 @@ def test_schur_newton_descends_at_every_step(tubes, spider4):
     assert np.all(np.diff(values) <= 1e-12 * abs(values[0]))
     assert spider.arm_residuals.max() <= 1e-8 and spider.mean_residual <= 1e-8
     assert np.abs(align_rigidly(spider.mean, spider4.mean) - spider4.mean).max() < 1e-7
+
+
+def test_a_midpoint_that_does_not_converge_names_its_arm():
+    """The cascade's error says which input it could not join to the mean, and where."""
+    from shellpga.core import NewtonOptions
+    from shellpga.core.statistics.spider import refine_arm_task
+
+    energy, shapes = tube_family((0.0, 0.0), (1.0, 0.5), (1.5, -0.5))
+    arm = np.stack([shapes[2], shapes[0]])
+    with pytest.raises(
+        ConvergenceError, match=r"arm 2 \(from input shape 2\), midpoint 1 of 1 on the way to K = 2"
+    ) as info:
+        refine_arm_task(energy, NewtonOptions(max_iter=1), (2, arm))
+    assert info.value.report is not None
