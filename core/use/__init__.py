@@ -24,6 +24,12 @@ from .local_projection import (
 from .playback import (
     decode_frames,
 )
+from .playback_plan import (
+    DEFAULT_PLAYBACK_TOLERANCE,
+    PlaybackPlan,
+    PlayedFrame,
+    play_frames,
+)
 from .projection import (
     Projection,
     ProjectionStats,
@@ -52,6 +58,7 @@ from .stream_fitting import (
 
 __all__ = [
     "CLOSENESS_METRICS",
+    "DEFAULT_PLAYBACK_TOLERANCE",
     "DEGENERATE_FLAGS",
     "Edit",
     "FALLBACK_FLAGS",
@@ -61,6 +68,8 @@ __all__ = [
     "FrameFit",
     "FrameRecord",
     "PROVISIONAL_FLAGS",
+    "PlaybackPlan",
+    "PlayedFrame",
     "Projection",
     "ProjectionOptions",
     "ProjectionStats",
@@ -73,6 +82,7 @@ __all__ = [
     "fit_markers",
     "load_sequence",
     "local_projection",
+    "play_frames",
     "project",
     "reconstruct",
     "reconstruct_frame",

@@ -10,6 +10,12 @@ W_,12 at that node (the shooting's Jacobian, unsymmetric: gauge rows and columns
 `shooting.py`), for all directions dq at once. Each node's rigid part is arbitrary (every
 equation is invariant under a rigid motion of either neighbour, covariant in its own node); the
 end node's is fixed by linearising its alignment onto the mean (mass-weighted, `rigid.py`).
+Along t (q fixed, N fixed: h = t / N moves) only y_1's equation depends on h directly:
+    h < 1:  M dy_1/dh = W_,2[mean, y_1] - W_,1[y_1, q],  M = (1 - h) W_,22[mean, y_1] + h W_,11[y_1, q]
+    h > 1:  W_,12[q, y_1] dy_1/dh = -W_,2[mean, q]
+and dy_1/dt = dy_1/dh / N is carried along the path by the same recursion (one more column).
+N = ceil(t dist(mean, q) / step) is piecewise constant in t: the derivative is that of the path
+with N steps, and I(mean, q, t) jumps where N changes (the discretisation's error, small).
 
 Projection at a fixed scale. For s_loc = I(mean, s, rho) and q = q[beta] the interior minimiser
 of W[s_loc, q[beta]] (the local projection, Tq = dq/dbeta):
@@ -76,10 +82,18 @@ def linearised_alignment(dx: np.ndarray, x: np.ndarray, ref: np.ndarray, faces) 
 
 
 def rescaling_tangents(
-    energy, mean: np.ndarray, q: np.ndarray, t: float, nodes: list[np.ndarray], dq: np.ndarray
+    energy,
+    mean: np.ndarray,
+    q: np.ndarray,
+    t: float,
+    nodes: list[np.ndarray],
+    dq: np.ndarray,
+    scale: bool = False,
 ) -> np.ndarray:
     """d I(mean, q, t) along the directions dq (k, M, 3) of q, at fixed t; `nodes` are
-    `rescale_path(energy, mean, q, t, ...)`'s (k, M, 3) result (see the module docstring)."""
+    `rescale_path(energy, mean, q, t, ...)`'s result (see the module docstring). (k, M, 3);
+    with `scale`, (k + 1, M, 3): the last entry d I / dt at the path's number of steps (zero at
+    t = 1, where the path is q itself)."""
     faces = energy.topology.faces
     steps = len(nodes) - 1
     h = t / steps
@@ -90,21 +104,36 @@ def rescaling_tangents(
     k = dq.shape[0]
     D_q = dq.reshape(k, -1).T  # (3M, k)
     if t - 1.0 < 1e-12:
-        return linearised_alignment(dq, q, mean, faces)
+        out = linearised_alignment(dq, q, mean, faces)
+        return np.concatenate([out, np.zeros((1,) + q.shape)]) if scale else out
     y1 = nodes[1]
     if abs(h - 1.0) < 1e-12:
+        # y_1 = q; along h, the h < 1 equation at h = 1: W_,11[q, q] dy_1/dh = W_,2[mean, q]
         d1 = D_q
+        if scale:
+            h11 = _csr(energy, energy.hessian_blocks(q, q, _ALL)[0])
+            g = energy.grad2(mean, q).reshape(-1, 1)
+            d1 = np.hstack([d1, _solve_gauged_symmetric(h11, g, q, "rescaling derivative")])
     elif h < 1.0:
         h11, h12 = energy.hessian_blocks(y1, q, _ALL)[:2]
         h22_mean = energy.hessian_blocks(mean, y1, _ALL)[2]
         M = _csr(energy, (1.0 - h) * h22_mean + h * h11)
-        d1 = _solve_gauged_symmetric(M, -h * (_csr(energy, h12) @ D_q), y1, "rescaling derivative")
+        rhs = -h * (_csr(energy, h12) @ D_q)
+        if scale:
+            g = (energy.grad2(mean, y1) - energy.grad1(y1, q)).reshape(-1, 1)
+            rhs = np.hstack([rhs, g])
+        d1 = _solve_gauged_symmetric(M, rhs, y1, "rescaling derivative")
     else:
         h22_mean = energy.hessian_blocks(mean, q, _ALL)[2]
         h11, h12 = energy.hessian_blocks(q, y1, _ALL)[:2]
         rhs = -(_csr(energy, (h - 1.0) * h22_mean + h11) @ D_q)
+        if scale:
+            rhs = np.hstack([rhs, -energy.grad2(mean, q).reshape(-1, 1)])
         d1 = _solve_gauged_unsymmetric(_csr(energy, h12), rhs, q, y1, "rescaling derivative")
-    D = [np.zeros_like(D_q), d1]
+    if scale:
+        d1[:, -1] /= steps  # dy_1/dt = dy_1/dh dh/dt
+        k += 1
+    D = [np.zeros_like(d1), d1]
     prev = energy.hessian_blocks(nodes[0], nodes[1], _ALL)  # blocks of the pair (y_0, y_1)
     for j in range(1, steps):
         cur = energy.hessian_blocks(nodes[j], nodes[j + 1], _ALL)
@@ -118,7 +147,7 @@ def rescaling_tangents(
             )
         )
         prev = cur
-    dP = D[-1].T.reshape(dq.shape)
+    dP = D[-1].T.reshape((k,) + q.shape)
     return linearised_alignment(dP, nodes[-1], mean, faces)
 
 
