@@ -21,6 +21,7 @@ from .db import Database
 from .fitting_sessions import FitSessions
 from .jobs import JobManager
 from .metrics import Metrics
+from .playback import PlaybackPlans
 from .registry import ModelRegistry
 from .security import KeyRing
 from .settings import Settings
@@ -38,6 +39,7 @@ class Services:
     keys: KeyRing
     cluster: ClusterLink  # where build jobs run their tasks (closed at shutdown)
     fit_sessions: FitSessions = field(init=False)
+    playback_plans: PlaybackPlans = field(default_factory=PlaybackPlans)  # replays of sessions
     ready: bool = False
     grpc_port: int | None = None  # the port gRPC listens on (None: off or not started)
     quarantined: list = field(default_factory=list)  # catalog.quarantined_models, set at start

@@ -49,6 +49,7 @@ from .deps import Services
 from .errors import Conflict, InvalidInput, NotFound
 from .fitting_sessions import session_info
 from .ids import check_name, is_id
+from .playback import DTYPES, FRAMES_FORMAT, FRAMES_VERSION, record_bytes, record_size
 from .registry import Entry
 
 
@@ -282,3 +283,60 @@ def frame_mesh(
         raise NotFound(f"the session's model {row.model_id} is not loaded (deleted?)") from None
     placed = frame_vertices(entry, frame.alpha, frame.rho, frame.rigid, level)
     return placed, level_faces(entry, level)
+
+
+def play_frames(
+    services: Services,
+    session_id: str,
+    start: int,
+    stop: int | None,
+    level: str,
+    tolerance: float,
+    dtype: str,
+):
+    """(header, iterator of record bytes) of a session's frames start..stop - 1 at `level`
+    ('coarse' or 'full'), in the wire format of `playback.py`: keyframes exact, the frames
+    between interpolated to `tolerance` of the diagonal (core's `PlaybackPlan`, kept for
+    replays). The range is checked here, before anything is sent."""
+    sessions = services.fit_sessions
+    row, seq = sessions.sequence(session_id)
+    stop = seq.frames if stop is None else stop
+    if not 0 <= start < stop <= seq.frames:
+        raise InvalidInput(
+            f"frames {start}..{stop - 1} are out of range: the session has {seq.frames} frames "
+            "(need 0 <= start < stop <= frames)"
+        )
+    limit = services.settings.max_playback_frames
+    if stop - start > limit:
+        raise InvalidInput(
+            f"{stop - start} frames asked for; one playback request takes at most {limit} "
+            "(max_playback_frames): ask for the range in parts"
+        )
+    try:
+        entry = services.registry.entry(row.model_id)
+    except NotFound:
+        raise NotFound(f"the session's model {row.model_id} is not loaded (deleted?)") from None
+    plan, lock = services.playback_plans.get(session_id, entry.space, seq, tolerance)
+    frames = plan.play(start, stop, level)  # checks level
+    wire = DTYPES[dtype]
+    V = entry.model.coarse_vertices if level == "coarse" else entry.model.vertices
+    header = {
+        "format": FRAMES_FORMAT,
+        "version": FRAMES_VERSION,
+        "session_id": session_id,
+        "start": start,
+        "stop": stop,
+        "frames": stop - start,
+        "vertices": int(V),
+        "level": level,
+        "dtype": wire,
+        "tolerance": float(tolerance),
+        "record_bytes": record_size(int(V), wire),
+    }
+
+    def records():
+        with lock:
+            for frame in frames:
+                yield record_bytes(frame, wire)
+
+    return header, records()

@@ -106,6 +106,9 @@ class Settings(BaseSettings):
     max_markers: int = Field(default=10_000, ge=1, description="markers per frame")
     max_frame_bytes: int = Field(default=4 * MiB, ge=64, description="one WebSocket message")
     max_batch_frames: int = Field(default=100_000, ge=1, description="frames in one batch request")
+    max_playback_frames: int = Field(
+        default=10_000, ge=1, description="frames of one playback request (GET .../frames)"
+    )
     max_stream_backlog: int = Field(
         default=256,
         ge=1,

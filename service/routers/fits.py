@@ -10,7 +10,9 @@
   (kind "fit_file"; progress on the job; gaps in the recording are left out of their frame);
 - `GET /v1/fits/{id}`, `GET /v1/fits/{id}/sequence` (JSON, or `?format=npz`: core's
   `save_sequence` file), `GET /v1/fits/{id}/frames/{k}/mesh` (the frame reconstructed and placed
-  on its markers), `DELETE /v1/fits/{id}`.
+  on its markers), `GET /v1/fits/{id}/frames?start=&stop=&level=&tolerance=&dtype=` (a range of
+  frames as one binary stream, keyframes exact and the frames between interpolated, each saying
+  so and its estimated error: `service/playback.py`), `DELETE /v1/fits/{id}`.
 
 Every frame is stored as it is computed (`fitting_sessions.py`); fitting runs in worker threads,
 one frame of a session at a time, in order. The WebSocket keeps reading (and answering keepalive
@@ -33,7 +35,7 @@ from fastapi import (
     UploadFile,
     WebSocket,
 )
-from fastapi.responses import JSONResponse
+from fastapi.responses import JSONResponse, StreamingResponse
 from shellpga.api.schemas import (
     FitSessionCreate,
     FitSessionInfo,
@@ -45,6 +47,7 @@ from shellpga.api.schemas import (
     Scope,
     SequenceOut,
 )
+from shellpga.core import DEFAULT_PLAYBACK_TOLERANCE
 from shellpga.core.errors import MarkerError, ShellPGAError
 from sqlalchemy import select
 from starlette.concurrency import run_in_threadpool
@@ -56,7 +59,8 @@ from ..errors import InvalidInput, ServiceError, problem_responses
 from ..fit_streams import error_reply, serve_stream
 from ..ids import DIGEST_REGEX, NAME_REGEX, SessionId, pattern
 from ..meshes import MESH_CONTENT, mesh_response, negotiate, rows_array, safe_name
-from ..operations import frame_mesh, open_session, sequence_file, sequence_out
+from ..operations import frame_mesh, open_session, play_frames, sequence_file, sequence_out
+from ..playback import FRAMES_MEDIA_TYPE, header_bytes
 from ..security import require, require_websocket
 
 log = logging.getLogger("shellpga.service.fits")
@@ -143,6 +147,7 @@ def get_session(
 )
 def delete_session(session_id: SessionId, services: Services = Depends(get_services)) -> Response:
     services.fit_sessions.delete(session_id)
+    services.playback_plans.forget(session_id)
     return Response(status_code=204)
 
 
@@ -276,3 +281,45 @@ def get_frame_mesh(
     fmt = negotiate(format, accept)
     placed, faces = frame_mesh(services, session_id, k, level)
     return mesh_response(placed, faces, fmt, f"fit-{session_id[:8]}-frame{k}")
+
+
+@router.get(
+    "/{session_id}/frames",
+    response_class=StreamingResponse,
+    dependencies=[Depends(require(Scope.read))],
+    responses={
+        200: {"content": {FRAMES_MEDIA_TYPE: {}}, "description": "the frames' binary stream"},
+        **problem_responses(401, 403, 404, 422),
+    },
+    summary="Frames start..stop - 1 as one binary stream of vertices (playback)",
+    description="A uint32 header length, a JSON header, then one fixed-size record per frame "
+    "(int32 frame, uint8 exact, 3 pad bytes, float64 estimated error as a fraction of the "
+    "bounding-box diagonal, V x 3 vertices), sent as the frames are decoded. Keyframes are solved "
+    "exactly; the frames between are Hermite-interpolated to `tolerance` (0: every frame exact). "
+    "Faces: the model's mesh at the same level.",
+)
+def get_frames(
+    session_id: SessionId,
+    start: Annotated[int, Query(ge=0)] = 0,
+    stop: Annotated[int | None, Query(ge=1, description="default: the last frame + 1")] = None,
+    level: Annotated[Literal["coarse", "full"], Query()] = "full",
+    tolerance: Annotated[float, Query(ge=0.0, le=1.0)] = DEFAULT_PLAYBACK_TOLERANCE,
+    dtype: Annotated[Literal["float32", "float64"], Query()] = "float32",
+    services: Services = Depends(get_services),
+) -> StreamingResponse:
+    header, records = play_frames(services, session_id, start, stop, level, tolerance, dtype)
+    head = header_bytes(header)
+
+    def body():
+        yield head
+        yield from records
+
+    return StreamingResponse(
+        body(),
+        media_type=FRAMES_MEDIA_TYPE,
+        headers={
+            "X-Shellpga-Frames": str(header["frames"]),
+            "X-Shellpga-Vertices": str(header["vertices"]),
+            "X-Shellpga-Dtype": header["dtype"],
+        },
+    )
