@@ -76,3 +76,22 @@ def test_frames_stream_and_its_checks(client, built, model):
     assert_problem(client.get(f"/v1/fits/{sid}/frames", params={"level": "fine"}), 422)
     client.delete(f"/v1/fits/{sid}")
     assert_problem(client.get(f"/v1/fits/{sid}/frames"), 404)
+
+
+def test_python_client_plays_frames(server, client, built):
+    from shellpga_client import Client, PlayedFrames
+
+    ids = layout_ids(seed=6)
+    sid = new_session(client, built["model_id"], ids)["id"]
+    r = client.post(f"/v1/fits/{sid}/frames", json={"frames": motion(4, ids, seed=6).tolist()})
+    assert r.status_code == 200, r.text
+    with Client(server.url) as c:
+        played = c.play_frames(sid, 1, 4, level="coarse", tolerance=0.0, dtype="float64")
+    assert isinstance(played, PlayedFrames) and list(played.frames) == [1, 2, 3]
+    assert played.exact.all() and not played.error.any()
+    body = client.get(
+        f"/v1/fits/{sid}/frames",
+        params={"start": 1, "stop": 4, "level": "coarse", "tolerance": 0.0, "dtype": "float64"},
+    ).content
+    np.testing.assert_array_equal(played.vertices, parse_frames(body)[4])
+    client.delete(f"/v1/fits/{sid}")

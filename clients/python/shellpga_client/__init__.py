@@ -32,6 +32,7 @@ from .errors import (
 )
 from .frames import AsyncFrameStream, FrameStream, alphas
 from .meshes import Mesh
+from .playback import PlayedFrames
 from .results import (
     Dataset,
     EditResult,
@@ -73,6 +74,7 @@ __all__ = [
     "Model",
     "NotAcceptable",
     "NotFound",
+    "PlayedFrames",
     "Projection",
     "Sequence",
     "ServerError",

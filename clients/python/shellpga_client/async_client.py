@@ -281,5 +281,19 @@ class AsyncClient:
     async def sequence(self, session, format: str = "json") -> Sequence:
         return await self._send(calls.sequence(session, format))
 
+    async def play_frames(
+        self,
+        session,
+        start: int = 0,
+        stop: int | None = None,
+        level: str = "full",
+        tolerance: float | None = None,
+        dtype: str = "float32",
+    ):
+        """Frames start..stop - 1 as arrays (`PlayedFrames`): keyframes solved exactly, the
+        frames between interpolated to `tolerance` of the bounding-box diagonal (server default
+        1e-3; 0: every frame exact), each with its flag and estimated error."""
+        return await self._send(calls.played_frames(session, start, stop, level, tolerance, dtype))
+
     async def frame_mesh(self, session, k: int, level: str = "full", as_trimesh: bool = False):
         return to_trimesh_if(await self._send(calls.frame_mesh(session, k, level)), as_trimesh)

@@ -15,6 +15,7 @@ import numpy as np
 
 from .errors import InvalidInput, from_problem
 from .meshes import Mesh, PathLike, arrays_npz, file_part, vertices_json
+from .playback import PlayedFrames
 from .results import (
     Dataset,
     EditResult,
@@ -346,6 +347,23 @@ def sequence(session, fmt: str = "json") -> Call:
 
 def sequence_file(session) -> Call:
     return Call("GET", f"/v1/fits/{ref(session)}/sequence", _bytes, {"format": "npz"})
+
+
+def played_frames(
+    session,
+    start: int = 0,
+    stop: int | None = None,
+    level: str = "full",
+    tolerance: float | None = None,
+    dtype: str = "float32",
+) -> Call:
+    params = {"start": int(start), "level": level, "dtype": dtype}
+    if stop is not None:
+        params["stop"] = int(stop)
+    if tolerance is not None:
+        params["tolerance"] = float(tolerance)
+    parse = lambda r: PlayedFrames.from_bytes(r.content)  # noqa: E731
+    return Call("GET", f"/v1/fits/{ref(session)}/frames", parse, params)
 
 
 def frame_mesh(session, k: int, level: str = "full") -> Call:

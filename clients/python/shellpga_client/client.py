@@ -476,6 +476,20 @@ class Client:
         p.write_bytes(self._send(calls.sequence_file(session)))
         return p
 
+    def play_frames(
+        self,
+        session,
+        start: int = 0,
+        stop: int | None = None,
+        level: str = "full",
+        tolerance: float | None = None,
+        dtype: str = "float32",
+    ):
+        """Frames start..stop - 1 as arrays (`PlayedFrames`): keyframes solved exactly, the
+        frames between interpolated to `tolerance` of the bounding-box diagonal (server default
+        1e-3; 0: every frame exact), each with its flag and estimated error."""
+        return self._send(calls.played_frames(session, start, stop, level, tolerance, dtype))
+
     def frame_mesh(self, session, k: int, level: str = "full", as_trimesh: bool = False):
         """Frame k reconstructed and placed on its markers, as a `Mesh` (or trimesh object)."""
         return to_trimesh_if(self._send(calls.frame_mesh(session, k, level)), as_trimesh)
