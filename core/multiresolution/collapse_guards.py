@@ -42,7 +42,7 @@ class CollapseGuards:
         self.rejections = dict.fromkeys(GUARDS, 0)
         self.at_crease = np.zeros(state.M, dtype=bool)
         self.made_sharp: set[int] = set()  # vertices at a crease after the last admitted collapse
-        self.removing_small = False  # the pass that removes small faces (`small_face_geometry`)
+        self.removing_small = False  # the pass that removes small faces (`flip`)
         self.input_bound = None
 
     def refuse(self, guard: str) -> bool:
@@ -80,9 +80,8 @@ class CollapseGuards:
 
     def geometry(self, old, new, n_old, a_old, q_old, n_new, a_new, q_new) -> bool:
         """The flip, surface and quality guards on the rewritten faces (rows old -> new)."""
-        cosines = np.sum(n_old * n_new, axis=-1) / (4.0 * a_old * a_new)
-        if np.any(cosines < self.min_normal_cos):
-            return self.refuse("flip")
+        if not self.flip(n_old, a_old, n_new, a_new):
+            return False
         # Against the input surface too: steps that each turn a face a little must not add up
         # to a flip. The corners are input vertices, whose input normals are at hand.
         corner = self.state.VN[new].transpose(2, 0, 1, 3)  # (n, k, 3, 3)
@@ -109,7 +108,11 @@ class CollapseGuards:
         if np.any(a_new <= st.area_eps):
             return self.refuse("area"), shared, moved
         if self.removing_small:
-            return self.small_face_geometry(shared, moved, new, n_old, a_old, n_new, a_new)
+            # removing a small face: the surface and quality guards are waived (`flip`)
+            ok = self.flip(n_old, a_old, n_new, a_new) and self.crease(
+                shared, moved, new, n_new, a_new
+            )
+            return ok, shared, moved
         # u at a crease, with `remove_creases`: undoing a fold turns and reshapes faces, so the
         # flip, surface and quality guards are waived; the area guard holds, and the crease
         # guard against the input's own bounds.
@@ -122,28 +125,25 @@ class CollapseGuards:
                 return True, shared, moved
         if not self.geometry(old, new, n_old, a_old, q_old, n_new, a_new, q_new):
             return False, shared, moved
-        if self.crease_cos is not None:
-            refuse, sharp = self.creases(shared, moved, new, n_new, a_new)
-            if refuse:
-                return self.refuse("crease"), shared, moved
-            self.made_sharp.update(sharp)
-        return True, shared, moved
+        return self.crease(shared, moved, new, n_new, a_new), shared, moved
 
-    def small_face_geometry(self, shared, moved, new, n_old, a_old, n_new, a_new):
-        """The guards of a collapse that removes a small face (`removing_small`): no rewritten
-        face turns by more than acos(min_normal_cos) against itself, and the crease guard where
-        it is on. The surface and quality guards are waived: next to a face much smaller than
-        its neighbours the input vertex normals say little, and the face it removes is the
-        worst in the elastic solves (docs/design.md)."""
+    def flip(self, n_old, a_old, n_new, a_new) -> bool:
+        """The flip guard: no rewritten face turns by more than acos(min_normal_cos) against
+        itself. The only geometric guard besides the area's while `removing_small`: next to a
+        face much smaller than its neighbours the input vertex normals (the surface guard) say
+        little, and the face removed is the worst for the elastic solves (quality guard)."""
         cosines = np.sum(n_old * n_new, axis=-1) / (4.0 * a_old * a_new)
-        if np.any(cosines < self.min_normal_cos):
-            return self.refuse("flip"), shared, moved
-        if self.crease_cos is not None:
-            refuse, sharp = self.creases(shared, moved, new, n_new, a_new)
-            if refuse:
-                return self.refuse("crease"), shared, moved
-            self.made_sharp.update(sharp)
-        return True, shared, moved
+        return bool(np.all(cosines >= self.min_normal_cos)) or self.refuse("flip")
+
+    def crease(self, shared, moved, new, n_new, a_new) -> bool:
+        """The crease guard where it is on (`creases`), noting the vertices left at a crease."""
+        if self.crease_cos is None:
+            return True
+        refuse, sharp = self.creases(shared, moved, new, n_new, a_new)
+        if refuse:
+            return self.refuse("crease")
+        self.made_sharp.update(sharp)
+        return True
 
     def creases(self, shared, moved, new, n_new, a_new, before=None) -> tuple[bool, set[int]]:
         """The crease guard for the collapse u -> v that removes the faces `shared` and rewrites

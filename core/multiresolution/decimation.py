@@ -183,7 +183,7 @@ def _identity(faces: np.ndarray, m: int, target: int) -> Decimation:
 
 def _remove_small_faces(state: CollapseState, guards: CollapseGuards, fraction: float) -> int:
     """Collapse faces whose area is below `fraction` of the median in every shape, smallest
-    first, each by the cheapest admissible collapse of one of its edges (`small_face_geometry`),
+    first, each by the cheapest admissible collapse of one of its edges (`CollapseGuards.flip`),
     until none is left or none can go; returns the number of collapses."""
     guards.removing_small = True
     removed = 0
