@@ -24,6 +24,7 @@ REST_SCOPES = {
     ("POST", "/v1/fits/{session_id}/recording"): FIT,
     ("GET", "/v1/fits/{session_id}/sequence"): READ,
     ("GET", "/v1/fits/{session_id}/frames/{k}/mesh"): READ,
+    ("GET", "/v1/fits/{session_id}/frames"): READ,
     ("GET", "/healthz"): None,
     ("GET", "/readyz"): None,
     ("GET", "/metrics"): None,
