@@ -26,11 +26,10 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-from bench_projection import cactus_model, motion  # noqa: E402
+from bench_projection import cactus_model, marker_stream  # noqa: E402
 from shellpga.core import (  # noqa: E402
     FitOptions,
     Fitter,
-    MarkerLayout,
     ModelSpace,
     PlaybackPlan,
     decode_frames,
@@ -43,11 +42,7 @@ from shellpga.core import (  # noqa: E402
 def fitted_sequence(space, shapes, faces, path, frames):
     if path and Path(path).exists():
         return load_sequence(path)
-    truth = motion(shapes, faces, [0, 3, 8], frames)
-    diagonal = float(np.linalg.norm(np.ptp(truth[0], axis=0)))
-    rng = np.random.default_rng(0)
-    layout = MarkerLayout.from_vertex_ids(rng.choice(space.model.vertices, 40, replace=False))
-    x = layout.positions(truth) + rng.normal(scale=1e-3 * diagonal, size=(frames, 40, 3))
+    _, layout, x, _ = marker_stream(space.model, shapes, faces, frames, 40, 1e-3)
     seq = Fitter(space, layout, FitOptions()).fit_frames(x)
     if path:
         save_sequence(seq, path)

@@ -72,6 +72,20 @@ def motion(shapes, faces, poses, frames):
     return np.stack(out)
 
 
+def marker_stream(model, shapes, faces, frames: int, markers: int, noise: float = 0.0):
+    """(truth (frames, M, 3), layout, marker frames (frames, markers, 3), the first frame's
+    bounding-box diagonal): `markers` vertex markers drawn with seed 0 on the motion through the
+    cactus poses 0 -> 3 -> 8, with Gaussian noise of `noise` times that diagonal."""
+    truth = motion(shapes, faces, [0, 3, 8], frames)
+    diagonal = float(np.linalg.norm(np.ptp(truth[0], axis=0)))
+    rng = np.random.default_rng(0)
+    layout = MarkerLayout.from_vertex_ids(rng.choice(model.vertices, markers, replace=False))
+    x = layout.positions(truth)
+    if noise:
+        x = x + rng.normal(scale=noise * diagonal, size=x.shape)
+    return truth, layout, x, diagonal
+
+
 def main():
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
     p.add_argument("--model", default=None)
@@ -138,10 +152,7 @@ def main():
             }
         )
         print(json.dumps(out["projection"][-1]), file=sys.stderr, flush=True)
-    truth = motion(shapes, faces, [0, 3, 8], args.frames)
-    rng = np.random.default_rng(0)
-    layout = MarkerLayout.from_vertex_ids(rng.choice(model.vertices, args.markers, replace=False))
-    frames = layout.positions(truth)
+    truth, layout, frames, _ = marker_stream(model, shapes, faces, args.frames, args.markers)
     if args.gaps:
         gaps = np.random.default_rng(1)
         for k in range(1, len(frames)):

@@ -32,11 +32,10 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-from bench_projection import cactus_model, motion  # noqa: E402
+from bench_projection import cactus_model, marker_stream  # noqa: E402
 from shellpga.core import (  # noqa: E402
     FitOptions,
     Fitter,
-    MarkerLayout,
     ModelSpace,
     StreamFitter,
     align_rigidly,
@@ -59,12 +58,9 @@ def main():
         enable_compilation_cache(args.cache)
     shapes, faces, model = cactus_model(args.model)
     space = ModelSpace(model)
-    truth = motion(shapes, faces, [0, 3, 8], args.frames)
-    diagonal = float(np.linalg.norm(np.ptp(truth[0], axis=0)))
-    rng = np.random.default_rng(0)
-    layout = MarkerLayout.from_vertex_ids(rng.choice(model.vertices, args.markers, replace=False))
-    frames = layout.positions(truth)
-    frames = frames + rng.normal(scale=args.noise * diagonal, size=frames.shape)
+    truth, layout, frames, diagonal = marker_stream(
+        model, shapes, faces, args.frames, args.markers, args.noise
+    )
 
     def error(mesh, k):
         target = truth[k]

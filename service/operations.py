@@ -267,6 +267,14 @@ def _loaded_model_J(services: Services, model_id: str) -> int:
         return 0
 
 
+def _session_model(services: Services, row) -> Entry:
+    """The registry entry of a fit session's model (NotFound naming it when it is gone)."""
+    try:
+        return services.registry.entry(row.model_id)
+    except NotFound:
+        raise NotFound(f"the session's model {row.model_id} is not loaded (deleted?)") from None
+
+
 def frame_mesh(
     services: Services, session_id: str, k: int, level: str
 ) -> tuple[np.ndarray, np.ndarray]:
@@ -277,10 +285,7 @@ def frame_mesh(
     if k < 0:
         raise NotFound(f"fit session {session_id} has no frame {k}")
     frame = sessions.frame(session_id, k)
-    try:
-        entry = services.registry.entry(row.model_id)
-    except NotFound:
-        raise NotFound(f"the session's model {row.model_id} is not loaded (deleted?)") from None
+    entry = _session_model(services, row)
     placed = frame_vertices(entry, frame.alpha, frame.rho, frame.rigid, level)
     return placed, level_faces(entry, level)
 
@@ -312,10 +317,7 @@ def play_frames(
             f"{stop - start} frames asked for; one playback request takes at most {limit} "
             "(max_playback_frames): ask for the range in parts"
         )
-    try:
-        entry = services.registry.entry(row.model_id)
-    except NotFound:
-        raise NotFound(f"the session's model {row.model_id} is not loaded (deleted?)") from None
+    entry = _session_model(services, row)
     plan, lock = services.playback_plans.get(session_id, entry.space, seq, tolerance)
     frames = plan.play(start, stop, level)  # checks level
     wire = DTYPES[dtype]

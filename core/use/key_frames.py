@@ -21,6 +21,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from ..errors import SequenceError
+from ..model.model_space import ModelSpace, as_model_space
 from ..model.polyhedron import coordinates_from_alpha
 from .projection_derivatives import rescaling_tangents
 from .projection_options import ProjectionOptions
@@ -37,6 +39,16 @@ class KeyFrame:
     shape: np.ndarray
     tangents: np.ndarray | None
     steps: int
+
+
+def fitted_space(model, sequence) -> ModelSpace:
+    """The model's `ModelSpace`, after checking that `sequence` was fitted to it."""
+    space = as_model_space(model)
+    if sequence.model_id not in space.known_digests:
+        raise SequenceError(
+            f"the sequence was fitted to model {sequence.model_id[:12]}, not {space.digest[:12]}"
+        )
+    return space
 
 
 def frame_theta(sequence, k: int) -> np.ndarray:

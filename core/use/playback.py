@@ -14,11 +14,10 @@ from collections.abc import Iterable, Iterator
 
 import numpy as np
 
-from ..errors import ParameterError, SequenceError
-from ..model.model_space import as_model_space
+from ..errors import ParameterError
+from .key_frames import fitted_space, key_frame
 from .projection import apply_rigid
 from .projection_options import ProjectionOptions
-from .rescaling import rescale_path
 from .sequence import FittedSequence
 
 
@@ -33,11 +32,7 @@ def decode_frames(
     markers, as `reconstruct_frame(model, sequence, k, level)` gives them ('coarse': the coarse
     mesh; 'full': prolonged to the input resolution). A generator: frame k is solved when it is
     asked for, warm-started from the frame asked for before it."""
-    space = as_model_space(model)
-    if sequence.model_id not in space.known_digests:
-        raise SequenceError(
-            f"the sequence was fitted to model {sequence.model_id[:12]}, not {space.digest[:12]}"
-        )
+    space = fitted_space(model, sequence)
     if level not in ("coarse", "full"):
         raise ParameterError(f"level must be 'coarse' or 'full', got {level!r}")
     ks = range(sequence.frames) if frames is None else [int(k) for k in frames]
@@ -48,12 +43,8 @@ def decode_frames(
 
 
 def _decode(space, sequence, ks, level, options) -> Iterator[np.ndarray]:
-    poly, energy = space.coarse_polyhedron, space.coarse_energy
-    step = space.rescale_step(options)
-    q = nodes = None
+    warm = None
     for k in ks:
-        rho = min(float(sequence.rho[k]), 1.0)
-        q, _ = poly.point(sequence.alpha[k], q, options.newton)
-        nodes = rescale_path(energy, poly.mean, q, 1.0 / rho, step, options, warm=nodes)
-        shape = nodes[-1] if level == "coarse" else space.prolong(nodes[-1])
+        key, warm = key_frame(space, sequence, k, options, warm, tangents=False)
+        shape = key.shape if level == "coarse" else space.prolong(key.shape)
         yield apply_rigid(sequence.rigid[k], shape)

@@ -25,9 +25,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ..errors import ParameterError, SequenceError
-from ..model.model_space import as_model_space
-from .key_frames import KeyFrame, frame_theta, key_frame
+from ..errors import ParameterError
+from .key_frames import KeyFrame, fitted_space, frame_theta, key_frame
 from .keyframe_interpolation import interpolate, vertex_distance
 from .projection import apply_rigid
 from .projection_options import ProjectionOptions
@@ -78,12 +77,7 @@ class PlaybackPlan:
         options: ProjectionOptions = ProjectionOptions(),
         max_gap: int = DEFAULT_MAX_GAP,
     ):
-        space = as_model_space(model)
-        if sequence.model_id not in space.known_digests:
-            raise SequenceError(
-                f"the sequence was fitted to model {sequence.model_id[:12]}, not "
-                f"{space.digest[:12]}"
-            )
+        space = fitted_space(model, sequence)
         if not (isinstance(tolerance, int | float) and math.isfinite(tolerance)) or tolerance < 0:
             raise ParameterError(f"tolerance must be a finite number >= 0, got {tolerance!r}")
         if int(max_gap) < 1:
