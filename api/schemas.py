@@ -17,6 +17,7 @@ from enum import StrEnum
 from typing import Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field
+from shellpga.core import DEFAULT_PLAYBACK_TOLERANCE
 
 #: Random ids (datasets, jobs, fit sessions): 32 lowercase hex digits.
 ID_PATTERN = r"^[0-9a-f]{32}$"
@@ -549,3 +550,31 @@ class SequenceOut(_Out):
         description="no frame is provisional: every frame is its final fit (see FrameResult)",
     )
     frames: list[SequenceFrame]
+
+
+class PlaybackRange(BaseModel):
+    """What a playback plays: frames start..stop - 1 at `level`, interpolated to `tolerance` (the
+    query of GET /v1/fits/{id}/frames without its dtype; gRPC's PlayFramesRequest is validated by
+    it too, so both transports refuse the same values)."""
+
+    start: int = Field(default=0, ge=0, description="the first frame")
+    stop: int | None = Field(default=None, ge=1, description="default: the last frame + 1")
+    level: Literal["coarse", "full"] = Field(
+        default="full", description="the mesh played: full (the input mesh) or coarse"
+    )
+    tolerance: float = Field(
+        default=DEFAULT_PLAYBACK_TOLERANCE,
+        ge=0.0,
+        le=1.0,
+        allow_inf_nan=False,
+        description="the largest estimated vertex distance of an interpolated frame, as a "
+        "fraction of the bounding-box diagonal of the model's mean; 0: every frame exact",
+    )
+
+
+class PlaybackQuery(PlaybackRange):
+    """The query of GET /v1/fits/{id}/frames: the range and the records' vertex dtype."""
+
+    dtype: Literal["float32", "float64"] = Field(
+        default="float32", description="of the records' vertices"
+    )

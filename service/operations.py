@@ -13,7 +13,9 @@ protobuf) stays with the transport. Errors are the service's and core's exceptio
   `level_faces`); `variation_shape`: a point on a principal geodesic;
 - `edit_shape`: handle-based editing;
 - `open_session`: a new fit session from a `FitSessionCreate` (the limits checked);
-  `sequence_file`, `sequence_out`, `frame_mesh`: a session's sequence and its frames as meshes.
+  `sequence_file`, `sequence_out`, `frame_mesh`: a session's sequence and its frames as meshes;
+- `playback`: a range of a session's frames played (checked, then decoded as iterated; gRPC's
+  PlayFrames), `play_frames`: the same as the records of REST's binary stream.
 Blocking (solves): call them from worker threads.
 """
 
@@ -21,6 +23,8 @@ from __future__ import annotations
 
 import tempfile
 import time
+from collections.abc import Iterator
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -28,10 +32,13 @@ from shellpga.api.schemas import (
     EditProjection,
     EditResult,
     FitSessionCreate,
+    PlaybackQuery,
+    PlaybackRange,
     ProjectionResult,
     SequenceOut,
 )
 from shellpga.core import (
+    PlayedFrame,
     ProjectionOptions,
     apply_rigid,
     edit,
@@ -290,25 +297,49 @@ def frame_mesh(
     return placed, level_faces(entry, level)
 
 
-def play_frames(
-    services: Services,
-    session_id: str,
-    start: int,
-    stop: int | None,
-    level: str,
-    tolerance: float,
-    dtype: str,
-):
-    """(header, iterator of record bytes) of a session's frames start..stop - 1 at `level`
-    ('coarse' or 'full'), in the wire format of `playback.py`: keyframes exact, the frames
-    between interpolated to `tolerance` of the diagonal (core's `PlaybackPlan`, kept for
-    replays). The range is checked here, before anything is sent."""
-    sessions = services.fit_sessions
-    row, seq = sessions.sequence(session_id)
-    stop = seq.frames if stop is None else stop
-    if not 0 <= start < stop <= seq.frames:
+@dataclass(frozen=True)
+class Playback:
+    """A checked playback of a session (`playback`): the fields of its header (`session_id`,
+    `start`, `stop`, `frames`, `vertices` V, `level`, `tolerance`), the level's faces (F, 3), and
+    core `PlayedFrame`s, decoded in order as they are iterated (under the plan's lock: one
+    playback of a plan at a time)."""
+
+    header: dict
+    faces: np.ndarray
+    frames: Iterator[PlayedFrame]
+
+
+def playback(services: Services, session_id: str, query: PlaybackRange) -> Playback:
+    """The frames `query.start`..`stop - 1` of a session at `query.level`: keyframes exact, the
+    frames between interpolated to `query.tolerance` of the diagonal (core's `PlaybackPlan`, kept
+    for replays). The range and its size are checked here, before anything is decoded or sent;
+    REST and gRPC share it."""
+    row, seq = services.fit_sessions.sequence(session_id)
+    start, stop = _playback_range(services, seq.frames, query)
+    entry = _session_model(services, row)
+    plan, lock = services.playback_plans.get(session_id, entry.space, seq, query.tolerance)
+    frames = plan.play(start, stop, query.level)
+    m = entry.model
+    header = {
+        "session_id": session_id,
+        "start": start,
+        "stop": stop,
+        "frames": stop - start,
+        "vertices": int(m.coarse_vertices if query.level == "coarse" else m.vertices),
+        "level": query.level,
+        "tolerance": float(query.tolerance),
+    }
+    return Playback(header, level_faces(entry, query.level), _holding(lock, frames))
+
+
+def _playback_range(services: Services, frames: int, query: PlaybackRange) -> tuple[int, int]:
+    """(start, stop) of `query` on a session of `frames` frames (stop defaults to `frames`);
+    InvalidInput when out of range or longer than `max_playback_frames`."""
+    start = query.start
+    stop = frames if query.stop is None else query.stop
+    if not 0 <= start < stop <= frames:
         raise InvalidInput(
-            f"frames {start}..{stop - 1} are out of range: the session has {seq.frames} frames "
+            f"frames {start}..{stop - 1} are out of range: the session has {frames} frames "
             "(need 0 <= start < stop <= frames)"
         )
     limit = services.settings.max_playback_frames
@@ -317,28 +348,26 @@ def play_frames(
             f"{stop - start} frames asked for; one playback request takes at most {limit} "
             "(max_playback_frames): ask for the range in parts"
         )
-    entry = _session_model(services, row)
-    plan, lock = services.playback_plans.get(session_id, entry.space, seq, tolerance)
-    frames = plan.play(start, stop, level)  # checks level
-    wire = DTYPES[dtype]
-    V = entry.model.coarse_vertices if level == "coarse" else entry.model.vertices
+    return start, stop
+
+
+def _holding(lock, frames: Iterator[PlayedFrame]) -> Iterator[PlayedFrame]:
+    """`frames`, with `lock` held from the first to the last (or until the iterator is closed)."""
+    with lock:
+        yield from frames
+
+
+def play_frames(services: Services, session_id: str, query: PlaybackQuery):
+    """(header, iterator of record bytes) of `playback` in the wire format of `playback.py`
+    (REST's GET /v1/fits/{id}/frames): the header gains the format, the dtype and the record
+    size."""
+    played = playback(services, session_id, query)
+    wire = DTYPES[query.dtype]
     header = {
         "format": FRAMES_FORMAT,
         "version": FRAMES_VERSION,
-        "session_id": session_id,
-        "start": start,
-        "stop": stop,
-        "frames": stop - start,
-        "vertices": int(V),
-        "level": level,
+        **played.header,
         "dtype": wire,
-        "tolerance": float(tolerance),
-        "record_bytes": record_size(int(V), wire),
+        "record_bytes": record_size(played.header["vertices"], wire),
     }
-
-    def records():
-        with lock:
-            for frame in frames:
-                yield record_bytes(frame, wire)
-
-    return header, records()
+    return header, (record_bytes(frame, wire) for frame in played.frames)

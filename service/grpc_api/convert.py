@@ -1,7 +1,8 @@
 """Protobuf messages of api/shellpga.proto to arrays and `api.schemas` objects, and back.
 
-Requests are validated by the same pydantic schemas as REST bodies (`FitSessionCreate`,
-`ReconstructRequest`), so both transports accept and refuse the same input. Replies are built
+Requests are validated by the same pydantic schemas as REST bodies and queries
+(`FitSessionCreate`, `ReconstructRequest`, `PlaybackRange`), so both transports accept and refuse
+the same input. Replies are built
 from the schemas' JSON form (`ModelInfo`, `ProjectionResult`, the stored frame dicts), so both
 transports send the same values. Arrays are packed doubles, row-major (see the proto).
 """
@@ -69,8 +70,25 @@ def reconstruct_request(msg: pb.ReconstructRequest) -> schemas.ReconstructReques
     return schemas.ReconstructRequest.model_validate(body)
 
 
+def playback_request(msg: pb.PlayFramesRequest) -> schemas.PlaybackRange:
+    """`PlayFramesRequest` as the query of GET /v1/fits/{id}/frames (level default "full",
+    tolerance core's default; pydantic ValidationError when invalid)."""
+    query: dict = {"start": msg.start}
+    if msg.HasField("stop"):
+        query["stop"] = msg.stop
+    if msg.level:
+        query["level"] = msg.level
+    if msg.HasField("tolerance"):
+        query["tolerance"] = msg.tolerance
+    return schemas.PlaybackRange.model_validate(query)
+
+
 def _flat(a) -> list[float]:
     return np.asarray(a, dtype=np.float64).ravel().tolist()
+
+
+def _flat_ids(a) -> list[int]:
+    return np.asarray(a, dtype=np.int64).ravel().tolist()
 
 
 def frame_reply(result: schemas.FrameResult, vertices: np.ndarray | None = None) -> pb.FitReply:
@@ -128,9 +146,23 @@ def project_reply(result: schemas.ProjectionResult) -> pb.ProjectReply:
 
 
 def mesh(vertices: np.ndarray, faces: np.ndarray) -> pb.Mesh:
-    return pb.Mesh(
-        vertices=_flat(vertices), faces=np.asarray(faces, dtype=np.int64).ravel().tolist()
+    return pb.Mesh(vertices=_flat(vertices), faces=_flat_ids(faces))
+
+
+def playback_header(header: dict, faces: np.ndarray) -> pb.PlayFramesReply:
+    """The first reply of PlayFrames: `operations.Playback`'s header and faces."""
+    return pb.PlayFramesReply(header=pb.PlaybackHeader(**header, faces=_flat_ids(faces)))
+
+
+def played_frame(frame) -> pb.PlayFramesReply:
+    """One frame of PlayFrames: a core `PlayedFrame`."""
+    played = pb.PlayedFrame(
+        frame=int(frame.frame),
+        exact=bool(frame.exact),
+        error=float(frame.error),
+        vertices=_flat(frame.vertices),
     )
+    return pb.PlayFramesReply(frame=played)
 
 
 def fit_session_info(info: dict) -> pb.FitSessionInfo:

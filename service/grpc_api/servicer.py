@@ -1,8 +1,8 @@
 """The RPCs of `shellpga.v1.ShellPGA`, on the REST app's services (the same registry, sessions,
 database and metrics; the logic lives in `service/operations.py` and `fitting_sessions.py`).
 
-Scopes as REST: Project, Reconstruct and FitStream need `fit`; GetModel, ListModels and
-GetFitSession `read`.
+Scopes as REST: Project, Reconstruct and FitStream need `fit`; GetModel, ListModels,
+GetFitSession and PlayFrames `read`.
 
 FitStream: the first request opens a session (`open`, as POST /v1/fits) or resumes one
 (`resume`); the first reply is the session id. Then each request is one frame, fitted and stored
@@ -17,6 +17,10 @@ fitted (the handler checks the call is active before each), and the end is logge
 keepalive pings are answered by gRPC's own threads, so a long solve in the handler thread does
 not starve them (a handler never runs on an event loop). Each reply carries the frame's
 `fallback`, `degenerate`, `flags` and `message` (see FrameFit in the proto).
+
+PlayFrames: REST's playback (GET /v1/fits/{id}/frames, `operations.playback`): the request is
+checked as REST's query (range, size, level, tolerance) before the header (with the level's
+faces) is sent, then each frame is sent as it is decoded, its vertices as doubles.
 """
 
 from __future__ import annotations
@@ -39,6 +43,7 @@ from ..operations import (
     model_row,
     model_rows,
     open_session,
+    playback,
     project_vertices,
     reconstruct_shape,
 )
@@ -71,6 +76,14 @@ class ShellPGAServicer(pb_grpc.ShellPGAServicer):
     def GetFitSession(self, request: pb.GetFitSessionRequest, context) -> pb.FitSessionInfo:
         sessions = self.services.fit_sessions
         return convert.fit_session_info(sessions.info(sessions.row(request.session_id)))
+
+    @rpc(Scope.read)
+    def PlayFrames(self, request: pb.PlayFramesRequest, context) -> Iterator[pb.PlayFramesReply]:
+        query = convert.playback_request(request)
+        played = playback(self.services, request.session_id, query)
+        yield convert.playback_header(played.header, played.faces)
+        for frame in played.frames:
+            yield convert.played_frame(frame)
 
     # --- projection -----------------------------------------------------------------------------
 

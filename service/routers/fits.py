@@ -44,10 +44,10 @@ from shellpga.api.schemas import (
     FramesResult,
     JobAccepted,
     MeshFormat,
+    PlaybackQuery,
     Scope,
     SequenceOut,
 )
-from shellpga.core import DEFAULT_PLAYBACK_TOLERANCE
 from shellpga.core.errors import MarkerError, ShellPGAError
 from sqlalchemy import select
 from starlette.concurrency import run_in_threadpool
@@ -300,14 +300,10 @@ def get_frame_mesh(
 )
 def get_frames(
     session_id: SessionId,
-    start: Annotated[int, Query(ge=0)] = 0,
-    stop: Annotated[int | None, Query(ge=1, description="default: the last frame + 1")] = None,
-    level: Annotated[Literal["coarse", "full"], Query()] = "full",
-    tolerance: Annotated[float, Query(ge=0.0, le=1.0)] = DEFAULT_PLAYBACK_TOLERANCE,
-    dtype: Annotated[Literal["float32", "float64"], Query()] = "float32",
+    query: Annotated[PlaybackQuery, Query()],
     services: Services = Depends(get_services),
 ) -> StreamingResponse:
-    header, records = play_frames(services, session_id, start, stop, level, tolerance, dtype)
+    header, records = play_frames(services, session_id, query)
     head = header_bytes(header)
 
     def body():

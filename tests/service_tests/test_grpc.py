@@ -1,7 +1,8 @@
 """The gRPC service against a real server (uvicorn subprocess, gRPC on a free port, the demo
 tube model, API keys on): models, projection and reconstruction against REST, a fit stream read
-back over REST, resume, a client that disconnects mid-stream, status codes of bad input and bad
-keys, health checking and reflection; a keyless server serving loopback clients; a port taken.
+back over REST, resume, a client that disconnects mid-stream, playback against REST's (the
+server's and the Python client's), status codes of bad input and bad keys, health checking and
+reflection; a keyless server serving loopback clients; a port taken.
 """
 
 from __future__ import annotations
@@ -28,6 +29,8 @@ READ = (("authorization", f"Bearer {READ_KEY}"),)
 DEMO = "demo-tubes"
 #: The gRPC server's receive limit (SHELLPGA_MAX_UPLOAD_BYTES): a 192-vertex mesh is ~5 kB.
 LIMIT = 100_000
+#: The server's playback limit (SHELLPGA_MAX_PLAYBACK_FRAMES): below the `fitted` session's frames.
+PLAYBACK_LIMIT = 5
 SERVICE = "shellpga.v1.ShellPGA"
 
 
@@ -39,6 +42,7 @@ def server(make_server):
         SHELLPGA_DEMO="1",
         SHELLPGA_API_KEYS=f"{FIT_KEY}:fit,{READ_KEY}:read",
         SHELLPGA_MAX_UPLOAD_BYTES=LIMIT,
+        SHELLPGA_MAX_PLAYBACK_FRAMES=PLAYBACK_LIMIT,
     )
     s.client.headers["authorization"] = f"Bearer {FIT_KEY}"
     deadline = time.monotonic() + 300
@@ -129,6 +133,7 @@ def test_reflection_lists_and_describes_the_service(channel):
         "GetModel",
         "ListModels",
         "GetFitSession",
+        "PlayFrames",
     ]
 
 
@@ -303,6 +308,126 @@ def test_disconnect_mid_stream_keeps_the_fitted_frames(stub, rest):
     for fit, stored in zip(fitted, seq["frames"][:3], strict=True):
         assert list(fit.alpha) == stored["alpha"] and fit.rho == stored["rho"]
     assert seq["frames"][k]["alpha"] == list(replies[1].frame.alpha)
+
+
+# --- playback ------------------------------------------------------------------------------------
+
+
+@pytest.fixture(scope="module")
+def smooth(stub) -> str:
+    """A session of small steps, so that playback interpolates (the `fitted` motion's steps are
+    too large for any frame but a keyframe): its id; PLAYBACK_LIMIT + 2 frames."""
+    ids = layout_ids(3)
+    frames = motion(80, ids, seed=3)[: PLAYBACK_LIMIT + 2]
+    replies = stream_all(stub, [open_request(ids=ids)] + [frame_request(x) for x in frames])
+    return replies[0].session_id
+
+
+def play(stub, session_id, metadata=READ, **fields):
+    """(header, frames) of a PlayFrames call: the first reply the header, every later one a frame."""
+    request = pb.PlayFramesRequest(session_id=session_id, **fields)
+    replies = list(stub.PlayFrames(request, metadata=metadata, timeout=120))
+    assert replies[0].WhichOneof("reply") == "header"
+    assert all(r.WhichOneof("reply") == "frame" for r in replies[1:])
+    return replies[0].header, [r.frame for r in replies[1:]]
+
+
+def rest_play(rest, session_id, **params):
+    """REST's playback of the same range, in float64 (`PlayedFrames`)."""
+    from shellpga_client import PlayedFrames
+
+    r = rest.get(f"/v1/fits/{session_id}/frames", params={**params, "dtype": "float64"})
+    assert r.status_code == 200, r.text
+    return PlayedFrames.from_bytes(r.content)
+
+
+def test_play_frames_is_the_rest_playback(smooth, stub, rest):
+    session_id = smooth
+    n = PLAYBACK_LIMIT + 2
+    interpolated = 0
+    for fields in [
+        {"start": 1, "stop": 5, "level": "full", "tolerance": 1e-3},
+        {"start": 0, "stop": 4, "level": "coarse", "tolerance": 0.0},
+        {"start": n - 3},  # to the last frame, at the defaults (full, 1e-3)
+    ]:
+        header, frames = play(stub, session_id, **fields)
+        ref = rest_play(rest, session_id, **fields)
+        for key in ("session_id", "start", "stop", "frames", "vertices", "level", "tolerance"):
+            assert getattr(header, key) == ref.header[key], (fields, key)
+        assert [f.frame for f in frames] == ref.frames.tolist()
+        assert [f.exact for f in frames] == ref.exact.tolist()
+        assert [f.error for f in frames] == ref.error.tolist()
+        between = sum(not f.exact for f in frames)
+        assert between == 0 or fields.get("tolerance") != 0.0
+        interpolated += between
+        vertices = np.stack([np.reshape(f.vertices, (-1, 3)) for f in frames])
+        np.testing.assert_array_equal(vertices, ref.vertices)
+        # the header's faces: the level's mesh, as a frame's mesh has them
+        mesh = rest.get(
+            f"/v1/fits/{session_id}/frames/{header.start}/mesh",
+            params={"format": "json", "level": header.level},
+        ).json()
+        assert np.reshape(header.faces, (-1, 3)).tolist() == mesh["faces"]
+        assert header.vertices == len(mesh["vertices"])
+    assert interpolated  # frames between keyframes, compared too
+
+
+def test_play_frames_refuses_what_rest_refuses(smooth, stub, rest):
+    session_id = smooth
+    n = PLAYBACK_LIMIT + 2
+    for fields, words in [
+        ({"start": 0, "stop": n + 1}, "out of range"),
+        ({"start": 3, "stop": 3}, "out of range"),
+        ({"start": 4, "stop": 2}, "out of range"),
+        ({"start": n}, "out of range"),
+        ({"start": 0}, "max_playback_frames"),  # the whole session: over the limit
+        ({"start": -1}, "start"),
+        ({"level": "fine"}, "level: Input should be 'coarse' or 'full'"),
+        ({"tolerance": -1.0}, "tolerance"),
+        ({"tolerance": 2.0}, "tolerance"),
+        ({"tolerance": float("nan")}, "tolerance: Input should be a finite number"),
+    ]:
+        code, details, _ = status_of(lambda f=fields: play(stub, session_id, **f))
+        assert code == grpc.StatusCode.INVALID_ARGUMENT and words in details, (fields, details)
+        r = rest.get(f"/v1/fits/{session_id}/frames", params=fields)
+        # REST's message (its validation errors name the field as query.<field>)
+        assert r.status_code == 422 and r.json()["detail"].endswith(details), (fields, r.text)
+    code, details, rest_code = status_of(lambda: play(stub, "0" * 32))
+    assert code == grpc.StatusCode.NOT_FOUND and "fit session" in details
+    assert rest_code == "not_found"
+    code, _, _ = status_of(lambda: play(stub, session_id, metadata=()))
+    assert code == grpc.StatusCode.UNAUTHENTICATED
+
+
+def test_python_client_plays_frames_as_rest(server, smooth, stub):
+    from shellpga_client import Client, GrpcClient, InvalidInput, NotFound, PlayedFrames
+
+    session_id = smooth
+    args = (session_id, 0, 5)
+    options = {"level": "coarse", "tolerance": 1e-3}
+    with (
+        Client(server.url, api_key=READ_KEY) as c,
+        GrpcClient(server.grpc_target, api_key=READ_KEY) as g,
+    ):
+        ref = c.play_frames(*args, **options, dtype="float64")
+        got = g.play_frames(*args, **options)
+        assert isinstance(got, PlayedFrames) and got.header.items() <= ref.header.items()
+        assert set(ref.header) - set(got.header) == {"format", "version", "record_bytes"}
+        for name in ("frames", "exact", "error", "vertices"):
+            np.testing.assert_array_equal(getattr(got, name), getattr(ref, name))
+        assert ref.faces is None and got.faces.shape[1] == 3 and not got.exact.all()
+        with g.play_stream(*args, **options) as stream:
+            assert stream.header == got.header and stream.session_id == session_id
+            np.testing.assert_array_equal(stream.faces, got.faces)
+            first = next(stream)
+            assert first.frame == 0 and first.exact and first.error == 0.0
+            np.testing.assert_array_equal(first.vertices, got.vertices[0])
+        # left after one frame: the plan is free again (its lock released), within the deadline
+        assert len(play(stub, session_id, start=0, stop=5, **options)[1]) == 5
+        with pytest.raises(NotFound):
+            g.play_frames("0" * 32)
+        with pytest.raises(InvalidInput, match="level"):
+            g.play_frames(session_id, level="fine")
 
 
 # --- errors --------------------------------------------------------------------------------------

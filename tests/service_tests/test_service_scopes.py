@@ -50,6 +50,7 @@ GRPC_SCOPES = {
     "GetModel": READ,
     "ListModels": READ,
     "GetFitSession": READ,
+    "PlayFrames": READ,
     "Project": FIT,
     "Reconstruct": FIT,
     "FitStream": FIT,

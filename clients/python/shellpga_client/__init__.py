@@ -32,7 +32,7 @@ from .errors import (
 )
 from .frames import AsyncFrameStream, FrameStream, alphas
 from .meshes import Mesh
-from .playback import PlayedFrames
+from .playback import PlaybackStream, PlayedFrame, PlayedFrames
 from .results import (
     Dataset,
     EditResult,
@@ -74,6 +74,8 @@ __all__ = [
     "Model",
     "NotAcceptable",
     "NotFound",
+    "PlaybackStream",
+    "PlayedFrame",
     "PlayedFrames",
     "Projection",
     "Sequence",

@@ -1,6 +1,7 @@
-"""The gRPC side (api/shellpga.proto, package shellpga.v1): the bidirectional `FitStream` and the
-unary `Project`, `Reconstruct`, `GetModel`, `ListModels`, `GetFitSession`, with the key in the
-metadata `authorization: Bearer <key>` and every non-OK status raised as the typed exception."""
+"""The gRPC side (api/shellpga.proto, package shellpga.v1): the bidirectional `FitStream`, the
+server-streaming `PlayFrames` and the unary `Project`, `Reconstruct`, `GetModel`, `ListModels`,
+`GetFitSession`, with the key in the metadata `authorization: Bearer <key>` and every non-OK
+status raised as the typed exception."""
 
 from __future__ import annotations
 
@@ -15,6 +16,7 @@ from ._proto import shellpga_pb2_grpc as pb_grpc
 from .errors import InvalidInput, ShellPGAError, from_grpc
 from .frames import FrameStream
 from .meshes import Mesh
+from .playback import PlaybackStream, PlayedFrame, PlayedFrames
 from .results import FitSession, FrameFit, Model, Projection
 
 #: The server's default gRPC port (service/settings.py, SHELLPGA_GRPC_PORT).
@@ -60,6 +62,49 @@ def frame_fit(m: pb.FrameFit) -> FrameFit:
         message=m.message,
         provisional=bool(m.provisional),
     )
+
+
+def playback_header(m: pb.PlaybackHeader) -> dict[str, Any]:
+    """A `PlaybackHeader` as the keys of REST's playback header that apply (vertices are
+    doubles: dtype "<f8")."""
+    return {
+        "session_id": m.session_id,
+        "start": int(m.start),
+        "stop": int(m.stop),
+        "frames": int(m.frames),
+        "vertices": int(m.vertices),
+        "level": m.level,
+        "dtype": "<f8",
+        "tolerance": float(m.tolerance),
+    }
+
+
+def played_frame(m: pb.PlayedFrame) -> PlayedFrame:
+    return PlayedFrame(
+        frame=int(m.frame),
+        vertices=np.asarray(m.vertices, dtype=np.float64).reshape(-1, 3),
+        exact=bool(m.exact),
+        error=float(m.error),
+    )
+
+
+def _first(call, ended: str):
+    """The first reply of a streaming call; the typed exception when the call failed, a
+    ShellPGAError saying `ended` when it ended without a reply."""
+    try:
+        return next(call)
+    except grpc.RpcError as exc:
+        raise grpc_error(exc) from None
+    except StopIteration:
+        raise ShellPGAError(ended) from None
+
+
+def _replies(call) -> Iterator:
+    """The further replies of a streaming call, a failed call raised as the typed exception."""
+    try:
+        yield from call
+    except grpc.RpcError as exc:
+        raise grpc_error(exc) from None
 
 
 def model_info(m: pb.ModelInfo) -> Model:
@@ -237,27 +282,58 @@ class GrpcClient:
                 yield pb.FitRequest(frame=frame)
 
         call = self._stub.FitStream(requests(), metadata=self._metadata)
-        try:
-            opened = next(call)
-        except grpc.RpcError as exc:
-            raise grpc_error(exc) from None
-        except StopIteration:
-            raise ShellPGAError(
-                "the server ended the fit stream before naming its session"
-            ) from None
+        opened = _first(call, "the server ended the fit stream before naming its session")
         session_id = opened.session_id if opened.WhichOneof("reply") == "session_id" else None
 
         def results() -> Iterator[FrameFit]:
-            try:
-                if session_id is None and opened.WhichOneof("reply") == "frame":
-                    yield frame_fit(opened.frame)
-                for reply in call:
-                    if reply.WhichOneof("reply") == "frame":
-                        yield frame_fit(reply.frame)
-            except grpc.RpcError as exc:
-                raise grpc_error(exc) from None
+            if session_id is None and opened.WhichOneof("reply") == "frame":
+                yield frame_fit(opened.frame)
+            for reply in _replies(call):
+                if reply.WhichOneof("reply") == "frame":
+                    yield frame_fit(reply.frame)
 
         return FrameStream(session_id, results(), close=call.cancel)
+
+    def play_stream(
+        self,
+        session,
+        start: int = 0,
+        stop: int | None = None,
+        level: str = "full",
+        tolerance: float | None = None,
+    ) -> PlaybackStream:
+        """Frames start..stop - 1 played back (PlayFrames) as they are decoded: keyframes solved
+        exactly, the frames between interpolated to `tolerance` of the bounding-box diagonal
+        (server default 1e-3; 0: every frame exact). Returns once the header is in (`.header`,
+        `.faces` of the level); iterate it for `PlayedFrame`s."""
+        request = pb.PlayFramesRequest(
+            session_id=getattr(session, "id", session), start=int(start), level=level
+        )
+        if stop is not None:
+            request.stop = int(stop)
+        if tolerance is not None:
+            request.tolerance = float(tolerance)
+        call = self._stub.PlayFrames(request, metadata=self._metadata)
+        first = _first(call, "the server ended the playback before its header")
+        if first.WhichOneof("reply") != "header":
+            call.cancel()
+            raise ShellPGAError("the playback's first reply is not its header")
+        faces = np.asarray(first.header.faces, dtype=np.int64).reshape(-1, 3)
+        frames = (played_frame(r.frame) for r in _replies(call) if r.WhichOneof("reply") == "frame")
+        return PlaybackStream(playback_header(first.header), faces, frames, close=call.cancel)
+
+    def play_frames(
+        self,
+        session,
+        start: int = 0,
+        stop: int | None = None,
+        level: str = "full",
+        tolerance: float | None = None,
+    ) -> PlayedFrames:
+        """`play_stream` as arrays (`PlayedFrames`, with the level's `faces`): the same frames,
+        flags and errors as REST's `Client.play_frames`, vertices in float64."""
+        with self.play_stream(session, start, stop, level, tolerance) as played:
+            return played.arrays()
 
     def close(self) -> None:
         self._channel.close()

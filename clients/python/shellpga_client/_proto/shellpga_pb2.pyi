@@ -230,6 +230,60 @@ class FitSessionInfo(_message.Message):
     final: bool
     def __init__(self, id: _Optional[str] = ..., model_id: _Optional[str] = ..., markers: _Optional[int] = ..., gamma: _Optional[float] = ..., level: _Optional[str] = ..., frames: _Optional[int] = ..., has_tracking_radius: _Optional[bool] = ..., tracking_radius: _Optional[float] = ..., provisional_frames: _Optional[int] = ..., refitting: _Optional[int] = ..., final: _Optional[bool] = ...) -> None: ...
 
+class PlayFramesRequest(_message.Message):
+    __slots__ = ("session_id", "start", "stop", "level", "tolerance")
+    SESSION_ID_FIELD_NUMBER: _ClassVar[int]
+    START_FIELD_NUMBER: _ClassVar[int]
+    STOP_FIELD_NUMBER: _ClassVar[int]
+    LEVEL_FIELD_NUMBER: _ClassVar[int]
+    TOLERANCE_FIELD_NUMBER: _ClassVar[int]
+    session_id: str
+    start: int
+    stop: int
+    level: str
+    tolerance: float
+    def __init__(self, session_id: _Optional[str] = ..., start: _Optional[int] = ..., stop: _Optional[int] = ..., level: _Optional[str] = ..., tolerance: _Optional[float] = ...) -> None: ...
+
+class PlaybackHeader(_message.Message):
+    __slots__ = ("session_id", "start", "stop", "frames", "vertices", "level", "tolerance", "faces")
+    SESSION_ID_FIELD_NUMBER: _ClassVar[int]
+    START_FIELD_NUMBER: _ClassVar[int]
+    STOP_FIELD_NUMBER: _ClassVar[int]
+    FRAMES_FIELD_NUMBER: _ClassVar[int]
+    VERTICES_FIELD_NUMBER: _ClassVar[int]
+    LEVEL_FIELD_NUMBER: _ClassVar[int]
+    TOLERANCE_FIELD_NUMBER: _ClassVar[int]
+    FACES_FIELD_NUMBER: _ClassVar[int]
+    session_id: str
+    start: int
+    stop: int
+    frames: int
+    vertices: int
+    level: str
+    tolerance: float
+    faces: _containers.RepeatedScalarFieldContainer[int]
+    def __init__(self, session_id: _Optional[str] = ..., start: _Optional[int] = ..., stop: _Optional[int] = ..., frames: _Optional[int] = ..., vertices: _Optional[int] = ..., level: _Optional[str] = ..., tolerance: _Optional[float] = ..., faces: _Optional[_Iterable[int]] = ...) -> None: ...
+
+class PlayedFrame(_message.Message):
+    __slots__ = ("frame", "exact", "error", "vertices")
+    FRAME_FIELD_NUMBER: _ClassVar[int]
+    EXACT_FIELD_NUMBER: _ClassVar[int]
+    ERROR_FIELD_NUMBER: _ClassVar[int]
+    VERTICES_FIELD_NUMBER: _ClassVar[int]
+    frame: int
+    exact: bool
+    error: float
+    vertices: _containers.RepeatedScalarFieldContainer[float]
+    def __init__(self, frame: _Optional[int] = ..., exact: _Optional[bool] = ..., error: _Optional[float] = ..., vertices: _Optional[_Iterable[float]] = ...) -> None: ...
+
+class PlayFramesReply(_message.Message):
+    __slots__ = ("header", "frame")
+    HEADER_FIELD_NUMBER: _ClassVar[int]
+    FRAME_FIELD_NUMBER: _ClassVar[int]
+    header: PlaybackHeader
+    frame: PlayedFrame
+    def __init__(self, header: _Optional[_Union[PlaybackHeader, _Mapping]] = ..., frame: _Optional[_Union[PlayedFrame, _Mapping]] = ...) -> None: ...
+
 class ListModelsRequest(_message.Message):
     __slots__ = ()
     def __init__(self) -> None: ...

@@ -64,6 +64,11 @@ class ShellPGAStub:
                 request_serializer=shellpga__pb2.GetFitSessionRequest.SerializeToString,
                 response_deserializer=shellpga__pb2.FitSessionInfo.FromString,
                 _registered_method=True)
+        self.PlayFrames = channel.unary_stream(
+                '/shellpga.v1.ShellPGA/PlayFrames',
+                request_serializer=shellpga__pb2.PlayFramesRequest.SerializeToString,
+                response_deserializer=shellpga__pb2.PlayFramesReply.FromString,
+                _registered_method=True)
 
 
 class ShellPGAServicer:
@@ -109,6 +114,15 @@ class ShellPGAServicer:
         context.set_details('Method not implemented!')
         raise NotImplementedError('Method not implemented!')
 
+    def PlayFrames(self, request, context):
+        """Plays a session's frames start..stop - 1 back (REST GET /v1/fits/{id}/frames): the first reply
+        the header (with the level's faces), then one reply per frame, in order, as it is decoded.
+        Keyframes are solved exactly, the frames between interpolated to `tolerance`.
+        """
+        context.set_code(grpc.StatusCode.UNIMPLEMENTED)
+        context.set_details('Method not implemented!')
+        raise NotImplementedError('Method not implemented!')
+
 
 def add_ShellPGAServicer_to_server(servicer, server):
     rpc_method_handlers = {
@@ -141,6 +155,11 @@ def add_ShellPGAServicer_to_server(servicer, server):
                     servicer.GetFitSession,
                     request_deserializer=shellpga__pb2.GetFitSessionRequest.FromString,
                     response_serializer=shellpga__pb2.FitSessionInfo.SerializeToString,
+            ),
+            'PlayFrames': grpc.unary_stream_rpc_method_handler(
+                    servicer.PlayFrames,
+                    request_deserializer=shellpga__pb2.PlayFramesRequest.FromString,
+                    response_serializer=shellpga__pb2.PlayFramesReply.SerializeToString,
             ),
     }
     generic_handler = grpc.method_handlers_generic_handler(
@@ -305,6 +324,33 @@ class ShellPGA:
             '/shellpga.v1.ShellPGA/GetFitSession',
             shellpga__pb2.GetFitSessionRequest.SerializeToString,
             shellpga__pb2.FitSessionInfo.FromString,
+            options,
+            channel_credentials,
+            insecure,
+            call_credentials,
+            compression,
+            wait_for_ready,
+            timeout,
+            metadata,
+            _registered_method=True)
+
+    @staticmethod
+    def PlayFrames(request,
+            target,
+            options=(),
+            channel_credentials=None,
+            call_credentials=None,
+            insecure=False,
+            compression=None,
+            wait_for_ready=None,
+            timeout=None,
+            metadata=None):
+        return grpc.experimental.unary_stream(
+            request,
+            target,
+            '/shellpga.v1.ShellPGA/PlayFrames',
+            shellpga__pb2.PlayFramesRequest.SerializeToString,
+            shellpga__pb2.PlayFramesReply.FromString,
             options,
             channel_credentials,
             insecure,
