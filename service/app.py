@@ -12,8 +12,8 @@ Shutdown stops the workers (running jobs are re-queued for the next start).
 gRPC (`service/grpc_api/`, on `grpc_port` unless `grpc_enabled` is off) is bound before step 1
 (health NOT_SERVING), SERVING after step 4, and stopped before the workers.
 
-Routers: `service/routers/<name>.py`, each exposing `router`; health, datasets, jobs and models
-always, projection and fits when their modules exist. Run it with `shellpga serve`, or
+Routers: `service/routers/<name>.py`, each exposing `router`; health, datasets, jobs, models and
+viewer (the static web page at /viewer/) always, projection and fits when their modules exist. Run it with `shellpga serve`, or
 `uvicorn --factory shellpga.service.app:create_app` (settings from SHELLPGA_* then).
 """
 
@@ -45,7 +45,7 @@ from .store import Store
 log = logging.getLogger("shellpga.service")
 
 #: Routers always present, in the order of the OpenAPI document.
-ROUTERS = ("health", "datasets", "jobs", "models")
+ROUTERS = ("health", "datasets", "jobs", "models", "viewer")
 #: Routers included when their module exists (they build on the models).
 OPTIONAL_ROUTERS = ("projection", "fits")
 

@@ -2,7 +2,7 @@
 parse and check the request, call the service layer (`service/operations.py`,
 `service/recordings.py`, `Services.fit_sessions`), map the result to its response.
 
-`app.py` includes health, datasets, jobs and models, and `projection` and `fits` when those
+`app.py` includes health, datasets, jobs, models and viewer (static files, no key), and `projection` and `fits` when those
 modules exist. What a route builds on:
 
 - `services: Services = Depends(get_services)` (`service/deps.py`): settings, database, store,

@@ -28,6 +28,11 @@ REST_SCOPES = {
     ("GET", "/healthz"): None,
     ("GET", "/readyz"): None,
     ("GET", "/metrics"): None,
+    # the web viewer's static page (its API calls send the user's key)
+    ("GET", "/"): None,
+    ("GET", "/viewer"): None,
+    ("GET", "/viewer/"): None,
+    ("GET", "/viewer/{name}"): None,
     ("GET", "/v1/jobs"): READ,
     ("GET", "/v1/jobs/{job_id}"): READ,
     ("DELETE", "/v1/jobs/{job_id}"): ADMIN,
