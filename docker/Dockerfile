@@ -5,6 +5,16 @@
 # The same image runs the Dask scheduler and workers of docker/compose.yaml (profile dask).
 
 ARG PYTHON_VERSION=3.11
+ARG NODE_VERSION=20
+
+# --- viewer: the web page of /viewer, built from viewer/ (npm ci: the pinned lockfile) ---------
+FROM node:${NODE_VERSION}-slim AS viewer
+WORKDIR /src/viewer
+COPY viewer/package.json viewer/package-lock.json ./
+RUN npm ci --no-audit --no-fund
+COPY viewer/build.mjs ./
+COPY viewer/src ./src
+RUN npm run build && test -f /src/service/viewer_static/index.html
 
 # --- build: the project and its dependencies into a virtual environment ---------------------
 FROM python:${PYTHON_VERSION}-slim AS build
@@ -19,9 +29,11 @@ COPY service ./service
 COPY cli ./cli
 # src/shellpga: the package folder pyproject.toml names, links to the four folders above
 COPY src ./src
+# the built viewer: package data of shellpga.service (pyproject.toml), so it lands in the venv
+COPY --from=viewer /src/service/viewer_static ./service/viewer_static
 # the postgres extra: the psycopg driver for SHELLPGA_DATABASE_URL=postgresql+psycopg://...
 RUN /opt/shellpga/bin/pip install ".[postgres,dask]" \
-    && /opt/shellpga/bin/python -c "import shellpga.service.app, shellpga.core, distributed"
+    && /opt/shellpga/bin/python -c "import shellpga.service.app, shellpga.core, distributed; from shellpga.service.routers.viewer import viewer_built; assert viewer_built()"
 
 # --- runtime: the environment only, as an unprivileged user ----------------------------------
 FROM python:${PYTHON_VERSION}-slim AS runtime

@@ -383,6 +383,9 @@ def test_dockerignore_keeps_the_environment_and_data_out_and_the_sources_in():
         "mean.ply",
         "cactus.spga",
         "seq.npz",
+        "viewer/node_modules/three/package.json",  # the viewer stage runs npm ci itself
+        "service/viewer_static/viewer.js",  # and builds the page anew
+        "service/viewer_static/index.html",
     ):
         assert dockerignored(path, patterns), f"{path} would be sent as build context"
     for args in instructions("COPY"):

@@ -76,7 +76,9 @@ def chromium_path() -> str | None:
 @pytest.fixture(scope="module")
 def browser(tmp_path_factory):
     if not STATIC.is_file():
-        pytest.skip(f"the viewer is not built ({STATIC} absent; bash scripts/bootstrap.sh with npm)")
+        pytest.skip(
+            f"the viewer is not built ({STATIC} absent; bash scripts/bootstrap.sh with npm)"
+        )
     exe = chromium_path()
     if exe is None:
         pytest.skip("no Chromium: bash scripts/install_browser.sh installs Debian's (apt-get)")
@@ -151,7 +153,9 @@ def test_model_mean_sliders_plots_and_the_mode_row(page, server, built):
     J, n = info["J"], info["n"]
     assert page.locator("#compactness-plot circle.point").count() == J
     assert page.locator("#spectrum-plot circle.point").count() == n
-    wait_js(page, "(k) => document.querySelectorAll('#mode-row canvas').length === k", 3 * min(J, 3))
+    wait_js(
+        page, "(k) => document.querySelectorAll('#mode-row canvas').length === k", 3 * min(J, 3)
+    )
     thumb = page.evaluate(PIXELS, "#mode-row canvas")
     assert thumb["n"] > 0.01 * thumb["total"], thumb
     print(f"first render of the mean: {page.evaluate('window.shellpgaViewer.timings')}")
@@ -162,7 +166,7 @@ def test_model_mean_sliders_plots_and_the_mode_row(page, server, built):
     wait_js(
         page,
         "() => { const v = document.querySelector('#model-view');"
-        " return v.dataset.level === 'full' && v.dataset.shape.includes('\"rho\":0.5'); }"
+        " return v.dataset.level === 'full' && v.dataset.shape.includes('\"rho\":0.5'); }",
     )
     assert page.input_value("#beta-1") == "2"
     moved = page.evaluate(PIXELS, "#model-view canvas")
@@ -192,7 +196,9 @@ RECORD_JOBS = """() => {
 
 def start_build(page, form) -> str:
     """Click "Start build"; the id of the job row that appears."""
-    before = page.evaluate("[...document.querySelectorAll('#jobs-table tr[data-job-id]')].map(r => r.dataset.jobId)")
+    before = page.evaluate(
+        "[...document.querySelectorAll('#jobs-table tr[data-job-id]')].map(r => r.dataset.jobId)"
+    )
     form.get_by_role("button", name="Start build").click()
     return wait_js(
         page,
@@ -210,7 +216,12 @@ def test_build_from_the_page_succeeds_with_progress_and_one_is_cancelled(
     page.evaluate(RECORD_JOBS)
     form = page.locator("#build-form")
     form.get_by_label("dataset").select_option(dataset["id"])
-    for field, value in (("name", "viewer-build"), ("K", "2"), ("J", "2"), ("coarse_vertices", "120")):
+    for field, value in (
+        ("name", "viewer-build"),
+        ("K", "2"),
+        ("J", "2"),
+        ("coarse_vertices", "120"),
+    ):
         form.locator(f'[name="{field}"]').fill(value)
     build_id = start_build(page, form)
     # a second build queues behind it (one build worker), and is cancelled from the page
