@@ -50,8 +50,8 @@ build</code>) and reload this page. The API itself works: see <a href="/docs">/d
 router = APIRouter(tags=["viewer"], include_in_schema=False)
 
 
-def viewer_built(folder: Path = STATIC_DIR) -> bool:
-    return (folder / "index.html").is_file()
+def viewer_built(folder: Path | None = None) -> bool:
+    return ((folder or STATIC_DIR) / "index.html").is_file()
 
 
 @router.get("/")
