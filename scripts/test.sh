@@ -7,6 +7,7 @@
 set -euo pipefail
 cd "$(dirname "$0")/.."
 bash scripts/bootstrap.sh
+bash scripts/install_browser.sh  # Chromium for the viewer's browser tests
 export JAX_PLATFORMS=cpu
 export SHELLPGA_JAX_CACHE="${SHELLPGA_JAX_CACHE:-$PWD/.jax_cache}"
 exec .venv/bin/python -m pytest -n "${SHELLPGA_TEST_WORKERS:-2}" --dist loadgroup --no-loadscope-reorder "$@"
