@@ -63,14 +63,27 @@ def _newton_progress(desc: str, quiet: bool):
 
 
 def _solve_geodesic(energy, a, b, args, label: str):
-    """The K-geodesic from a to b with the CLI's options, a progress bar while Newton runs."""
-    from shellpga.core import geodesic
+    """The K-geodesic from a to b with the CLI's options, a progress bar while Newton runs; with
+    --coarse N (below the mesh's vertex count) solved coarse to fine (`multiresolution_geodesic`),
+    the coarse solve's summary then kept as `args.coarse_summary`."""
+    from shellpga.core import geodesic, multiresolution_geodesic
 
     callback, close = _newton_progress(label, args.quiet or args.json)
+    coarse = getattr(args, "coarse", None)
     try:
-        return geodesic(
-            energy, a, b, args.K, init=args.init, options=_options(args), callback=callback
+        if coarse is None or coarse >= energy.topology.n_vertices:
+            return geodesic(
+                energy, a, b, args.K, init=args.init, options=_options(args), callback=callback
+            )
+        result = multiresolution_geodesic(
+            energy, a, b, args.K, coarse, args.init, _options(args), callback=callback
         )
+        args.coarse_summary = {
+            "vertices": result.decimation.n_vertices,
+            "iterations": result.coarse.report.iterations,
+            "seconds": result.seconds,
+        }
+        return result.geodesic
     finally:
         close()
 
@@ -123,6 +136,7 @@ def cmd_geodesic(args) -> dict:
         "K": g.K,
         "init": args.init,
         "vertices": topology.n_vertices,
+        "coarse": getattr(args, "coarse_summary", None),
         "timings": {
             k: getattr(g.report, f"seconds_{k}")
             for k in ("assembly", "factorisation", "solve", "line_search")
@@ -225,6 +239,15 @@ def _add_solver_params(p):
         choices=["rotation", "linear", "nric"],
         default="rotation",
         help="starting path: rotation-aware blend (default), vertex-linear blend, or edge-length and dihedral-angle (NRIC) blend",
+    )
+    p.add_argument(
+        "--coarse",
+        type=int,
+        default=None,
+        metavar="N",
+        help="solve coarse to fine: first on both meshes decimated together to N vertices, then "
+        "at full resolution from that path prolonged (for far poses whose full-resolution solve "
+        "does not converge; default: full resolution only)",
     )
     _add_newton_params(p)
 

@@ -146,8 +146,10 @@ from .model import (
 )
 from .multiresolution import (
     Decimation,
+    MultiresolutionGeodesic,
     Prolongation,
     decimate_groupwise,
+    multiresolution_geodesic,
     relax_fine,
 )
 from .solvers import (
@@ -261,6 +263,7 @@ __all__ = [
     "ModelFileError",
     "ModelSpace",
     "ModelVersionError",
+    "MultiresolutionGeodesic",
     "MultiresolutionMean",
     "NewtonOptions",
     "NewtonReport",
@@ -342,6 +345,7 @@ __all__ = [
     "match_labels",
     "mesh_from_arrays",
     "model_digest",
+    "multiresolution_geodesic",
     "multiresolution_mean",
     "newton_minimize",
     "nric_blend",

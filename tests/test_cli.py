@@ -99,6 +99,11 @@ def test_geodesic_json_and_written_nodes(tube_files, tmp_path):
     written = sorted(tmp_path.glob("node_*.ply"))
     assert len(written) == 2
     assert load_mesh(written[0]).vertices.shape == load_mesh(a).vertices.shape
+    assert out["coarse"] is None
+    # coarse to fine: the same geodesic, and the coarse solve's summary
+    fine = json.loads(run_cli("geodesic", a, b, "--K", 3, "--coarse", 96, "--json").stdout)
+    assert fine["path_energy"] == pytest.approx(out["path_energy"], rel=1e-8)
+    assert fine["coarse"]["vertices"] <= 96 and fine["coarse"]["iterations"] > 0
 
 
 def test_interpolate_extrapolates(tube_files, tmp_path):
@@ -127,6 +132,8 @@ def test_bad_input_exits_2_with_a_message(tube_files, tmp_path):
     assert proc.returncode == 2 and "mu" in proc.stderr
     proc = run_cli("geodesic", a, a, "--K", "0", check=False)
     assert proc.returncode == 2 and "K must be" in proc.stderr
+    proc = run_cli("geodesic", a, a, "--coarse", "2", check=False)
+    assert proc.returncode == 2 and "coarse_vertices" in proc.stderr
 
 
 def test_demo_runs(tmp_path):

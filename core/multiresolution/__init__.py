@@ -1,7 +1,12 @@
 """Multiresolution: groupwise decimation of a set of corresponding meshes to one coarse
-connectivity, and prolongation of coarse shapes back to the input resolution.
+connectivity, prolongation of coarse shapes back to the input resolution, and geodesics solved
+coarse to fine.
 """
 
+from .coarse_to_fine import (
+    MultiresolutionGeodesic,
+    multiresolution_geodesic,
+)
 from .decimation import (
     Decimation,
     decimate_groupwise,
@@ -13,7 +18,9 @@ from .prolongation import (
 
 __all__ = [
     "Decimation",
+    "MultiresolutionGeodesic",
     "Prolongation",
     "decimate_groupwise",
+    "multiresolution_geodesic",
     "relax_fine",
 ]

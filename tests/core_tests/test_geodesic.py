@@ -415,3 +415,33 @@ def test_cascade_in_K_reaches_the_same_geodesic(tubes, tube_geodesic):
 
     for node, ref in zip(g.nodes, tube_geodesic.nodes, strict=True):  # each up to a rigid motion
         assert np.abs(align_rigidly(node, ref) - ref).max() < 1e-6 * np.ptp(a)
+
+
+def test_coarse_to_fine_reaches_the_full_resolution_geodesic(tubes, tube_geodesic):
+    """The coarse path only starts the fine solve: the result is the direct solve's geodesic."""
+    from shellpga.core import align_rigidly, multiresolution_geodesic
+
+    energy, a, b = tubes
+    result = multiresolution_geodesic(
+        energy, a, b, K=4, coarse_vertices=96, options=NewtonOptions(tol=1e-10)
+    )
+    assert result.decimation.n_vertices <= 96 < a.shape[0]
+    assert result.coarse.nodes.shape[1] == result.decimation.n_vertices
+    assert result.coarse.report.converged and set(result.seconds) == {"decimation", "coarse", "fine"}
+    g = result.geodesic
+    assert g.residual < 1e-10
+    assert g.path_energy == pytest.approx(tube_geodesic.path_energy, rel=1e-9)
+    for node, ref in zip(g.nodes, tube_geodesic.nodes, strict=True):
+        assert np.abs(align_rigidly(node, ref) - ref).max() < 1e-6 * np.ptp(a)
+
+
+def test_coarse_to_fine_names_the_stage_that_failed(tubes):
+    from shellpga.core import multiresolution_geodesic
+
+    energy, a, b = tubes
+    with pytest.raises(ParameterError, match="coarse_vertices"):
+        multiresolution_geodesic(energy, a, b, K=4, coarse_vertices=2)
+    with pytest.raises(ConvergenceError, match="the coarse geodesic"):
+        multiresolution_geodesic(
+            energy, a, b, K=4, coarse_vertices=96, options=NewtonOptions(max_iter=1)
+        )
