@@ -427,7 +427,11 @@ def test_coarse_to_fine_reaches_the_full_resolution_geodesic(tubes, tube_geodesi
     )
     assert result.decimation.n_vertices <= 96 < a.shape[0]
     assert result.coarse.nodes.shape[1] == result.decimation.n_vertices
-    assert result.coarse.report.converged and set(result.seconds) == {"decimation", "coarse", "fine"}
+    assert result.coarse.report.converged and set(result.seconds) == {
+        "decimation",
+        "coarse",
+        "fine",
+    }
     g = result.geodesic
     assert g.residual < 1e-10
     assert g.path_energy == pytest.approx(tube_geodesic.path_energy, rel=1e-9)
