@@ -62,19 +62,33 @@ def _newton_progress(desc: str, quiet: bool):
     return callback, bar.close
 
 
+#: Meshes above this many vertices get the --coarse hint when a geodesic does not converge.
+FAR_POSE_HINT_VERTICES = 1000
+
+
 def _solve_geodesic(energy, a, b, args, label: str):
     """The K-geodesic from a to b with the CLI's options, a progress bar while Newton runs; with
     --coarse N (below the mesh's vertex count) solved coarse to fine (`multiresolution_geodesic`),
     the coarse solve's summary then kept as `args.coarse_summary`."""
     from shellpga.core import geodesic, multiresolution_geodesic
+    from shellpga.core.errors import ConvergenceError
 
     callback, close = _newton_progress(label, args.quiet or args.json)
     coarse = getattr(args, "coarse", None)
+    M = energy.topology.n_vertices
     try:
-        if coarse is None or coarse >= energy.topology.n_vertices:
-            return geodesic(
-                energy, a, b, args.K, init=args.init, options=_options(args), callback=callback
-            )
+        if coarse is None or coarse >= M:
+            try:
+                return geodesic(
+                    energy, a, b, args.K, init=args.init, options=_options(args), callback=callback
+                )
+            except ConvergenceError as exc:
+                if coarse is not None or M <= FAR_POSE_HINT_VERTICES:
+                    raise
+                raise ConvergenceError(
+                    f"{exc}; between far poses try coarse to fine: --coarse {FAR_POSE_HINT_VERTICES}",
+                    exc.report,
+                ) from exc
         result = multiresolution_geodesic(
             energy, a, b, args.K, coarse, args.init, _options(args), callback=callback
         )
@@ -115,9 +129,10 @@ def _write_shapes(directory: Path, shapes, faces, stem: str, fmt: str):
 
 
 def _options(args):
-    from shellpga.core import GEODESIC_MAX_ITER, NewtonOptions
+    from shellpga.core import COARSE_TO_FINE_MAX_ITER, GEODESIC_MAX_ITER, NewtonOptions
 
-    cap = GEODESIC_MAX_ITER if args.max_iter is None else args.max_iter
+    default = COARSE_TO_FINE_MAX_ITER if getattr(args, "coarse", None) else GEODESIC_MAX_ITER
+    cap = default if args.max_iter is None else args.max_iter
     return NewtonOptions(tol=args.tol, max_iter=cap, backend=args.solver)
 
 
@@ -263,7 +278,8 @@ def _add_newton_params(p):
         "--max-iter",
         type=int,
         default=None,
-        help="Newton iteration cap (default: 300 for a geodesic, 200 for each solve of a mean)",
+        help="Newton iteration cap (default: 300 for a geodesic, 1000 for each stage of one "
+        "solved --coarse, 200 for each solve of a mean)",
     )
     p.add_argument("--solver", default=None, help="sparse Cholesky backend (default: best found)")
 

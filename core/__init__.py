@@ -145,6 +145,7 @@ from .model import (
     truncated,
 )
 from .multiresolution import (
+    COARSE_TO_FINE_MAX_ITER,
     Decimation,
     MultiresolutionGeodesic,
     Prolongation,
@@ -222,6 +223,7 @@ __all__ = [
     "BuildOptions",
     "BuildReport",
     "CLOSENESS_METRICS",
+    "COARSE_TO_FINE_MAX_ITER",
     "ConvergenceError",
     "DEFAULT_ETA",
     "DEFAULT_MAX_DECOMPRESSED_BYTES",

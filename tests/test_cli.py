@@ -446,3 +446,24 @@ def test_a_build_error_names_the_files_of_the_inputs_it_names(tmp_path):
     assert str(named).endswith(f"(input shape 2 is {paths[2]})") and named.report is report
     plain = ConvergenceError("the elastic average from the medoid (K = 1): no convergence")
     assert _with_input_names(plain, paths) is plain
+
+
+def test_a_full_resolution_geodesic_that_fails_suggests_coarse_to_fine(monkeypatch):
+    """In-process (a subprocess adds nothing here): the hint names --coarse; with --coarse the
+    error names the stage instead."""
+    import argparse
+
+    from shellpga.cli import main as cli_main
+    from shellpga.core.errors import ConvergenceError
+
+    energy, shapes = tube_family((0.0, 0.0), (0.8, 0.3))
+    monkeypatch.setattr(cli_main, "FAR_POSE_HINT_VERTICES", 100)  # the tubes have 192
+    args = argparse.Namespace(
+        K=2, init="rotation", tol=1e-8, max_iter=1, solver=None, quiet=True, json=True, coarse=None
+    )
+    with pytest.raises(ConvergenceError, match="try coarse to fine: --coarse 100"):
+        cli_main._solve_geodesic(energy, shapes[0], shapes[1], args, "test")
+    args.coarse = 96
+    with pytest.raises(ConvergenceError, match="the coarse geodesic") as info:
+        cli_main._solve_geodesic(energy, shapes[0], shapes[1], args, "test")
+    assert "--coarse" not in str(info.value)

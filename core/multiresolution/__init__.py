@@ -4,6 +4,7 @@ coarse to fine.
 """
 
 from .coarse_to_fine import (
+    COARSE_TO_FINE_MAX_ITER,
     MultiresolutionGeodesic,
     multiresolution_geodesic,
 )
@@ -17,6 +18,7 @@ from .prolongation import (
 )
 
 __all__ = [
+    "COARSE_TO_FINE_MAX_ITER",
     "Decimation",
     "MultiresolutionGeodesic",
     "Prolongation",

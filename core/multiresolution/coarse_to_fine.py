@@ -22,11 +22,15 @@ import numpy as np
 from ..energy.deformation_energy import DeformationEnergy
 from ..energy.shell_energy import shell_energy_for
 from ..errors import ConvergenceError, ParameterError
-from ..geodesics.geodesic import GEODESIC_MAX_ITER, Geodesic, geodesic
+from ..geodesics.geodesic import Geodesic, geodesic
 from ..mesh.topology import check_vertices
 from ..solvers.newton import NewtonOptions
 from .decimation import Decimation, decimate_groupwise
 from .prolongation import Prolongation
+
+#: The Newton cap of each stage: between far animal poses the fine solve from the prolonged path
+#: takes several hundred steps (docs/design.md, "Coarse to fine").
+COARSE_TO_FINE_MAX_ITER = 1000
 
 
 @dataclass
@@ -47,7 +51,7 @@ def multiresolution_geodesic(
     K: int = 4,
     coarse_vertices: int = 1000,
     init="rotation",
-    options: NewtonOptions = NewtonOptions(max_iter=GEODESIC_MAX_ITER),
+    options: NewtonOptions = NewtonOptions(max_iter=COARSE_TO_FINE_MAX_ITER),
     callback=None,
     cascade: bool = False,
 ) -> MultiresolutionGeodesic:
