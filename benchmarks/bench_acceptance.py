@@ -1,7 +1,7 @@
 """The acceptance table of the solvers on every shared dataset, at default settings.
 
     .venv/bin/python benchmarks/bench_acceptance.py [--datasets cat,horse-poses,...]
-        [--what geodesic2,geodesic4,mean1,mean4,build] [--pairs 10] [--json out.json]
+        [--what geodesic2,geodesic4,mean1,mean4,build] [--pairs 10] [--coarse N] [--json out.json]
 
 For each dataset: K = 2 and K = 4 geodesics from its first shape (or reference) to every other
 shape, or to `--pairs` shapes spread over a long sequence; the K = 1 and K = 4 means of all its
@@ -10,7 +10,9 @@ task: solves converged, Newton iterations (median and max), seconds (in all and 
 the largest final residual. Every solve runs in this process at the library's defaults (the
 energy's unit of length from the shapes solved, as the CLI and the service choose it); the first
 solve of a topology includes its compilation, so the seconds of the first row of a dataset are a
-cold start. A solve that fails counts as not converged, with its message.
+cold start. A solve that fails counts as not converged, with its message. `--coarse N`: the
+geodesics coarse to fine (`multiresolution_geodesic`, at its cap of 1,000 steps a stage); their
+iterations are the full-resolution solve's, the coarse solve's in `coarse_iterations`.
 """
 
 from __future__ import annotations
@@ -32,6 +34,7 @@ from shellpga.core import (  # noqa: E402
     build_model,
     geodesic,
     load_mesh_set,
+    multiresolution_geodesic,
     multiresolution_mean,
     reference_length,
 )
@@ -90,11 +93,20 @@ def _row(dataset, task, results, seconds):
         "residual_max": max(
             (r["residual"] for r in results if r["residual"] is not None), default=None
         ),
+        "coarse_iterations": [r["coarse_iterations"] for r in results if "coarse_iterations" in r],
         "failures": [r["message"] for r in results if not r["converged"]],
     }
 
 
-def run_geodesics(name, K, pairs):
+def _solve(energy, a, b, K, coarse):
+    """The K-geodesic (coarse to fine when `coarse`): (geodesic, extra fields of its row)."""
+    if coarse is None:
+        return geodesic(energy, a, b, K), {}
+    result = multiresolution_geodesic(energy, a, b, K, coarse)
+    return result.geodesic, {"coarse_iterations": result.coarse.report.iterations}
+
+
+def run_geodesics(name, K, pairs, coarse=None):
     files, start = dataset_files(name)
     targets = spread([f for f in files if f != start], pairs)
     results, t0 = [], time.perf_counter()
@@ -103,8 +115,9 @@ def run_geodesics(name, K, pairs):
         unit = reference_length(shapes, topology.faces)  # the pair's, as the CLI chooses it
         energy = ShellEnergy(topology, length_scale=unit)
         try:
-            g = geodesic(energy, shapes[0], shapes[1], K)
+            g, extra = _solve(energy, shapes[0], shapes[1], K, coarse)
             r = {"converged": True, "iterations": g.report.iterations, "residual": g.residual}
+            r.update(extra)
         except SolverError as exc:
             report = getattr(exc, "report", None)
             its = getattr(report, "iterations", None)
@@ -171,6 +184,7 @@ def main(argv=None) -> int:
     parser.add_argument("--datasets", default=",".join(DATASETS), help="comma-separated names")
     parser.add_argument("--what", default=",".join(TASKS), help="comma-separated tasks")
     parser.add_argument("--pairs", type=int, default=10, help="geodesics per dataset and K")
+    parser.add_argument("--coarse", type=int, help="geodesics coarse to fine from N vertices")
     parser.add_argument("--json", type=Path, help="also write the rows as JSON")
     args = parser.parse_args(argv)
     rows = []
@@ -179,7 +193,7 @@ def main(argv=None) -> int:
             parser.error(f"unknown dataset {name!r}; one of {', '.join(DATASETS)}")
         for task in args.what.split(","):
             if task.startswith("geodesic"):
-                rows.append(run_geodesics(name, int(task[-1]), args.pairs))
+                rows.append(run_geodesics(name, int(task[-1]), args.pairs, args.coarse))
             elif task.startswith("mean"):
                 rows.append(run_mean(name, int(task[-1])))
             elif task == "build":
