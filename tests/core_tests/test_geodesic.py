@@ -437,6 +437,18 @@ def test_coarse_to_fine_reaches_the_full_resolution_geodesic(tubes, tube_geodesi
     assert g.path_energy == pytest.approx(tube_geodesic.path_energy, rel=1e-9)
     for node, ref in zip(g.nodes, tube_geodesic.nodes, strict=True):
         assert np.abs(align_rigidly(node, ref) - ref).max() < 1e-6 * np.ptp(a)
+    # units: the pair and the energy's unit scaled by 100 give the same coarse mesh, the same
+    # steps at both levels and the geodesic scaled by 100
+    big = ShellEnergy(
+        energy.topology, **{**energy.params, "length_scale": 100.0 * energy.length_scale}
+    )
+    scaled = multiresolution_geodesic(
+        big, 100 * a, 100 * b, K=4, coarse_vertices=96, options=NewtonOptions(tol=1e-10)
+    )
+    assert np.array_equal(scaled.decimation.faces, result.decimation.faces)
+    assert scaled.coarse.report.iterations == result.coarse.report.iterations
+    assert scaled.geodesic.report.iterations == g.report.iterations
+    assert scaled.geodesic.path_energy == pytest.approx(g.path_energy, rel=1e-8)
 
 
 def test_coarse_to_fine_names_the_stage_that_failed(tubes):
