@@ -64,6 +64,32 @@ def _newton_progress(desc: str, quiet: bool):
 
 #: Meshes above this many vertices get the --coarse hint when a geodesic does not converge.
 FAR_POSE_HINT_VERTICES = 1000
+#: --coarse auto: geodesics between meshes above twice this many vertices are solved coarse to
+#: fine from this many (docs/design.md, "Coarse to fine").
+AUTO_COARSE_VERTICES = 1000
+
+
+def _coarse_vertices(text: str):
+    """--coarse: 'auto', or a vertex count (0: full resolution only)."""
+    if text == "auto":
+        return text
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(
+            f"expected 'auto' or a vertex count, got {text!r}"
+        ) from None
+    if value < 0:
+        raise argparse.ArgumentTypeError(f"a vertex count must be >= 0, got {value}")
+    return value
+
+
+def _resolved_coarse(args, n_vertices: int) -> int | None:
+    """The coarse vertex count a geodesic is solved from, None for full resolution only."""
+    coarse = getattr(args, "coarse", None)
+    if coarse == "auto":
+        return AUTO_COARSE_VERTICES if n_vertices > 2 * AUTO_COARSE_VERTICES else None
+    return coarse or None
 
 
 def _solve_geodesic(energy, a, b, args, label: str):
@@ -74,8 +100,8 @@ def _solve_geodesic(energy, a, b, args, label: str):
     from shellpga.core.errors import ConvergenceError
 
     callback, close = _newton_progress(label, args.quiet or args.json)
-    coarse = getattr(args, "coarse", None)
     M = energy.topology.n_vertices
+    coarse = args.coarse = _resolved_coarse(args, M)  # _options reads it for the cap
     try:
         if coarse is None or coarse >= M:
             try:
@@ -83,7 +109,7 @@ def _solve_geodesic(energy, a, b, args, label: str):
                     energy, a, b, args.K, init=args.init, options=_options(args), callback=callback
                 )
             except ConvergenceError as exc:
-                if coarse is not None or M <= FAR_POSE_HINT_VERTICES:
+                if M <= FAR_POSE_HINT_VERTICES:
                     raise
                 raise ConvergenceError(
                     f"{exc}; between far poses try coarse to fine: --coarse {FAR_POSE_HINT_VERTICES}",
@@ -131,7 +157,8 @@ def _write_shapes(directory: Path, shapes, faces, stem: str, fmt: str):
 def _options(args):
     from shellpga.core import COARSE_TO_FINE_MAX_ITER, GEODESIC_MAX_ITER, NewtonOptions
 
-    default = COARSE_TO_FINE_MAX_ITER if getattr(args, "coarse", None) else GEODESIC_MAX_ITER
+    coarse = getattr(args, "coarse", None)
+    default = COARSE_TO_FINE_MAX_ITER if coarse and coarse != "auto" else GEODESIC_MAX_ITER
     cap = default if args.max_iter is None else args.max_iter
     return NewtonOptions(tol=args.tol, max_iter=cap, backend=args.solver)
 
@@ -257,12 +284,13 @@ def _add_solver_params(p):
     )
     p.add_argument(
         "--coarse",
-        type=int,
-        default=None,
+        type=_coarse_vertices,
+        default="auto",
         metavar="N",
         help="solve coarse to fine: first on both meshes decimated together to N vertices, then "
-        "at full resolution from that path prolonged (for far poses whose full-resolution solve "
-        "does not converge; default: full resolution only)",
+        "at full resolution from that path prolonged; 0: full resolution only; 'auto' (the "
+        f"default): N = {AUTO_COARSE_VERTICES} for meshes above {2 * AUTO_COARSE_VERTICES} "
+        "vertices, else full resolution only",
     )
     _add_newton_params(p)
 
@@ -278,8 +306,8 @@ def _add_newton_params(p):
         "--max-iter",
         type=int,
         default=None,
-        help="Newton iteration cap (default: 300 for a geodesic, 1000 for each stage of one "
-        "solved --coarse, 200 for each solve of a mean)",
+        help="Newton iteration cap (default: 300 for a geodesic at full resolution only, 1000 for "
+        "each stage of one solved coarse to fine, 200 for each solve of a mean)",
     )
     p.add_argument("--solver", default=None, help="sparse Cholesky backend (default: best found)")
 
