@@ -65,7 +65,7 @@ def _newton_progress(desc: str, quiet: bool):
 #: Meshes above this many vertices get the --coarse hint when a geodesic does not converge.
 FAR_POSE_HINT_VERTICES = 1000
 #: --coarse auto: geodesics between meshes above twice this many vertices are solved coarse to
-#: fine from this many (docs/design.md, "Coarse to fine").
+#: fine from this many (docs/design.md, "Coarse to fine for far poses").
 AUTO_COARSE_VERTICES = 1000
 
 

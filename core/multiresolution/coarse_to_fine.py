@@ -8,7 +8,7 @@ the median (its small-face pass), and a coarse Newton step costs a fraction of a
 large-scale motion of the path (limbs swinging, a body curling) is found there; the fine solve
 then only settles the detail. Between far poses of the animal sets (many hinges folded over) a
 fine solve from the blended start does not converge at all, and from the prolonged coarse path
-it does or comes close (docs/design.md, "Coarse to fine"). The result is the full-resolution
+it does or comes close (docs/design.md, "Coarse to fine for far poses"). The result is the full-resolution
 minimiser, judged on its own residual: the coarse path is only its start.
 """
 
@@ -29,7 +29,7 @@ from .decimation import Decimation, decimate_groupwise
 from .prolongation import Prolongation
 
 #: The Newton cap of each stage: between far animal poses the fine solve from the prolonged path
-#: takes several hundred steps (docs/design.md, "Coarse to fine").
+#: takes several hundred steps (docs/design.md, "Coarse to fine for far poses").
 COARSE_TO_FINE_MAX_ITER = 1000
 
 
