@@ -50,7 +50,8 @@ def _load_pair(args):
 
 
 def _newton_progress(desc: str, quiet: bool):
-    """A tqdm bar over Newton iterations showing energy and gradient norm; (callback, close)."""
+    """A tqdm bar over Newton iterations showing energy and gradient norm: (callback, close,
+    stage), stage(name) naming the solve that follows in the bar (its count from 0 again)."""
     from tqdm import tqdm
 
     bar = tqdm(desc=desc, unit="it", disable=quiet, file=sys.stderr, leave=False)
@@ -59,7 +60,11 @@ def _newton_progress(desc: str, quiet: bool):
         bar.n = report.iterations
         bar.set_postfix(energy=f"{report.energy:.6e}", grad=f"{report.gradient_norm:.2e}")
 
-    return callback, bar.close
+    def stage(name: str):
+        bar.reset()
+        bar.set_description(f"{desc} ({name})")
+
+    return callback, bar.close, stage
 
 
 #: Meshes above this many vertices get the --coarse hint when a geodesic does not converge.
@@ -99,7 +104,7 @@ def _solve_geodesic(energy, a, b, args, label: str):
     from shellpga.core import geodesic, multiresolution_geodesic
     from shellpga.core.errors import ConvergenceError
 
-    callback, close = _newton_progress(label, args.quiet or args.json)
+    callback, close, stage = _newton_progress(label, args.quiet or args.json)
     M = energy.topology.n_vertices
     coarse = args.coarse = _resolved_coarse(args, M)  # _options reads it for the cap
     try:
@@ -116,7 +121,7 @@ def _solve_geodesic(energy, a, b, args, label: str):
                     exc.report,
                 ) from exc
         result = multiresolution_geodesic(
-            energy, a, b, args.K, coarse, args.init, _options(args), callback=callback
+            energy, a, b, args.K, coarse, args.init, _options(args), callback, on_stage=stage
         )
         args.coarse_summary = {
             "vertices": result.decimation.n_vertices,

@@ -15,6 +15,7 @@ minimiser, judged on its own residual: the coarse path is only its start.
 from __future__ import annotations
 
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -54,12 +55,14 @@ def multiresolution_geodesic(
     options: NewtonOptions = NewtonOptions(max_iter=COARSE_TO_FINE_MAX_ITER),
     callback=None,
     cascade: bool = False,
+    on_stage: Callable[[str], None] | None = None,
 ) -> MultiresolutionGeodesic:
     """The K-geodesic from a to b at full resolution, started from the K-geodesic between a and b
     decimated together to `coarse_vertices` (`decimate_groupwise`) and prolonged back
     (`Prolongation`, fitted on a and b). `energy` must be a `ShellEnergy`: the coarse one has its
     parameters on the coarse mesh. init and cascade apply to the coarse solve, options and
-    callback to both. A solve that does not converge raises ConvergenceError naming the stage."""
+    callback to both; on_stage(name) is called as each stage starts ('decimation', 'coarse',
+    'fine'). A solve that does not converge raises ConvergenceError naming the stage."""
     if int(coarse_vertices) != coarse_vertices or coarse_vertices < 4:
         raise ParameterError(f"coarse_vertices must be an integer >= 4, got {coarse_vertices}")
     params = getattr(energy, "params", None)
@@ -72,13 +75,16 @@ def multiresolution_geodesic(
             check_vertices(b, topology, name="end shape"),
         ]
     )
+    stage = on_stage or (lambda name: None)
     seconds = {}
+    stage("decimation")
     t0 = time.perf_counter()
     decimation = decimate_groupwise(ends, topology.faces, target_vertices=int(coarse_vertices))
     coarse_ends = decimation.restrict(ends)
     coarse_energy = shell_energy_for(decimation.faces, decimation.n_vertices, **params)
     seconds["decimation"] = time.perf_counter() - t0
 
+    stage("coarse")
     t0 = time.perf_counter()
     try:
         coarse = geodesic(
@@ -90,6 +96,7 @@ def multiresolution_geodesic(
         ) from exc
     seconds["coarse"] = time.perf_counter() - t0
 
+    stage("fine")
     t0 = time.perf_counter()
     prolong = Prolongation.fit(decimation, ends)
     start = np.stack([prolong(x) for x in coarse.nodes[1:-1]])

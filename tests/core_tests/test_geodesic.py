@@ -422,9 +422,17 @@ def test_coarse_to_fine_reaches_the_full_resolution_geodesic(tubes, tube_geodesi
     from shellpga.core import align_rigidly, multiresolution_geodesic
 
     energy, a, b = tubes
+    stages = []
     result = multiresolution_geodesic(
-        energy, a, b, K=4, coarse_vertices=96, options=NewtonOptions(tol=1e-10)
+        energy,
+        a,
+        b,
+        K=4,
+        coarse_vertices=96,
+        options=NewtonOptions(tol=1e-10),
+        on_stage=stages.append,
     )
+    assert stages == ["decimation", "coarse", "fine"]
     assert result.decimation.n_vertices <= 96 < a.shape[0]
     assert result.coarse.nodes.shape[1] == result.decimation.n_vertices
     assert result.coarse.report.converged and set(result.seconds) == {
