@@ -159,10 +159,15 @@ def run_build(name):
     return _row(name, "build K=4", [r], time.perf_counter() - t0)
 
 
+def _median_max(values) -> str:
+    return f"{statistics.median(values):g}, {max(values)}" if values else "-"
+
+
 def markdown(rows) -> str:
     lines = [
-        "| dataset | task | converged | iterations (median, max) | s | s / iteration | residual |",
-        "|---|---|---|---|---|---|---|",
+        "| dataset | task | converged | iterations (median, max) | coarse iterations (median, "
+        "max) | s | s / iteration | residual |",
+        "|---|---|---|---|---|---|---|---|",
     ]
     for r in rows:
         its = (
@@ -172,8 +177,9 @@ def markdown(rows) -> str:
         )
         per = f"{r['seconds_per_iteration']:.2f}" if r["seconds_per_iteration"] else "-"
         res = f"{r['residual_max']:.1e}" if r["residual_max"] is not None else "-"
+        coarse = _median_max(r.get("coarse_iterations", []))
         lines.append(
-            f"| {r['dataset']} | {r['task']} | {r['converged']}/{r['solves']} | {its} | "
+            f"| {r['dataset']} | {r['task']} | {r['converged']}/{r['solves']} | {its} | {coarse} | "
             f"{r['seconds']:.0f} | {per} | {res} |"
         )
     return "\n".join(lines)

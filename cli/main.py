@@ -67,10 +67,9 @@ def _newton_progress(desc: str, quiet: bool):
     return callback, bar.close, stage
 
 
-#: Meshes above this many vertices get the --coarse hint when a geodesic does not converge.
-FAR_POSE_HINT_VERTICES = 1000
 #: --coarse auto: geodesics between meshes above twice this many vertices are solved coarse to
-#: fine from this many (docs/design.md, "Coarse to fine for far poses").
+#: fine from this many (docs/design.md, "Coarse to fine for far poses"); a full-resolution
+#: geodesic that fails on a mesh above this many suggests --coarse with it.
 AUTO_COARSE_VERTICES = 1000
 
 
@@ -99,36 +98,40 @@ def _resolved_coarse(args, n_vertices: int) -> int | None:
 
 def _solve_geodesic(energy, a, b, args, label: str):
     """The K-geodesic from a to b with the CLI's options, a progress bar while Newton runs; with
-    --coarse N (below the mesh's vertex count) solved coarse to fine (`multiresolution_geodesic`),
-    the coarse solve's summary then kept as `args.coarse_summary`."""
-    from shellpga.core import geodesic, multiresolution_geodesic
+    --coarse N (below the mesh's vertex count) solved coarse to fine (`multiresolution_geodesic`).
+    Returns (geodesic, the coarse solve's summary or None)."""
+    from shellpga.core import (
+        COARSE_TO_FINE_MAX_ITER,
+        geodesic,
+        multiresolution_geodesic,
+    )
     from shellpga.core.errors import ConvergenceError
 
     callback, close, stage = _newton_progress(label, args.quiet or args.json)
     M = energy.topology.n_vertices
-    coarse = args.coarse = _resolved_coarse(args, M)  # _options reads it for the cap
+    coarse = _resolved_coarse(args, M)
     try:
         if coarse is None or coarse >= M:
             try:
-                return geodesic(
+                g = geodesic(
                     energy, a, b, args.K, init=args.init, options=_options(args), callback=callback
                 )
             except ConvergenceError as exc:
-                if M <= FAR_POSE_HINT_VERTICES:
+                if M <= AUTO_COARSE_VERTICES:
                     raise
-                raise ConvergenceError(
-                    f"{exc}; between far poses try coarse to fine: --coarse {FAR_POSE_HINT_VERTICES}",
-                    exc.report,
-                ) from exc
+                hint = f"between far poses try coarse to fine: --coarse {AUTO_COARSE_VERTICES}"
+                raise ConvergenceError(f"{exc}; {hint}", exc.report) from exc
+            return g, None
+        options = _options(args, COARSE_TO_FINE_MAX_ITER)
         result = multiresolution_geodesic(
-            energy, a, b, args.K, coarse, args.init, _options(args), callback, on_stage=stage
+            energy, a, b, args.K, coarse, args.init, options, callback, on_stage=stage
         )
-        args.coarse_summary = {
+        summary = {
             "vertices": result.decimation.n_vertices,
             "iterations": result.coarse.report.iterations,
             "seconds": result.seconds,
         }
-        return result.geodesic
+        return result.geodesic, summary
     finally:
         close()
 
@@ -159,11 +162,12 @@ def _write_shapes(directory: Path, shapes, faces, stem: str, fmt: str):
     return paths
 
 
-def _options(args):
-    from shellpga.core import COARSE_TO_FINE_MAX_ITER, GEODESIC_MAX_ITER, NewtonOptions
+def _options(args, default_cap: int | None = None):
+    """NewtonOptions of --tol, --solver and --max-iter (default: `default_cap`, else the
+    geodesic cap)."""
+    from shellpga.core import GEODESIC_MAX_ITER, NewtonOptions
 
-    coarse = getattr(args, "coarse", None)
-    default = COARSE_TO_FINE_MAX_ITER if coarse and coarse != "auto" else GEODESIC_MAX_ITER
+    default = GEODESIC_MAX_ITER if default_cap is None else default_cap
     cap = default if args.max_iter is None else args.max_iter
     return NewtonOptions(tol=args.tol, max_iter=cap, backend=args.solver)
 
@@ -172,7 +176,7 @@ def cmd_geodesic(args) -> dict:
     a, b, topology = _load_pair(args)
     energy = _energy_from_args(args, topology, np.stack([a, b]))
     start = time.perf_counter()
-    g = _solve_geodesic(energy, a, b, args, f"K={args.K} geodesic")
+    g, coarse = _solve_geodesic(energy, a, b, args, f"K={args.K} geodesic")
     seconds = time.perf_counter() - start
     out = {
         "path_energy": g.path_energy,
@@ -183,7 +187,7 @@ def cmd_geodesic(args) -> dict:
         "K": g.K,
         "init": args.init,
         "vertices": topology.n_vertices,
-        "coarse": getattr(args, "coarse_summary", None),
+        "coarse": coarse,
         "timings": {
             k: getattr(g.report, f"seconds_{k}")
             for k in ("assembly", "factorisation", "solve", "line_search")
@@ -203,7 +207,7 @@ def cmd_interpolate(args) -> dict:
     a, b, topology = _load_pair(args)
     energy = _energy_from_args(args, topology, np.stack([a, b]))
     start = time.perf_counter()
-    g = _solve_geodesic(energy, a, b, args, f"K={args.K} geodesic")
+    g, _ = _solve_geodesic(energy, a, b, args, f"K={args.K} geodesic")
     shape = g.at(args.t, _options(args))
     save_mesh(args.output, shape, topology.faces)
     return {
@@ -224,7 +228,7 @@ def cmd_demo(args) -> dict:
     energy = _energy_from_args(args, topology, shapes)
     a, b = shapes[0], shapes[-1]
     start = time.perf_counter()
-    g = _solve_geodesic(energy, a, b, args, f"demo: K={args.K} geodesic")
+    g, _ = _solve_geodesic(energy, a, b, args, f"demo: K={args.K} geodesic")
     blend = linear_blend(a, b, np.arange(args.K + 1) / args.K, faces)
     beyond = g.at(1.25)
     out = {

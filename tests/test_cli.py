@@ -457,7 +457,7 @@ def test_a_full_resolution_geodesic_that_fails_suggests_coarse_to_fine(monkeypat
     from shellpga.core.errors import ConvergenceError
 
     energy, shapes = tube_family((0.0, 0.0), (0.8, 0.3))
-    monkeypatch.setattr(cli_main, "FAR_POSE_HINT_VERTICES", 100)  # the tubes have 192
+    monkeypatch.setattr(cli_main, "AUTO_COARSE_VERTICES", 100)  # the tubes have 192
     args = argparse.Namespace(
         K=2, init="rotation", tol=1e-8, max_iter=1, solver=None, quiet=True, json=True, coarse=None
     )

@@ -13,10 +13,13 @@ Without a build (npm was missing at bootstrap) the server still runs; `/viewer/`
 
 from __future__ import annotations
 
+import re
 from pathlib import Path
 
 from fastapi import APIRouter
 from fastapi.responses import FileResponse, HTMLResponse, RedirectResponse, Response
+
+from ..ids import NAME_REGEX
 
 #: Where viewer/build.mjs writes the page (gitignored; package data of shellpga.service).
 STATIC_DIR = Path(__file__).resolve().parents[1] / "viewer_static"
@@ -73,9 +76,8 @@ def viewer_index() -> Response:
 def viewer_file(name: str) -> Response:
     if not viewer_built():
         return HTMLResponse(NOT_BUILT.format(folder=STATIC_DIR), status_code=503)
-    # plain names of files in the folder only: nothing outside it, nothing hidden
-    files = {p.name: p for p in STATIC_DIR.iterdir() if p.is_file() and p.suffix in MEDIA_TYPES}
-    path = files.get(name)
-    if path is None:
+    # plain names of files in the folder only (NAME_REGEX: no separator, no leading dot)
+    path = STATIC_DIR / name
+    if not re.fullmatch(NAME_REGEX, name) or path.suffix not in MEDIA_TYPES or not path.is_file():
         return HTMLResponse("<!doctype html><title>404</title><p>No such file.</p>", 404)
     return FileResponse(path, media_type=MEDIA_TYPES[path.suffix], headers=HEADERS)

@@ -37,7 +37,9 @@ def test_frames_stream_and_its_checks(client, built, model):
     ids = layout_ids(seed=5)
     session = new_session(client, built["model_id"], ids)
     sid = session["id"]
-    r = client.post(f"/v1/fits/{sid}/frames", json={"frames": motion(6, ids, seed=5).tolist()})
+    # small steps (the first frames of a long motion): frames between keyframes are interpolated
+    frames = motion(80, ids, seed=5)[:6]
+    r = client.post(f"/v1/fits/{sid}/frames", json={"frames": frames.tolist()})
     assert r.status_code == 200, r.text
     size = float(np.linalg.norm(np.ptp(model.mean, axis=0)))
     for level, tolerance in [("full", 1e-3), ("coarse", 0.0)]:
@@ -57,6 +59,7 @@ def test_frames_stream_and_its_checks(client, built, model):
         assert header["format"] == "shellpga-frames" and header["level"] == level
         assert list(frames) == [1, 2, 3, 4, 5] and r.headers["X-Shellpga-Frames"] == "5"
         assert exact[0] and exact[-1] and (tolerance > 0 or exact.all())
+        assert tolerance == 0 or not exact.all()  # the interpolated branch below is exercised
         for k, x, ex, err in zip(frames, vertices, exact, error, strict=True):
             one, _ = load_ply(client.get(f"/v1/fits/{sid}/frames/{k}/mesh?level={level}").content)
             miss = float(np.linalg.norm(x - one, axis=1).max()) / size

@@ -290,9 +290,7 @@ class AsyncClient:
         tolerance: float | None = None,
         dtype: str = "float32",
     ):
-        """Frames start..stop - 1 as arrays (`PlayedFrames`): keyframes solved exactly, the
-        frames between interpolated to `tolerance` of the bounding-box diagonal (server default
-        1e-3; 0: every frame exact), each with its flag and estimated error."""
+        """As `Client.play_frames`."""
         return await self._send(calls.played_frames(session, start, stop, level, tolerance, dtype))
 
     async def frame_mesh(self, session, k: int, level: str = "full", as_trimesh: bool = False):

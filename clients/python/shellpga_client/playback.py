@@ -74,11 +74,10 @@ class PlayedFrames:
         cls, frames: list[PlayedFrame], header: dict, faces: np.ndarray | None = None
     ) -> PlayedFrames:
         """The arrays of `frames`, all of a stream's (ValueError when some are missing)."""
-        _check_count(len(frames), header)
-        V = int(header["vertices"])
+        _check_count(len(frames), header)  # at least one: a range has start < stop
         return cls(
             np.array([f.frame for f in frames], dtype=np.int64),
-            np.stack([f.vertices for f in frames]) if frames else np.zeros((0, V, 3)),
+            np.stack([f.vertices for f in frames]),
             np.array([f.exact for f in frames], dtype=bool),
             np.array([f.error for f in frames], dtype=np.float64),
             header,
