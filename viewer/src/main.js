@@ -290,34 +290,46 @@ async function modeRow(info, mean) {
 
 // --- jobs ----------------------------------------------------------------------------------------
 
+// A row is built once and updated in place, so a Cancel button stays the same element (and
+// clickable) while progress events arrive.
 function jobRow(job) {
   state.jobs.set(job.id, job);
   const body = $("#jobs-table tbody");
   let row = body.querySelector(`tr[data-job-id="${job.id}"]`);
-  if (!row) {
-    row = document.createElement("tr");
-    row.dataset.jobId = job.id;
-    body.prepend(row);
-  }
-  row.replaceChildren();
+  if (!row) row = newJobRow(body, job);
   row.dataset.state = job.state;
+  row.querySelector(".kind").textContent = job.kind + (job.source === "demo" ? " (demo)" : "");
+  row.querySelector(".state").textContent = job.state;
+  row.querySelector(".stage").textContent = job.stage;
+  row.querySelector("progress").value = job.progress;
+  row.querySelector(".percent").textContent = ` ${Math.round(100 * job.progress)}%`;
+  const model = row.querySelector(".model");
+  model.textContent = job.model_id ? job.model_id.slice(0, 12) : "";
+  model.title = job.model_id || "";
+  row.querySelector(".error").textContent = job.error || "";
+  const act = row.querySelector(".actions");
+  if (FINAL.has(job.state)) act.replaceChildren();
+  else if (!act.firstChild) {
+    act.appendChild(button("Cancel", () => cancelJob(job.id), `cancel job ${job.id.slice(0, 8)}`));
+  }
+}
+
+function newJobRow(body, job) {
+  const row = document.createElement("tr");
+  row.dataset.jobId = job.id;
   cell(row, job.id.slice(0, 8)).title = job.id;
-  cell(row, job.kind + (job.source === "demo" ? " (demo)" : ""));
-  cell(row, job.state, "state");
-  cell(row, job.stage, "stage");
+  for (const cls of ["kind", "state", "stage"]) cell(row, "", cls);
   const td = row.insertCell();
   td.className = "progress";
   const bar = document.createElement("progress");
   bar.max = 1;
-  bar.value = job.progress;
   bar.setAttribute("aria-label", `progress of job ${job.id.slice(0, 8)}`);
-  td.append(bar, ` ${Math.round(100 * job.progress)}%`);
-  cell(row, job.model_id ? job.model_id.slice(0, 12) : "").title = job.model_id || "";
-  cell(row, job.error || "", "error");
-  const act = row.insertCell();
-  if (!FINAL.has(job.state)) {
-    act.appendChild(button("Cancel", () => cancelJob(job.id), `cancel job ${job.id.slice(0, 8)}`));
-  }
+  const percent = document.createElement("span");
+  percent.className = "percent";
+  td.append(bar, percent);
+  for (const cls of ["model", "error", "actions"]) cell(row, "", cls);
+  body.prepend(row);
+  return row;
 }
 
 async function cancelJob(id) {
@@ -345,8 +357,10 @@ function watchJob(id) {
 
 async function loadJobs() {
   const { jobs } = await getJSON("/v1/jobs");
-  const body = $("#jobs-table tbody");
-  body.replaceChildren();
+  const ids = new Set(jobs.map((job) => job.id));
+  for (const row of [...$("#jobs-table tbody").rows]) {
+    if (!ids.has(row.dataset.jobId)) row.remove();
+  }
   for (const job of jobs.slice().reverse()) {
     jobRow(job);
     if (!FINAL.has(job.state)) watchJob(job.id);
