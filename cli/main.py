@@ -183,6 +183,8 @@ def cmd_geodesic(args) -> dict:
         "distance": g.distance,
         "iterations": g.report.iterations,
         "residual": g.residual,
+        # the gradient at its round-off floor, above --tol, counts as converged (said here)
+        "converged_by": "round-off floor" if g.report.round_off_floor else "tolerance",
         "seconds": seconds,
         "K": g.K,
         "init": args.init,

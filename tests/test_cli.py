@@ -95,7 +95,7 @@ def test_geodesic_json_and_written_nodes(tube_files, tmp_path):
     out = json.loads(run_cli("geodesic", a, b, "--K", 3, "-o", tmp_path, "--json").stdout)
     for key in ("path_energy", "iterations", "residual", "seconds"):
         assert key in out
-    assert out["residual"] < 1e-8
+    assert out["residual"] < 1e-8 and out["converged_by"] == "tolerance"
     written = sorted(tmp_path.glob("node_*.ply"))
     assert len(written) == 2
     assert load_mesh(written[0]).vertices.shape == load_mesh(a).vertices.shape

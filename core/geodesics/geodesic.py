@@ -152,6 +152,7 @@ def geodesic(
     )
     report.gradient_norm /= K
     report.initial_gradient_norm /= K
+    report.round_off_floor /= K
     nodes = objective.nodes(x)
     nodes[1:-1] = align_to_references(nodes[1:-1], inner, topo.faces)
     return Geodesic(energy, nodes, report)

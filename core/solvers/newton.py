@@ -67,6 +67,8 @@ class NewtonReport:
     seconds_line_search: float = 0.0
     history: list = field(default_factory=list)
     message: str = ""
+    #: eps * | |H| |x| |, where the solve stopped at it: the gradient float64 resolves at x
+    round_off_floor: float = 0.0
     #: the last iterate, kept when the solve fails (a caller may accept a stall near tol)
     x: np.ndarray | None = field(default=None, repr=False)
 
@@ -108,7 +110,9 @@ def newton_minimize(
     the next one is tried as an exact Newton step, lambda = 0, and where H is not positive
     definite there, at the trust region's lambda, which shrinks by `SHIFT_FACTOR`; after a poor
     step (ratio < 1/4) or a rejected one lambda grows by that factor. So near a strict minimum the
-    steps are exact Newton steps and convergence is quadratic. A shift chosen only to make
+    steps are exact Newton steps and convergence is quadratic. The solve has converged when
+    |grad f| <= tol, or when |grad f| is at its round-off floor (`gradient_round_off`), where the
+    tolerance asks for more than float64 resolves. A shift chosen only to make
     H + lambda c I positive definite leaves it nearly singular along the most negative
     curvature, and the step is long and poor there: the ratio test moves lambda off that edge,
     where a line search would only shorten the step.
@@ -141,18 +145,26 @@ def newton_minimize(
         if gnorm <= tol:
             rep.converged = True
             break
+        t0 = time.perf_counter()
+        H = objective.hessian(x).tocsr()
+        rep.seconds_assembly += time.perf_counter() - t0
+        floor = gradient_round_off(H, x)
+        if gnorm <= floor:
+            rep.converged, rep.round_off_floor = True, floor
+            rep.message = (
+                f"converged at the gradient's round-off floor: |grad| = {gnorm:.3e} <= "
+                f"eps | |H| |x| | = {floor:.3e}, above the tolerance {tol:.1e}"
+            )
+            break
         if rep.iterations >= options.max_iter:
             rep.message = f"no convergence in {options.max_iter} iterations (|grad| = {gnorm:.3e})"
             break
         if _stalled_at_floor(rep.history, tol):
             rep.message = (
                 f"stalled within 100 x tol: |grad| = {gnorm:.3e} did not halve in "
-                f"{_STALL_WINDOW} iterations (round-off floor)"
+                f"{_STALL_WINDOW} iterations (round-off floor {floor:.1e})"
             )
             break
-        t0 = time.perf_counter()
-        H = objective.hessian(x).tocsr()
-        rep.seconds_assembly += time.perf_counter() - t0
         if system is None:
             system = ReducedSystem(H, fixed, options.backend, shared=True)
         accepted = False
@@ -237,6 +249,14 @@ def length_scale_of(objective) -> float:
             return float(holder.length_scale)
     inner = getattr(objective, "objective", None)
     return length_scale_of(inner) if inner is not None else 1.0
+
+
+def gradient_round_off(H: sp.spmatrix, x: np.ndarray) -> float:
+    """eps | |H| |x| | (2-norm, entrywise absolute values): how much the gradient at x changes
+    when each coordinate moves by one rounding error, eps |x_i|. No float64 iterate resolves a
+    gradient below it, so a gradient there is zero to working precision, whatever the
+    tolerance (stiff faces, whose Hessian entries are large, raise it)."""
+    return float(np.finfo(np.float64).eps * np.linalg.norm(abs(H) @ np.abs(x)))
 
 
 def _at_round_off(f: float, f_new: float, g: np.ndarray, dx: np.ndarray) -> bool:

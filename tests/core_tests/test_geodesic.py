@@ -361,6 +361,41 @@ def test_trust_region_on_an_indefinite_valley():
         assert report.regularisations > 0
 
 
+def test_round_off_floor_bounds_the_gradient_change_of_one_rounding(tubes, tube_geodesic):
+    """eps | |H| |x| | at the tubes' geodesic bounds how far the path gradient moves when every
+    coordinate moves by one rounding error (up to the gradient's own round-off), is above
+    the gradient there, and scales with the mesh like the gradient does."""
+    from shellpga.core.geodesics.path_energy import PathObjective
+    from shellpga.core.solvers.newton import gradient_round_off
+
+    energy, a, b = tubes
+    x = tube_geodesic.nodes[1:-1].ravel()
+    objective = PathObjective(energy, a, b, 4)
+    floor = gradient_round_off(objective.hessian(x), x)
+    g = objective.gradient(x)
+    assert np.linalg.norm(g) < 0.5 * floor
+    rng = np.random.default_rng(3)
+    eps = np.finfo(np.float64).eps
+    for _ in range(3):
+        moved = x * (1 + eps * rng.choice([-1.0, 1.0], x.shape))
+        assert 0 < np.linalg.norm(objective.gradient(moved) - g) <= 2 * floor
+    scaled = ShellEnergy(energy.topology, length_scale=100.0)
+    objective100 = PathObjective(scaled, 100 * a, 100 * b, 4)
+    floor100 = gradient_round_off(objective100.hessian(100 * x), 100 * x)
+    assert floor100 * 100 == pytest.approx(floor, rel=1e-9)
+
+
+def test_a_tolerance_past_round_off_converges_at_the_floor(tubes, tube_geodesic):
+    """Asked for |grad| <= 1e-300, Newton stops where the gradient is at its round-off floor,
+    converged and saying so, on the geodesic solved to an attainable tolerance."""
+    energy, a, b = tubes
+    g = geodesic(energy, a, b, K=4, options=NewtonOptions(tol=1e-300))
+    report = g.report
+    assert report.converged and "round-off floor" in report.message
+    assert 0 < report.gradient_norm <= report.round_off_floor
+    np.testing.assert_allclose(g.nodes, tube_geodesic.nodes, atol=1e-9)
+
+
 def test_scaled_meshes_give_the_scaled_geodesic(tubes):
     """With the unit of length scaled with the meshes (100 and 1/100): the same nodes scaled, the
     same path energy, the same Newton steps."""
@@ -398,10 +433,13 @@ def test_cat_pair_converges_at_defaults():
     W = ShellEnergy(topology, length_scale=reference_length(shapes[0], topology.faces))
     g = geodesic(W, shapes[0], shapes[1], K=2)
     L = W.length_scale
-    assert g.report.converged and g.report.gradient_norm * L <= 1e-8
+    # converged to the tolerance or to the gradient's round-off floor, whichever is larger
+    # (the floor, eps | |H| |x| |, is 5e-8 here: a one-rounding move of x changes |grad| by that)
+    floor = g.report.round_off_floor
+    assert g.report.converged and g.report.gradient_norm <= max(1e-8 / L, floor)
     # The nodes are rigidly re-aligned after Newton: the same solution, but a rigid motion of the
     # inner node moves this residual by round-off (7e-9 to 2e-8 absolute here, measured)
-    assert g.residual * L < 5e-8
+    assert g.residual < max(5e-8 / L, 2 * floor)
     assert g.path_energy < path_energy(W, initial_path(W, shapes[0], shapes[1], 2, "rotation"))
 
 
