@@ -153,6 +153,24 @@ def _linearise(energy, arms, layout: _SpiderLayout, executor: Executor):
     return [H for H, _ in lin], [C for _, C in lin], H_mean
 
 
+def _residual_round_off(arm_hessians, couplings, H_mean, arms, layout: _SpiderLayout):
+    """(floor of each arm's residual (n,), floor of the mean's): `newton.gradient_round_off` of
+    the coupled system, eps | |Hess| |x| | over an arm's inner nodes and over the mean, in the
+    residuals' units (eqs. 23 and 25: the gradient over w_i K, and over K)."""
+    eps = np.finfo(np.float64).eps
+    m = np.abs(arms[0, -1].ravel())
+    mean_sum = abs(H_mean) @ m
+    arm_floor = np.empty(layout.n)
+    for i, (A, C) in enumerate(zip(arm_hessians, couplings, strict=True)):
+        x = np.abs(arms[i, 1:-1].ravel())
+        scale = layout.weights[i] * layout.K  # 0 for an input of weight 0: no floor
+        arm_floor[i] = (
+            eps * np.linalg.norm(abs(A) @ x + layout.lift(abs(C), m)) / scale if scale else 0.0
+        )
+        mean_sum += abs(C).T @ x[layout.last]
+    return arm_floor, float(eps * np.linalg.norm(mean_sum) / layout.K)
+
+
 def _schur_complement(H_mean, couplings, solve_arm, shift, fixed, layout: _SpiderLayout):
     """v -> (H + shift I - sum_i C_i^T A_i^{-1} C_i) v on the mean's free dofs, A_i^{-1} applied by
     `solve_arm(i, b)`."""
@@ -318,6 +336,8 @@ class SchurNewtonReport:
     seconds_cg: float = 0.0
     seconds_line_search: float = 0.0
     message: str = ""
+    #: where it converged at the residuals' round-off floor (above tol): the larger floor
+    round_off_floor: float = 0.0
 
 
 class _ShiftedBlocks:
@@ -409,7 +429,8 @@ def schur_newton(
     curvature, and a step is accepted when the functional falls by a share of the quadratic
     model's prediction. Gauge: 6 dofs of every inner node and of the mean are held
     (`gauge.py`); at the end every free shape is aligned rigidly onto its start. Stops when every
-    arm's (eq. 23) and the mean's (eq. 25) residual is <= tol (default options.tol).
+    arm's (eq. 23) and the mean's (eq. 25) residual is <= tol (default options.tol), or at most
+    its round-off floor (`newton.gradient_round_off` of the coupled system) where that is larger.
     """
     t_start = time.perf_counter()
     tol = (options.tol if tol is None else float(tol)) / length_scale_of(spider.energy)
@@ -439,6 +460,19 @@ def schur_newton(
         t0 = time.perf_counter()
         arm_hessians, couplings, H_mean = _linearise(energy, arms, layout, executor)
         rep.seconds_linearisation += time.perf_counter() - t0
+        arm_floor, mean_floor = _residual_round_off(arm_hessians, couplings, H_mean, arms, layout)
+        arm_norms = np.linalg.norm(el.reshape(layout.n, -1), axis=1)
+        if np.all(arm_norms <= np.maximum(tol, arm_floor)) and np.linalg.norm(gm) <= max(
+            tol, mean_floor
+        ):
+            rep.converged = True
+            rep.round_off_floor = max(float(arm_floor.max()), mean_floor)
+            rep.message = (
+                f"converged at the residuals' round-off floor (arm residual "
+                f"{rep.arm_residual:.3e}, mean residual {rep.mean_residual:.3e}; floors "
+                f"{arm_floor.max():.3e}, {mean_floor:.3e}), above the tolerance {tol:.1e}"
+            )
+            return None
         # forcing term of the inexact Newton step
         rtol = min(1e-2, max(1e-10, gnorm))
         accepted = False

@@ -381,6 +381,21 @@ def test_schur_newton_descends_at_every_step(tubes, spider4):
     assert np.abs(align_rigidly(spider.mean, spider4.mean) - spider4.mean).max() < 1e-7
 
 
+def test_schur_newton_past_round_off_converges_at_the_floor(tubes, spider4):
+    """Asked for residuals <= 1e-300, the Schur-complement Newton stops where both residuals are
+    at their round-off floor (eps | |Hess| |x| |), converged and saying so, on the mean."""
+    from shellpga.core.statistics.spider import Spider
+    from shellpga.core.statistics.spider_newton import schur_newton
+
+    energy, _ = tubes
+    start = Spider(energy, spider4.weights, spider4.arms.copy())
+    start.arms[:, -1] += 1e-3 * np.sin(np.arange(start.mean.size)).reshape(start.mean.shape)
+    spider, report = schur_newton(energy, start, tol=1e-300, max_iter=60)
+    assert report.converged and "round-off floor" in report.message, report.message
+    assert 0 < max(report.arm_residual, report.mean_residual) <= report.round_off_floor < 1e-10
+    assert np.abs(align_rigidly(spider.mean, spider4.mean) - spider4.mean).max() < 1e-8
+
+
 def test_a_midpoint_that_does_not_converge_names_its_arm():
     """The cascade's error says which input it could not join to the mean, and where."""
     from shellpga.core import NewtonOptions
