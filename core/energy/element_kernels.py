@@ -3,8 +3,8 @@
 Every kernel maps the gathered corners of a chunk of C elements, S and T (3, k, C) (coordinate,
 corner, element; faces k = 3, hinges k = 4), to per-element values: energies (C,), corner
 gradients (3, k, C), the numbers W_,22 is linear in (q, C) and Hessian blocks (C, 9 k^2). Nothing
-in them depends on the mesh, so each compiles once per chunk size and process (or loads once from
-the persistent cache, `jax_config`), whatever the topologies a process meets.
+in them depends on the mesh, so each compiles once per chunk size, whatever the topologies a
+process meets, and a later process loads the executable (`kernel_store`).
 
 `ElementChunks` splits one topology's elements of one kind into chunks, the last one padded with
 copies of a real element. Summing per-element values into vertices and Hessian blocks is the
@@ -21,11 +21,11 @@ from __future__ import annotations
 from dataclasses import dataclass
 from functools import partial
 
-import jax
 import numpy as np
 
 from .. import jax_config  # noqa: F401  (float64 before any kernel is traced)
 from . import _kernels
+from .kernel_store import StoredKernel
 
 #: chunk sizes, largest first: the cheap kernels (energies, gradients, the terms of W_,22) are
 #: bound by dispatch, so they get a longer ladder (fewer calls); the Hessian kernels are bound by
@@ -35,26 +35,31 @@ HEAVY_CHUNKS = (4096, 512)
 
 
 #: jitted kernels by element kind and name. Arguments (S, T, *parameters), but (T, terms22, *p)
-#: for "blocks22"; parameters (mu, lam) for faces, eta for the hinges' Hessians.
-KERNELS = {
+#: for "blocks22"; parameters (mu, lam) for faces, eta for the hinges' Hessians. Their
+#: executables are kept on disk where the compilation cache is on (`kernel_store`).
+_FUNCTIONS = {
     "face": {
-        "energy": jax.jit(_kernels.face_energy),
-        "grad_s": jax.jit(partial(_kernels.face_gradient, wrt=0)),
-        "grad_t": jax.jit(partial(_kernels.face_gradient, wrt=1)),
-        "hessian11": jax.jit(partial(_kernels.face_hessian, name="11")),
-        "hessian12": jax.jit(partial(_kernels.face_hessian, name="12")),
-        "terms22": jax.jit(_kernels.face_terms22),
-        "blocks22": jax.jit(lambda T, terms, mu, lam: _kernels.face_blocks22(T, terms)),
+        "energy": _kernels.face_energy,
+        "grad_s": partial(_kernels.face_gradient, wrt=0),
+        "grad_t": partial(_kernels.face_gradient, wrt=1),
+        "hessian11": partial(_kernels.face_hessian, name="11"),
+        "hessian12": partial(_kernels.face_hessian, name="12"),
+        "terms22": _kernels.face_terms22,
+        "blocks22": lambda T, terms, mu, lam: _kernels.face_blocks22(T, terms),
     },
     "hinge": {
-        "energy": jax.jit(_kernels.hinge_energy),
-        "grad_s": jax.jit(partial(_kernels.hinge_gradient, wrt=0)),
-        "grad_t": jax.jit(partial(_kernels.hinge_gradient, wrt=1)),
-        "hessian11": jax.jit(partial(_kernels.hinge_hessian, name="11")),
-        "hessian12": jax.jit(partial(_kernels.hinge_hessian, name="12")),
-        "terms22": jax.jit(_kernels.hinge_terms22),
-        "blocks22": jax.jit(_kernels.hinge_blocks22),
+        "energy": _kernels.hinge_energy,
+        "grad_s": partial(_kernels.hinge_gradient, wrt=0),
+        "grad_t": partial(_kernels.hinge_gradient, wrt=1),
+        "hessian11": partial(_kernels.hinge_hessian, name="11"),
+        "hessian12": partial(_kernels.hinge_hessian, name="12"),
+        "terms22": _kernels.hinge_terms22,
+        "blocks22": _kernels.hinge_blocks22,
     },
+}
+KERNELS = {
+    kind: {name: StoredKernel(fun, f"{kind}_{name}") for name, fun in funs.items()}
+    for kind, funs in _FUNCTIONS.items()
 }
 
 #: kernels whose per-element outputs run along the first axis (C, ...), on HEAVY_CHUNKS; the
@@ -68,9 +73,16 @@ def ladder(name: str) -> tuple[int, ...]:
 
 
 def compiled_executables() -> int:
-    """How many executables the element kernels hold in this process (compiled or loaded from
-    the persistent cache): one per kernel and chunk size used, whatever the meshes."""
-    return sum(kernel._cache_size() for kinds in KERNELS.values() for kernel in kinds.values())
+    """How many executables the element kernels hold in this process (compiled, or loaded from
+    the executable store): one per kernel and chunk size used, whatever the meshes."""
+    return sum(kernel.executables for kinds in KERNELS.values() for kernel in kinds.values())
+
+
+def clear_executables() -> None:
+    """Forget every kernel executable this process holds (the next call loads or compiles)."""
+    for kinds in KERNELS.values():
+        for kernel in kinds.values():
+            kernel.clear()
 
 
 def chunk_spans(n: int, sizes: tuple[int, ...]) -> tuple[tuple[int, int, int], ...]:

@@ -138,7 +138,7 @@ def test_a_new_topology_compiles_nothing():
     def executables_after_every_method(s, t, topology) -> dict:
         W = ShellEnergy(topology)
         W.energy(s, t), W.grad1(s, t), W.grad2(s, t), W.hessian_blocks(s, t)
-        return {(kind, n): k._cache_size() for kind, ks in KERNELS.items() for n, k in ks.items()}
+        return {(kind, n): k.executables for kind, ks in KERNELS.items() for n, k in ks.items()}
 
     compiled = executables_after_every_method(*strip(600, rng))
     # other counts and connectivity, the same chunk sizes (512-element chunks)

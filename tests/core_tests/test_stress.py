@@ -7,7 +7,7 @@ cycle with a timeout, so a stall fails the test (naming the cycle and the call) 
 the test session.
 
 Every cycle uses a freshly perturbed grid mesh of a new size and clears JAX's in-memory caches
-(`jax.clear_caches`), so every kernel is traced and compiled again (the element kernels do not
+(`jax.clear_caches`) and the kernels' executables (`element_kernels.clear_executables`), so every kernel is traced and compiled again (the element kernels do not
 depend on the mesh, and the persistent compilation cache is switched off in the child), then
 run a few times. Knobs (environment): SHELLPGA_STRESS_CYCLES (default 12: about 70 s, the suite's budget
 is 20 minutes; raise it to watch longer), SHELLPGA_STRESS_CYCLE_TIMEOUT
@@ -70,6 +70,10 @@ CHILD = textwrap.dedent(
         from shellpga.core.energy.shell_energy import bending_element, membrane_element
     except ImportError:
         membrane_element = bending_element = None
+    try:  # the kernels' own executables, kept beside JAX's caches
+        from shellpga.core.energy.element_kernels import clear_executables
+    except ImportError:
+        clear_executables = None
 
     cycles, budget, runs = int(sys.argv[1]), float(sys.argv[2]), int(sys.argv[3])
     beat("IMPORTED", f"jax={jax.__version__}", f"backend={jax.default_backend()}")
@@ -108,6 +112,8 @@ CHILD = textwrap.dedent(
             break
         n = 4 + k  # a new size every cycle, and the caches cleared: every kernel recompiles
         jax.clear_caches()
+        if clear_executables is not None:
+            clear_executables()
         c0 = time.perf_counter()
         beat("START", f"cycle={k}", f"n_vertices={n * n}")
         s, t, topology = grid(n, rng)

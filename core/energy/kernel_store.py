@@ -1,0 +1,179 @@
+"""Element kernels whose compiled executables are kept: in the process, and on disk beside JAX's
+persistent compilation cache.
+
+JAX's persistent cache skips XLA's compilation in a second process, but every process still
+traces and lowers each kernel to find its cache entry, and that is most of a fresh process's
+start-up. `StoredKernel` keeps the executable itself (`jax.experimental.serialize_executable`),
+one file per kernel and argument signature, so a fresh process loads it without tracing.
+
+A file's name is a digest of everything the executable depends on: the kernel's name, its
+arguments' shapes and dtypes, the versions of jax and jaxlib, the backend, its device kind and
+the host CPU's features, float64 being on, and the source of the kernel modules. A changed
+kernel or a new JAX gets new files, never an old executable. Files are written whole (a
+temporary file renamed) and one that does not load is compiled again and replaced. The folder is
+as trusted as JAX's own cache: both hold machine code the process runs.
+"""
+
+from __future__ import annotations
+
+import functools
+import hashlib
+import logging
+import os
+import platform
+import tempfile
+import threading
+from collections.abc import Callable
+from pathlib import Path
+
+import jax
+import jaxlib
+import numpy as np
+from jax.experimental import serialize_executable
+
+from .. import jax_config
+
+log = logging.getLogger(__name__)
+
+#: the folder inside the compilation cache's that holds the executables
+STORE_FOLDER = "shellpga-executables"
+#: the modules whose source defines what a kernel computes (their bytes are in every key)
+KERNEL_SOURCES = ("_kernels.py", "element_kernels.py", "kernel_store.py")
+
+
+def store_dir() -> Path | None:
+    """Where executables are kept: inside the persistent compilation cache's folder, or None
+    while that cache is off (then every process compiles, as JAX alone would)."""
+    cache = jax_config.compilation_cache_dir()
+    return Path(cache) / STORE_FOLDER if cache else None
+
+
+@functools.cache
+def _environment_digest() -> str:
+    """A digest of what every executable of this process depends on besides its kernel."""
+    h = hashlib.sha256()
+    device = jax.devices()[0]
+    for part in (
+        jax.__version__,
+        jaxlib.__version__,
+        str(jax.config.jax_enable_x64),
+        device.platform,
+        device.device_kind,
+        getattr(device.client, "platform_version", ""),
+        platform.machine(),
+        _cpu_features(),
+    ):
+        h.update(part.encode() + b"\0")
+    here = Path(__file__).resolve().parent
+    for name in KERNEL_SOURCES:
+        h.update((here / name).read_bytes())
+    return h.hexdigest()
+
+
+def _cpu_features() -> str:
+    """The host CPU's feature flags (XLA's CPU code is compiled for them), where Linux says."""
+    try:
+        with open("/proc/cpuinfo") as f:
+            for line in f:
+                if line.startswith(("flags", "Features")):
+                    return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor()
+
+
+def _signature(args: tuple) -> tuple:
+    """What an executable is specialised to: each argument's shape and dtype (Python scalars
+    stay weakly typed, as JAX traces them)."""
+    return tuple(
+        ("scalar", type(a).__name__) if isinstance(a, float | int) else (a.shape, a.dtype.str)
+        for a in args
+    )
+
+
+class StoredKernel:
+    """A kernel `fun(*arrays, *scalars)` run through executables compiled once per argument
+    signature and kept (`store_dir`). Calling it is calling `jax.jit(fun)`."""
+
+    def __init__(self, fun: Callable, name: str):
+        self._jit = jax.jit(fun)
+        self.name = name
+        self._executables: dict[tuple, Callable] = {}
+        self._lock = threading.Lock()
+        #: executables this process compiled, and those it loaded from the store
+        self.compiled = self.loaded = 0
+
+    def __repr__(self) -> str:
+        return f"StoredKernel({self.name!r}, executables={len(self._executables)})"
+
+    def __call__(self, *args):
+        args = tuple(a if isinstance(a, float | int) else np.asarray(a) for a in args)
+        signature = _signature(args)
+        executable = self._executables.get(signature)
+        if executable is None:
+            with self._lock:
+                executable = self._executables.get(signature)
+                if executable is None:
+                    executable = self._load_or_compile(signature, args)
+                    self._executables[signature] = executable
+        return executable(*args)
+
+    @property
+    def executables(self) -> int:
+        """Executables this process holds (compiled or loaded), one per argument signature."""
+        return len(self._executables)
+
+    def clear(self) -> None:
+        """Forget the executables held in this process (the files stay)."""
+        with self._lock:
+            self._executables.clear()
+
+    def _path(self, folder: Path, signature: tuple) -> Path:
+        key = hashlib.sha256(
+            f"{_environment_digest()}|{self.name}|{signature!r}".encode()
+        ).hexdigest()
+        return folder / f"{self.name}-{key[:32]}.xla"
+
+    def _load_or_compile(self, signature: tuple, args: tuple) -> Callable:
+        folder = store_dir()
+        path = None if folder is None else self._path(folder, signature)
+        if path is not None and path.is_file():
+            try:
+                payload, in_tree, out_tree = _read(path)
+                executable = serialize_executable.deserialize_and_load(payload, in_tree, out_tree)
+                self.loaded += 1
+                return executable
+            except Exception as exc:  # any unreadable entry is compiled again and replaced
+                log.warning(
+                    "kernel executable %s does not load (%s): compiling it again", path, exc
+                )
+        compiled = self._jit.lower(*args).compile()
+        self.compiled += 1
+        if path is not None:
+            _write(path, serialize_executable.serialize(compiled))
+        return compiled
+
+
+def _read(path: Path) -> tuple:
+    import pickle
+
+    with open(path, "rb") as f:
+        return pickle.load(f)
+
+
+def _write(path: Path, entry: tuple) -> None:
+    """Write the entry whole or not at all: a temporary file in the folder, renamed."""
+    import pickle
+
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=".tmp-", suffix=".xla")
+        try:
+            with os.fdopen(fd, "wb") as f:
+                pickle.dump(entry, f, protocol=pickle.HIGHEST_PROTOCOL)
+            os.replace(tmp, path)
+        except BaseException:
+            Path(tmp).unlink(missing_ok=True)
+            raise
+    except OSError as exc:  # a full or read-only disk costs the next process a compilation
+        log.warning("kernel executable %s not kept: %s", path, exc)
