@@ -10,8 +10,10 @@ A file's name is a digest of everything the executable depends on: the kernel's 
 arguments' shapes and dtypes, the versions of jax and jaxlib, the backend, its device kind and
 the host CPU's features, float64 being on, and the source of the kernel modules. A changed
 kernel or a new JAX gets new files, never an old executable. Files are written whole (a
-temporary file renamed) and one that does not load is compiled again and replaced. The folder is
-as trusted as JAX's own cache: both hold machine code the process runs.
+temporary file renamed), and only after their serialized copy has run and given the compiled
+executable's outputs to the bit: some serialized XLA:CPU executables lack a fused function and
+fail when run ("Function ... not found"). A file that does not load or run is compiled again and
+replaced. The folder is as trusted as JAX's own cache: both hold machine code the process runs.
 """
 
 from __future__ import annotations
@@ -114,8 +116,9 @@ class StoredKernel:
             with self._lock:
                 executable = self._executables.get(signature)
                 if executable is None:
-                    executable = self._load_or_compile(signature, args)
+                    executable, out = self._load_or_compile(signature, args)
                     self._executables[signature] = executable
+                    return out
         return executable(*args)
 
     @property
@@ -134,24 +137,49 @@ class StoredKernel:
         ).hexdigest()
         return folder / f"{self.name}-{key[:32]}.xla"
 
-    def _load_or_compile(self, signature: tuple, args: tuple) -> Callable:
+    def _load_or_compile(self, signature: tuple, args: tuple) -> tuple[Callable, object]:
+        """(executable, its outputs on args): loaded from the store where its file loads and
+        runs, else compiled, and then kept where its serialized copy gives the same outputs to
+        the bit (some serialized executables lack a function and fail when run, so none is
+        trusted untried)."""
         folder = store_dir()
         path = None if folder is None else self._path(folder, signature)
         if path is not None and path.is_file():
             try:
-                payload, in_tree, out_tree = _read(path)
-                executable = serialize_executable.deserialize_and_load(payload, in_tree, out_tree)
+                executable = _deserialize(_read(path))
+                out = jax.block_until_ready(executable(*args))
                 self.loaded += 1
-                return executable
-            except Exception as exc:  # any unreadable entry is compiled again and replaced
-                log.warning(
-                    "kernel executable %s does not load (%s): compiling it again", path, exc
-                )
+                return executable, out
+            except Exception as exc:  # any entry that does not load or run is compiled again
+                log.warning("kernel executable %s does not run (%s): compiling it again", path, exc)
         compiled = self._jit.lower(*args).compile()
         self.compiled += 1
+        out = compiled(*args)
         if path is not None:
-            _write(path, serialize_executable.serialize(compiled))
-        return compiled
+            entry = serialize_executable.serialize(compiled)
+            try:
+                same = _same(jax.block_until_ready(_deserialize(entry)(*args)), out)
+            except Exception:
+                same = False
+            if same:
+                _write(path, entry)
+            else:
+                log.info("kernel executable %s not kept: its serialized copy does not run", path)
+        return compiled, out
+
+
+def _deserialize(entry: tuple) -> Callable:
+    payload, in_tree, out_tree = entry
+    return serialize_executable.deserialize_and_load(payload, in_tree, out_tree)
+
+
+def _same(a, b) -> bool:
+    """Whether two kernels' outputs (arrays or tuples of them) are equal to the bit."""
+    leaves_a, leaves_b = jax.tree_util.tree_leaves(a), jax.tree_util.tree_leaves(b)
+    return len(leaves_a) == len(leaves_b) and all(
+        np.array_equal(np.asarray(x), np.asarray(y), equal_nan=True)
+        for x, y in zip(leaves_a, leaves_b, strict=True)
+    )
 
 
 def _read(path: Path) -> tuple:

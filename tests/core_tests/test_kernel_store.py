@@ -79,6 +79,18 @@ def test_an_entry_that_does_not_load_is_compiled_again_and_replaced(store):
     assert not list(entry.parent.glob(".tmp-*"))
 
 
+def test_an_entry_that_loads_but_does_not_run_is_compiled_again(store):
+    """Another kernel's executable under a face energy's name (two arguments where four are
+    passed): it deserializes, fails when run, and is compiled again with the same results."""
+    folder, first = store
+    entries = folder / "shellpga-executables"
+    target = sorted(entries.glob("face_energy-*.xla"))[0]
+    target.write_bytes(sorted(entries.glob("hinge_energy-*.xla"))[0].read_bytes())
+    again = run_child(str(folder))
+    assert again["digest"] == first["digest"]
+    assert again["compiled"] == 1
+
+
 def test_with_the_cache_off_every_process_compiles(store):
     _, first = store
     off = run_child("off")
