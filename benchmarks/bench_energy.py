@@ -92,7 +92,7 @@ def main(argv=None) -> int:
         os.environ["SHELLPGA_JAX_CACHE"] = "off"  # read when shellpga.core is first imported
 
     import jax
-    from shellpga.core import ShellEnergy, load_mesh_set
+    from shellpga.core import ShellEnergy, compilation_cache_dir, load_mesh_set
 
     paths = [data_file(p) for p in args.shapes]
     (s, t), topology = load_mesh_set(paths)
@@ -127,7 +127,7 @@ def main(argv=None) -> int:
         "jax": jax.__version__,
         "backend": jax.default_backend(),
         "devices": [str(d) for d in jax.devices()],
-        "compilation_cache": jax.config.jax_compilation_cache_dir or None,
+        "compilation_cache": compilation_cache_dir(),
         "cpu_count": os.cpu_count(),
         "python": platform.python_version(),
         "machine": platform.machine(),

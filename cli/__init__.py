@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import os
 
-#: The environment variable naming JAX's persistent compilation cache folder ("off": none), as for
+#: The environment variable naming the folder of compiled kernels ("off": none), as for
 #: the server.
 CACHE_ENV = "SHELLPGA_JAX_CACHE"
 #: The environment variable that bounds what .gz meshes may expand to (as for the server).
@@ -29,7 +29,7 @@ def mesh_limit() -> int:
 
 
 def enable_kernel_cache() -> str | None:
-    """Point JAX's persistent compilation cache at SHELLPGA_JAX_CACHE, else the per-user folder,
+    """Keep compiled kernels in SHELLPGA_JAX_CACHE, else the per-user folder,
     so that a command loads the kernels an earlier process compiled; returns the folder or None."""
     from shellpga.core import default_compilation_cache_dir, enable_compilation_cache
 

@@ -142,7 +142,7 @@ class Settings(BaseSettings):
     demo: bool = Field(default=True, description="build a small demo model on first start")
     jax_cache: str = Field(
         default_factory=lambda: str(default_compilation_cache_dir()),
-        description="JAX's persistent compilation cache folder, shared by every shellpga process "
+        description="The folder of compiled kernel executables, shared by every shellpga process "
         "that names it; 'off' for none",
     )
 

@@ -1,5 +1,5 @@
-"""Element kernels whose compiled executables are kept: in the process, and on disk beside JAX's
-persistent compilation cache.
+"""Element kernels whose compiled executables are kept: in the process, and on disk in the folder
+`jax_config.enable_compilation_cache` sets.
 
 JAX's persistent cache skips XLA's compilation in a second process, but every process still
 traces and lowers each kernel to find its cache entry, and that is most of a fresh process's
@@ -44,8 +44,8 @@ KERNEL_SOURCES = ("_kernels.py", "element_kernels.py", "kernel_store.py")
 
 
 def store_dir() -> Path | None:
-    """Where executables are kept: inside the persistent compilation cache's folder, or None
-    while that cache is off (then every process compiles, as JAX alone would)."""
+    """Where executables are kept: inside the folder `enable_compilation_cache` set, or None
+    while that is off (then every process compiles)."""
     cache = jax_config.compilation_cache_dir()
     return Path(cache) / STORE_FOLDER if cache else None
 

@@ -14,7 +14,7 @@ from a peer. Each task carries only its item (an arm, an eigenvector) in its own
 scheduler can rerun it on another worker when one is lost. Newton steps run inside a task: nothing travels per step. The energy pickles as faces and
 parameters and is rebuilt once per worker process and topology (`shell_energy.shell_energy_for`);
 the jitted kernels compile once per process and array shape, and every task hands the worker the
-client's persistent compilation cache directory (`jax_config`, where the client set one), so a fresh worker on the same
+client's folder of compiled kernels (`jax_config`, where the client set one), so a fresh worker on the same
 machine (or on a shared path) loads compiled kernels instead of compiling them.
 
 Determinism. Results come back in item order and every reduction (mean update, Gram matrix,
