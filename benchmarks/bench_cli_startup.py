@@ -2,7 +2,7 @@
 repeated in one process.
 
     .venv/bin/python benchmarks/bench_cli_startup.py [--pair goast/cactus/cactus0.ply goast/cactus/cactus1.ply]
-        [--K 4] [--repeat 3] [--empty-cache] [--json]
+        [--K 4] [--repeat 3] [--empty-cache] [--coarse N] [--json]
 
 Fresh: the command `shellpga geodesic A B --K K --json -q` run --repeat times, each a new
 process (wall time of the whole process; with --empty-cache, SHELLPGA_JAX_CACHE=off, so every
@@ -36,9 +36,15 @@ def main():
     p.add_argument("--K", type=int, default=4)
     p.add_argument("--repeat", type=int, default=3)
     p.add_argument("--empty-cache", action="store_true")
+    p.add_argument(
+        "--coarse",
+        help="the CLI's --coarse (default: its own, coarse to fine above 2,000 vertices)",
+    )
     p.add_argument("--json", action="store_true")
     args = p.parse_args()
     argv = ["geodesic", *(str(data_file(x)) for x in args.pair), "--K", str(args.K)]
+    if args.coarse is not None:
+        argv += ["--coarse", args.coarse]
     argv += ["--json", "-q"]
     env = dict(os.environ, JAX_PLATFORMS="cpu")
     if args.empty_cache:
