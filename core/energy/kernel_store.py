@@ -2,18 +2,22 @@
 `jax_config.enable_compilation_cache` sets.
 
 JAX's persistent cache skips XLA's compilation in a second process, but every process still
-traces and lowers each kernel to find its cache entry, and that is most of a fresh process's
+traces and lowers each kernel to find its cache entry, a good part of a fresh process's
 start-up. `StoredKernel` keeps the executable itself (`jax.experimental.serialize_executable`),
 one file per kernel and argument signature, so a fresh process loads it without tracing.
 
 A file's name is a digest of everything the executable depends on: the kernel's name, its
 arguments' shapes and dtypes, the versions of jax and jaxlib, the backend, its device kind and
 the host CPU's features, float64 being on, and the source of the kernel modules. A changed
-kernel or a new JAX gets new files, never an old executable. Files are written whole (a
-temporary file renamed), and only after their serialized copy has run and given the compiled
-executable's outputs to the bit: some serialized XLA:CPU executables lack a fused function and
-fail when run ("Function ... not found"). A file that does not load or run is compiled again and
-replaced. The folder is as trusted as JAX's own cache: both hold machine code the process runs.
+kernel or a new JAX gets new files, never an old executable; writing a kernel's file removes
+that kernel's files of other environments not written for two weeks (`_remove_stale`).
+
+Files are written whole (a temporary file renamed), and only after their serialized copy has
+run and given the compiled executable's outputs to the bit: an executable JAX's persistent
+cache returned serialized without some of its fused functions and failed when run ("Function
+... not found"), so JAX's cache is not used and no file is trusted untried. A file that does not
+load or run is compiled again and replaced. The folder is as trusted as JAX's own cache: both
+hold machine code the process runs.
 """
 
 from __future__ import annotations
@@ -25,6 +29,7 @@ import os
 import platform
 import tempfile
 import threading
+import time
 from collections.abc import Callable
 from pathlib import Path
 
@@ -132,10 +137,12 @@ class StoredKernel:
             self._executables.clear()
 
     def _path(self, folder: Path, signature: tuple) -> Path:
+        """`<kernel>-<environment>-<signature>.xla`: the environment part (`_environment_digest`)
+        tells this version's files from other versions' (`_remove_stale`)."""
         key = hashlib.sha256(
             f"{_environment_digest()}|{self.name}|{signature!r}".encode()
         ).hexdigest()
-        return folder / f"{self.name}-{key[:32]}.xla"
+        return folder / f"{self.name}-{_environment_digest()[:16]}-{key[:24]}.xla"
 
     def _load_or_compile(self, signature: tuple, args: tuple) -> tuple[Callable, object]:
         """(executable, its outputs on args): loaded from the store where its file loads and
@@ -163,6 +170,7 @@ class StoredKernel:
                 same = False
             if same:
                 _write(path, entry)
+                _remove_stale(path)
             else:
                 log.info("kernel executable %s not kept: its serialized copy does not run", path)
         return compiled, out
@@ -180,6 +188,28 @@ def _same(a, b) -> bool:
         np.array_equal(np.asarray(x), np.asarray(y), equal_nan=True)
         for x, y in zip(leaves_a, leaves_b, strict=True)
     )
+
+
+#: a file of another environment (another shellpga, jax or CPU) unchanged this long is removed
+STALE_SECONDS = 14 * 24 * 3600
+
+
+def _remove_stale(written: Path) -> None:
+    """Remove the files of the kernel just written that belong to another environment and have
+    not been written for `STALE_SECONDS` (an old version's executables, which no process of this
+    version can use), so that upgrades do not fill the folder. A version still in use rewrites
+    what it misses."""
+    kernel, environment = written.name.split("-")[:2]
+    now = time.time()
+    for other in written.parent.glob(f"{kernel}-*-*.xla"):
+        try:
+            if (
+                other.name.split("-")[1] != environment
+                and now - other.stat().st_mtime > STALE_SECONDS
+            ):
+                other.unlink()
+        except OSError:
+            pass  # removed meanwhile by another process, or not ours to remove
 
 
 def _read(path: Path) -> tuple:

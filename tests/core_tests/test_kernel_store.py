@@ -8,6 +8,7 @@ import json
 import os
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 import pytest
@@ -89,6 +90,23 @@ def test_an_entry_that_loads_but_does_not_run_is_compiled_again(store):
     again = run_child(str(folder))
     assert again["digest"] == first["digest"]
     assert again["compiled"] == 1
+
+
+def test_another_versions_old_files_are_removed_when_this_one_writes(tmp_path):
+    """Files of the same kernel from another environment (another version) go once they are
+    two weeks old; recent ones stay (a version still in use beside this one)."""
+    entries = tmp_path / "shellpga-executables"
+    entries.mkdir()
+    old = entries / f"face_energy-{'0' * 16}-{'a' * 24}.xla"
+    recent = entries / f"face_energy-{'1' * 16}-{'b' * 24}.xla"
+    for path in (old, recent):
+        path.write_bytes(b"an executable of another version")
+    month = time.time() - 30 * 24 * 3600
+    os.utime(old, (month, month))
+    report = run_child(str(tmp_path))
+    assert report["compiled"] > 0
+    assert not old.exists() and recent.exists()
+    assert len(list(entries.glob("face_energy-*.xla"))) > 1  # this version's, and the recent one
 
 
 def test_with_the_cache_off_every_process_compiles(store):
