@@ -239,6 +239,7 @@ class FitSessions:
             live.close()
             with self._lock:
                 self._live.pop(session_id, None)
+        self.services.playback_plans.forget(session_id)  # its keyframes went with its frames
 
     def close(self) -> None:
         """Stop every session's exact fits not yet started, and wait for those running (the

@@ -147,7 +147,6 @@ def get_session(
 )
 def delete_session(session_id: SessionId, services: Services = Depends(get_services)) -> Response:
     services.fit_sessions.delete(session_id)
-    services.playback_plans.forget(session_id)
     return Response(status_code=204)
 
 
