@@ -54,7 +54,7 @@ ENV PATH=/opt/shellpga/bin:$PATH \
     SHELLPGA_GRPC_PORT=50051
 USER shellpga
 WORKDIR /home/shellpga
-# models, datasets and the SQLite database; the persistent JAX compilation cache
+# models, datasets and the SQLite database; the compiled kernel executables
 VOLUME ["/data", "/cache/jax"]
 EXPOSE 8000 50051
 # liveness: GET /healthz on the REST port (SHELLPGA_PORT)
