@@ -6,8 +6,9 @@
 For each of W, W_,1, W_,2, the assembled sparse W_,22 and W_,12 (CSR, as the solvers get them) and
 `hessian_blocks` with all three blocks, prints the first call (tracing + XLA compilation + one run)
 separately from the median and the minimum of --repeat further calls, in wall-clock and process CPU
-time (the machine may be shared; XLA may use several threads). JAX's persistent compilation cache
-is switched off unless --use-cache is given, so the first call is a true compile. With
+time (the machine may be shared; XLA may use several threads). The kernels' executables are not
+kept or loaded unless --use-cache is given (the CLI's folder, SHELLPGA_JAX_CACHE), so the first
+call is a true compile; with it, the first call may be a load from that folder. With
 --baseline (a file written earlier by --json) the table gains the ratios now / baseline.
 """
 
@@ -50,7 +51,8 @@ def parse_args(argv=None):
     p.add_argument(
         "--use-cache",
         action="store_true",
-        help="keep JAX's persistent compilation cache (then 'first call' may be a cache load)",
+        help="keep and load the kernels' executables in the CLI's folder (then 'first call' may be "
+        "a load from it)",
     )
     p.add_argument(
         "--shapes",
@@ -88,10 +90,12 @@ def time_call(fn, repeat: int) -> dict:
 
 def main(argv=None) -> int:
     args = parse_args(argv)
-    if not args.use_cache:
-        os.environ["SHELLPGA_JAX_CACHE"] = "off"  # read when shellpga.core is first imported
-
     import jax
+
+    if args.use_cache:
+        from shellpga.cli import enable_kernel_cache
+
+        enable_kernel_cache()
     from shellpga.core import ShellEnergy, compilation_cache_dir, load_mesh_set
 
     paths = [data_file(p) for p in args.shapes]

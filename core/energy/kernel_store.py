@@ -26,6 +26,7 @@ import functools
 import hashlib
 import logging
 import os
+import pickle
 import platform
 import tempfile
 import threading
@@ -213,16 +214,12 @@ def _remove_stale(written: Path) -> None:
 
 
 def _read(path: Path) -> tuple:
-    import pickle
-
     with open(path, "rb") as f:
         return pickle.load(f)
 
 
 def _write(path: Path, entry: tuple) -> None:
     """Write the entry whole or not at all: a temporary file in the folder, renamed."""
-    import pickle
-
     try:
         path.parent.mkdir(parents=True, exist_ok=True)
         fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=".tmp-", suffix=".xla")

@@ -162,7 +162,7 @@ def newton_minimize(
         if _stalled_at_floor(rep.history, tol):
             rep.message = (
                 f"stalled within 100 x tol: |grad| = {gnorm:.3e} did not halve in "
-                f"{_STALL_WINDOW} iterations (round-off floor {floor:.1e})"
+                f"{_STALL_WINDOW} iterations (its round-off floor is {floor:.1e})"
             )
             break
         if system is None:
@@ -251,12 +251,18 @@ def length_scale_of(objective) -> float:
     return length_scale_of(inner) if inner is not None else 1.0
 
 
+def absolute_product(A: sp.spmatrix, v: np.ndarray) -> np.ndarray:
+    """|A| |v| (entrywise absolute values), A's index arrays shared rather than copied."""
+    A = A.tocsr()
+    return sp.csr_matrix((np.abs(A.data), A.indices, A.indptr), shape=A.shape) @ np.abs(v)
+
+
 def gradient_round_off(H: sp.spmatrix, x: np.ndarray) -> float:
     """eps | |H| |x| | (2-norm, entrywise absolute values): how much the gradient at x changes
     when each coordinate moves by one rounding error, eps |x_i|. No float64 iterate resolves a
     gradient below it, so a gradient there is zero to working precision, whatever the
     tolerance (stiff faces, whose Hessian entries are large, raise it)."""
-    return float(np.finfo(np.float64).eps * np.linalg.norm(abs(H) @ np.abs(x)))
+    return float(np.finfo(np.float64).eps * np.linalg.norm(absolute_product(H, x)))
 
 
 def _at_round_off(f: float, f_new: float, g: np.ndarray, dx: np.ndarray) -> bool:
@@ -271,8 +277,9 @@ _STALL_WINDOW = 10
 
 def _stalled_at_floor(history: list, tol: float) -> bool:
     """Whether |grad| has sat within 100 x tol for `_STALL_WINDOW` iterations without halving:
-    Newton near a minimum cuts it far more per step, so this is the round-off floor of a sum
-    of many element gradients (a caller may accept it), and more steps only wander there."""
+    Newton near a minimum cuts it far more per step, so more steps only wander there. (Below
+    `gradient_round_off` the solve has converged instead; this is a stall above that estimate,
+    which a caller may accept.)"""
     if len(history) <= _STALL_WINDOW:
         return False
     window = [g for _, g in history[-_STALL_WINDOW - 1 :]]

@@ -36,6 +36,7 @@ from ..solvers.newton import (
     NewtonOptions,
     ReducedSystem,
     TrustRegion,
+    absolute_product,
     factorize_shifted,
     length_scale_of,
     newton_minimize,
@@ -158,16 +159,16 @@ def _residual_round_off(arm_hessians, couplings, H_mean, arms, layout: _SpiderLa
     the coupled system, eps | |Hess| |x| | over an arm's inner nodes and over the mean, in the
     residuals' units (eqs. 23 and 25: the gradient over w_i K, and over K)."""
     eps = np.finfo(np.float64).eps
-    m = np.abs(arms[0, -1].ravel())
-    mean_sum = abs(H_mean) @ m
+    m = arms[0, -1].ravel()
+    mean_sum = absolute_product(H_mean, m)
     arm_floor = np.empty(layout.n)
     for i, (A, C) in enumerate(zip(arm_hessians, couplings, strict=True)):
-        x = np.abs(arms[i, 1:-1].ravel())
+        x = arms[i, 1:-1].ravel()
+        arm_sum = absolute_product(A, x)
+        arm_sum[layout.last] += absolute_product(C, m)  # only the last inner node couples
         scale = layout.weights[i] * layout.K  # 0 for an input of weight 0: no floor
-        arm_floor[i] = (
-            eps * np.linalg.norm(abs(A) @ x + layout.lift(abs(C), m)) / scale if scale else 0.0
-        )
-        mean_sum += abs(C).T @ x[layout.last]
+        arm_floor[i] = eps * np.linalg.norm(arm_sum) / scale if scale else 0.0
+        mean_sum += absolute_product(C.T, x[layout.last])
     return arm_floor, float(eps * np.linalg.norm(mean_sum) / layout.K)
 
 
