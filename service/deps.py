@@ -1,7 +1,7 @@
 """The app's shared services and the FastAPI dependency that hands them to routes.
 
 One `Services` object per app (`app.state.services`), built by `create_app`: settings, database,
-file store, model registry, job manager, metrics, the API key ring, the link to a Dask cluster (for
+file store, model registry, job manager, metrics, the admission of solves, the API key ring, the link to a Dask cluster (for
 builds) and the fit sessions. Routes take it as a dependency,
 
     @router.post("/{model_id}/project", dependencies=[Depends(require(Scope.fit))])
@@ -16,6 +16,7 @@ from dataclasses import dataclass, field
 
 from starlette.requests import HTTPConnection
 
+from .admission import SolveAdmission
 from .builds import ClusterLink
 from .db import Database
 from .fitting_sessions import FitSessions
@@ -39,6 +40,7 @@ class Services:
     keys: KeyRing
     cluster: ClusterLink  # where build jobs run their tasks (closed at shutdown)
     fit_sessions: FitSessions = field(init=False)
+    solves: SolveAdmission = field(init=False)  # the bounded queue of projections and edits
     playback_plans: PlaybackPlans = field(default_factory=PlaybackPlans)  # replays of sessions
     ready: bool = False
     grpc_port: int | None = None  # the port gRPC listens on (None: off or not started)
@@ -46,6 +48,11 @@ class Services:
 
     def __post_init__(self):
         self.fit_sessions = FitSessions(self)
+        self.solves = SolveAdmission(
+            self.settings.max_running_solves,
+            self.settings.waiting_solves,
+            hold_seconds=self.settings.test_solve_delay_seconds,  # test only
+        )
 
 
 def get_services(conn: HTTPConnection) -> Services:

@@ -101,6 +101,16 @@ class NotReady(ServiceError):
     status, code = 503, "not_ready"
 
 
+class Overloaded(ServiceError):
+    """Every solve slot and queue place taken (`admission.SolveAdmission`): retry later."""
+
+    status, code = 503, "overloaded"
+
+    def __init__(self, detail: str, *, retry_after: int):
+        super().__init__(detail, headers={"Retry-After": str(retry_after)})
+        self.retry_after = retry_after
+
+
 class InsufficientStorage(ServiceError):
     status, code = 507, "insufficient_storage"
 
@@ -268,8 +278,8 @@ def problem_responses(*statuses: int) -> dict:
         413: "Request body too large, or compressed files that expand past the limit",
         422: "Invalid input: a malformed id, parameter or body (JSON that cannot be parsed "
         "included); the message names the problem",
-        503: "Not ready, or the database locked by another writer (code database_busy, with "
-        "Retry-After)",
+        503: "Not ready, the database locked by another writer (code database_busy), or every "
+        "solve slot taken (code overloaded); the last two with Retry-After",
         507: "Insufficient storage: the server's disk is full; nothing was written",
     }
     return {s: {"model": Problem, "description": words.get(s, "Error")} for s in statuses}

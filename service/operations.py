@@ -16,7 +16,8 @@ protobuf) stays with the transport. Errors are the service's and core's exceptio
   `sequence_file`, `sequence_out`, `frame_mesh`: a session's sequence and its frames as meshes;
 - `playback`: a range of a session's frames played (checked, then decoded as iterated; gRPC's
   PlayFrames), `play_frames`: the same as the records of REST's binary stream.
-Blocking (solves): call them from worker threads.
+Blocking (solves): call them from worker threads. Projections, reconstructions, variations and
+edits pass the admission of solves (`admission.py`: 503 overloaded past its queue bound).
 """
 
 from __future__ import annotations
@@ -142,8 +143,9 @@ def project_vertices(
 ) -> ProjectionResult:
     """The projection of `vertices` (M, 3), already checked by `check_connectivity`, in the
     `metric` of `ProjectionOptions`."""
-    start = time.perf_counter()
-    proj = project(entry.space, vertices, ProjectionOptions(metric=metric))
+    with services.solves.admit("the projection"):
+        start = time.perf_counter()
+        proj = project(entry.space, vertices, ProjectionOptions(metric=metric))
     services.metrics.model_op_seconds.labels("project").observe(time.perf_counter() - start)
     stats = proj.stats
     return ProjectionResult(
@@ -167,16 +169,18 @@ def reconstruct_shape(
     services: Services, entry: Entry, alpha, rho: float, level: str
 ) -> tuple[np.ndarray, np.ndarray]:
     """(vertices, faces) of the shape (alpha, rho) at `level`, in the model's frame."""
-    start = time.perf_counter()
-    shape = reconstruct(entry.space, np.asarray(alpha, dtype=np.float64), rho, level)
+    with services.solves.admit("the reconstruction"):
+        start = time.perf_counter()
+        shape = reconstruct(entry.space, np.asarray(alpha, dtype=np.float64), rho, level)
     services.metrics.model_op_seconds.labels("reconstruct").observe(time.perf_counter() - start)
     return np.asarray(shape), level_faces(entry, level)
 
 
 def variation_shape(services: Services, entry: Entry, j: int, t: float) -> np.ndarray:
     """The shape at t on the j-th principal geodesic (input resolution, the model's frame)."""
-    start = time.perf_counter()
-    shape = principal_geodesic_point(entry.model, j, t)
+    with services.solves.admit("the principal variation"):
+        start = time.perf_counter()
+        shape = principal_geodesic_point(entry.model, j, t)
     services.metrics.model_op_seconds.labels("variation").observe(time.perf_counter() - start)
     return shape
 
@@ -185,8 +189,9 @@ def edit_shape(
     services: Services, entry: Entry, handle_ids, positions: np.ndarray, level: str
 ) -> EditResult:
     """The shape nearest the model that meets the handles (eq. 21), with its projection."""
-    start = time.perf_counter()
-    result = edit(entry.space, handle_ids, positions, level=level)
+    with services.solves.admit("the edit"):
+        start = time.perf_counter()
+        result = edit(entry.space, handle_ids, positions, level=level)
     services.metrics.model_op_seconds.labels("edit").observe(time.perf_counter() - start)
     proj = result.projection
     coarse = level == "coarse" and entry.space.is_multiresolution

@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import ipaddress
 import json
+import os
 from pathlib import Path
 from typing import Annotated
 
@@ -116,6 +117,18 @@ class Settings(BaseSettings):
         "it is answered with the error too_many_frames",
     )
 
+    max_running_solves: int = Field(
+        default_factory=lambda: os.cpu_count() or 1,
+        ge=1,
+        description="projections, edits and reconstructions solved at once (default: the cores)",
+    )
+    max_waiting_solves: int | None = Field(
+        default=None,
+        ge=0,
+        description="solves queued for a slot; past it a request gets 503 overloaded with "
+        "Retry-After. Default: twice max_running_solves",
+    )
+
     max_build_jobs: int = Field(default=1, ge=1, description="builds running at once")
     resume_jobs: bool = Field(
         default=True, description="re-queue jobs a restart interrupted (else mark them failed)"
@@ -153,6 +166,12 @@ class Settings(BaseSettings):
         description="TEST ONLY: every frame's fit first sleeps this long (a slow solve, for the "
         "stream tests); 0 in any real deployment",
     )
+    test_solve_delay_seconds: float = Field(
+        default=0.0,
+        ge=0,
+        description="TEST ONLY: every admitted projection, edit or reconstruction first holds its "
+        "solve slot this long (a slow solve, for the admission tests); 0 in any real deployment",
+    )
     test_fallback_frames: str = Field(
         default="",
         description="TEST ONLY: comma-separated frame indices (of every session) whose fit is "
@@ -189,6 +208,15 @@ class Settings(BaseSettings):
     def decompressed_limit(self) -> int:
         """`max_decompressed_bytes`, or `max_upload_bytes` when unset."""
         return self.max_decompressed_bytes or self.max_upload_bytes
+
+    @property
+    def waiting_solves(self) -> int:
+        """`max_waiting_solves`, or twice `max_running_solves` when unset."""
+        return (
+            2 * self.max_running_solves
+            if self.max_waiting_solves is None
+            else self.max_waiting_solves
+        )
 
     @property
     def auth_enabled(self) -> bool:

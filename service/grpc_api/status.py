@@ -13,6 +13,8 @@ loopback peers) and turns what the method raises into a status with a message:
                     problems and failed solves (REST's 422 "solver error: ...") INVALID_ARGUMENT;
     pydantic ValidationError -> INVALID_ARGUMENT naming the fields;
     the database locked by another writer past its busy timeout -> UNAVAILABLE (database_busy);
+    every solve slot taken (`admission.py`) -> UNAVAILABLE (overloaded, with the trailing
+                    metadata `retry-after`, REST's header);
     anything else -> INTERNAL with a fixed message (the traceback goes to the server log).
 
 The REST error code (`marker_error`, `not_found`, ...) travels as the trailing metadata
@@ -47,6 +49,8 @@ log = logging.getLogger("shellpga.service.grpc")
 
 #: Trailing metadata key carrying the REST error code.
 CODE_KEY = "shellpga-code"
+#: Trailing metadata key carrying REST's Retry-After (seconds) where the call may be retried.
+RETRY_AFTER_KEY = "retry-after"
 INTERNAL_MESSAGE = "internal server error (the server log has the details)"
 
 _BY_HTTP: dict[int, grpc.StatusCode] = {
@@ -113,7 +117,10 @@ def _abort(context: grpc.ServicerContext, exc: BaseException) -> None:
     code, message, rest_code = status_of(exc)
     if code is grpc.StatusCode.INTERNAL and not isinstance(exc, ShellPGAError):
         log.error("gRPC call failed unexpectedly", exc_info=exc)
-    context.set_trailing_metadata(((CODE_KEY, rest_code),))
+    metadata = [(CODE_KEY, rest_code)]
+    if isinstance(exc, ServiceError) and exc.headers and "Retry-After" in exc.headers:
+        metadata.append((RETRY_AFTER_KEY, exc.headers["Retry-After"]))  # REST's header
+    context.set_trailing_metadata(tuple(metadata))
     context.abort(code, message)
 
 

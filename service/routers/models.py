@@ -136,7 +136,7 @@ def get_mean(
     "/{model_id}/variations/{j}",
     response_class=Response,
     dependencies=[Depends(require(Scope.read))],
-    responses={200: MESH_CONTENT, **problem_responses(401, 403, 404, 406, 409, 422)},
+    responses={200: MESH_CONTENT, **problem_responses(401, 403, 404, 406, 409, 422, 503)},
     summary="A shape on the j-th principal geodesic",
     description="t = 1: the principal variation p_j; t = -1: its reflection p_-j; t = 0: the "
     "mean; between nodes by eq. 24, beyond by geodesic shooting (solved on the coarse mesh and "

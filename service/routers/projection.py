@@ -8,7 +8,8 @@
 - `POST /v1/models/{id}/edit`: handle vertex ids and positions -> the edited mesh (handles met
   exactly), its projection and (alpha, rho).
 
-The solves run in worker threads, never on the event loop.
+The solves run in worker threads, never on the event loop, through the admission of solves
+(`admission.py`): past its queue bound a request gets 503 overloaded with Retry-After.
 """
 
 from __future__ import annotations
@@ -112,7 +113,7 @@ async def _read_shape(request: Request, services: Services, entry: Entry):
     "/{model_id}/project",
     response_model=ProjectionResult,
     dependencies=[Depends(require(Scope.fit))],
-    responses=problem_responses(400, 401, 403, 404, 409, 413, 422, 507),
+    responses=problem_responses(400, 401, 403, 404, 409, 413, 422, 503, 507),
     openapi_extra=_PROJECT_BODY,
     summary="Project a mesh onto the model: (alpha, rho) and the residual",
     description="The mesh (at the model's input resolution, its connectivity) as the multipart "
@@ -145,7 +146,7 @@ async def project_mesh(
     "/{model_id}/reconstruct",
     response_class=Response,
     dependencies=[Depends(require(Scope.fit))],
-    responses={200: MESH_CONTENT, **problem_responses(401, 403, 404, 406, 409, 413, 422)},
+    responses={200: MESH_CONTENT, **problem_responses(401, 403, 404, 406, 409, 413, 422, 503)},
     summary="The mesh named by (alpha, rho)",
     description="In the model's frame; `level` full (default: the input mesh), coarse or fine. "
     "The format by `?format=` or the Accept header, as for the mean.",
@@ -167,7 +168,7 @@ def reconstruct_mesh(
     "/{model_id}/edit",
     response_model=EditResult,
     dependencies=[Depends(require(Scope.fit))],
-    responses=problem_responses(401, 403, 404, 409, 413, 422),
+    responses=problem_responses(401, 403, 404, 409, 413, 422, 503),
     summary="Edit with handles: the shape nearest the model that meets them (eq. 21)",
     description="`handle_ids` index the model's input vertices (at least 3, not on one line); "
     "`handle_positions` are where they go. Returns the edited mesh, its projection P[s] placed "

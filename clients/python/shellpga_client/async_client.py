@@ -4,6 +4,7 @@ jobs by their event stream, and fit streams over WebSocket as `async for` iterat
 from __future__ import annotations
 
 import asyncio
+import itertools
 import time
 from collections.abc import AsyncIterable, Iterable
 from pathlib import Path
@@ -14,7 +15,7 @@ import httpx
 from . import calls
 from .calls import Call
 from .client import DEFAULT_URL, EVENTS_READ_TIMEOUT, auth_headers, job_outcome, transport_error
-from .errors import Timeout
+from .errors import Overloaded, Timeout
 from .frames import AsyncFrameStream
 from .meshes import PathLike, to_trimesh_if
 from .progress import EventParser, Progress, ProgressArg, job_of_event
@@ -31,8 +32,10 @@ class AsyncClient:
         api_key: str | None = None,
         timeout: float = 120.0,
         transport: httpx.AsyncBaseTransport | None = None,
+        overload_retries: int = 2,
     ):
         self.base_url = base_url.rstrip("/")
+        self.overload_retries = overload_retries
         self.api_key = api_key
         self.timeout = timeout
         self._http = httpx.AsyncClient(
@@ -43,11 +46,17 @@ class AsyncClient:
         )
 
     async def _send(self, call: Call) -> Any:
-        try:
-            r = await self._http.request(call.method, call.path, **call.request_kwargs())
-        except httpx.HTTPError as exc:
-            raise transport_error(exc) from None
-        return call.parse(calls.check(r))
+        for attempt in itertools.count():
+            try:
+                r = await self._http.request(call.method, call.path, **call.request_kwargs())
+            except httpx.HTTPError as exc:
+                raise transport_error(exc) from None
+            try:
+                return call.parse(calls.check(r))
+            except Overloaded as exc:
+                if attempt >= self.overload_retries:
+                    raise
+                await asyncio.sleep(calls.retry_delay(exc))
 
     async def aclose(self) -> None:
         await self._http.aclose()

@@ -13,7 +13,7 @@ from urllib.parse import quote
 import httpx
 import numpy as np
 
-from .errors import InvalidInput, from_problem
+from .errors import InvalidInput, Overloaded, from_problem
 from .meshes import Mesh, PathLike, arrays_npz, file_part, vertices_json
 from .playback import PlayedFrames
 from .results import (
@@ -62,7 +62,19 @@ def check(response: httpx.Response) -> httpx.Response:
         body = response.json()
     except ValueError:
         body = None
-    raise from_problem(response.status_code, body, response.text)
+    raise from_problem(
+        response.status_code, body, response.text, response.headers.get("Retry-After")
+    )
+
+
+#: The longest wait before a call refused as overloaded is sent again, whatever Retry-After says.
+MAX_RETRY_DELAY = 30.0
+
+
+def retry_delay(exc: Overloaded) -> float:
+    """Seconds to wait before sending a call refused as overloaded again: its Retry-After,
+    1 s without one, at most `MAX_RETRY_DELAY`."""
+    return min(exc.retry_after if exc.retry_after is not None else 1.0, MAX_RETRY_DELAY)
 
 
 def ref(x: Any) -> str:

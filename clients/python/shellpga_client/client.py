@@ -4,6 +4,7 @@ subclass carrying the server's message (see `errors.py`)."""
 
 from __future__ import annotations
 
+import itertools
 import os
 import time
 from collections.abc import Iterable
@@ -15,7 +16,7 @@ import httpx
 
 from . import calls
 from .calls import Call
-from .errors import JobFailed, NotFound, ShellPGAError, Timeout, Unavailable
+from .errors import JobFailed, NotFound, Overloaded, ShellPGAError, Timeout, Unavailable
 from .frames import FrameStream
 from .meshes import Mesh, PathLike, to_trimesh_if
 from .progress import EventParser, Progress, ProgressArg, job_of_event
@@ -72,7 +73,10 @@ def transport_error(exc: httpx.HTTPError) -> ShellPGAError:
 class Client:
     """A shellpga server at `base_url`; `api_key` is sent as `Authorization: Bearer <key>`
     (REST, WebSocket) and as gRPC metadata; `grpc_target` ("host:port") defaults to
-    $SHELLPGA_GRPC_TARGET, else the server's host on port 50051. Use as a context manager, or `close()`."""
+    $SHELLPGA_GRPC_TARGET, else the server's host on port 50051. A REST call the server refuses
+    as overloaded (every solve slot taken; the call was not started) is sent again after its
+    Retry-After, at most `overload_retries` times, then raises `Overloaded`. Use as a context
+    manager, or `close()`."""
 
     def __init__(
         self,
@@ -81,8 +85,10 @@ class Client:
         grpc_target: str | None = None,
         timeout: float = 120.0,
         transport: httpx.BaseTransport | None = None,
+        overload_retries: int = 2,
     ):
         self.base_url = base_url.rstrip("/")
+        self.overload_retries = overload_retries
         self.api_key = api_key
         self.grpc_target = grpc_target or default_grpc_target(self.base_url)
         self.timeout = timeout
@@ -97,11 +103,17 @@ class Client:
     # --- plumbing --------------------------------------------------------------------------
 
     def _send(self, call: Call) -> Any:
-        try:
-            r = self._http.request(call.method, call.path, **call.request_kwargs())
-        except httpx.HTTPError as exc:
-            raise transport_error(exc) from None
-        return call.parse(calls.check(r))
+        for attempt in itertools.count():
+            try:
+                r = self._http.request(call.method, call.path, **call.request_kwargs())
+            except httpx.HTTPError as exc:
+                raise transport_error(exc) from None
+            try:
+                return call.parse(calls.check(r))
+            except Overloaded as exc:
+                if attempt >= self.overload_retries:
+                    raise
+                time.sleep(calls.retry_delay(exc))
 
     @property
     def grpc(self):

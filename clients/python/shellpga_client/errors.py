@@ -73,6 +73,16 @@ class Unavailable(ServerError):
     gRPC UNAVAILABLE)."""
 
 
+class Overloaded(Unavailable):
+    """Every solve slot of the server is taken (HTTP 503 or gRPC UNAVAILABLE, code overloaded):
+    the request was not started. `retry_after`: the seconds the server suggests waiting (its
+    Retry-After), or None. The clients retry such calls `overload_retries` times themselves."""
+
+    def __init__(self, *args, retry_after: float | None = None, **kwargs):
+        super().__init__(*args, **kwargs)
+        self.retry_after = retry_after
+
+
 class JobFailed(ShellPGAError):
     """A job the client waited for ended failed or cancelled; `job` is its last state."""
 
@@ -122,6 +132,8 @@ _BY_GRPC: dict[str, type[ShellPGAError]] = {
 
 def error_class(status: int | None = None, code: str | None = None) -> type[ShellPGAError]:
     """The exception class of an HTTP status and/or a problem code."""
+    if code == "overloaded":
+        return Overloaded
     if status is not None and status in _BY_STATUS:
         return _BY_STATUS[status]
     if status is not None and status >= 500:
@@ -133,15 +145,29 @@ def error_class(status: int | None = None, code: str | None = None) -> type[Shel
     return ShellPGAError if code is None else InvalidInput
 
 
-def from_problem(status: int, body: Any, fallback: str = "") -> ShellPGAError:
-    """The exception of an HTTP error response: `body` its parsed JSON (or None)."""
+def _seconds(value: str | None) -> float | None:
+    """A Retry-After value in seconds (the delay form; None for a date or nothing)."""
+    try:
+        return max(float(value), 0.0) if value is not None else None
+    except ValueError:
+        return None
+
+
+def from_problem(
+    status: int, body: Any, fallback: str = "", retry_after: str | None = None
+) -> ShellPGAError:
+    """The exception of an HTTP error response: `body` its parsed JSON (or None), `retry_after`
+    its Retry-After header (kept on `Overloaded`)."""
     if isinstance(body, dict) and isinstance(body.get("detail"), str):
         detail, code = body["detail"], str(body.get("code") or "error")
         errors = body.get("errors") if isinstance(body.get("errors"), list) else None
     else:
         detail = fallback.strip()[:500] or f"HTTP {status}"
         code, errors = "http_error", None
-    return error_class(status, code)(detail, code=code, status=status, errors=errors)
+    cls = error_class(status, code)
+    if cls is Overloaded:
+        return Overloaded(detail, code=code, status=status, retry_after=_seconds(retry_after))
+    return cls(detail, code=code, status=status, errors=errors)
 
 
 def from_frame_error(reply: dict[str, Any]) -> ShellPGAError:
@@ -151,9 +177,15 @@ def from_frame_error(reply: dict[str, Any]) -> ShellPGAError:
     return cls(str(reply.get("error")), code=code)
 
 
-def from_grpc(status_name: str, message: str, code: str | None = None) -> ShellPGAError:
+def from_grpc(
+    status_name: str, message: str, code: str | None = None, retry_after: str | None = None
+) -> ShellPGAError:
     """The exception of a gRPC status (its name, e.g. "NOT_FOUND"), details and, when the server
-    sent one, the REST error code (else the status name in lower case)."""
+    sent them, the REST error code (else the status name in lower case) and Retry-After."""
+    if code == "overloaded":
+        return Overloaded(
+            message, code=code, grpc_status=status_name, retry_after=_seconds(retry_after)
+        )
     cls = _BY_GRPC.get(status_name, ServerError)
     code = code or status_name.lower()
     return cls(message or status_name, code=code, grpc_status=status_name)
@@ -170,6 +202,7 @@ __all__ = [
     "NotAcceptable",
     "ServerError",
     "Unavailable",
+    "Overloaded",
     "JobFailed",
     "Timeout",
     "error_class",

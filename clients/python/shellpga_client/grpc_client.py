@@ -33,12 +33,13 @@ def grpc_error(exc: grpc.RpcError) -> ShellPGAError:
     code = exc.code() if hasattr(exc, "code") else None
     name = code.name if code is not None else "UNKNOWN"
     details = exc.details() if hasattr(exc, "details") else str(exc)
-    code = None  # the server's REST error code rides along as trailing metadata
+    # the server's REST error code and Retry-After ride along as trailing metadata
     trailing = exc.trailing_metadata() if hasattr(exc, "trailing_metadata") else None
-    for key, value in trailing or ():
-        if key == "shellpga-code":
-            code = value if isinstance(value, str) else value.decode("utf-8", "replace")
-    return from_grpc(name, details or "", code)
+    meta = {
+        key: value if isinstance(value, str) else value.decode("utf-8", "replace")
+        for key, value in trailing or ()
+    }
+    return from_grpc(name, details or "", meta.get("shellpga-code"), meta.get("retry-after"))
 
 
 def frame_fit(m: pb.FrameFit) -> FrameFit:
