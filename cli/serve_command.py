@@ -98,7 +98,7 @@ def cmd_serve(args) -> dict:
     except InsecureConfiguration as exc:
         print(f"shellpga serve: {exc}", file=sys.stderr)
         raise SystemExit(EXIT_CONFIG) from None
-    uvicorn.run(
+    config = uvicorn.Config(
         app,
         host=settings.host,
         port=settings.port,
@@ -106,7 +106,25 @@ def cmd_serve(args) -> dict:
         ws_max_size=settings.max_frame_bytes,
         timeout_graceful_shutdown=max(1, int(settings.shutdown_grace_seconds)),
     )
+    draining_server(uvicorn, config, app.state.services).run()
     return {}
+
+
+def draining_server(uvicorn, config, services):
+    """A `uvicorn.Server` whose shutdown first stops listening and drains the fit streams
+    (`OpenStreams.drain`: every frame received is answered, then each stream closes with 1012),
+    and only then lets uvicorn close the connections and run the app's shutdown."""
+
+    class DrainingServer(uvicorn.Server):
+        async def shutdown(self, sockets=None):
+            for server in self.servers:
+                server.close()  # no new connections while the streams drain
+            for sock in sockets or []:
+                sock.close()
+            await services.streams.drain(services.settings.shutdown_grace_seconds)
+            await super().shutdown(sockets)
+
+    return DrainingServer(config)
 
 
 def main(argv=None) -> int:

@@ -163,6 +163,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         try:
             yield
         finally:
+            services.streams.draining = True  # gRPC's FitStream fits no new frame from here
             if grpc_server is not None:
                 grace = settings.shutdown_grace_seconds
                 await run_in_threadpool(grpc_server.stop, grace)

@@ -19,6 +19,7 @@ from starlette.requests import HTTPConnection
 from .admission import SolveAdmission
 from .builds import ClusterLink
 from .db import Database
+from .fit_streams import OpenStreams
 from .fitting_sessions import FitSessions
 from .jobs import JobManager
 from .metrics import Metrics
@@ -41,6 +42,7 @@ class Services:
     cluster: ClusterLink  # where build jobs run their tasks (closed at shutdown)
     fit_sessions: FitSessions = field(init=False)
     solves: SolveAdmission = field(init=False)  # the bounded queue of projections and edits
+    streams: OpenStreams = field(default_factory=OpenStreams)  # drained at shutdown
     playback_plans: PlaybackPlans = field(default_factory=PlaybackPlans)  # replays of sessions
     ready: bool = False
     grpc_port: int | None = None  # the port gRPC listens on (None: off or not started)

@@ -111,6 +111,12 @@ class Overloaded(ServiceError):
         self.retry_after = retry_after
 
 
+class ShuttingDown(ServiceError):
+    """The server is shutting down: the call (a stream's next frame) was not started."""
+
+    status, code = 503, "shutting_down"
+
+
 class InsufficientStorage(ServiceError):
     status, code = 507, "insufficient_storage"
 

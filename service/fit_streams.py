@@ -22,6 +22,13 @@ When the client goes (a close frame, or the connection lost), the disconnect is 
 code and reason, the frames still queued are dropped and not fitted (logged as such), and a fit
 already running in its worker thread is finished and stored (a solve cannot be interrupted) but
 not sent.
+
+When the server shuts down (SIGTERM to `shellpga serve`), `OpenStreams.drain` runs before the
+connections are closed: every frame a stream had received by then is fitted, stored and
+answered in order; frames that arrive during the drain are answered
+`{"error", "code": "shutting_down"}` (not fitted, not stored); then the stream is closed with code
+1012 (service restart). A client resumes after the restart from the session's frame count
+(`GET /v1/fits/{id}`), which then holds every frame it was answered for, and only those.
 """
 
 from __future__ import annotations
@@ -29,6 +36,7 @@ from __future__ import annotations
 import json
 import logging
 from collections import deque
+from typing import TYPE_CHECKING
 
 import anyio
 import numpy as np
@@ -37,14 +45,24 @@ from shellpga.core import check_markers
 from shellpga.core.errors import MarkerError, ShellPGAError
 from starlette.concurrency import run_in_threadpool
 
-from .deps import Services
 from .errors import InvalidInput, ServiceError, core_error_status
 from .meshes import rows_array
+
+if TYPE_CHECKING:  # deps holds the streams: only the type is needed here
+    from .deps import Services
 
 log = logging.getLogger("shellpga.service.fits")
 
 #: Close codes of a client that ended its stream on purpose (logged at INFO, others at WARNING).
 NORMAL_CLOSES = (1000, 1001, 1005)
+#: The close of a stream drained at shutdown: code 1012 (service restart) and its reason.
+SHUTDOWN_CLOSE = (1012, "server shutting down: resume from the session's frame count")
+#: The reply to a frame that arrives while the server drains its streams.
+SHUTTING_DOWN = {
+    "error": "the server is shutting down: this frame was not fitted; after the restart, resume "
+    "from the session's frame count",
+    "code": "shutting_down",
+}
 
 
 def decode_frame(message: dict, L: int, max_bytes: int) -> np.ndarray:
@@ -120,6 +138,7 @@ class _Stream:
         self.queue: deque = deque()  # frames (L, 3) and error replies (dict), in order
         self.ready = anyio.Event()
         self.ended = False  # the reader has seen the end (the disconnect, or a failure)
+        self.draining = False  # the server shuts down: fit what came before, refuse the rest
         self.closed: dict | None = None  # the disconnect message
         self.received = self.answered = self.fitted_unsent = 0
 
@@ -135,6 +154,9 @@ class _Stream:
                     self.closed = message
                     return
                 self.received += 1
+                if self.draining:
+                    self._put(dict(SHUTTING_DOWN))
+                    continue
                 frames = sum(1 for item in self.queue if not isinstance(item, dict))
                 if frames >= self.backlog:
                     self._put(
@@ -155,10 +177,16 @@ class _Stream:
             self.ended = True
             self.ready.set()
 
+    def drain(self) -> None:
+        """Answer what was received, refuse what comes next, then end (`OpenStreams.drain`)."""
+        self.draining = True
+        self.ready.set()
+
     async def _next(self):
-        """The next queued item; None once the client has gone (queued frames are dropped)."""
+        """The next queued item; None once the client has gone (queued frames are dropped), or
+        once a draining stream has answered everything queued."""
         while not self.queue:
-            if self.ended:
+            if self.ended or self.draining:
                 return None
             self.ready = anyio.Event()
             await self.ready.wait()
@@ -224,14 +252,69 @@ class _Stream:
         )
 
 
+class OpenStreams:
+    """The WebSocket fit streams being served, and their drain when the server shuts down."""
+
+    def __init__(self):
+        self._streams: set[_Stream] = set()
+        self._changed: anyio.Event | None = None  # made on the event loop, by `drain`
+        self.draining = False  # read by gRPC's FitStream too: no new frame once set
+
+    def __len__(self) -> int:
+        return len(self._streams)
+
+    def add(self, stream: _Stream) -> None:
+        self._streams.add(stream)
+        if self.draining:
+            stream.drain()
+
+    def discard(self, stream: _Stream) -> None:
+        self._streams.discard(stream)
+        if self._changed is not None:
+            self._changed.set()
+
+    async def drain(self, grace: float) -> int:
+        """Drain every open stream (module docstring) and wait up to `grace` seconds for them to
+        end; returns how many were still open then (uvicorn closes those)."""
+        self.draining = True
+        if self._streams:
+            log.info("shutdown: draining %d fit stream(s)", len(self._streams))
+        for stream in list(self._streams):
+            stream.drain()
+        with anyio.move_on_after(grace):
+            while self._streams:
+                self._changed = anyio.Event()
+                await self._changed.wait()
+        if self._streams:
+            log.warning(
+                "shutdown: %d fit stream(s) still fitting after %g s, closed by the server",
+                len(self._streams),
+                grace,
+            )
+        return len(self._streams)
+
+
 async def serve_stream(websocket: WebSocket, services: Services, session_id: str, L: int) -> None:
-    """Serve an accepted WebSocket stream of the session (L markers) until either side ends it."""
+    """Serve an accepted WebSocket stream of the session (L markers) until either side ends it,
+    or the server drains it at shutdown."""
     stream = _Stream(websocket, services, session_id, L)
+    services.streams.add(stream)
     try:
         async with anyio.create_task_group() as tg:
 
             async def fitter():
                 await stream.fit()
+                if stream.draining and stream.closed is None:
+                    log.info(
+                        "fit stream %s: drained at shutdown, %d of %d message(s) answered",
+                        session_id,
+                        stream.answered,
+                        stream.received,
+                    )
+                    try:
+                        await websocket.close(*SHUTDOWN_CLOSE)
+                    except (RuntimeError, OSError):
+                        pass
                 tg.cancel_scope.cancel()  # the reader too (a deleted session, a lost socket)
 
             tg.start_soon(fitter)
@@ -239,4 +322,5 @@ async def serve_stream(websocket: WebSocket, services: Services, session_id: str
             if stream.closed is not None and stream.queue:
                 stream.ready.set()  # the fitter drops what is queued
     finally:
+        services.streams.discard(stream)
         stream.log_end()

@@ -35,7 +35,7 @@ from shellpga.api.schemas import Scope
 
 from ..catalog import model_info
 from ..deps import Services
-from ..errors import InvalidInput
+from ..errors import InvalidInput, ShuttingDown
 from ..fitting_sessions import session_info
 from ..operations import (
     check_connectivity,
@@ -154,6 +154,12 @@ class ShellPGAServicer(pb_grpc.ShellPGAServicer):
                         answered,
                     )
                     return
+                if self.services.streams.draining:
+                    raise ShuttingDown(
+                        f"the server is shutting down: {answered} frame(s) of this stream were "
+                        "answered and stored, this one was not fitted; after the restart, resume "
+                        "from the session's frame count"
+                    )
                 if request.WhichOneof("request") != "frame":
                     raise InvalidInput(
                         "after the first request every FitStream request is one `frame`"

@@ -16,14 +16,21 @@ from .helpers import BUILD, UPLOAD_LIMIT, Server, read_events, tube_files
 
 @contextlib.contextmanager
 def server_factory(tmp_path_factory):
-    """A factory make(name, data_dir=None, args=(), **env) -> a started Server on a fresh data
-    directory (`args`: more uvicorn options); every server it made is stopped on exit."""
+    """A factory make(name, data_dir=None, args=(), cli=False, **env) -> a started Server on a
+    fresh data directory (`args`: more uvicorn options; `cli`: run `shellpga serve`); every
+    server it made is stopped on exit."""
     servers: list[Server] = []
 
-    def make(name: str = "server", data_dir: Path | None = None, args: tuple = (), **env) -> Server:
+    def make(
+        name: str = "server",
+        data_dir: Path | None = None,
+        args: tuple = (),
+        cli: bool = False,
+        **env,
+    ) -> Server:
         base = tmp_path_factory.mktemp(name)
         env = {k: str(v) for k, v in env.items()}
-        server = Server(data_dir or base / "data", env, name, args)
+        server = Server(data_dir or base / "data", env, name, args, cli)
         servers.append(server)
         return server.start()
 

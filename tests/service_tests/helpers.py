@@ -94,12 +94,19 @@ def server_env(data_dir: Path, extra: dict | None = None) -> dict:
 
 
 class Server:
-    """One uvicorn process serving `create_app()` on `data_dir` (restartable)."""
+    """One uvicorn process serving `create_app()` on `data_dir` (restartable): uvicorn's own
+    command line, or `shellpga serve` with `cli`."""
 
     def __init__(
-        self, data_dir: Path, env: dict | None = None, name: str = "server", args: tuple = ()
+        self,
+        data_dir: Path,
+        env: dict | None = None,
+        name: str = "server",
+        args: tuple = (),
+        cli: bool = False,
     ):
         self.args = tuple(str(a) for a in args)  # more uvicorn options (e.g. --ws-ping-interval)
+        self.cli = cli  # run `shellpga serve` (its own uvicorn server) instead of uvicorn's CLI
         self.data_dir = Path(data_dir)
         self.data_dir.mkdir(parents=True, exist_ok=True)
         self.extra_env = dict(env or {})
@@ -116,20 +123,14 @@ class Server:
             self.starts += 1
             self.log_path = self.data_dir.parent / f"{self.name}-{self.starts}.log"
             env = server_env(self.data_dir, {"SHELLPGA_PORT": str(port), **self.extra_env})
+            if self.cli:
+                command = [sys.executable, "-m", "shellpga.cli.main", "serve"]
+            else:
+                command = [sys.executable, "-m", "uvicorn", "--factory"]
+                command.append("shellpga.service.app:create_app")
             with open(self.log_path, "wb") as log:
                 self.proc = subprocess.Popen(
-                    [
-                        sys.executable,
-                        "-m",
-                        "uvicorn",
-                        "--factory",
-                        "shellpga.service.app:create_app",
-                        "--host",
-                        "127.0.0.1",
-                        "--port",
-                        str(port),
-                        *self.args,
-                    ],
+                    [*command, "--host", "127.0.0.1", "--port", str(port), *self.args],
                     env=env,
                     cwd=str(self.data_dir.parent),
                     stdout=log,

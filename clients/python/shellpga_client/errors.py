@@ -113,6 +113,7 @@ _BY_CODE: dict[str, type[ShellPGAError]] = {
     "forbidden": Forbidden,
     "payload_too_large": TooLarge,
     "conflict": Conflict,
+    "shutting_down": Unavailable,  # a stream's frame refused while the server drains
 }
 
 #: gRPC status names (grpc.StatusCode.X.name) -> exception class.
