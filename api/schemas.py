@@ -25,6 +25,11 @@ ID_PATTERN = r"^[0-9a-f]{32}$"
 MODEL_ID_PATTERN = r"^[0-9a-f]{64}$"
 #: Names (datasets, models): letters, digits, '.', '_', '-'; usable as a model reference in paths.
 NAME_PATTERN = r"^[A-Za-z0-9][A-Za-z0-9._-]{0,63}$"
+#: A model reference (its digest, or a model name) and a dataset reference (its id, or a dataset
+#: name), as the service checks them (`service/ids.py`): documented, and checked there with a
+#: message that names the rule.
+MODEL_REF_PATTERN = r"^(?:[0-9a-f]{64}|[A-Za-z0-9][A-Za-z0-9._-]{0,63})$"
+DATASET_REF_PATTERN = r"^(?:[0-9a-f]{32}|[A-Za-z0-9][A-Za-z0-9._-]{0,63})$"
 
 
 class Scope(StrEnum):
@@ -196,7 +201,8 @@ class BuildRequest(BaseModel):
 
     dataset_id: str = Field(
         description="the dataset to build from (at least 2 meshes): its id, or the name of "
-        "exactly one dataset"
+        "exactly one dataset",
+        json_schema_extra={"pattern": DATASET_REF_PATTERN},
     )
     K: int = Field(default=4, ge=1, le=64, description="geodesic steps per arm of the mean")
     J: int | None = Field(
@@ -402,7 +408,10 @@ class MarkerLayoutSpec(BaseModel):
 class FitSessionCreate(BaseModel):
     model_config = ConfigDict(extra="forbid")
 
-    model_id: str = Field(description="the model's id or unique name")
+    model_id: str = Field(
+        description="the model's id or unique name",
+        json_schema_extra={"pattern": MODEL_REF_PATTERN},
+    )
     layout: MarkerLayoutSpec
     gamma: float = Field(
         default=1.0, gt=0, allow_inf_nan=False, description="weight of W[s, P[s]] (eq. 22)"
@@ -498,7 +507,10 @@ class FrameResult(_Out):
 class FramesRequest(BaseModel):
     model_config = ConfigDict(extra="forbid")
 
-    frames: list[list[list[float]]] = Field(description="(F, L, 3) marker frames, in order")
+    frames: list[list[list[float]]] = Field(
+        description="(F, L, 3) marker frames, in order (at least one)",
+        json_schema_extra={"minItems": 1},  # checked by the service, with a message saying so
+    )
 
 
 class FramesResult(_Out):

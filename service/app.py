@@ -29,7 +29,7 @@ from fastapi import FastAPI
 from shellpga.core import enable_compilation_cache
 from starlette.concurrency import run_in_threadpool
 
-from . import builds, errors, log_redaction, recordings
+from . import builds, errors, log_redaction, recordings, security
 from .builds import ClusterLink, ensure_demo
 from .catalog import load_models
 from .db import Database
@@ -122,6 +122,22 @@ def _shutdown(services: Services) -> None:
     services.store.unlock()
 
 
+def _document_as_served(app: FastAPI, settings: Settings) -> None:
+    """The app's OpenAPI document as this server answers: its 422s described as the `Problem`
+    bodies sent, and without API keys (loopback only) no bearer requirement on any route."""
+    generate = app.openapi
+
+    def openapi() -> dict:
+        if app.openapi_schema is None:
+            document = errors.problem_validation_responses(generate())
+            if not settings.auth_enabled:
+                security.drop_security_requirements(document)
+            app.openapi_schema = document
+        return app.openapi_schema
+
+    app.openapi = openapi
+
+
 def create_app(settings: Settings | None = None) -> FastAPI:
     """The app for `settings` (default: from the environment). Raises InsecureConfiguration for
     a non-loopback host without API keys."""
@@ -182,6 +198,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     log_redaction.install()
     for module in modules:
         app.include_router(module.router)
+    _document_as_served(app, settings)
     app.add_middleware(BodyLimitMiddleware, max_bytes=settings.max_upload_bytes)
     app.add_middleware(RequestMetricsMiddleware, metrics=metrics)
     return app

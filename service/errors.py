@@ -14,8 +14,10 @@ Anything else is a bug: 500 with a fixed message, the traceback goes to the serv
 from __future__ import annotations
 
 import errno
+import json
 import logging
 import os
+import re
 
 from fastapi import FastAPI, Request
 from fastapi.exceptions import RequestValidationError
@@ -191,16 +193,61 @@ _FASTAPI_BODY_ERROR = "There was an error parsing the body"
 _METHODS = ("DELETE", "GET", "HEAD", "PATCH", "POST", "PUT")
 
 
+def _template_regex(template: str) -> re.Pattern:
+    """An OpenAPI path template ("/v1/models/{model_id}") as a regex of the paths it names."""
+    parts = re.split(r"(\{[^}]+\})", template)
+    return re.compile("".join("[^/]+" if p.startswith("{") else re.escape(p) for p in parts))
+
+
 def allowed_methods(request: Request) -> list[str]:
     """The methods the app serves on the request's path: the Allow header of a 405 (Starlette's
-    names only the first route that matched the path, e.g. POST alone for GET + POST). Each
-    method is tried against the routing table as it is, included routers and all."""
+    names only the first route that matched the path, e.g. POST alone for GET + POST).
+
+    For a path of the OpenAPI document: the methods documented for the most specific template
+    that names it (fewest parameters: `/v1/models/upload` before `/v1/models/{model_id}`, as the
+    router dispatches), so Allow never advertises what the document does not. Elsewhere (the
+    viewer, the docs pages) each method is tried against the routing table."""
+    path = request.url.path
+    templates = [
+        (template.count("{"), template, operations)
+        for template, operations in request.app.openapi().get("paths", {}).items()
+        if _template_regex(template).fullmatch(path)
+    ]
+    if templates:
+        fewest = min(n for n, _, _ in templates)
+        documented = {m.upper() for n, _, ops in templates if n == fewest for m in ops}
+        return [method for method in _METHODS if method in documented]
     routes = request.app.router.routes
     return [
         method
         for method in _METHODS
         if any(r.matches({**request.scope, "method": method})[0] is Match.FULL for r in routes)
     ]
+
+
+def problem_validation_responses(document: dict) -> dict:
+    """The OpenAPI `document` with every 422 response described as the `Problem` body the
+    server sends (FastAPI documents its own HTTPValidationError for routes that do not list 422),
+    and the unused HTTPValidationError and ValidationError schemas dropped."""
+    problem_ref = {"$ref": "#/components/schemas/Problem"}
+    for operations in document.get("paths", {}).values():
+        for operation in operations.values():
+            response = operation.get("responses", {}).get("422")
+            if response is None:
+                continue
+            content = response.setdefault("content", {}).setdefault("application/json", {})
+            if content.get("schema", {}).get("$ref", "").endswith("/HTTPValidationError"):
+                content["schema"] = problem_ref
+                response["description"] = (
+                    "Invalid input: a malformed id, parameter or body; the message names it"
+                )
+    schemas = document.get("components", {}).get("schemas", {})
+    for name in ("HTTPValidationError", "ValidationError"):  # the first refers to the second
+        others = {k: v for k, v in schemas.items() if k != name}
+        text = json.dumps([document.get("paths", {}), others])
+        if name in schemas and f'/schemas/{name}"' not in text:
+            del schemas[name]
+    return document
 
 
 def _loc(loc) -> str:
@@ -245,10 +292,12 @@ def install(app: FastAPI) -> None:
                 ", ".join(allowed) or "none"
             )
             headers = {**(headers or {}), "Allow": ", ".join(allowed)}
-        if exc.status_code == 400 and detail == _FASTAPI_BODY_ERROR:
-            # FastAPI's answer to a body it cannot decode at all (JSON that is not UTF-8, a
-            # broken multipart body): a 422 like every other invalid body
+        if exc.status_code == 400:
+            # FastAPI's or Starlette's answer to a body it cannot decode at all (JSON that is not
+            # UTF-8, a broken multipart body): a 422 like every other invalid body
             message = "the body cannot be decoded (not UTF-8 JSON, or a malformed form)"
+            if detail != _FASTAPI_BODY_ERROR:
+                message += f": {detail}"
             return problem(422, message, "validation_error", [{"loc": "body", "message": message}])
         return problem(
             exc.status_code, detail, _HTTP_CODES.get(exc.status_code, "http_error"), headers=headers

@@ -106,6 +106,24 @@ bearer = HTTPBearer(
 )
 
 
+def drop_security_requirements(document: dict) -> dict:
+    """The OpenAPI `document` of a server without API keys: no route asks for a bearer key
+    (loopback clients are served without one), and the scheme is gone."""
+    for operations in document.get("paths", {}).values():
+        for operation in operations.values():
+            operation.pop("security", None)
+    schemes = document.get("components", {}).get("securitySchemes", {})
+    schemes.pop("HTTPBearer", None)
+    if not schemes:
+        document.get("components", {}).pop("securitySchemes", None)
+    info = document.setdefault("info", {})
+    info["description"] = (
+        info.get("description", "") + "\n\nThis server has no API keys configured: it serves "
+        "loopback clients only, and no request needs an Authorization header."
+    )
+    return document
+
+
 def require(scope: Scope):
     """A dependency granting access to callers with `scope`; returns their `Principal`."""
 

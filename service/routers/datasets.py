@@ -46,7 +46,10 @@ def dataset_info(row: DatasetRow) -> DatasetInfo:
     "manifold, no degenerate faces.",
 )
 def upload_dataset(
-    files: Annotated[list[UploadFile], File(description="mesh files, or one .npz")],
+    files: Annotated[
+        list[UploadFile],
+        File(description="mesh files, or one .npz", json_schema_extra={"minItems": 1}),
+    ],
     name: Annotated[str | None, Form(pattern=NAME_PATTERN)] = None,
     services: Services = Depends(get_services),
 ) -> DatasetInfo:

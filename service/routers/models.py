@@ -19,6 +19,7 @@ from shellpga.api.schemas import (
     ModelSummary,
     Scope,
 )
+from starlette.exceptions import HTTPException as StarletteHTTPException
 
 from .. import builds
 from ..catalog import adopt_model_upload, model_info, model_summary, remove_model_checked
@@ -83,6 +84,19 @@ def upload_model(
 ) -> ModelInfo:
     row = adopt_model_upload(services, file.file, safe_name(file.filename, "model.spga"))
     return ModelInfo(**model_info(row))
+
+
+@router.api_route(
+    "/upload",
+    methods=["GET", "DELETE"],
+    include_in_schema=False,
+    dependencies=[Depends(require(Scope.read))],  # authenticated first, as every route
+)
+def upload_takes_post_only():
+    """`/v1/models/upload` takes POST only. Without this route a GET or DELETE there would reach
+    `/{model_id}` as a model named "upload"; its 405 says Allow: POST (`errors.allowed_methods`
+    reads the document, where this route is not)."""
+    raise StarletteHTTPException(405)
 
 
 @router.get(

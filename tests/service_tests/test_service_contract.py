@@ -55,15 +55,16 @@ def _regex(template: str) -> re.Pattern:
 
 def test_405_carries_every_allowed_method(client, openapi):
     """For every documented path, OPTIONS and an undocumented method get 405 with `Allow` naming
-    exactly the methods documented for that URL (all templates that match it: e.g.
-    /v1/models/upload is also /v1/models/{model_id})."""
+    exactly the methods documented for that URL: those of the most specific templates that
+    match it (fewest parameters, as the router dispatches: /v1/models/upload is not read as
+    /v1/models/{model_id})."""
     paths = openapi["paths"]
     checked = 0
     for template in paths:
         url = _concrete(template)
-        expected = {
-            m.upper() for t, ops in paths.items() if _regex(t).match(url) for m in ops
-        }  # fmt: skip
+        matching = [t for t in paths if _regex(t).match(url)]
+        fewest = min(t.count("{") for t in matching)
+        expected = {m.upper() for t in matching if t.count("{") == fewest for m in paths[t]}
         for method in ("OPTIONS", "PATCH", "PUT"):
             if method in expected:
                 continue
@@ -77,7 +78,10 @@ def test_405_carries_every_allowed_method(client, openapi):
     assert checked > 20
     r = client.options("/v1/models")
     assert r.headers["allow"] == "GET, POST"
-    assert client.options("/v1/models/upload").headers["allow"] == "DELETE, GET, POST"
+    assert client.options("/v1/models/upload").headers["allow"] == "POST"
+    for method in ("GET", "DELETE"):  # not a model named "upload"
+        r = client.request(method, "/v1/models/upload")
+        assert r.status_code == 405 and r.headers["allow"] == "POST", (method, r.text)
 
 
 def test_path_ids_declare_the_server_patterns(openapi):

@@ -40,6 +40,7 @@ REST_SCOPES = {
     ("POST", "/v1/models"): ADMIN,
     ("GET", "/v1/models"): READ,
     ("POST", "/v1/models/upload"): ADMIN,
+    ("DELETE/GET", "/v1/models/upload"): READ,  # 405: the path takes POST only
     ("GET", "/v1/models/{model_id}"): READ,
     ("DELETE", "/v1/models/{model_id}"): ADMIN,
     ("GET", "/v1/models/{model_id}/mean"): READ,
