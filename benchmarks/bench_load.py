@@ -235,7 +235,8 @@ def main(argv=None) -> int:
             f"| {r['route']} | {r['requests']} | {r['failures']} | {r['overloaded']} | "
             f"{r['per_s']:.1f} | {r['p50_ms']:.0f} | {r['p95_ms']:.0f} | {r['p99_ms']:.0f} |"
         )
-    print(f"errors: {errors or 'none'}; builds finished: {builds}; server peak {peak:.0f} MB")
+    states = {state: builds.count(state) for state in sorted(set(builds))}
+    print(f"errors: {errors or 'none'}; builds finished: {states}; server peak {peak:.0f} MB")
     log(f"load after: {result['load_after']}")
     if args.json:
         args.json.write_text(json.dumps(result, indent=2))
