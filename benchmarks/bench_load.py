@@ -22,6 +22,8 @@ server's peak resident memory (VmHWM) and the machine's load are printed at the 
 from __future__ import annotations
 
 import locust  # noqa: F401  (first: gevent patches the standard library before anything else)
+
+# isort: split
 import argparse
 import json
 import random

@@ -394,6 +394,13 @@ def _parse(data: bytes, kind: str, name: str):
         ):  # quads, polygons: as trimesh splits them
             faces = trimesh.geometry.triangulate_quads(faces)
         return vertices, np.asarray(faces, dtype=np.int64)
+    if kind == "obj":
+        # OBJ is text: UTF-8 (ASCII) or nothing. trimesh would guess another encoding where
+        # charset_normalizer is installed, and read binary junk as an empty mesh.
+        try:
+            data.decode("utf-8")
+        except UnicodeDecodeError as exc:
+            raise MeshFormatError(f"{name}: cannot parse as OBJ (not a text file?)") from exc
     try:
         loaded = trimesh.load(
             io.BytesIO(data), file_type=kind, process=False, maintain_order=True, force="mesh"

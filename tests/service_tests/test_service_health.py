@@ -85,7 +85,11 @@ def test_openapi_is_complete(client):
             assert ok, (method, path)
             if path.startswith("/v1/"):
                 assert "422" in codes or method == "get" and path in ("/v1/datasets", "/v1/models")
-    assert "HTTPBearer" in doc["components"].get("securitySchemes", {})
+    # the session's server has no API keys: loopback clients need none, and the document says so
+    # (a server with keys declares HTTPBearer: test_service_schemathesis.py)
+    assert "securitySchemes" not in doc["components"]
+    assert not any("security" in op for ops in paths.values() for op in ops.values())
+    assert "no API keys" in doc["info"]["description"]
 
 
 def test_unknown_route_is_a_json_404(client):

@@ -155,3 +155,4 @@ def test_the_server_keeps_the_openapi_contract(fuzzed):
     assert run.returncode == 0, out[-12000:]
     assert "No failures" in out or " passed" in out, out[-3000:]
     assert srv.alive() and srv.client.get("/readyz").status_code == 200
+    assert ADMIN_KEY not in srv.log()  # sent with every request, fuzzed headers and all
