@@ -157,6 +157,17 @@ def tube_model():
 
 
 @pytest.fixture(scope="session")
+def tube_model_file(tube_model, tmp_path_factory) -> bytes:
+    """`tube_model` as the bytes of its .spga file: a model to upload to a server of one's own
+    (tests that use it do not wait for the session server's build, and run beside it)."""
+    from shellpga.core import save_model
+
+    path = tmp_path_factory.mktemp("tube-model") / "tubes.spga"
+    save_model(tube_model, path)
+    return path.read_bytes()
+
+
+@pytest.fixture(scope="session")
 def tube_space(tube_model):
     """The `ModelSpace` of `tube_model` (energies and maps cached across tests)."""
     from shellpga.core import ModelSpace

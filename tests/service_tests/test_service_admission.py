@@ -69,7 +69,7 @@ def test_retry_after_grows_with_the_queue_ahead():
 
 
 @pytest.fixture(scope="module")
-def busy(make_server, model_file):
+def busy(make_server, tube_model_file):
     """A server with one solve slot and one queue place, every solve held `HOLD` seconds, and the
     session's model uploaded."""
     srv = make_server(
@@ -78,7 +78,7 @@ def busy(make_server, model_file):
         SHELLPGA_MAX_WAITING_SOLVES=1,
         SHELLPGA_TEST_SOLVE_DELAY_SECONDS=HOLD,
     )
-    r = srv.client.post("/v1/models/upload", files={"file": ("tubes.spga", model_file)})
+    r = srv.client.post("/v1/models/upload", files={"file": ("tubes.spga", tube_model_file)})
     assert r.status_code in (200, 201), r.text
     return srv, r.json()["id"]
 

@@ -29,7 +29,7 @@ STOPPED = (0, -signal.SIGTERM)
 
 
 @pytest.fixture(scope="module")
-def draining(make_server, model_file):
+def draining(make_server, tube_model_file):
     """(server, model id): `shellpga serve` with slowed fits and the session's model."""
     srv = make_server(
         "drain",
@@ -37,7 +37,7 @@ def draining(make_server, model_file):
         SHELLPGA_TEST_FIT_DELAY_SECONDS=DELAY,
         SHELLPGA_SHUTDOWN_GRACE_SECONDS=30,  # the drain's bound: ample for three frames
     )
-    up = srv.client.post("/v1/models/upload", files={"file": ("tubes.spga", model_file)})
+    up = srv.client.post("/v1/models/upload", files={"file": ("tubes.spga", tube_model_file)})
     assert up.status_code == 201, up.text
     mid = up.json()["id"]
     ids = layout_ids(seed=11)

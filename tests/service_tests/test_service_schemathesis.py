@@ -86,14 +86,14 @@ def write_config(path: Path, ids: dict[str, list[str]], headers: dict[str, str])
     return path
 
 
-def seed(srv, model_file: bytes, headers: dict[str, str]) -> dict[str, list[str]]:
+def seed(srv, tube_model_file: bytes, headers: dict[str, str]) -> dict[str, list[str]]:
     """A dataset, the session's model, a fit session with two frames and a finished job (the
     recording's): their ids, by path parameter."""
     c = srv.client
     c.headers.update(headers)
     ds = c.post("/v1/datasets", files=tube_files()[:3], data={"name": "fuzzed"})
     assert ds.status_code == 201, ds.text
-    up = c.post("/v1/models/upload", files={"file": ("tubes.spga", model_file)})
+    up = c.post("/v1/models/upload", files={"file": ("tubes.spga", tube_model_file)})
     assert up.status_code == 201, up.text
     model_id = up.json()["id"]
     ids = layout_ids(seed=21)
@@ -110,7 +110,7 @@ def seed(srv, model_file: bytes, headers: dict[str, str]) -> dict[str, list[str]
 
 
 @pytest.fixture(scope="module", params=["keys", "loopback"])
-def fuzzed(request, make_server, model_file, tmp_path_factory):
+def fuzzed(request, make_server, tube_model_file, tmp_path_factory):
     """(server, schemathesis config, headers): a seeded server with keys (the runs send the
     admin key) or without (loopback)."""
     if request.param == "keys":
@@ -119,7 +119,7 @@ def fuzzed(request, make_server, model_file, tmp_path_factory):
     else:
         srv = make_server("fuzz-loopback")
         headers = {}
-    ids = seed(srv, model_file, headers)
+    ids = seed(srv, tube_model_file, headers)
     config = write_config(tmp_path_factory.mktemp("st") / "schemathesis.toml", ids, headers)
     yield srv, config, request.param
     srv.stop()
