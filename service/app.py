@@ -29,7 +29,7 @@ from fastapi import FastAPI
 from shellpga.core import enable_compilation_cache
 from starlette.concurrency import run_in_threadpool
 
-from . import builds, errors, log_redaction, recordings, security
+from . import builds, errors, log_redaction, openapi_links, recordings, security
 from .builds import ClusterLink, ensure_demo
 from .catalog import load_models
 from .db import Database
@@ -124,12 +124,13 @@ def _shutdown(services: Services) -> None:
 
 def _document_as_served(app: FastAPI, settings: Settings) -> None:
     """The app's OpenAPI document as this server answers: its 422s described as the `Problem`
-    bodies sent, and without API keys (loopback only) no bearer requirement on any route."""
+    bodies sent, the links from the responses that supply ids to the routes that take them
+    (`openapi_links.py`), and without API keys (loopback only) no bearer requirement."""
     generate = app.openapi
 
     def openapi() -> dict:
         if app.openapi_schema is None:
-            document = errors.problem_validation_responses(generate())
+            document = openapi_links.add_links(errors.problem_validation_responses(generate()))
             if not settings.auth_enabled:
                 security.drop_security_requirements(document)
             app.openapi_schema = document

@@ -4,7 +4,10 @@ real server seeded with a dataset, a model and a fit session with frames.
 Two servers: one with API keys (the runs send an admin key), one without keys on loopback, whose
 document declares no bearer requirement. schemathesis runs all four phases (examples, coverage,
 fuzzing, stateful); the seeded ids are offered for the path parameters half of the time (a
-dictionary), so the deep routes are reached as well as their 404s. Zero failures are allowed.
+dictionary), so the deep routes are reached as well as their 404s, and DELETE is given ids of
+nothing until the stateful phase, which follows the document's links (`service/openapi_links.py`)
+from listings and creations to the resources' routes, deletions and use-after-free included.
+Zero failures are allowed, and the stateful phase must cover links.
 
 `positive_data_acceptance` (a schema-valid request must not get a 4xx other than 401, 403, 404,
 409) is told, per operation below, of the statuses that depend on what the document cannot say:
@@ -14,6 +17,7 @@ the model's or session's sizes, a file's content. Every other check runs everywh
 from __future__ import annotations
 
 import json
+import re
 import subprocess
 import sys
 from pathlib import Path
@@ -26,6 +30,8 @@ from .test_service_fits import layout_ids, motion, new_session
 ADMIN_KEY = "schemathesis-admin-0001"
 #: Examples per operation and phase: enough to cross every documented status, short for CI.
 MAX_EXAMPLES = 8
+#: Scenarios of the stateful phase (chains of calls along the document's links).
+STATEFUL_EXAMPLES = 60
 
 #: (method, path) -> (statuses a schema-valid request may also get, why the document cannot rule
 #: them out).
@@ -67,6 +73,7 @@ def write_config(path: Path, ids: dict[str, list[str]], headers: dict[str, str])
     """schemathesis.toml: the seeded ids as dictionaries of the path parameters, the operations'
     model-dependent statuses, the headers."""
     lines = [f"generation.max-examples = {MAX_EXAMPLES}", "request-timeout = 120"]
+    lines += [f"phases.stateful.generation.max-examples = {STATEFUL_EXAMPLES}"]
     if headers:
         pairs = ", ".join(f"{_toml_string(k)} = {_toml_string(v)}" for k, v in headers.items())
         lines.append(f"headers = {{ {pairs} }}")
@@ -75,6 +82,12 @@ def write_config(path: Path, ids: dict[str, list[str]], headers: dict[str, str])
     lines.append("[parameters]")
     for name in ids:
         lines.append(f'"path.{name}" = {{ dictionary = "{name}", probability = 0.5 }}')
+    # DELETE takes ids of nothing, so the seeded resources outlive the phases before the
+    # stateful one (which deletes through its links, and checks use-after-free)
+    nothing = {"dataset_id": "0" * 32, "model_id": "0" * 64, "session_id": "0" * 32}
+    nothing["job_id"] = "0" * 32
+    pairs = ", ".join(f'"path.{k}" = {_toml_string(v)}' for k, v in nothing.items())
+    lines += ["[[operations]]", 'include-method = "DELETE"', f"parameters = {{ {pairs} }}"]
     for (method, route), (statuses, _why) in MODEL_DEPENDENT.items():
         allowed = ["2xx", "3xx", 401, 403, 404, 409, *statuses]
         lines += [
@@ -152,7 +165,13 @@ def test_the_server_keeps_the_openapi_contract(fuzzed):
         cwd=config.parent,
     )
     out = run.stdout + run.stderr
+    import os
+
+    if os.environ.get("ST_DUMP"):
+        Path(os.environ["ST_DUMP"]).with_suffix(f".{mode}.txt").write_text(out)
     assert run.returncode == 0, out[-12000:]
     assert "No failures" in out or " passed" in out, out[-3000:]
+    covered = re.search(r"API Links:\s+(\d+) covered", out)
+    assert covered and int(covered.group(1)) > 0, out[-6000:]  # the stateful phase chained calls
     assert srv.alive() and srv.client.get("/readyz").status_code == 200
     assert ADMIN_KEY not in srv.log()  # sent with every request, fuzzed headers and all
