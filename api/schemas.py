@@ -584,6 +584,25 @@ class PlaybackRange(BaseModel):
     )
 
 
+class MarkerRange(BaseModel):
+    """The query of GET /v1/fits/{id}/markers: frames start..stop - 1."""
+
+    start: int = Field(default=0, ge=0, description="the first frame")
+    stop: int | None = Field(default=None, ge=1, description="default: the last frame + 1")
+
+
+class MarkerFrames(_Out):
+    """A session's recorded marker frames, as the server received them."""
+
+    session_id: str = Field(pattern=ID_PATTERN)
+    start: int
+    stop: int
+    markers: list[list[list[float] | None] | None] = Field(
+        description="per frame (start..stop - 1): L rows [x, y, z], null for a missing marker; "
+        "a frame stored before markers were kept is null"
+    )
+
+
 class PlaybackQuery(PlaybackRange):
     """The query of GET /v1/fits/{id}/frames: the range and the records' vertex dtype."""
 

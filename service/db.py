@@ -168,11 +168,14 @@ class FitFrameRow(Base):
     # fallback / degenerate codes (core.sequence.FALLBACK_FLAGS, DEGENERATE_FLAGS) and their words
     flags: Mapped[list[Any] | None] = mapped_column(JSON, nullable=True)
     message: Mapped[str | None] = mapped_column(Text, nullable=True)
+    # the frame's markers as received: L rows [x, y, z], null for a missing one (NULL: a frame
+    # stored before the column existed)
+    markers: Mapped[list[Any] | None] = mapped_column(JSON, nullable=True)
     created: Mapped[_dt.datetime] = mapped_column(default=utcnow)
 
 
 #: Columns added to existing tables since schema version 1 (`Database.create_all` adds them).
-ADDED_COLUMNS = {"fit_frames": {"flags": "JSON", "message": "TEXT"}}
+ADDED_COLUMNS = {"fit_frames": {"flags": "JSON", "message": "TEXT", "markers": "JSON"}}
 
 
 class MetaRow(Base):

@@ -309,6 +309,18 @@ class FitSessions:
                 )
             )
 
+    def marker_frames(self, session_id: str, start: int, stop: int) -> list[list | None]:
+        """The stored marker frames start..stop - 1 (`markers_json` rows; None for a frame
+        stored without them)."""
+        with self.services.db.session() as s:
+            rows = s.execute(
+                select(FitFrameRow.frame_index, FitFrameRow.markers)
+                .where(FitFrameRow.session_id == session_id)
+                .where(FitFrameRow.frame_index >= start, FitFrameRow.frame_index < stop)
+                .order_by(FitFrameRow.frame_index)
+            ).all()
+        return [markers for _, markers in rows]
+
     def frame(self, session_id: str, k: int) -> FitFrameRow:
         row = self.row(session_id)
         with self.services.db.session() as s:
@@ -449,6 +461,7 @@ class FitSessions:
                     log.debug("fit session %s: frame %d: %s", session_id, k, f.message)
                 frame_row = FitFrameRow(session_id=session_id, frame_index=k)
                 _write_frame(frame_row, f)
+                frame_row.markers = markers_json(x)
                 try:
                     with live.rows:
                         with self.services.db.session() as s:
@@ -520,6 +533,12 @@ class FitSessions:
 def _provisional(flags_column):
     """The SQL condition: a frame row's flags hold "provisional" (flags are a JSON list)."""
     return cast(flags_column, String).like('%"provisional"%')
+
+
+def markers_json(x: np.ndarray) -> list:
+    """An (L, 3) marker frame as stored: rows of floats, None for a missing (NaN) marker."""
+    x = np.asarray(x, dtype=float)
+    return [None if np.isnan(row).any() else row.tolist() for row in x]
 
 
 def _write_frame(row: FitFrameRow, f: FrameFit) -> None:

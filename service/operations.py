@@ -14,6 +14,7 @@ protobuf) stays with the transport. Errors are the service's and core's exceptio
 - `edit_shape`: handle-based editing;
 - `open_session`: a new fit session from a `FitSessionCreate` (the limits checked);
   `sequence_file`, `sequence_out`, `frame_mesh`: a session's sequence and its frames as meshes;
+  `marker_frames`: the marker frames it received;
 - `playback`: a range of a session's frames played (checked, then decoded as iterated; gRPC's
   PlayFrames), `play_frames`: the same as the records of REST's binary stream.
 Blocking (solves): call them from worker threads. Projections, reconstructions, variations and
@@ -33,6 +34,8 @@ from shellpga.api.schemas import (
     EditProjection,
     EditResult,
     FitSessionCreate,
+    MarkerFrames,
+    MarkerRange,
     PlaybackQuery,
     PlaybackRange,
     ProjectionResult,
@@ -251,6 +254,14 @@ def sequence_file(services: Services, session_id: str) -> bytes:
         path = Path(d) / "sequence.npz"
         save_sequence(seq, path)
         return path.read_bytes()
+
+
+def marker_frames(services: Services, session_id: str, query: MarkerRange) -> MarkerFrames:
+    """The session's recorded marker frames in `query`'s range (checked as a playback's)."""
+    row = services.fit_sessions.row(session_id)
+    start, stop = _playback_range(services, row.frames, query)
+    markers = services.fit_sessions.marker_frames(session_id, start, stop)
+    return MarkerFrames(session_id=session_id, start=start, stop=stop, markers=markers)
 
 
 def sequence_out(services: Services, session_id: str) -> SequenceOut:

@@ -43,6 +43,8 @@ from shellpga.api.schemas import (
     FramesRequest,
     FramesResult,
     JobAccepted,
+    MarkerFrames,
+    MarkerRange,
     MeshFormat,
     PlaybackQuery,
     Scope,
@@ -59,7 +61,14 @@ from ..errors import InvalidInput, ServiceError, problem_responses
 from ..fit_streams import error_reply, serve_stream
 from ..ids import DIGEST_REGEX, NAME_REGEX, SessionId, pattern
 from ..meshes import MESH_CONTENT, mesh_response, negotiate, rows_array, safe_name
-from ..operations import frame_mesh, open_session, play_frames, sequence_file, sequence_out
+from ..operations import (
+    frame_mesh,
+    marker_frames,
+    open_session,
+    play_frames,
+    sequence_file,
+    sequence_out,
+)
 from ..playback import FRAMES_MEDIA_TYPE, header_bytes
 from ..security import require, require_websocket
 
@@ -258,6 +267,24 @@ def get_sequence(
             headers={"Content-Disposition": f'attachment; filename="fit-{session_id}.npz"'},
         )
     return sequence_out(services, session_id)
+
+
+@router.get(
+    "/{session_id}/markers",
+    response_model=MarkerFrames,
+    dependencies=[Depends(require(Scope.read))],
+    responses=problem_responses(401, 403, 404, 422),
+    summary="The marker frames the session received (start..stop - 1)",
+    description="As sent (WebSocket, batches, gRPC, recordings): L rows [x, y, z] per frame, null "
+    "for a missing marker, in the markers' frame, where the played frames are placed. At most "
+    "max_playback_frames frames per request.",
+)
+def get_markers(
+    session_id: SessionId,
+    query: Annotated[MarkerRange, Query()],
+    services: Services = Depends(get_services),
+) -> MarkerFrames:
+    return marker_frames(services, session_id, query)
 
 
 @router.get(

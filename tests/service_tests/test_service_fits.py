@@ -582,3 +582,42 @@ def test_api_keys(make_server, model_file):
     assert "stream?token=<redacted>" in log
     for key in (*keys, "wrong-key-123"):
         assert key not in log, key
+
+
+def test_the_markers_received_are_kept_and_served(server, client, built):
+    """Every frame's markers are stored as received (WebSocket and batches), served by
+    GET /v1/fits/{id}/markers (and the Python client), and lie where the played frames are."""
+    mid = built["model_id"]
+    ids = layout_ids(seed=31)
+    sid = new_session(client, mid, ids)["id"]
+    frames = motion(4, ids, seed=31)
+    with connect(ws_url(server, sid), open_timeout=30) as ws:
+        for x in frames[:2]:
+            ws.send(np.ascontiguousarray(x, dtype="<f8").tobytes())
+            assert "frame" in json.loads(ws.recv(timeout=120))
+    r = client.post(f"/v1/fits/{sid}/frames", json={"frames": frames[2:].tolist()})
+    assert r.status_code == 200, r.text
+
+    r = client.get(f"/v1/fits/{sid}/markers")
+    assert r.status_code == 200, r.text
+    body = r.json()
+    assert (body["start"], body["stop"]) == (0, 4)
+    np.testing.assert_array_equal(np.array(body["markers"]), frames)  # exact, as sent
+    part = client.get(f"/v1/fits/{sid}/markers", params={"start": 1, "stop": 3}).json()
+    np.testing.assert_array_equal(np.array(part["markers"]), frames[1:3])
+    r = client.get(f"/v1/fits/{sid}/markers", params={"start": 2, "stop": 9})
+    assert_problem(r, 422, "out of range", "4 frames")
+
+    from shellpga_client import Client
+
+    with Client(server.url) as c:
+        got = c.markers(sid)
+    assert got.shape == (4, L, 3) and np.array_equal(got, frames)
+
+    # the played frames are placed in the markers' frame: the markers sit on their sites
+    mesh = client.get(f"/v1/fits/{sid}/frames/3/mesh", params={"format": "json"}).json()
+    sites = np.asarray(mesh["vertices"])[ids]
+    rms = client.get(f"/v1/fits/{sid}/sequence").json()["frames"][3]["marker_rms"]
+    assert np.sqrt(np.mean(np.sum((sites - frames[3]) ** 2, axis=1))) == pytest.approx(
+        rms, rel=1e-6
+    )

@@ -58,6 +58,7 @@ MODEL_DEPENDENT: dict[tuple[str, str], tuple[list[int], str]] = {
     ("POST", "/v1/fits/{session_id}/frames"): ([422], "each frame must hold the session's L"),
     ("POST", "/v1/fits/{session_id}/recording"): ([422], "the file must be a marker recording"),
     ("GET", "/v1/fits/{session_id}/frames"): ([422], "the range must lie in the session's frames"),
+    ("GET", "/v1/fits/{session_id}/markers"): ([422], "the range must lie in the session's frames"),
     ("GET", "/v1/fits/{session_id}/frames/{k}/mesh"): (
         [406, 422],
         "k must be one of the session's frames; the Accept header must name a mesh format",

@@ -23,6 +23,7 @@ REST_SCOPES = {
     ("WS", "/v1/fits/{session_id}/stream"): FIT,
     ("POST", "/v1/fits/{session_id}/recording"): FIT,
     ("GET", "/v1/fits/{session_id}/sequence"): READ,
+    ("GET", "/v1/fits/{session_id}/markers"): READ,
     ("GET", "/v1/fits/{session_id}/frames/{k}/mesh"): READ,
     ("GET", "/v1/fits/{session_id}/frames"): READ,
     ("GET", "/healthz"): None,

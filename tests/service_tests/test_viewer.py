@@ -279,6 +279,8 @@ def test_fit_playback_advances_frames_with_markers_and_the_timeline(page, server
     wait_js(page, f"(first) => {frame} !== first", first)  # the animation moved on
     text = page.inner_text("#fit-frame")
     assert f"of {len(fit_session['frames'])}" in text and f"{len(LAYOUT)} markers" in text
+    assert "as recorded" in text  # the markers the session received, not the model's sites
+    assert page.evaluate("() => document.querySelector('#fit-view').dataset.markers") == "recorded"
     assert "marker distance (RMS)" in text
     drawn = page.evaluate(PIXELS, "#fit-view canvas")
     assert drawn["n"] > 0.01 * drawn["total"], drawn

@@ -439,6 +439,13 @@ function markerPoints(layout, faces, vertices) {
   return new Float32Array(out);
 }
 
+// The recorded markers of one frame (L rows [x, y, z] or null for a missing one) as points.
+function recordedPoints(rows) {
+  const out = [];
+  for (const row of rows) if (row) out.push(row[0], row[1], row[2]);
+  return new Float32Array(out);
+}
+
 function stopPlayback() {
   const p = state.playback;
   if (p && p.timer) clearInterval(p.timer);
@@ -453,8 +460,14 @@ async function play() {
   clearError();
   const session = await getJSON(`/v1/fits/${id}`);
   if (!session.frames) return showError(`session ${id.slice(0, 8)} has no frames yet`, "fits");
-  const [seq, mean] = await Promise.all([getJSON(`/v1/fits/${id}/sequence`), getMesh(`/v1/models/${session.model_id}/mean`)]);
-  const p = { id, session, seq, faces: mean.faces, frames: [], index: 0, timer: null, abort: new AbortController(), plot: null };
+  const [seq, mean, recorded] = await Promise.all([
+    getJSON(`/v1/fits/${id}/sequence`),
+    getMesh(`/v1/models/${session.model_id}/mean`),
+    // the markers as received; without them (a range past the server's limit) the layout's sites
+    getJSON(`/v1/fits/${id}/markers?start=0&stop=${session.frames}`).catch(() => null),
+  ]);
+  const markers = recorded ? recorded.markers : null;
+  const p = { id, session, seq, markers, faces: mean.faces, frames: [], index: 0, timer: null, abort: new AbortController(), plot: null };
   state.playback = p;
   p.plot = plot(
     $("#timeline-plot"),
@@ -496,7 +509,8 @@ async function play() {
 
 function showFrame(p, frame) {
   const rec = p.seq.frames.find((f) => f.frame === frame.frame);
-  const pts = markerPoints(p.session.layout, p.faces, frame.vertices);
+  const rows = p.markers ? p.markers[frame.frame] : null;
+  const pts = rows ? recordedPoints(rows) : markerPoints(p.session.layout, p.faces, frame.vertices);
   if (fitView) {
     fitView.updateVertices(frame.vertices);
     fitView.setPoints(pts);
@@ -504,9 +518,10 @@ function showFrame(p, frame) {
   const how = rec ? (rec.provisional ? "provisional" : rec.tracked ? "tracked" : "exact fit") : "";
   $("#fit-frame").textContent =
     `frame ${frame.frame} of ${p.session.frames} (${frame.exact ? "keyframe, solved exactly" : `interpolated, error ${fmt(frame.error)}`}) · ` +
-    `${pts.length / 3} markers · marker distance (RMS) ${rec ? fmt(rec.marker_rms) : "?"}${how ? ` · ${how}` : ""}` +
+    `${pts.length / 3} markers (${rows ? "as recorded" : "the layout's sites on the fit"}) · marker distance (RMS) ${rec ? fmt(rec.marker_rms) : "?"}${how ? ` · ${how}` : ""}` +
     (rec && rec.flags.length ? ` · flags: ${rec.flags.join(", ")}` : "");
   $("#fit-view").dataset.frame = String(frame.frame);
+  $("#fit-view").dataset.markers = rows ? "recorded" : "sites";
   if (p.plot) p.plot.cursorAt(frame.frame);
 }
 

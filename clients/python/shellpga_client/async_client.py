@@ -290,6 +290,10 @@ class AsyncClient:
     async def sequence(self, session, format: str = "json") -> Sequence:
         return await self._send(calls.sequence(session, format))
 
+    async def markers(self, session, start: int = 0, stop: int | None = None):
+        """`Client.markers`: (F, L, 3), NaN for a missing marker."""
+        return await self._send(calls.marker_frames(session, start, stop))
+
     async def play_frames(
         self,
         session,

@@ -357,6 +357,25 @@ def sequence(session, fmt: str = "json") -> Call:
     return Call("GET", f"/v1/fits/{ref(session)}/sequence", parse, {"format": fmt})
 
 
+def _marker_frames(r: httpx.Response) -> np.ndarray:
+    """(F, L, 3) float64, NaN for a missing marker or a frame stored without its markers."""
+    frames = r.json()["markers"]
+    L = max((len(f) for f in frames if f is not None), default=0)
+    out = np.full((len(frames), L, 3), np.nan)
+    for k, frame in enumerate(frames):
+        for i, row in enumerate(frame or ()):
+            if row is not None:
+                out[k, i] = row
+    return out
+
+
+def marker_frames(session, start: int = 0, stop: int | None = None) -> Call:
+    params = {"start": int(start)}
+    if stop is not None:
+        params["stop"] = int(stop)
+    return Call("GET", f"/v1/fits/{ref(session)}/markers", _marker_frames, params)
+
+
 def sequence_file(session) -> Call:
     return Call("GET", f"/v1/fits/{ref(session)}/sequence", _bytes, {"format": "npz"})
 

@@ -13,6 +13,7 @@ from typing import Any
 from urllib.parse import urlsplit
 
 import httpx
+import numpy as np
 
 from . import calls
 from .calls import Call
@@ -481,6 +482,11 @@ class Client:
     def sequence(self, session, format: str = "json") -> Sequence:
         """The session's compressed sequence, read from JSON or from the .npz file."""
         return self._send(calls.sequence(session, format))
+
+    def markers(self, session, start: int = 0, stop: int | None = None) -> np.ndarray:
+        """The marker frames the session received, start..stop - 1: (F, L, 3), NaN for a
+        missing marker (and for every marker of a frame stored before markers were kept)."""
+        return self._send(calls.marker_frames(session, start, stop))
 
     def download_sequence(self, session, path: PathLike) -> Path:
         """The session's sequence as an .npz file (`shellpga reconstruct` reads it)."""
