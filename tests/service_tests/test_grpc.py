@@ -612,3 +612,23 @@ def test_status_codes_follow_the_rest_mapping():
     assert status_of(MarkerError("marker 3 is NaN"))[0] == grpc.StatusCode.INVALID_ARGUMENT
     code, message, rest_code = status_of(RuntimeError("secret path /etc"))
     assert code == grpc.StatusCode.INTERNAL and "/etc" not in message
+
+
+def test_a_missing_marker_is_kept_missing(stub, rest):
+    """A frame sent with allow_missing and a NaN row: stored and served with that marker null
+    (REST's GET /v1/fits/{id}/markers; the Python client reads it back as NaN)."""
+    ids = layout_ids(4)
+    frames = motion(2, ids, seed=4)
+    frames[1, 2] = np.nan
+    requests = [open_request(ids=ids), frame_request(frames[0])]
+    requests.append(frame_request(frames[1], allow_missing=True))
+    replies = stream_all(stub, requests)
+    sid = replies[0].session_id
+    markers = rest.get(f"/v1/fits/{sid}/markers").json()["markers"]
+    assert markers[1][2] is None and all(row is not None for row in markers[0])
+    np.testing.assert_array_equal(np.array(markers[0]), frames[0])
+    from shellpga_client import Client
+
+    with Client(str(rest.base_url), api_key=FIT_KEY) as c:
+        got = c.markers(sid)
+    np.testing.assert_array_equal(got, frames)  # NaN where missing (equal_nan by default)
