@@ -590,6 +590,13 @@ def test_the_markers_received_are_kept_and_served(server, client, built):
     mid = built["model_id"]
     ids = layout_ids(seed=31)
     sid = new_session(client, mid, ids)["id"]
+    try:
+        _markers_round_trip(server, client, sid, ids)
+    finally:  # the session model stays deletable for the tests after this one
+        assert client.delete(f"/v1/fits/{sid}").status_code == 204
+
+
+def _markers_round_trip(server, client, sid, ids):
     frames = motion(4, ids, seed=31)
     with connect(ws_url(server, sid), open_timeout=30) as ws:
         for x in frames[:2]:
