@@ -455,3 +455,23 @@ def test_log_redaction_hides_tokens_in_paths():
     )
     assert RedactTokens().filter(record)
     assert "secret-key" not in record.getMessage() and "<redacted>" in record.getMessage()
+
+
+def test_keys_are_compared_in_constant_time(monkeypatch):
+    """Every configured key is compared, with hmac.compare_digest on SHA-256 digests, whether or
+    not an earlier one matched (no early exit that would time which key it was)."""
+    import hmac
+
+    from shellpga.service import security
+
+    calls, compare = [], hmac.compare_digest
+
+    def spy(a, b):
+        calls.append((len(a), len(b)))
+        return compare(a, b)
+
+    monkeypatch.setattr(security.hmac, "compare_digest", spy)
+    ring = security.KeyRing({"first-key-0001": ["read"], "second-key-002": ["fit"]})
+    assert ring.authenticate("first-key-0001") is not None
+    assert ring.authenticate("no-such-key-00") is None
+    assert calls == [(32, 32)] * 4  # both keys, both times
