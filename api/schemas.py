@@ -542,6 +542,11 @@ class SequenceFrame(_Out):
         "fitted exactly",
     )
     provisional: bool = Field(default=False, description=PROVISIONAL_DESCRIPTION)
+    refined: bool = Field(
+        default=False,
+        description="the frame's first answer was provisional (tracked beyond tracking_radius) "
+        "and its exact fit, solved behind the stream, has replaced it",
+    )
     flags: list[str] = Field(
         default_factory=list, description="the codes of fallback, degenerate and provisional"
     )

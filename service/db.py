@@ -171,11 +171,15 @@ class FitFrameRow(Base):
     # the frame's markers as received: L rows [x, y, z], null for a missing one (NULL: a frame
     # stored before the column existed)
     markers: Mapped[list[Any] | None] = mapped_column(JSON, nullable=True)
+    # the first answer was provisional and its exact fit has replaced it (NULL: no)
+    refined: Mapped[bool | None] = mapped_column(Boolean, nullable=True)
     created: Mapped[_dt.datetime] = mapped_column(default=utcnow)
 
 
 #: Columns added to existing tables since schema version 1 (`Database.create_all` adds them).
-ADDED_COLUMNS = {"fit_frames": {"flags": "JSON", "message": "TEXT", "markers": "JSON"}}
+ADDED_COLUMNS = {
+    "fit_frames": {"flags": "JSON", "message": "TEXT", "markers": "JSON", "refined": "BOOLEAN"}
+}
 
 
 class MetaRow(Base):

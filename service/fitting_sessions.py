@@ -309,6 +309,17 @@ class FitSessions:
                 )
             )
 
+    def refined_frames(self, session_id: str) -> set[int]:
+        """The frames whose provisional first answer an exact fit has replaced."""
+        with self.services.db.session() as s:
+            return set(
+                s.scalars(
+                    select(FitFrameRow.frame_index)
+                    .where(FitFrameRow.session_id == session_id)
+                    .where(FitFrameRow.refined.is_(True))
+                )
+            )
+
     def marker_frames(self, session_id: str, start: int, stop: int) -> list[list | None]:
         """The stored marker frames start..stop - 1 (`markers_json` rows; None for a frame
         stored without them)."""
@@ -524,6 +535,7 @@ class FitSessions:
                     live.early[k] = f
                     return
                 _write_frame(row, f)
+                row.refined = True
                 s.commit()
         if f.flags:
             log.warning("fit session %s: frame %d refined: %s", session_id, k, f.message)

@@ -208,11 +208,18 @@ def test_a_tracking_stream_never_waits_for_an_exact_fit(slow, py_client, transpo
     seq = srv.client.get(f"/v1/fits/{sid}/sequence").json()["frames"]
     for k in provisional:
         assert not seq[k]["provisional"] and not seq[k]["tracked"], seq[k]
+        assert seq[k]["refined"], seq[k]  # told apart from frames fitted exactly at once
         if k != FORCED:  # (a forced frame's first answer was the mean; its refit is not)
             assert seq[k]["marker_rms"] <= fits[k].marker_rms + 1e-9
     assert not any(f["provisional"] for f in seq)
     assert srv.client.get(f"/v1/fits/{sid}/sequence").json()["final"]
     assert list(py_client.sequence(sid).provisional) == [False] * 6
+    # refitted: the provisional frames, and the forced one if its exact fit was scheduled (its
+    # first answer, the forced mean, was replaced too); never a frame answered exactly at once
+    refined = {k for k in range(6) if seq[k]["refined"]}
+    assert set(provisional) <= refined <= set(provisional) | {FORCED}, (refined, provisional)
+    assert 0 not in refined
+    assert list(py_client.sequence(sid).refined) == [k in refined for k in range(6)]
 
 
 def test_a_client_leaving_mid_refinement_loses_nothing(slow, py_client):

@@ -289,6 +289,8 @@ def test_fit_playback_advances_frames_with_markers_and_the_timeline(page, server
     assert marks.count() == len(fit_session["frames"])
     tracked = page.locator("#timeline-plot path.tracked").count()
     assert tracked == sum(f["tracked"] for f in fit_session["frames"])
+    refined = page.locator("#timeline-plot circle.refined").count()  # tracked, then refitted
+    assert refined == sum(f["refined"] for f in fit_session["frames"])
     wait_js(
         page,
         "(n) => document.querySelector('#fit-view').dataset.received === String(n)",

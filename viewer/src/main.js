@@ -474,8 +474,8 @@ async function play() {
     seq.frames.map((f) => ({
       x: f.frame,
       y: f.marker_rms,
-      kind: f.provisional ? "provisional" : f.tracked ? "tracked" : "point",
-      title: `frame ${f.frame}: marker_rms ${fmt(f.marker_rms)}${f.tracked ? ", tracked" : ", exact fit"}${f.provisional ? ", provisional" : ""}${f.flags.length ? ` [${f.flags.join(", ")}]` : ""}`,
+      kind: f.provisional ? "provisional" : f.tracked ? "tracked" : f.refined ? "refined" : "point",
+      title: `frame ${f.frame}: marker_rms ${fmt(f.marker_rms)}${f.tracked ? ", tracked" : f.refined ? ", tracked first, then refitted exactly" : ", exact fit"}${f.provisional ? ", provisional" : ""}${f.flags.length ? ` [${f.flags.join(", ")}]` : ""}`,
     })),
     { xlabel: "frame", ylabel: "marker_rms", ymin: 0, label: "marker_rms per frame" },
   );
@@ -515,7 +515,7 @@ function showFrame(p, frame) {
     fitView.updateVertices(frame.vertices);
     fitView.setPoints(pts);
   }
-  const how = rec ? (rec.provisional ? "provisional" : rec.tracked ? "tracked" : "exact fit") : "";
+  const how = rec ? (rec.provisional ? "provisional" : rec.tracked ? "tracked" : rec.refined ? "refitted exactly" : "exact fit") : "";
   $("#fit-frame").textContent =
     `frame ${frame.frame} of ${p.session.frames} (${frame.exact ? "keyframe, solved exactly" : `interpolated, error ${fmt(frame.error)}`}) · ` +
     `${pts.length / 3} markers (${rows ? "as recorded" : "the layout's sites on the fit"}) · marker distance (RMS) ${rec ? fmt(rec.marker_rms) : "?"}${how ? ` · ${how}` : ""}` +

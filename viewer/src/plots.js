@@ -20,7 +20,7 @@ function fmt(v) {
 
 /**
  * Plot `points` ([{x, y, kind?, title?}]) into `container`. `kind`: "point" (default),
- * "tracked" (a triangle) or "provisional" (hollow). `opts`: xlabel, ylabel, ymin, ymax, log.
+ * "tracked" (a triangle), "provisional" (hollow) or "refined" (tracked first, then refitted). `opts`: xlabel, ylabel, ymin, ymax, log.
  * Returns {svg, x(xv) -> pixel} for cursors.
  */
 export function plot(container, points, opts = {}) {
@@ -62,7 +62,8 @@ export function plot(container, points, opts = {}) {
     if (p.kind === "tracked") {
       mark = el("path", { class: "tracked", d: `M${x},${y - 5}L${x + 4.5},${y + 3.5}L${x - 4.5},${y + 3.5}Z` }, svg);
     } else {
-      mark = el("circle", { class: p.kind === "provisional" ? "provisional" : "point", cx: x, cy: y, r: 3.5 }, svg);
+      const cls = p.kind === "provisional" || p.kind === "refined" ? p.kind : "point";
+      mark = el("circle", { class: cls, cx: x, cy: y, r: 3.5 }, svg);
     }
     mark.dataset.x = String(p.x);
     el("title", {}, mark).textContent = p.title || `${fmt(p.x)}: ${fmt(p.y)}`;

@@ -355,6 +355,15 @@ class Sequence:
         flags = PROVISIONAL_FLAGS
         return np.array([bool(set(self._flags(k)) & flags) for k in range(self.frames)])
 
+    @property
+    def refined(self) -> np.ndarray:
+        """(F,) whether each frame's provisional first answer has been replaced by its exact
+        fit (read from the JSON sequence; the .npz file does not record it: all False)."""
+        frames = self.meta.get("frames") if isinstance(self.meta, dict) else None
+        if not isinstance(frames, list) or len(frames) != self.frames:
+            return np.zeros(self.frames, dtype=bool)
+        return np.array([bool(f.get("refined", False)) for f in frames], dtype=bool)
+
     @classmethod
     def from_json(cls, b: dict) -> Sequence:
         fr = b.get("frames", [])
