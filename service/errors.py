@@ -14,6 +14,7 @@ Anything else is a bug: 500 with a fixed message, the traceback goes to the serv
 from __future__ import annotations
 
 import errno
+import functools
 import json
 import logging
 import os
@@ -193,6 +194,7 @@ _FASTAPI_BODY_ERROR = "There was an error parsing the body"
 _METHODS = ("DELETE", "GET", "HEAD", "PATCH", "POST", "PUT")
 
 
+@functools.cache
 def _template_regex(template: str) -> re.Pattern:
     """An OpenAPI path template ("/v1/models/{model_id}") as a regex of the paths it names."""
     parts = re.split(r"(\{[^}]+\})", template)

@@ -260,9 +260,6 @@ class OpenStreams:
         self._changed: anyio.Event | None = None  # made on the event loop, by `drain`
         self.draining = False  # read by gRPC's FitStream too: no new frame once set
 
-    def __len__(self) -> int:
-        return len(self._streams)
-
     def add(self, stream: _Stream) -> None:
         self._streams.add(stream)
         if self.draining:
@@ -273,9 +270,9 @@ class OpenStreams:
         if self._changed is not None:
             self._changed.set()
 
-    async def drain(self, grace: float) -> int:
+    async def drain(self, grace: float) -> None:
         """Drain every open stream (module docstring) and wait up to `grace` seconds for them to
-        end; returns how many were still open then (uvicorn closes those)."""
+        end (uvicorn closes those still open then)."""
         self.draining = True
         if self._streams:
             log.info("shutdown: draining %d fit stream(s)", len(self._streams))
@@ -291,7 +288,6 @@ class OpenStreams:
                 len(self._streams),
                 grace,
             )
-        return len(self._streams)
 
 
 async def serve_stream(websocket: WebSocket, services: Services, session_id: str, L: int) -> None:

@@ -309,17 +309,6 @@ class FitSessions:
                 )
             )
 
-    def refined_frames(self, session_id: str) -> set[int]:
-        """The frames whose provisional first answer an exact fit has replaced."""
-        with self.services.db.session() as s:
-            return set(
-                s.scalars(
-                    select(FitFrameRow.frame_index)
-                    .where(FitFrameRow.session_id == session_id)
-                    .where(FitFrameRow.refined.is_(True))
-                )
-            )
-
     def marker_frames(self, session_id: str, start: int, stop: int) -> list[list | None]:
         """The stored marker frames start..stop - 1 (`markers_json` rows; None for a frame
         stored without them)."""
@@ -340,8 +329,10 @@ class FitSessions:
             raise NotFound(f"fit session {session_id} has no frame {k} (it has {row.frames})")
         return frame
 
-    def sequence(self, session_id: str) -> tuple[FitSessionRow, FittedSequence]:
-        """The session's frames as a core `FittedSequence`."""
+    def sequence(
+        self, session_id: str, frames: list[FitFrameRow] | None = None
+    ) -> tuple[FitSessionRow, FittedSequence]:
+        """The session's frames (`frames`, else read here) as a core `FittedSequence`."""
         row = self.row(session_id)
         entry_name = ""
         try:
@@ -360,7 +351,7 @@ class FitSessions:
                 if k in ("max_rounds", "tracking_radius")
             },
         )
-        for f in self.frames(session_id):
+        for f in self.frames(session_id) if frames is None else frames:
             seq.append(
                 f.alpha,
                 f.rho,

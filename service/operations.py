@@ -266,11 +266,11 @@ def marker_frames(services: Services, session_id: str, query: MarkerRange) -> Ma
 
 def sequence_out(services: Services, session_id: str) -> SequenceOut:
     """The session's compressed sequence, frame by frame (without timings)."""
-    row, seq = services.fit_sessions.sequence(session_id)
-    refined = services.fit_sessions.refined_frames(session_id)
+    rows = services.fit_sessions.frames(session_id)
+    row, seq = services.fit_sessions.sequence(session_id, rows)
     frames = [
         {key: v for key, v in seq.frame(k).to_json().items() if key != "seconds"}
-        | {"refined": k in refined}
+        | {"refined": bool(rows[k].refined)}
         for k in range(seq.frames)
     ]
     return SequenceOut(

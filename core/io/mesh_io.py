@@ -7,6 +7,7 @@ GOAST test vectors depend on it) and computed with in float64 from then on.
 
 from __future__ import annotations
 
+import codecs
 import gzip
 import io
 import os
@@ -375,6 +376,18 @@ def _read_off(data: bytes, name: str):
     return vertices, (polygons if ragged else triangles)
 
 
+def _check_utf8(data: bytes, name: str, chunk: int = 1 << 20) -> None:
+    """MeshFormatError unless `data` is UTF-8 text; checked in chunks, so that no decoded copy
+    of the whole file is made (trimesh decodes it again as it parses)."""
+    decoder = codecs.getincrementaldecoder("utf-8")()
+    try:
+        for start in range(0, len(data), chunk):
+            decoder.decode(data[start : start + chunk])
+        decoder.decode(b"", final=True)
+    except UnicodeDecodeError as exc:
+        raise MeshFormatError(f"{name}: cannot parse as OBJ (not a text file?)") from exc
+
+
 def _parse(data: bytes, kind: str, name: str):
     """(vertices, faces) of a mesh file's bytes: ASCII PLY and OFF by the lean readers above,
     binary PLY, OBJ and STL by trimesh (numpy arrays from the bytes for binary PLY and STL; its
@@ -395,12 +408,9 @@ def _parse(data: bytes, kind: str, name: str):
             faces = trimesh.geometry.triangulate_quads(faces)
         return vertices, np.asarray(faces, dtype=np.int64)
     if kind == "obj":
-        # OBJ is text: UTF-8 (ASCII) or nothing. trimesh would guess another encoding where
-        # charset_normalizer is installed, and read binary junk as an empty mesh.
-        try:
-            data.decode("utf-8")
-        except UnicodeDecodeError as exc:
-            raise MeshFormatError(f"{name}: cannot parse as OBJ (not a text file?)") from exc
+        # OBJ is text: UTF-8 (ASCII) or nothing. Given other bytes, trimesh would guess another
+        # encoding where charset_normalizer is installed, and read binary junk as an empty mesh.
+        _check_utf8(data, name)
     try:
         loaded = trimesh.load(
             io.BytesIO(data), file_type=kind, process=False, maintain_order=True, force="mesh"
